@@ -1,0 +1,75 @@
+"""The one `drnwm` command. Each subpackage contributes its commands through `register(app)`.
+
+A module listed here that does not exist yet is skipped, so the CLI grows as the package does;
+any other import error is raised (a broken module must not silently vanish from --help).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+import typer
+
+from drnwm.errors import DrnwmError
+
+# (group name or None for top-level commands, module exposing `register(app: typer.Typer)`)
+_REGISTRY: list[tuple[str | None, str, str]] = [
+    ("world", "drnwm.world.cli", "Synthetic 3-D world: generate datasets with exact geometry."),
+    ("data", "drnwm.data.cli", "Datasets in the GNM format: check, encode latents."),
+    ("data", "drnwm.data.ingest.cli", ""),
+    ("masks", "drnwm.masks.cli", "Bidirectional epipolar masks: build the cache, draw a triplet."),
+    ("eval", "drnwm.eval.cli", "Evaluation per horizon and paper-style reports."),
+    (None, "drnwm.models.cli", ""),
+    (None, "drnwm.train.cli", ""),
+    (None, "drnwm.rollout.cli", ""),
+    (None, "drnwm.planning.cli", ""),
+    (None, "drnwm.eval.ablate_cli", ""),
+    (None, "drnwm.demo", ""),
+]
+
+
+def build_app() -> typer.Typer:
+    app = typer.Typer(
+        name="drnwm",
+        help="Drift-Resistant Navigation World Model: data, training, rollouts, planning, evaluation.",
+        no_args_is_help=True,
+        add_completion=False,
+        pretty_exceptions_enable=False,
+    )
+
+    @app.command()
+    def version() -> None:
+        """Print the drnwm version."""
+        from drnwm import __version__
+
+        typer.echo(__version__)
+
+    groups: dict[str, typer.Typer] = {}
+    for group, module_name, help_text in _REGISTRY:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as e:
+            if e.name and module_name.startswith(e.name):
+                continue  # not written yet
+            raise
+        if group is None:
+            module.register(app)
+            continue
+        if group not in groups:
+            groups[group] = typer.Typer(no_args_is_help=True, help=help_text or None)
+            app.add_typer(groups[group], name=group)
+        module.register(groups[group])
+    return app
+
+
+def main() -> None:
+    try:
+        build_app()()
+    except DrnwmError as e:
+        typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,26 @@
+"""Exception types shown to users as clean one-line errors by the CLI (no bare traceback)."""
+
+
+class DrnwmError(Exception):
+    """Base class: a problem with the user's input, config or environment, explained in words."""
+
+
+class DataError(DrnwmError):
+    """A dataset, trajectory, frame, pose file or index file is missing, corrupt or unusable."""
+
+
+class UnsafePickleError(DataError):
+    """A pickle tried to reference a global that the restricted unpickler does not allow."""
+
+
+class ConfigError(DrnwmError):
+    """A config value is missing, of the wrong type or out of range."""
+
+
+class CheckpointError(DrnwmError):
+    """A checkpoint is missing, unreadable, or does not match the model (keys or shapes)."""
+
+
+class MissingWeightsError(DrnwmError):
+    """Pretrained weights (SD-VAE, LoFTR, LPIPS backbone, DreamSim, DUSt3R, NWM...) were not found
+    at the local path given; the message says what is missing and how to provide it."""
