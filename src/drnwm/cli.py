@@ -38,6 +38,10 @@ def build_app() -> typer.Typer:
         pretty_exceptions_enable=False,
     )
 
+    @app.callback()
+    def _root() -> None:
+        """Drift-Resistant Navigation World Model: data, training, rollouts, planning, evaluation."""
+
     @app.command()
     def version() -> None:
         """Print the drnwm version."""
