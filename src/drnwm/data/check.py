@@ -1,0 +1,147 @@
+"""Validate a GNM-format dataset and list every problem, with the trajectory and frame named."""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from PIL import Image
+from tqdm import tqdm
+
+from drnwm.data import safe_pickle
+from drnwm.data.gnm import POSE_FILE, parse_traj_data
+from drnwm.data.splits import read_traj_names
+from drnwm.errors import DataError, UnsafePickleError
+
+_FRAME_RE = re.compile(r"^(\d+)\.jpg$")
+
+# Problem kinds (stable names; tests and scripts match on them)
+KINDS = (
+    "missing_pose_file", "unsafe_pickle", "malformed_pose_file", "bad_pose_shape", "nonfinite_pose",
+    "missing_frame", "unreadable_frame", "undecodable_frame", "length_mismatch", "too_short",
+    "missing_split_traj", "bad_split_file", "bad_camera_json", "empty_dataset",
+)
+
+
+@dataclass(frozen=True)
+class Problem:
+    kind: str
+    traj: str | None
+    frame: int | None
+    message: str
+
+    def __str__(self) -> str:
+        where = self.traj or "-"
+        if self.frame is not None:
+            where += f" frame {self.frame}"
+        return f"[{self.kind}] {where}: {self.message}"
+
+
+def _check_frames(tdir: Path, traj: str, n_poses: int | None, decode: bool) -> list[Problem]:
+    out: list[Problem] = []
+    try:
+        present = {int(m.group(1)) for name in os.listdir(tdir) if (m := _FRAME_RE.match(name))}
+    except OSError as e:
+        return [Problem("unreadable_frame", traj, None, f"cannot list folder: {e}")]
+    n = n_poses if n_poses is not None else (max(present) + 1 if present else 0)
+    for i in range(n):
+        if i not in present:
+            out.append(Problem("missing_frame", traj, i, f"{tdir / f'{i}.jpg'} does not exist"))
+    extra = sorted(i for i in present if i >= n)
+    if n_poses is not None and (len(present) != n_poses or extra):
+        out.append(Problem("length_mismatch", traj, None, f"{len(present)} frames but {n_poses} poses"
+                           + (f" (frames beyond the poses: {extra[:5]}{' ...' if len(extra) > 5 else ''})" if extra else "")))
+    for i in sorted(present):
+        path = tdir / f"{i}.jpg"
+        try:
+            with Image.open(path) as im:
+                if decode:
+                    im.load()
+                else:
+                    im.verify()
+        except PermissionError as e:
+            out.append(Problem("unreadable_frame", traj, i, f"{path}: {e}"))
+        except (OSError, SyntaxError, ValueError) as e:
+            kind = "unreadable_frame" if isinstance(e, (IsADirectoryError,)) else "undecodable_frame"
+            out.append(Problem(kind, traj, i, f"{path}: {e}"))
+    return out
+
+
+def check_trajectory(root: Path, traj: str, min_length: int, decode: bool = True) -> list[Problem]:
+    tdir = root / traj
+    out: list[Problem] = []
+    n_poses = None
+    pkl = tdir / POSE_FILE
+    if not pkl.is_file():
+        out.append(Problem("missing_pose_file", traj, None, f"{pkl} does not exist"))
+    else:
+        try:
+            poses = parse_traj_data(safe_pickle.load(pkl), str(pkl))
+            n_poses = len(poses)
+        except UnsafePickleError as e:
+            out.append(Problem("unsafe_pickle", traj, None, str(e)))
+        except DataError as e:
+            msg = str(e)
+            kind = ("nonfinite_pose" if "non-finite" in msg else
+                    "bad_pose_shape" if "shape" in msg or "empty trajectory" in msg else "malformed_pose_file")
+            frame = None
+            if kind == "nonfinite_pose" and (m := re.search(r"frame\(s\) \[(\d+)", msg)):
+                frame = int(m.group(1))
+            out.append(Problem(kind, traj, frame, msg))
+    out += _check_frames(tdir, traj, n_poses, decode)
+    if n_poses is not None and n_poses < min_length:
+        out.append(Problem("too_short", traj, None, f"{n_poses} frames < context + horizon = {min_length}"))
+    return out
+
+
+def check_dataset(
+    root: str | os.PathLike,
+    context: int = 4,
+    horizon: int = 64,
+    splits_dir: str | os.PathLike | None = None,
+    decode: bool = True,
+    progress: bool = False,
+) -> list[Problem]:
+    """Every problem found in the dataset at `root` (empty list = clean).
+
+    A trajectory is any non-hidden folder holding a traj_data.pkl or .jpg frames. Frames are
+    fully decoded unless decode=False (then only headers are verified).
+    """
+    root = Path(root)
+    if not root.is_dir():
+        return [Problem("empty_dataset", None, None, f"{root} is not a folder")]
+    problems: list[Problem] = []
+    cam = root / "camera.json"
+    if cam.is_file():
+        from drnwm.data.config import DatasetConfig
+
+        try:
+            DatasetConfig.from_dir(root)
+        except DataError as e:
+            problems.append(Problem("bad_camera_json", None, None, str(e)))
+    trajs = sorted(
+        p.name for p in root.iterdir()
+        if p.is_dir() and not p.name.startswith(".") and p.name != "splits"
+        and ((p / POSE_FILE).exists() or any(_FRAME_RE.match(n) for n in os.listdir(p)))
+    )
+    if not trajs:
+        problems.append(Problem("empty_dataset", None, None, f"{root}: no trajectory folders found"))
+    for traj in tqdm(trajs, desc="checking", unit="traj", disable=not progress):
+        problems += check_trajectory(root, traj, context + horizon, decode)
+    split_roots = [root / "splits"] + ([Path(splits_dir)] if splits_dir else [])
+    on_disk = set(trajs)
+    for sroot in split_roots:
+        if not sroot.is_dir():
+            continue
+        for names in sorted(sroot.glob("*/traj_names.txt")):
+            try:
+                listed = read_traj_names(names)
+            except DataError as e:
+                problems.append(Problem("bad_split_file", None, None, str(e)))
+                continue
+            for traj in listed:
+                if traj not in on_disk:
+                    problems.append(Problem("missing_split_traj", traj, None, f"listed in {names} but not in {root}"))
+    return problems

@@ -1,0 +1,76 @@
+"""`drnwm data check` and `drnwm data encode`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from drnwm.errors import ConfigError
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("check")
+    def check(
+        root: Path = typer.Argument(..., help="Dataset folder in the GNM format."),
+        context: int = typer.Option(4, help="Context frames a sample needs."),
+        horizon: int = typer.Option(64, help="Frames ahead a sample needs."),
+        splits_dir: Optional[Path] = typer.Option(None, help="NWM split folder <splits>/<dataset> to check too."),
+        decode: bool = typer.Option(True, help="Fully decode every JPEG (--no-decode: headers only)."),
+    ) -> None:
+        """Validate a dataset and list every problem; exit code 1 when any is found."""
+        from rich.console import Console
+        from rich.table import Table
+
+        from drnwm.data.check import check_dataset
+
+        problems = check_dataset(root, context, horizon, splits_dir, decode=decode, progress=True)
+        console = Console()
+        if not problems:
+            console.print(f"[green]{root}: no problems found[/green]")
+            raise typer.Exit(0)
+        table = Table(title=f"{len(problems)} problem(s) in {root}")
+        for col in ("kind", "trajectory", "frame", "detail"):
+            table.add_column(col, overflow="fold")
+        for p in problems:
+            table.add_row(p.kind, p.traj or "-", "-" if p.frame is None else str(p.frame), p.message)
+        console.print(table)
+        raise typer.Exit(1)
+
+    @app.command("encode")
+    def encode(
+        root: Path = typer.Argument(..., help="Dataset folder in the GNM format."),
+        tokenizer: str = typer.Option("pixel", help="pixel | sd-vae"),
+        vae_path: Optional[Path] = typer.Option(None, help="Local folder of the SD-VAE (sd-vae-ft-ema)."),
+        space_to_depth: int = typer.Option(1, help="Pixel tokenizer: space-to-depth factor."),
+        out: Optional[Path] = typer.Option(None, help="Cache folder (default DIR/.drnwm-cache/latents-<key>)."),
+        shard_size: int = typer.Option(64, help="Trajectories per shard."),
+        batch_size: int = typer.Option(16, help="Frames per encoder call."),
+        image_size: Optional[int] = typer.Option(None, help="Override the dataset's image size."),
+        dtype: str = typer.Option("float32", help="float32 | float16 | bfloat16"),
+        device: str = typer.Option("cpu", help="torch device for the encoder."),
+    ) -> None:
+        """Pre-encode every frame into sharded safetensors latents (resumable)."""
+        from drnwm.data.gnm import GNMDataset
+        from drnwm.data.latent_cache import encode_dataset
+
+        try:
+            from drnwm.tokenizers import build_tokenizer
+        except ModuleNotFoundError as e:
+            raise ConfigError(f"drnwm.tokenizers is not available ({e})") from e
+        if tokenizer == "pixel":
+            cfg = {"name": "pixel", "space_to_depth": space_to_depth}
+        elif tokenizer == "sd-vae":
+            if vae_path is None:
+                raise ConfigError("--tokenizer sd-vae needs --vae-path LOCAL_DIR (a diffusers AutoencoderKL folder)")
+            cfg = {"name": "sd-vae", "path": str(vae_path)}
+        else:
+            raise ConfigError(f"unknown tokenizer {tokenizer!r}; choose pixel or sd-vae")
+        tok = build_tokenizer(cfg)
+        if hasattr(tok, "to"):
+            tok = tok.to(device) or tok
+        ds = GNMDataset(root, image_size=image_size)
+        path = encode_dataset(root, tok, out, shard_size=shard_size, batch_size=batch_size, dtype=dtype,
+                              device=device, dataset=ds)
+        typer.echo(f"latents written to {path}")

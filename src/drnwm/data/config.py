@@ -1,0 +1,78 @@
+"""Per-dataset settings: waypoint spacing, image transform, context size, camera (when known)."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from drnwm.errors import ConfigError, DataError
+from drnwm.geometry.camera import Camera
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    name: str
+    metric_waypoint_spacing: float
+    crop_aspect: float | None = 4 / 3  # centre-crop to width/height = crop_aspect; None: no crop
+    image_size: int = 224  # output is image_size x image_size (aspect squashed, as NWM)
+    context_size: int = 4
+    camera: Camera | None = None  # intrinsics of the stored (uncropped) frames, when known
+    fps: int = 4
+
+    def with_image_size(self, image_size: int | None) -> "DatasetConfig":
+        return self if image_size is None else replace(self, image_size=int(image_size))
+
+    @classmethod
+    def from_dir(cls, root: str | os.PathLike, image_size: int | None = None) -> "DatasetConfig":
+        """Read `root/camera.json` (synthetic world); without it, guess the dataset from the name."""
+        root = Path(root)
+        cam_file = root / "camera.json"
+        if cam_file.is_file():
+            try:
+                meta = json.loads(cam_file.read_text())
+                camera = Camera.from_dict(meta["camera"]) if meta.get("camera") else None
+                size = meta.get("image_size")
+                cfg = cls(
+                    name=str(meta.get("dataset", "synthetic")),
+                    metric_waypoint_spacing=float(meta["metric_waypoint_spacing"]),
+                    crop_aspect=meta.get("crop_aspect"),
+                    image_size=int(size[0]) if size else (camera.height if camera else 224),
+                    context_size=int(meta.get("context_size", 4)),
+                    camera=camera,
+                    fps=int(meta.get("fps", 4)),
+                )
+            except (ValueError, KeyError, TypeError) as e:
+                raise DataError(f"{cam_file}: malformed ({type(e).__name__}: {e})") from e
+            return cfg.with_image_size(image_size)
+        name = root.name.lower()
+        for key in _REAL:
+            if key in name:
+                return get_dataset_config(key).with_image_size(image_size)
+        raise DataError(
+            f"{root}: no camera.json and the folder name matches no known dataset "
+            f"({', '.join(_REAL)}); pass a DatasetConfig explicitly"
+        )
+
+
+_REAL = {
+    "recon": 0.25,
+    "scand": 0.38,
+    "tartan_drive": 0.72,
+    "sacson": 0.255,
+    "huron": 0.255,
+    "go_stanford": 0.12,
+}
+
+
+def get_dataset_config(name: str, root: str | os.PathLike | None = None) -> DatasetConfig:
+    """Config of a named dataset (NWM's spacings). `synthetic` reads `root/camera.json`."""
+    key = name.lower()
+    if key == "synthetic":
+        if root is None:
+            raise ConfigError("the synthetic dataset's config comes from its camera.json: pass root=DIR")
+        return DatasetConfig.from_dir(root)
+    if key not in _REAL:
+        raise ConfigError(f"unknown dataset {name!r}; known: {', '.join([*_REAL, 'synthetic'])}")
+    return DatasetConfig(name=key, metric_waypoint_spacing=_REAL[key], crop_aspect=4 / 3)

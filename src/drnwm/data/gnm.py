@@ -1,0 +1,198 @@
+"""Reader for GNM-format trajectory datasets (RECON, SCAND, SACSoN/HuRoN, TartanDrive, go_stanford
+as processed for NWM, and the synthetic world).
+
+Layout: `root/<traj>/{0..T-1}.jpg` + `root/<traj>/traj_data.pkl` = dict(position (T, 2), yaw (T,)).
+Every problem raises `DataError` naming the trajectory (and frame). Poses are cached in memory.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from PIL import Image
+
+from drnwm.data import safe_pickle
+from drnwm.data.config import DatasetConfig
+from drnwm.data.splits import read_traj_names
+from drnwm.errors import DataError
+from drnwm.geometry.camera import Camera
+
+_FRAME_RE = re.compile(r"^(\d+)\.jpg$")
+POSE_FILE = "traj_data.pkl"
+
+
+def crop_box(width: int, height: int, aspect: float | None) -> tuple[int, int, int, int]:
+    """Centre crop (left, top, crop_w, crop_h) to width/height = aspect (torchvision's rounding)."""
+    if aspect is None:
+        return 0, 0, width, height
+    if width > height * aspect:
+        cw, ch = int(round(height * aspect)), height
+    else:
+        cw, ch = width, int(round(width / aspect))
+    return int(round((width - cw) / 2)), int(round((height - ch) / 2)), cw, ch
+
+
+def transform_image(img: Image.Image, crop_aspect: float | None, size: int) -> torch.Tensor:
+    """PIL RGB image -> float32 (3, size, size) in [-1, 1]: centre-crop to aspect, then resize to a
+    square (aspect squashed, as NWM) with PIL's antialiased bilinear filter."""
+    left, top, cw, ch = crop_box(img.width, img.height, crop_aspect)
+    if (cw, ch) != (img.width, img.height):
+        img = img.crop((left, top, left + cw, top + ch))
+    if img.size != (size, size):
+        img = img.resize((size, size), Image.BILINEAR)
+    arr = np.asarray(img, dtype=np.float32)
+    return torch.from_numpy(arr).permute(2, 0, 1).div(127.5).sub(1.0).contiguous()
+
+
+def transform_camera(camera: Camera, crop_aspect: float | None, size: int) -> Camera:
+    """The camera of the stored frames, after the same centre crop and resize as the images."""
+    left, top, cw, ch = crop_box(camera.width, camera.height, crop_aspect)
+    cropped = replace(camera, width=cw, height=ch, cx=camera.cx - left, cy=camera.cy - top)
+    return cropped.resized(size, size)
+
+
+def parse_traj_data(data: object, source: str) -> np.ndarray:
+    """Validate a traj_data dict and return float64 (T, 3) poses (x, y, yaw)."""
+    if not isinstance(data, dict) or "position" not in data or "yaw" not in data:
+        raise DataError(f"{source}: expected a dict with 'position' (T, 2) and 'yaw' (T,)")
+    try:
+        pos = np.asarray(data["position"], dtype=np.float64)
+        yaw = np.asarray(data["yaw"], dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise DataError(f"{source}: position/yaw are not numeric arrays ({e})") from e
+    if yaw.ndim == 2 and yaw.shape[1] == 1:  # some GNM exports store yaw as (T, 1)
+        yaw = yaw[:, 0]
+    if pos.ndim != 2 or pos.shape[1] != 2 or yaw.ndim != 1 or len(yaw) != len(pos):
+        raise DataError(
+            f"{source}: wrong pose shapes: position {tuple(pos.shape)} (want (T, 2)), yaw {tuple(yaw.shape)} (want (T,))"
+        )
+    if len(pos) == 0:
+        raise DataError(f"{source}: empty trajectory (0 poses)")
+    bad = ~(np.isfinite(pos).all(1) & np.isfinite(yaw))
+    if bad.any():
+        frames = np.flatnonzero(bad)
+        raise DataError(f"{source}: non-finite pose at frame(s) {frames[:10].tolist()}{' ...' if len(frames) > 10 else ''}")
+    return np.concatenate([pos, yaw[:, None]], 1)
+
+
+def count_frames(traj_dir: Path) -> int:
+    """Number of `<i>.jpg` files in a trajectory folder."""
+    try:
+        return sum(1 for name in os.listdir(traj_dir) if _FRAME_RE.match(name))
+    except OSError as e:
+        raise DataError(f"{traj_dir}: cannot list trajectory folder ({e.strerror or e})") from e
+
+
+class GNMDataset:
+    """A GNM-format dataset on disk. Frames are read lazily; poses are cached per trajectory."""
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        config: DatasetConfig | None = None,
+        splits_dir: str | os.PathLike | None = None,
+        image_size: int | None = None,
+    ):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DataError(f"{self.root}: dataset folder does not exist")
+        self.config = (config or DatasetConfig.from_dir(self.root)).with_image_size(image_size)
+        self.splits_dir = Path(splits_dir) if splits_dir is not None else None
+        self._poses: dict[str, torch.Tensor] = {}
+        self._num_frames: dict[str, int] = {}
+
+    # ---- trajectories and splits
+    @property
+    def image_size(self) -> int:
+        return self.config.image_size
+
+    @property
+    def camera(self) -> Camera | None:
+        """Camera of the transformed frames (crop + resize applied); None when unknown."""
+        if self.config.camera is None:
+            return None
+        return transform_camera(self.config.camera, self.config.crop_aspect, self.config.image_size)
+
+    def split_file(self, split: str) -> Path:
+        candidates = [self.root / "splits" / split / "traj_names.txt"]
+        if self.splits_dir is not None:
+            candidates.insert(0, self.splits_dir / split / "traj_names.txt")
+        for path in candidates:
+            if path.is_file():
+                return path
+        raise DataError(f"no split file for split {split!r}; looked at {', '.join(map(str, candidates))}")
+
+    def trajectories(self, split: str | None = None) -> list[str]:
+        """Trajectory names: those listed in the split file, or every folder with a traj_data.pkl."""
+        if split is not None:
+            return read_traj_names(self.split_file(split))
+        return sorted(
+            p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith(".") and (p / POSE_FILE).is_file()
+        )
+
+    def traj_dir(self, traj: str) -> Path:
+        path = self.root / traj
+        if not path.is_dir():
+            raise DataError(f"trajectory {traj!r}: folder {path} does not exist")
+        return path
+
+    # ---- poses
+    def poses(self, traj: str) -> torch.Tensor:
+        """float64 (T, 3) poses (x, y, yaw) in the world frame."""
+        if traj not in self._poses:
+            path = self.traj_dir(traj) / POSE_FILE
+            if not path.is_file():
+                raise DataError(f"trajectory {traj!r}: missing {path}")
+            poses = parse_traj_data(safe_pickle.load(path), f"trajectory {traj!r} ({path})")
+            self._poses[traj] = torch.from_numpy(poses)
+        return self._poses[traj]
+
+    def num_frames(self, traj: str) -> int:
+        """T; raises DataError when the number of frames and of poses differ."""
+        if traj not in self._num_frames:
+            n_poses = len(self.poses(traj))
+            n_frames = count_frames(self.traj_dir(traj))
+            if n_frames != n_poses:
+                raise DataError(f"trajectory {traj!r}: {n_frames} frames but {n_poses} poses")
+            self._num_frames[traj] = n_poses
+        return self._num_frames[traj]
+
+    # ---- frames
+    def frame_path(self, traj: str, i: int) -> Path:
+        return self.root / traj / f"{int(i)}.jpg"
+
+    def frame(self, traj: str, i: int) -> torch.Tensor:
+        """float32 (3, H, W) in [-1, 1] after the dataset transform."""
+        path = self.frame_path(traj, i)
+        if int(i) < 0:
+            raise DataError(f"trajectory {traj!r}: frame index {i} is negative")
+        try:
+            with Image.open(path) as im:
+                im.load()
+                img = im.convert("RGB")
+        except FileNotFoundError as e:
+            raise DataError(f"trajectory {traj!r}: missing frame {i} ({path})") from e
+        except (OSError, SyntaxError, ValueError) as e:  # PIL raises these for corrupt/truncated files
+            raise DataError(f"trajectory {traj!r}: cannot decode frame {i} ({path}: {e})") from e
+        return transform_image(img, self.config.crop_aspect, self.config.image_size)
+
+    def frames(self, traj: str, idx: Sequence[int] | torch.Tensor) -> torch.Tensor:
+        """(n, 3, H, W) frames at the given indices."""
+        idx = idx.tolist() if isinstance(idx, torch.Tensor) else list(idx)
+        if not idx:
+            s = self.config.image_size
+            return torch.empty(0, 3, s, s)
+        return torch.stack([self.frame(traj, i) for i in idx])
+
+    def transform_config(self) -> dict:
+        """What determines the pixels frame() returns (part of latent-cache keys)."""
+        return {"crop_aspect": self.config.crop_aspect, "image_size": self.config.image_size}
+
+    def __repr__(self) -> str:
+        return f"GNMDataset({str(self.root)!r}, name={self.config.name!r}, image_size={self.config.image_size})"

@@ -1,0 +1,169 @@
+"""Pre-encoded latents: sharded safetensors files, one shard per group of trajectories.
+
+Layout of a cache folder:
+  manifest.json          {"key", "tokenizer", "transform", "dtype", "shards": [{"file", "trajectories"}],
+                          "complete": [shard files written]}
+  shard-00000.safetensors  one tensor per trajectory, named by the trajectory, (T, C, h, w)
+The key hashes the tokenizer config, the image transform and the dtype: a cache is only reused for
+the same encoding. Each shard is written atomically; a rerun skips the shards listed as complete.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections import OrderedDict
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from tqdm import tqdm
+
+from drnwm.errors import DataError
+from drnwm.utils.io import atomic_save_safetensors, atomic_write_json
+
+MANIFEST = "manifest.json"
+_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
+
+
+def cache_key(tokenizer_config: dict, transform: dict, dtype: str = "float32") -> str:
+    blob = json.dumps({"tokenizer": tokenizer_config, "transform": transform, "dtype": dtype}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def encode_dataset(
+    root,
+    tokenizer,
+    out: str | os.PathLike | None = None,
+    trajectories: Sequence[str] | None = None,
+    shard_size: int = 64,
+    batch_size: int = 16,
+    dtype: str = "float32",
+    device: str | torch.device = "cpu",
+    dataset=None,
+    progress: bool = True,
+) -> Path:
+    """Encode every frame of `root` (a path or GNMDataset) with `tokenizer.encode(x, sample=False)`.
+
+    Returns the cache folder (default `root/.drnwm-cache/latents-<key>`). Resumable.
+    """
+    from drnwm.data.gnm import GNMDataset
+
+    ds = dataset or (root if isinstance(root, GNMDataset) else GNMDataset(root))
+    if dtype not in _DTYPES:
+        raise DataError(f"unknown latent dtype {dtype!r}; choose from {', '.join(_DTYPES)}")
+    tok_cfg, transform = tokenizer.config(), ds.transform_config()
+    key = cache_key(tok_cfg, transform, dtype)
+    out = Path(out) if out is not None else ds.root / ".drnwm-cache" / f"latents-{key}"
+    trajs = sorted(trajectories) if trajectories is not None else ds.trajectories()
+    shards = [{"file": f"shard-{i // shard_size:05d}.safetensors", "trajectories": trajs[i: i + shard_size]}
+              for i in range(0, len(trajs), max(1, shard_size))]
+    manifest = {"key": key, "tokenizer": tok_cfg, "transform": transform, "dtype": dtype,
+                "dataset": str(ds.root), "shards": shards, "complete": []}
+    mpath = out / MANIFEST
+    if mpath.is_file():
+        old = _read_manifest(mpath)
+        if old.get("key") != key:
+            raise DataError(f"{out} holds latents of another tokenizer/transform (key {old.get('key')} != {key}); "
+                            "choose another --out or delete it")
+        if old.get("shards") == shards:
+            manifest["complete"] = [f for f in old.get("complete", []) if (out / f).is_file()]
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(mpath, manifest)
+    todo = [s for s in shards if s["file"] not in manifest["complete"]]
+    n_frames = sum(ds.num_frames(t) for s in todo for t in s["trajectories"])
+    bar = tqdm(total=n_frames, desc="encoding", unit="frame", disable=not progress)
+    for shard in todo:
+        tensors = {}
+        for traj in shard["trajectories"]:
+            T, chunks = ds.num_frames(traj), []
+            for start in range(0, T, batch_size):
+                idx = list(range(start, min(T, start + batch_size)))
+                with torch.no_grad():
+                    z = tokenizer.encode(ds.frames(traj, idx).to(device), sample=False)
+                chunks.append(z.detach().to("cpu", _DTYPES[dtype]))
+                bar.update(len(idx))
+            tensors[traj] = torch.cat(chunks)
+        atomic_save_safetensors(out / shard["file"], tensors, metadata={"key": key})
+        manifest["complete"].append(shard["file"])
+        atomic_write_json(mpath, manifest)
+    bar.close()
+    return out
+
+
+def _read_manifest(path: Path) -> dict:
+    try:
+        m = json.loads(path.read_text())
+        if not isinstance(m, dict) or "shards" not in m:
+            raise ValueError("no 'shards'")
+        return m
+    except (OSError, ValueError) as e:
+        raise DataError(f"{path}: unreadable latent-cache manifest ({e})") from e
+
+
+class LatentCache:
+    """Read side: `frames(traj, idx) -> (n, C, h, w)` float32 latents; a small LRU of trajectories."""
+
+    def __init__(self, path: str | os.PathLike, max_cached_trajectories: int = 64):
+        self.path = Path(path)
+        self.manifest = _read_manifest(self.path / MANIFEST)
+        complete = set(self.manifest.get("complete", []))
+        missing = [s["file"] for s in self.manifest["shards"] if s["file"] not in complete]
+        if missing:
+            raise DataError(f"{self.path}: latent cache is incomplete ({len(missing)} shard(s) missing, e.g. "
+                            f"{missing[0]}); rerun `drnwm data encode` to finish it")
+        self._where = {t: s["file"] for s in self.manifest["shards"] for t in s["trajectories"]}
+        self._lru: OrderedDict[str, torch.Tensor] = OrderedDict()
+        self._max = max(1, max_cached_trajectories)
+
+    @property
+    def key(self) -> str:
+        return self.manifest["key"]
+
+    @property
+    def tokenizer_config(self) -> dict:
+        return self.manifest["tokenizer"]
+
+    @property
+    def transform(self) -> dict:
+        return self.manifest["transform"]
+
+    def trajectories(self) -> list[str]:
+        return list(self._where)
+
+    def check_compatible(self, dataset) -> None:
+        """Raise DataError when the cache was made with another image transform than `dataset`'s."""
+        if self.transform != dataset.transform_config():
+            raise DataError(f"{self.path}: latents were encoded with transform {self.transform}, "
+                            f"but the dataset uses {dataset.transform_config()}")
+
+    def latents(self, traj: str) -> torch.Tensor:
+        """(T, C, h, w) latents of a whole trajectory."""
+        if traj in self._lru:
+            self._lru.move_to_end(traj)
+            return self._lru[traj]
+        if traj not in self._where:
+            raise DataError(f"trajectory {traj!r} is not in the latent cache {self.path}")
+        from safetensors import SafetensorError, safe_open
+
+        shard = self.path / self._where[traj]
+        try:
+            with safe_open(str(shard), framework="pt") as f:
+                z = f.get_tensor(traj).float()
+        except (OSError, SafetensorError) as e:
+            raise DataError(f"trajectory {traj!r}: cannot read latents from {shard} ({e})") from e
+        self._lru[traj] = z
+        if len(self._lru) > self._max:
+            self._lru.popitem(last=False)
+        return z
+
+    def frames(self, traj: str, idx: Sequence[int] | torch.Tensor) -> torch.Tensor:
+        z = self.latents(traj)
+        idx = torch.as_tensor(list(idx.tolist() if isinstance(idx, torch.Tensor) else idx), dtype=torch.long)
+        if len(idx) and (idx.min() < 0 or idx.max() >= len(z)):
+            raise DataError(f"trajectory {traj!r}: frame index out of range 0..{len(z) - 1}: {idx.tolist()}")
+        return z[idx]
+
+    def frame(self, traj: str, i: int) -> torch.Tensor:
+        return self.frames(traj, [i])[0]
