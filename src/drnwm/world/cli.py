@@ -1,0 +1,60 @@
+"""`drnwm world generate` and `drnwm world show`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def generate(
+        out: Path = typer.Option(..., "--out", help="output folder (GNM layout)"),
+        trajectories: int = typer.Option(40, "--trajectories", help="number of trajectories"),
+        frames: int = typer.Option(80, "--frames", help="frames per trajectory (4 Hz)"),
+        size: int = typer.Option(64, "--size", help="square image size in pixels"),
+        seed: int = typer.Option(0, "--seed", help="seed of the trajectories (and of the world unless --world-seed)"),
+        test_fraction: float = typer.Option(0.2, "--test-fraction", help="share of trajectories in the test split"),
+        world_seed: int = typer.Option(None, "--world-seed", help="seed of the scene (default: --seed)"),
+        progress: bool = typer.Option(True, "--progress/--no-progress"),
+    ) -> None:
+        """Render a synthetic-world dataset: <traj>/{i}.jpg, traj_data.pkl, camera.json, world.json, splits."""
+        from drnwm.world.dataset import generate_dataset
+
+        s = generate_dataset(out, trajectories, frames, size, seed, test_fraction=test_fraction,
+                             world_seed=world_seed, progress=progress)
+        typer.echo(f"wrote {s['out']}: {s['trajectories']} trajectories ({s['train']} train / {s['test']} test), "
+                   f"{s['frames']} frames of {size}x{size}, {s['metres']:.1f} m driven, {s['seconds']:.1f} s")
+
+    @app.command()
+    def show(
+        data: Path = typer.Option(..., "--data", help="a generated dataset folder"),
+        traj: str = typer.Option(..., "--traj", help="trajectory name, e.g. traj_0000"),
+        out: Path = typer.Option(..., "--out", help="PNG to write"),
+        every: int = typer.Option(4, "--every", help="show every n-th frame"),
+        cols: int = typer.Option(8, "--cols", help="frames per row"),
+    ) -> None:
+        """Write a contact sheet of one trajectory's frames (every n-th frame, row-major)."""
+        import numpy as np
+        from PIL import Image
+
+        from drnwm.errors import DataError
+        from drnwm.utils.io import atomic_open
+
+        folder = data / traj
+        if not folder.is_dir():
+            raise DataError(f"{folder}: no such trajectory")
+        files = sorted((p for p in folder.glob("*.jpg") if p.stem.isdigit()), key=lambda p: int(p.stem))[::max(1, every)]
+        if not files:
+            raise DataError(f"{folder}: no frames")
+        imgs = [np.asarray(Image.open(p).convert("RGB")) for p in files]
+        h, w = imgs[0].shape[:2]
+        rows = (len(imgs) + cols - 1) // cols
+        sheet = np.zeros((rows * h, min(cols, len(imgs)) * w, 3), np.uint8)
+        for k, im in enumerate(imgs):
+            r, c = divmod(k, cols)
+            sheet[r * h:(r + 1) * h, c * w:(c + 1) * w] = im[:h, :w]
+        with atomic_open(out, "wb") as f:
+            Image.fromarray(sheet).save(f, format="PNG")
+        typer.echo(f"wrote {out}: {len(imgs)} frames of {traj}")

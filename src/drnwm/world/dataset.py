@@ -1,0 +1,124 @@
+"""Write a synthetic-world dataset in exactly the GNM layout (docs/architecture.md).
+
+DIR/<traj>/{0..T-1}.jpg, DIR/<traj>/traj_data.pkl, DIR/camera.json, DIR/world.json,
+DIR/splits/{train,test}/traj_names.txt. Same arguments -> same bytes: every random choice comes
+from seeded numpy generators, JPEGs are written by PIL at a fixed quality without metadata, the
+pickle is protocol 4 of plain numpy arrays, JSON is written with sorted keys.
+"""
+
+from __future__ import annotations
+
+import io
+
+import os
+import pickle
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from drnwm.errors import DataError
+from drnwm.utils.io import atomic_write_json, atomic_write_text
+from drnwm.world.scene import World, default_camera
+from drnwm.world.trajectory import DT
+
+FPS = 4
+JPEG_QUALITY = 95
+# Mean distance per frame of the sampler's motion while moving (0.121 m measured over 20 trajectories,
+# i.e. ~0.48 m/s; RECON uses 0.25 m): see docs/world.md for the command.
+METRIC_WAYPOINT_SPACING = 0.12
+
+
+def _jpeg_bytes(rgb: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=JPEG_QUALITY, subsampling=0, optimize=False)
+    return buf.getvalue()
+
+
+def traj_name(i: int) -> str:
+    return f"traj_{i:04d}"
+
+
+def split_names(names: list[str], test_fraction: float, seed: int) -> tuple[list[str], list[str]]:
+    """Deterministic train/test split: round(n * test_fraction) test trajectories (>= 1 when
+    test_fraction > 0 and n >= 2), chosen by a seeded shuffle; both lists sorted."""
+    if not 0.0 <= test_fraction < 1.0:
+        raise DataError(f"test_fraction must be in [0, 1), got {test_fraction}")
+    n_test = int(round(len(names) * test_fraction))
+    if test_fraction > 0 and len(names) >= 2:
+        n_test = max(1, n_test)
+    n_test = min(n_test, len(names) - 1) if names else 0
+    order = np.random.default_rng([int(seed), 0x5B117]).permutation(len(names))
+    test = sorted(names[i] for i in order[:n_test])
+    train = sorted(names[i] for i in order[n_test:])
+    return train, test
+
+
+def generate_dataset(out: str | os.PathLike, trajectories: int, frames: int = 80, size: int = 64, seed: int = 0,
+                     test_fraction: float = 0.2, world_seed: int | None = None, progress: bool = True,
+                     **world_params) -> dict:
+    """Render `trajectories` trajectories of `frames` frames at `size` x `size` into `out`.
+
+    Returns a summary dict: out, trajectories, frames (total), metres (driven in total), seconds,
+    train / test counts, image_size, world_seed.
+    """
+    if trajectories < 1 or frames < 2 or size < 8:
+        raise DataError(f"need trajectories >= 1, frames >= 2, size >= 8 (got {trajectories}, {frames}, {size})")
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not (out / "world.json").is_file():
+        raise DataError(f"{out} exists, is not empty and is not a synthetic dataset; refusing to write into it")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    world_seed = seed if world_seed is None else int(world_seed)
+    world = World.from_seed(world_seed, **world_params)
+    camera = default_camera(size)
+    atomic_write_json(out / "world.json", world.to_dict())
+    atomic_write_json(out / "camera.json", {
+        "dataset": "synthetic",
+        "camera": camera.to_dict(),
+        "fps": FPS,
+        "metric_waypoint_spacing": METRIC_WAYPOINT_SPACING,
+        "image_size": [size, size],
+        "mounting": {"height": camera.mount_height, "forward": camera.mount_forward, "pitch": camera.pitch,
+                     "frame": "robot: x forward, y left, z up; camera: OpenCV, pitched down by `pitch` rad"},
+    })
+    names = [traj_name(i) for i in range(trajectories)]
+    metres = 0.0
+    bar = tqdm(total=trajectories * frames, desc="rendering", unit="frame", disable=not progress)
+    for i, name in enumerate(names):
+        poses = world.sample_trajectory(frames, np.random.default_rng([int(seed), 0x7A1, i]))
+        metres += float(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1).sum())
+        tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=out))
+        try:
+            chunk = max(1, 4096 // size)
+            for a in range(0, frames, chunk):
+                rgb, _ = world.render_many(poses[a:a + chunk], camera)
+                for j, img in enumerate(rgb):
+                    (tmp / f"{a + j}.jpg").write_bytes(_jpeg_bytes(img))
+                bar.update(len(rgb))
+            traj = {"position": poses[:, :2].astype(np.float64).copy(), "yaw": poses[:, 2].astype(np.float64).copy()}
+            (tmp / "traj_data.pkl").write_bytes(pickle.dumps(traj, protocol=4))
+            final = out / name
+            if final.exists():
+                shutil.rmtree(final)
+            os.replace(tmp, final)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    bar.close()
+    train, test = split_names(names, test_fraction, seed)
+    atomic_write_text(out / "splits" / "train" / "traj_names.txt", "".join(n + "\n" for n in train))
+    atomic_write_text(out / "splits" / "test" / "traj_names.txt", "".join(n + "\n" for n in test))
+    return {
+        "out": str(out), "trajectories": trajectories, "frames": trajectories * frames,
+        "frames_per_trajectory": frames, "metres": metres, "seconds": time.time() - t0,
+        "train": len(train), "test": len(test), "image_size": [size, size], "world_seed": world_seed,
+        "duration_s_per_trajectory": (frames - 1) * DT,
+    }
+
+
+
