@@ -1,0 +1,28 @@
+"""Bidirectional epipolar masks: construction, reliability gating, temporal smoothing, cache.
+
+`drnwm.masks.attention` (the models engineer's) turns the L x L masks into SDPA masks.
+"""
+
+from drnwm.masks.epipolar import (
+    MaskConfig,
+    MaskResult,
+    TripletMasks,
+    build_triplet_masks,
+    full_masks,
+    masks_from_correspondences,
+    reliability,
+    smooth_chunk_masks,
+)
+
+__all__ = [
+    "MaskConfig", "MaskResult", "TripletMasks", "build_triplet_masks", "full_masks",
+    "masks_from_correspondences", "reliability", "smooth_chunk_masks", "MaskCache", "build_cache",
+]
+
+
+def __getattr__(name):  # the cache pulls in the data package; import it lazily
+    if name in ("MaskCache", "build_cache"):
+        from drnwm.masks import cache
+
+        return getattr(cache, name)
+    raise AttributeError(name)

@@ -1,0 +1,82 @@
+"""SIFT (OpenCV) + Lowe's ratio test: the weight-free default matcher."""
+
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+
+import numpy as np
+
+from drnwm.matching.base import Matcher
+
+
+class SiftMatcher(Matcher):
+    """SIFT keypoints, brute-force L2 kNN (k = 2), Lowe ratio test, optional mutual check.
+
+    confidence = 1 - d1 / d2 (d1, d2: distances to the best and second-best descriptor), in [0, 1];
+    the ratio test keeps d1 / d2 < `ratio`, so kept matches have confidence > 1 - ratio.
+    Detections of the last `cache_size` images (keyed by a hash of their pixels) are reused: a
+    triplet matches each frame against two others, and a chunk's goals share p and f.
+    """
+
+    name = "sift"
+
+    def __init__(self, ratio: float = 0.8, max_features: int = 2000, mutual: bool = True,
+                 contrast_threshold: float = 0.02, cache_size: int = 8, filters=()):
+        super().__init__(filters)
+        self.cache_size = cache_size
+        self._features: OrderedDict = OrderedDict()
+        self.ratio, self.max_features, self.mutual = ratio, max_features, mutual
+        self.contrast_threshold = contrast_threshold
+
+    def spec(self) -> dict:
+        return {"name": self.name, "ratio": self.ratio, "max_features": self.max_features,
+                "mutual": self.mutual, "contrast_threshold": self.contrast_threshold}
+
+    def _detect(self, img: np.ndarray):
+        key = hashlib.blake2b(img.tobytes(), digest_size=16, key=str(img.shape).encode()).digest()
+        if key in self._features:
+            self._features.move_to_end(key)
+            return self._features[key]
+        out = self._detect_uncached(img)
+        if self.cache_size > 0:
+            self._features[key] = out
+            while len(self._features) > self.cache_size:
+                self._features.popitem(last=False)
+        return out
+
+    def _detect_uncached(self, img: np.ndarray):
+        import cv2
+
+        sift = cv2.SIFT_create(nfeatures=self.max_features, contrastThreshold=self.contrast_threshold)
+        gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+        kps, desc = sift.detectAndCompute(gray, None)
+        pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+        return pts, desc
+
+    def _match_raw(self, img_a, img_b):
+        import cv2
+
+        empty = (np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32))
+        pa, da = self._detect(img_a)
+        pb, db = self._detect(img_b)
+        if da is None or db is None or len(da) < 2 or len(db) < 2:
+            return empty
+        bf = cv2.BFMatcher(cv2.NORM_L2)
+        knn = bf.knnMatch(da, db, k=2)
+        ia, ib, conf = [], [], []
+        for pair in knn:
+            if len(pair) < 2:
+                continue
+            m, n = pair
+            r = m.distance / max(n.distance, 1e-12)
+            if r < self.ratio:
+                ia.append(m.queryIdx), ib.append(m.trainIdx), conf.append(1.0 - r)
+        if not ia:
+            return empty
+        ia, ib, conf = np.array(ia), np.array(ib), np.array(conf, np.float32)
+        if self.mutual:
+            back = {m.queryIdx: m.trainIdx for m in bf.match(db, da)}
+            keep = np.array([back.get(j, -1) == i for i, j in zip(ia, ib)], bool)
+            ia, ib, conf = ia[keep], ib[keep], conf[keep]
+        return pa[ia], pb[ib], conf
