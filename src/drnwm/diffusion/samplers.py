@@ -1,0 +1,71 @@
+"""Samplers on diffusers schedulers (schedulers live apart from the models).
+
+- "ddpm": ancestral DDPM respaced to N steps with the learned-range variance (NWM's eval uses 250),
+  diffusers DDPMScheduler(variance_type="learned_range") over IDDPM's exact kept timesteps (passed
+  as custom timesteps, so the respaced betas are IDDPM's; checked in tests/test_diffusion.py).
+- "ddim": deterministic DDIM (eta = 0) on eps, "trailing" spacing (starts at t = 999), for speed.
+
+`model_fn(x_t, t)` gets x_t of the noise's shape (B, ..., C, H, W) and t (B,) long on the original
+1000-step scale, and returns (B, ..., 2C, H, W). No clipping of x0 (latents are unbounded).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from tqdm.auto import tqdm
+
+from drnwm.diffusion.gaussian import space_timesteps
+from drnwm.errors import ConfigError
+
+ModelFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def _scheduler_kwargs(num_train_timesteps: int) -> dict:
+    return dict(num_train_timesteps=num_train_timesteps, beta_start=1e-4, beta_end=0.02, beta_schedule="linear",
+                clip_sample=False, prediction_type="epsilon")
+
+
+class Sampler:
+    """Runs a diffusers scheduler's reverse process with a model callable."""
+
+    def __init__(self, kind: str = "ddpm", steps: int = 250, num_train_timesteps: int = 1000):
+        from diffusers import DDIMScheduler, DDPMScheduler
+
+        self.kind, self.steps, self.num_train_timesteps = kind, steps, num_train_timesteps
+        if kind == "ddpm":
+            self.scheduler = DDPMScheduler(variance_type="learned_range", **_scheduler_kwargs(num_train_timesteps))
+            self.scheduler.set_timesteps(timesteps=space_timesteps(num_train_timesteps, steps)[::-1])
+        elif kind == "ddim":
+            self.scheduler = DDIMScheduler(set_alpha_to_one=True, timestep_spacing="trailing",
+                                           **_scheduler_kwargs(num_train_timesteps))
+            self.scheduler.set_timesteps(steps)
+        else:
+            raise ConfigError(f"unknown sampler {kind!r}; use 'ddpm' or 'ddim'")
+
+    @property
+    def timesteps(self) -> list[int]:
+        return [int(t) for t in self.scheduler.timesteps]
+
+    @torch.no_grad()
+    def sample(self, model_fn: ModelFn, noise: torch.Tensor, generator: torch.Generator | None = None,
+               progress: bool = False) -> torch.Tensor:
+        """noise (B, ..., C, H, W) -> x0 of the same shape."""
+        x = noise
+        B, C, H, W = x.shape[0], *x.shape[-3:]
+        for t in tqdm(self.timesteps, disable=not progress, desc=f"{self.kind} {self.steps}", leave=False):
+            t_batch = torch.full((B,), t, dtype=torch.long, device=x.device)
+            out = model_fn(x, t_batch)
+            flat_x = x.reshape(-1, C, H, W)  # the scheduler splits eps/variance on dim 1
+            flat_out = out.reshape(-1, out.shape[-3], H, W)
+            if self.kind == "ddpm":
+                x = self.scheduler.step(flat_out, t, flat_x, generator=generator).prev_sample
+            else:
+                x = self.scheduler.step(flat_out[:, :C], t, flat_x, eta=0.0).prev_sample
+            x = x.reshape(noise.shape)
+        return x
+
+
+def make_sampler(kind: str = "ddpm", steps: int = 250, num_train_timesteps: int = 1000) -> Sampler:
+    return Sampler(kind, steps, num_train_timesteps)

@@ -1,0 +1,235 @@
+"""AC-DiT: the Anchor-conditioned Diffusion Transformer (paper, "Anchor-conditioned Diffusion
+Transformer"), built on CDiT so every pretrained NWM weight keeps its key and meaning.
+
+Per target frame k of a chunk of K frames:
+    xi_k = psi_t + psi_k + psi_a + gamma_cond * (psi_{a^-1} + psi_{k_f})        (gamma_cond = 0 at init)
+Per block (x: the K frames' tokens):
+    SA  self-attention within each frame                 (CDiT's attn, pretrained)
+    PA  cross-attention to the past context, mask M_past  (CDiT's cttn, pretrained, adaLN gate)
+    FA  cross-attention to the future anchor, mask M_fut  (new, gate_fut = 0 at init)
+    TA  chunk attention across the K frames per token     (new, gate_chunk = 0 at init)
+    MLP                                                    (pretrained)
+With the new gates and gamma_cond at zero, or with future=None and K=1, AC-DiT is exactly the CDiT
+it was built from. New modules are initialised from scratch as the paper says (fresh xavier /
+N(0, 0.02) like NWM's own init); `init_new_from_pretrained=True` instead copies the forward
+embedders into the inverse ones and cttn into fttn (an option for experiments).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+import torch
+import torch.nn as nn
+from torch.utils.checkpoint import checkpoint
+
+from drnwm.errors import ConfigError
+from drnwm.masks.attention import cross_attention_mask
+from drnwm.models.cdit import (ActionEmbedder, CDiT, CDiTBlock, CDiTConfig, CrossAttention, FinalLayer,
+                               PatchEmbed, SelfAttention, TimestepEmbedder, _layer_norm, cdit_config, modulate)
+
+
+@dataclass(frozen=True)
+class ACDiTConfig:
+    cdit: CDiTConfig = CDiTConfig()
+    chunk_size: int = 3            # K: frames generated jointly (max for the chunk position embedding)
+    use_future: bool = True        # ablation "no future anchor": FA and future conditioning off
+    use_mask: bool = True          # ablation "no epipolar mask": masks ignored
+    use_chunk_attn: bool = True    # ablation "no chunk attention": TA off
+    init_new_from_pretrained: bool = False
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["cdit"] = self.cdit.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ACDiTConfig":
+        d = dict(d)
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"unknown ACDiTConfig field(s) {sorted(unknown)}; known: {sorted(known)}")
+        cdit = d.pop("cdit", {})
+        cdit = cdit if isinstance(cdit, CDiTConfig) else CDiTConfig.from_dict(cdit)
+        return cls(cdit=cdit, **d)
+
+
+_NEW_PREFIXES = ("inv_y_embedder.", "future_time_embedder.", "gamma_cond", "future_pos_embed")
+_NEW_IN_BLOCK = (".fttn.", ".fut_adaLN_modulation.", ".gate_fut", ".chunk_attn.", ".gate_chunk")
+
+
+def _is_new_key(name: str) -> bool:
+    """True for AC-DiT parameters that CDiT does not have."""
+    return name.startswith(_NEW_PREFIXES) or any(s in name for s in _NEW_IN_BLOCK)
+
+
+class ChunkAttention(nn.Module):
+    """Temporal attention across the K frames of a chunk at each token position (TA)."""
+
+    def __init__(self, hidden_size: int, num_heads: int, chunk_size: int):
+        super().__init__()
+        self.attn = SelfAttention(hidden_size, num_heads)
+        self.frame_embed = nn.Parameter(torch.zeros(chunk_size, hidden_size))  # which frame of the chunk
+
+    def forward(self, x: torch.Tensor, K: int) -> torch.Tensor:
+        """x (B*K, L, D) -> (B*K, L, D)."""
+        BK, L, D = x.shape
+        B = BK // K
+        seq = x.view(B, K, L, D).transpose(1, 2).reshape(B * L, K, D)
+        out = self.attn(_layer_norm(seq) + self.frame_embed[:K])
+        return out.view(B, L, K, D).transpose(1, 2).reshape(BK, L, D)
+
+
+class ACDiTBlock(CDiTBlock):
+    """CDiTBlock (pretrained keys unchanged) + FA (fttn) + TA (chunk_attn), zero-gated."""
+
+    def __init__(self, hidden_size: int, num_heads: int, mlp_ratio: float = 4.0, chunk_size: int = 3):
+        super().__init__(hidden_size, num_heads, mlp_ratio)
+        self.fttn = CrossAttention(hidden_size, num_heads, add_bias_kv=True)
+        # shift/scale for FA's query and for the anchor tokens, from xi (zero init: plain LN at start)
+        self.fut_adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden_size, 4 * hidden_size))
+        self.gate_fut = nn.Parameter(torch.zeros(hidden_size))
+        self.chunk_attn = ChunkAttention(hidden_size, num_heads, chunk_size)
+        self.gate_chunk = nn.Parameter(torch.zeros(hidden_size))
+
+    def forward(self, x, c, ctx_normed, cross_mask=None, fut_normed=None, fut_mask=None, K: int = 1,
+                chunk_attn: bool = True):
+        """x (B*K, L, D), c (B*K, D), ctx_normed (B*K, N*L, D), cross_mask (B*K, L, N*L+1) | None,
+        fut_normed (B*K, L, D) | None, fut_mask (B*K, L, L+1) | None -> (B*K, L, D)."""
+        mods = self.modulation(c)
+        x = self.self_attention(x, mods)
+        x = self.past_cross_attention(x, mods, ctx_normed, cross_mask)
+        if fut_normed is not None:
+            sq, cq, skv, ckv = self.fut_adaLN_modulation(c).chunk(4, dim=-1)
+            x = x + self.gate_fut * self.fttn(modulate(_layer_norm(x), sq, cq), modulate(fut_normed, skv, ckv), fut_mask)
+        if chunk_attn and K > 1:  # over one frame TA would be a plain linear map: skip it
+            x = x + self.gate_chunk * self.chunk_attn(x, K)
+        return self.mlp_branch(x, mods)
+
+
+class ACDiT(CDiT):
+    """forward(x (B,K,C,H,W), t, actions, rel_t, context, future, actions_inv, rel_t_future,
+    mask_past, mask_future) -> (B, K, 2C, H, W)."""
+
+    def __init__(self, cfg: ACDiTConfig | CDiTConfig | str = "CDiT-XL/2"):
+        if isinstance(cfg, str):
+            cfg = ACDiTConfig(cdit=cdit_config(cfg))
+        elif isinstance(cfg, CDiTConfig):
+            cfg = ACDiTConfig(cdit=cfg)
+        self.ac_cfg = cfg
+        nn.Module.__init__(self)
+        c = cfg.cdit
+        self.cfg = c
+        h = c.hidden_size
+        # --- exactly CDiT's modules (pretrained) ---
+        self.x_embedder = PatchEmbed(c.patch_size, c.in_channels, h)
+        self.t_embedder = TimestepEmbedder(h)
+        self.y_embedder = ActionEmbedder(h)
+        self.pos_embed = nn.Parameter(torch.zeros(c.context_size + 1, c.num_patches, h))
+        self.blocks = nn.ModuleList([ACDiTBlock(h, c.num_heads, c.mlp_ratio, cfg.chunk_size) for _ in range(c.depth)])
+        self.final_layer = FinalLayer(h, c.patch_size, c.out_channels)
+        self.time_embedder = TimestepEmbedder(h)
+        # --- new: backward-direction conditioning and the anchor's position embedding ---
+        self.inv_y_embedder = ActionEmbedder(h)
+        self.future_time_embedder = TimestepEmbedder(h)
+        self.gamma_cond = nn.Parameter(torch.zeros(()))
+        self.future_pos_embed = nn.Parameter(torch.zeros(c.num_patches, h))
+        self.initialize_weights()
+
+    def initialize_weights(self) -> None:
+        super().initialize_weights()  # CDiT modules + xavier on every new Linear
+        for emb in (self.future_time_embedder, self.inv_y_embedder.x_emb, self.inv_y_embedder.y_emb,
+                    self.inv_y_embedder.angle_emb):
+            nn.init.normal_(emb.mlp[0].weight, std=0.02)
+            nn.init.normal_(emb.mlp[2].weight, std=0.02)
+        nn.init.normal_(self.future_pos_embed, std=0.02)
+        nn.init.zeros_(self.gamma_cond)
+        for block in self.blocks:
+            nn.init.zeros_(block.fut_adaLN_modulation[-1].weight)
+            nn.init.zeros_(block.fut_adaLN_modulation[-1].bias)
+            nn.init.zeros_(block.gate_fut)
+            nn.init.zeros_(block.gate_chunk)
+            nn.init.normal_(block.chunk_attn.frame_embed, std=0.02)
+
+    # ------------------------------------------------------------------------------------------
+    @classmethod
+    def from_cdit(cls, cdit: CDiT, **overrides) -> "ACDiT":
+        """An AC-DiT holding a copy of every CDiT weight (new modules at their init values)."""
+        model = cls(ACDiTConfig(cdit=cdit.cfg, **overrides))
+        missing, unexpected = model.load_state_dict(cdit.state_dict(), strict=False)
+        bad = [k for k in missing if not _is_new_key(k)]
+        if bad or unexpected:
+            raise RuntimeError(f"from_cdit: missing {bad}, unexpected {unexpected}")
+        if model.ac_cfg.init_new_from_pretrained:
+            model.inv_y_embedder.load_state_dict(cdit.y_embedder.state_dict())
+            model.future_time_embedder.load_state_dict(cdit.time_embedder.state_dict())
+            with torch.no_grad():
+                model.future_pos_embed.copy_(cdit.pos_embed[cdit.cfg.context_size])
+            for b_new, b_old in zip(model.blocks, cdit.blocks):
+                b_new.fttn.load_state_dict(b_old.cttn.state_dict())
+        return model.to(next(cdit.parameters()).device)
+
+    def new_parameters(self) -> list[str]:
+        """Names of the parameters CDiT does not have (e.g. for a higher learning rate)."""
+        return [n for n, _ in self.named_parameters() if _is_new_key(n)]
+
+    def embed_future(self, future: torch.Tensor) -> torch.Tensor:
+        """future (B, C, H, W) -> (B, L, D) LayerNorm'd anchor tokens (step-independent)."""
+        return _layer_norm(self.x_embedder(future) + self.future_pos_embed)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, actions: torch.Tensor | None, rel_t: torch.Tensor,
+                context: torch.Tensor | None, future: torch.Tensor | None = None,
+                actions_inv: torch.Tensor | None = None, rel_t_future: torch.Tensor | None = None,
+                mask_past: torch.Tensor | None = None, mask_future: torch.Tensor | None = None,
+                context_tokens: torch.Tensor | None = None, future_tokens: torch.Tensor | None = None) -> torch.Tensor:
+        """
+        Args:
+            x: (B, K, C, H, W) noisy chunk latents.
+            t: (B,) diffusion step (1000-step scale), shared by the chunk.
+            actions: (B, K, 3) forward actions (target in the chunk start's frame) or None.
+            rel_t: (B, K) target offsets / 128.
+            context: (B, N, C, H, W) past frames, oldest first (or pass context_tokens (B, N*L, D)).
+            future: (B, C, H, W) future anchor, or None (anchor generation: a CDiT).
+            actions_inv: (B, K, 3) target in the anchor's frame (needed with future).
+            rel_t_future: (B, K) (target - anchor offset) / 128 (needed with future).
+            mask_past: (B, K, L, L) bool, rows = last-context-frame tokens, cols = goal tokens.
+            mask_future: (B, K, L, L) bool, rows = anchor tokens, cols = goal tokens.
+            future_tokens: (B, L, D) from `embed_future`, to skip recomputing it.
+        Returns:
+            (B, K, 2C, H, W).
+        """
+        B, K = x.shape[:2]
+        cfg = self.ac_cfg
+        use_future = cfg.use_future and (future is not None or future_tokens is not None)
+        if K > cfg.chunk_size and cfg.use_chunk_attn:
+            raise ValueError(f"chunk of {K} frames exceeds chunk_size {cfg.chunk_size}")
+        rep = lambda z: z.repeat_interleave(K, dim=0)  # noqa: E731  (B, ...) -> (B*K, ...)
+
+        if context_tokens is None:
+            context_tokens = self.embed_context(context)
+        ctx = rep(context_tokens)
+        c = self.condition(rep(t), None if actions is None else actions.flatten(0, 1), rel_t.flatten(0, 1))
+        fut = fut_mask = None
+        if use_future:
+            if actions_inv is None or rel_t_future is None:
+                raise ValueError("a future anchor needs actions_inv (B, K, 3) and rel_t_future (B, K)")
+            c = c + self.gamma_cond * (self.inv_y_embedder(actions_inv.flatten(0, 1))
+                                       + self.future_time_embedder(rel_t_future.flatten(0, 1)))
+            fut = rep(future_tokens if future_tokens is not None else self.embed_future(future))
+        cross_mask = None
+        if cfg.use_mask and mask_past is not None:
+            cross_mask = cross_attention_mask(mask_past.flatten(0, 1), n_context=self.cfg.context_size,
+                                              geometry_frame=-1, n_extra_keys=1)
+        if cfg.use_mask and use_future and mask_future is not None:
+            fut_mask = cross_attention_mask(mask_future.flatten(0, 1), n_context=1, geometry_frame=0, n_extra_keys=1)
+
+        h = self.embed_target(x.flatten(0, 1))
+        for block in self.blocks:
+            args = (h, c, ctx, cross_mask, fut, fut_mask, K, cfg.use_chunk_attn)
+            if self.cfg.grad_checkpointing and self.training and torch.is_grad_enabled():
+                h = checkpoint(block, *args, use_reentrant=False)
+            else:
+                h = block(*args)
+        out = self.unpatchify(self.final_layer(h, c))
+        return out.unflatten(0, (B, K))

@@ -1,0 +1,432 @@
+"""CDiT: NWM's Conditional Diffusion Transformer, state-dict compatible with NWM's checkpoints.
+
+One readable file (DiT style). Every module name below is an NWM state-dict key, so an NWM `ema`
+state dict loads strictly: x_embedder.proj, pos_embed, t_embedder.mlp, time_embedder.mlp,
+y_embedder.{x_emb,y_emb,angle_emb}.mlp, blocks.N.{attn.qkv, attn.proj, cttn.in_proj_weight,
+cttn.in_proj_bias, cttn.bias_k, cttn.bias_v, cttn.out_proj, adaLN_modulation.1, mlp.fc1, mlp.fc2},
+final_layer.{linear, adaLN_modulation.1}.
+
+What differs from NWM's code (not its numbers): attention runs through
+`torch.nn.functional.scaled_dot_product_attention` (fused kernels, boolean masks), the cross
+attention is hand-written with nn.MultiheadAttention's parameter layout so a boolean mask can be
+applied without NaN rows, and the context's patch embedding + pos-embed + LayerNorm (`norm_cond`
+has no affine parameters, so it is the same in every block) is computed once by `embed_context`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields, replace
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
+
+from drnwm.errors import ConfigError
+from drnwm.masks.attention import ensure_nonempty_rows
+
+
+# ----------------------------------------------------------------------------------------------
+# Config
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CDiTConfig:
+    input_size: int = 28          # latent height = width
+    in_channels: int = 4
+    patch_size: int = 2
+    hidden_size: int = 1152
+    depth: int = 28
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    context_size: int = 4
+    learn_sigma: bool = True
+    grad_checkpointing: bool = False  # recompute each block in backward (training memory)
+
+    @property
+    def out_channels(self) -> int:
+        return self.in_channels * 2 if self.learn_sigma else self.in_channels
+
+    @property
+    def grid_size(self) -> int:
+        return self.input_size // self.patch_size
+
+    @property
+    def num_patches(self) -> int:
+        return self.grid_size ** 2
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CDiTConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"unknown CDiTConfig field(s) {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**d)
+
+    def __post_init__(self):
+        if self.input_size % self.patch_size:
+            raise ConfigError(f"input_size {self.input_size} is not a multiple of patch_size {self.patch_size}")
+        if self.hidden_size % self.num_heads:
+            raise ConfigError(f"hidden_size {self.hidden_size} is not a multiple of num_heads {self.num_heads}")
+
+
+# NWM's sizes (224 px -> 4x28x28 SD-VAE latents) and tiny CPU sizes (pixel tokenizer).
+CDIT_CONFIGS: dict[str, CDiTConfig] = {
+    "CDiT-S/2": CDiTConfig(hidden_size=384, depth=12, num_heads=6),
+    "CDiT-B/2": CDiTConfig(hidden_size=768, depth=12, num_heads=12),
+    "CDiT-L/2": CDiTConfig(hidden_size=1024, depth=24, num_heads=16),
+    "CDiT-XL/2": CDiTConfig(hidden_size=1152, depth=28, num_heads=16),
+    # tiny presets: 3-channel pixels (or space-to-depth), 16x16 -> 64 tokens
+    "CDiT-tiny": CDiTConfig(input_size=16, in_channels=3, hidden_size=128, depth=4, num_heads=4),
+    "CDiT-micro": CDiTConfig(input_size=8, in_channels=3, hidden_size=64, depth=2, num_heads=2),
+}
+
+
+def cdit_config(name: str, **overrides) -> CDiTConfig:
+    """A preset from CDIT_CONFIGS with fields overridden, e.g. cdit_config("CDiT-tiny", input_size=32)."""
+    if name not in CDIT_CONFIGS:
+        raise ConfigError(f"unknown model size {name!r}; known: {sorted(CDIT_CONFIGS)}")
+    return replace(CDIT_CONFIGS[name], **overrides)
+
+
+# ----------------------------------------------------------------------------------------------
+# Layers
+# ----------------------------------------------------------------------------------------------
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """x (B, L, D), shift/scale (B, D) -> x * (1 + scale) + shift."""
+    return x * (1 + scale.unsqueeze(1)) + shift.unsqueeze(1)
+
+
+def sinusoidal_features(t: torch.Tensor, dim: int = 256, max_period: float = 10000.0) -> torch.Tensor:
+    """(...,) scalars -> (..., dim) features, cos half first then sin half (NWM/DiT order).
+
+    Computed in fp32 whatever the autocast dtype (bf16 would alias large timesteps); the caller's
+    Linear casts as autocast says.
+    """
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
+    args = t.float().unsqueeze(-1) * freqs
+    emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+    if dim % 2:
+        emb = torch.cat([emb, torch.zeros_like(emb[..., :1])], dim=-1)
+    return emb
+
+
+class TimestepEmbedder(nn.Module):
+    """Scalar -> 256 sinusoidal features -> Linear, SiLU, Linear. Keys: mlp.0, mlp.2."""
+
+    def __init__(self, hidden_size: int, frequency_embedding_size: int = 256):
+        super().__init__()
+        self.frequency_embedding_size = frequency_embedding_size
+        self.mlp = nn.Sequential(nn.Linear(frequency_embedding_size, hidden_size), nn.SiLU(),
+                                 nn.Linear(hidden_size, hidden_size))
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        """t (B,) -> (B, hidden)."""
+        feats = sinusoidal_features(t, self.frequency_embedding_size)
+        return self.mlp(feats.to(self.mlp[0].weight.dtype))
+
+
+class ActionEmbedder(nn.Module):
+    """(dx, dy, dyaw) -> concat of three scalar embedders of widths h//3, h//3, h - 2*(h//3)."""
+
+    def __init__(self, hidden_size: int, frequency_embedding_size: int = 256):
+        super().__init__()
+        third = hidden_size // 3
+        self.x_emb = TimestepEmbedder(third, frequency_embedding_size)
+        self.y_emb = TimestepEmbedder(third, frequency_embedding_size)
+        self.angle_emb = TimestepEmbedder(hidden_size - 2 * third, frequency_embedding_size)
+
+    def forward(self, a: torch.Tensor) -> torch.Tensor:
+        """a (B, 3) -> (B, hidden)."""
+        return torch.cat([self.x_emb(a[..., 0]), self.y_emb(a[..., 1]), self.angle_emb(a[..., 2])], dim=-1)
+
+
+class PatchEmbed(nn.Module):
+    """(B, C, H, W) -> (B, (H/p)*(W/p), D) with a conv of kernel = stride = p (key: proj)."""
+
+    def __init__(self, patch_size: int, in_channels: int, hidden_size: int):
+        super().__init__()
+        self.proj = nn.Conv2d(in_channels, hidden_size, kernel_size=patch_size, stride=patch_size, bias=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.proj(x).flatten(2).transpose(1, 2)
+
+
+def _heads(x: torch.Tensor, num_heads: int) -> torch.Tensor:
+    """(B, L, D) -> (B, heads, L, D/heads)."""
+    B, L, D = x.shape
+    return x.view(B, L, num_heads, D // num_heads).transpose(1, 2)
+
+
+def _merge(x: torch.Tensor) -> torch.Tensor:
+    """(B, heads, L, d) -> (B, L, heads*d)."""
+    B, H, L, d = x.shape
+    return x.transpose(1, 2).reshape(B, L, H * d)
+
+
+class SelfAttention(nn.Module):
+    """timm `Attention` layout (qkv with bias, proj), computed through SDPA."""
+
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        self.num_heads = num_heads
+        self.qkv = nn.Linear(dim, dim * 3, bias=True)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, L, D), attn_mask (B, L, L) bool | None -> (B, L, D)."""
+        B, L, D = x.shape
+        q, k, v = self.qkv(x).view(B, L, 3, self.num_heads, D // self.num_heads).permute(2, 0, 3, 1, 4)
+        if attn_mask is not None:
+            attn_mask = ensure_nonempty_rows(attn_mask).unsqueeze(1)
+        return self.proj(_merge(F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)))
+
+
+class CrossAttention(nn.Module):
+    """Multi-head cross-attention with nn.MultiheadAttention's parameters (in_proj_weight,
+    in_proj_bias, bias_k, bias_v, out_proj) and math (bias_k / bias_v appended as one extra key
+    after the projected keys), computed through SDPA with an optional boolean mask.
+
+    Hand-written because nn.MultiheadAttention returns NaN for a query row whose keys are all
+    masked and cannot take a per-example boolean mask on its fused path.
+    """
+
+    def __init__(self, dim: int, num_heads: int, add_bias_kv: bool = True):
+        super().__init__()
+        self.num_heads = num_heads
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * dim, dim))
+        self.in_proj_bias = nn.Parameter(torch.zeros(3 * dim))
+        if add_bias_kv:
+            self.bias_k = nn.Parameter(torch.empty(1, 1, dim))
+            self.bias_v = nn.Parameter(torch.empty(1, 1, dim))
+        else:
+            self.bias_k = self.bias_v = None
+        self.out_proj = nn.Linear(dim, dim)
+        # nn.MultiheadAttention's own init
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.zeros_(self.out_proj.bias)
+        if add_bias_kv:
+            nn.init.xavier_normal_(self.bias_k)
+            nn.init.xavier_normal_(self.bias_v)
+
+    @property
+    def n_extra_keys(self) -> int:
+        return 0 if self.bias_k is None else 1
+
+    def forward(self, query: torch.Tensor, kv: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """query (B, Lq, D), kv (B, Lk, D), attn_mask (B, Lq, Lk + n_extra_keys) bool | None
+        (True = may attend) -> (B, Lq, D)."""
+        D = query.shape[-1]
+        w_q, w_k, w_v = self.in_proj_weight.split(D)
+        b_q, b_k, b_v = self.in_proj_bias.split(D)
+        q = F.linear(query, w_q, b_q)
+        k = F.linear(kv, w_k, b_k)
+        v = F.linear(kv, w_v, b_v)
+        if self.bias_k is not None:
+            B = kv.shape[0]
+            k = torch.cat([k, self.bias_k.to(k.dtype).expand(B, 1, D)], dim=1)
+            v = torch.cat([v, self.bias_v.to(v.dtype).expand(B, 1, D)], dim=1)
+        if attn_mask is not None:
+            if attn_mask.shape[-1] != k.shape[1]:
+                raise ValueError(f"cross-attention mask has {attn_mask.shape[-1]} keys, expected {k.shape[1]}")
+            attn_mask = ensure_nonempty_rows(attn_mask).unsqueeze(1)
+        out = F.scaled_dot_product_attention(_heads(q, self.num_heads), _heads(k, self.num_heads),
+                                             _heads(v, self.num_heads), attn_mask=attn_mask)
+        return self.out_proj(_merge(out))
+
+
+class Mlp(nn.Module):
+    """fc1, tanh-GELU, fc2 (timm Mlp keys)."""
+
+    def __init__(self, dim: int, hidden: int):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.act = nn.GELU(approximate="tanh")
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+def _layer_norm(x: torch.Tensor) -> torch.Tensor:
+    """LayerNorm without affine parameters, eps 1e-6 (NWM's norm1/2/3, norm_cond, norm_final)."""
+    return F.layer_norm(x, x.shape[-1:], eps=1e-6)
+
+
+class CDiTBlock(nn.Module):
+    """adaLN-Zero block: self-attention over the target tokens, cross-attention to the context,
+    MLP. Modulation chunks (NWM order): shift/scale/gate msa; shift/scale context; shift/scale/
+    gate cross-attention query; shift/scale/gate mlp."""
+
+    def __init__(self, hidden_size: int, num_heads: int, mlp_ratio: float = 4.0):
+        super().__init__()
+        self.attn = SelfAttention(hidden_size, num_heads)
+        self.cttn = CrossAttention(hidden_size, num_heads, add_bias_kv=True)
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden_size, 11 * hidden_size))
+        self.mlp = Mlp(hidden_size, int(hidden_size * mlp_ratio))
+
+    def modulation(self, c: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """c (B, D) -> 11 tensors (B, D)."""
+        return self.adaLN_modulation(c).chunk(11, dim=-1)
+
+    def self_attention(self, x, mods):
+        shift, scale, gate = mods[0], mods[1], mods[2]
+        return x + gate.unsqueeze(1) * self.attn(modulate(_layer_norm(x), shift, scale))
+
+    def past_cross_attention(self, x, mods, ctx_normed, mask=None):
+        kv = modulate(ctx_normed, mods[3], mods[4])
+        q = modulate(_layer_norm(x), mods[5], mods[6])
+        return x + mods[7].unsqueeze(1) * self.cttn(q, kv, mask)
+
+    def mlp_branch(self, x, mods):
+        return x + mods[10].unsqueeze(1) * self.mlp(modulate(_layer_norm(x), mods[8], mods[9]))
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor, ctx_normed: torch.Tensor,
+                cross_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, L, D) target tokens, c (B, D), ctx_normed (B, N*L, D) LayerNorm'd context tokens,
+        cross_mask (B, L, N*L + 1) bool | None -> (B, L, D)."""
+        mods = self.modulation(c)
+        x = self.self_attention(x, mods)
+        x = self.past_cross_attention(x, mods, ctx_normed, cross_mask)
+        return self.mlp_branch(x, mods)
+
+
+class FinalLayer(nn.Module):
+    """LayerNorm (no affine), adaLN shift/scale, Linear(h, p*p*out)."""
+
+    def __init__(self, hidden_size: int, patch_size: int, out_channels: int):
+        super().__init__()
+        self.linear = nn.Linear(hidden_size, patch_size * patch_size * out_channels)
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden_size, 2 * hidden_size))
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        shift, scale = self.adaLN_modulation(c).chunk(2, dim=-1)
+        return self.linear(modulate(_layer_norm(x), shift, scale))
+
+
+# ----------------------------------------------------------------------------------------------
+# Model
+# ----------------------------------------------------------------------------------------------
+class CDiT(nn.Module):
+    """NWM's CDiT. forward(x, t, y, x_cond, rel_t) -> (B, 2C, H, W) (eps, variance interpolation)."""
+
+    block_class = CDiTBlock
+
+    def __init__(self, cfg: CDiTConfig | str = "CDiT-XL/2"):
+        super().__init__()
+        if isinstance(cfg, str):
+            cfg = cdit_config(cfg)
+        self.cfg = cfg
+        h = cfg.hidden_size
+        self.x_embedder = PatchEmbed(cfg.patch_size, cfg.in_channels, h)
+        self.t_embedder = TimestepEmbedder(h)
+        self.y_embedder = ActionEmbedder(h)
+        self.pos_embed = nn.Parameter(torch.zeros(cfg.context_size + 1, cfg.num_patches, h))
+        self.blocks = nn.ModuleList([self.block_class(h, cfg.num_heads, cfg.mlp_ratio) for _ in range(cfg.depth)])
+        self.final_layer = FinalLayer(h, cfg.patch_size, cfg.out_channels)
+        self.time_embedder = TimestepEmbedder(h)
+        self.initialize_weights()
+
+    def initialize_weights(self) -> None:
+        """NWM's init: xavier Linear, pos_embed N(0, 0.02), embedder MLPs N(0, 0.02), adaLN and
+        output layer zero."""
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+        nn.init.normal_(self.pos_embed, std=0.02)
+        w = self.x_embedder.proj.weight.data
+        nn.init.xavier_uniform_(w.view(w.shape[0], -1))
+        nn.init.zeros_(self.x_embedder.proj.bias)
+        for emb in (self.t_embedder, self.time_embedder, self.y_embedder.x_emb, self.y_embedder.y_emb,
+                    self.y_embedder.angle_emb):
+            nn.init.normal_(emb.mlp[0].weight, std=0.02)
+            nn.init.normal_(emb.mlp[2].weight, std=0.02)
+        for block in self.blocks:
+            nn.init.zeros_(block.adaLN_modulation[-1].weight)
+            nn.init.zeros_(block.adaLN_modulation[-1].bias)
+        for lin in (self.final_layer.adaLN_modulation[-1], self.final_layer.linear):
+            nn.init.zeros_(lin.weight)
+            nn.init.zeros_(lin.bias)
+
+    # -- pieces a sampler can reuse ------------------------------------------------------------
+    def embed_target(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, C, H, W) -> (B, L, D) target tokens with the target row of pos_embed."""
+        return self.x_embedder(x) + self.pos_embed[self.cfg.context_size]
+
+    def embed_context(self, x_cond: torch.Tensor) -> torch.Tensor:
+        """x_cond (B, N, C, H, W) -> (B, N*L, D): patch embedding + pos_embed rows 0..N-1 (oldest
+        first) + norm_cond. Independent of the diffusion step: compute once per frame, pass as
+        `context_tokens` to every denoising step."""
+        B, N = x_cond.shape[:2]
+        if N != self.cfg.context_size:
+            raise ValueError(f"expected {self.cfg.context_size} context frames, got {N}")
+        tokens = self.x_embedder(x_cond.flatten(0, 1)).unflatten(0, (B, N)) + self.pos_embed[:N]
+        return _layer_norm(tokens.flatten(1, 2))
+
+    def condition(self, t: torch.Tensor, y: torch.Tensor | None, rel_t: torch.Tensor) -> torch.Tensor:
+        """c = t_emb(t) + time_emb(rel_t) + action_emb(y) (the action term dropped when y is None)."""
+        c = self.t_embedder(t) + self.time_embedder(rel_t)
+        return c if y is None else c + self.y_embedder(y)
+
+    def unpatchify(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, L, p*p*C) -> (B, C, H, W) ("nhwpqc -> nchpwq")."""
+        c, p, g = self.cfg.out_channels, self.cfg.patch_size, self.cfg.grid_size
+        x = x.reshape(x.shape[0], g, g, p, p, c)
+        return torch.einsum("nhwpqc->nchpwq", x).reshape(x.shape[0], c, g * p, g * p)
+
+    def run_blocks(self, x, c, ctx_normed, cross_mask=None):
+        for block in self.blocks:
+            if self.cfg.grad_checkpointing and self.training and torch.is_grad_enabled():
+                x = checkpoint(block, x, c, ctx_normed, cross_mask, use_reentrant=False)
+            else:
+                x = block(x, c, ctx_normed, cross_mask)
+        return x
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, y: torch.Tensor | None, x_cond: torch.Tensor | None,
+                rel_t: torch.Tensor, context_tokens: torch.Tensor | None = None,
+                cross_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """
+        Args:
+            x: (B, C, H, W) noisy target latent.
+            t: (B,) diffusion step on the 1000-step scale.
+            y: (B, 3) action (dx, dy normalised, dyaw radians), or None (action-free).
+            x_cond: (B, N, C, H, W) context latents, oldest first (ignored if context_tokens given).
+            rel_t: (B,) goal offset in frames / 128.
+            context_tokens: (B, N*L, D) from `embed_context`, to skip recomputing it.
+            cross_mask: (B, L, N*L + 1) bool SDPA mask for the cross-attention (True = attend),
+                e.g. from `drnwm.masks.attention.cross_attention_mask`.
+        Returns:
+            (B, 2C, H, W): eps and the variance interpolation value (learn_sigma).
+        """
+        if context_tokens is None:
+            context_tokens = self.embed_context(x_cond)
+        c = self.condition(t, y, rel_t)
+        tokens = self.run_blocks(self.embed_target(x), c, context_tokens, cross_mask)
+        return self.unpatchify(self.final_layer(tokens, c))
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def cdit_param_count(cfg: CDiTConfig) -> int:
+    """Analytic parameter count (equals count_parameters(CDiT(cfg)); no allocation)."""
+    h, p, C, f = cfg.hidden_size, cfg.patch_size, cfg.in_channels, int(cfg.hidden_size * cfg.mlp_ratio)
+    lin = lambda i, o: i * o + o  # noqa: E731
+    emb = lambda w: lin(256, w) + lin(w, w)  # noqa: E731
+    third = h // 3
+    n = C * p * p * h + h                                   # x_embedder
+    n += (cfg.context_size + 1) * cfg.num_patches * h       # pos_embed
+    n += 2 * emb(h) + 2 * emb(third) + emb(h - 2 * third)   # t, time, action embedders
+    block = lin(h, 3 * h) + lin(h, h)                       # self-attention
+    block += 3 * h * h + 3 * h + 2 * h + lin(h, h)          # cross-attention (+ bias_k/v)
+    block += lin(h, 11 * h) + lin(h, f) + lin(f, h)         # adaLN, mlp
+    n += cfg.depth * block
+    n += lin(h, p * p * cfg.out_channels) + lin(h, 2 * h)   # final layer
+    return n

@@ -1,0 +1,99 @@
+"""Gaussian diffusion (NWM schedule, eps + VB loss) and the diffusers-based samplers."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from drnwm.diffusion import GaussianDiffusion, make_sampler, space_timesteps
+
+
+def test_schedule_is_nwm():
+    d = GaussianDiffusion()
+    assert d.num_timesteps == 1000
+    assert math.isclose(float(d.betas[0]), 1e-4) and math.isclose(float(d.betas[-1]), 0.02)
+    assert float(d.alphas_cumprod[-1]) < 1e-4
+
+
+@pytest.mark.parametrize("shape", [(3, 4, 8, 8), (3, 2, 4, 8, 8)])
+def test_losses_shapes_and_perfect_model(shape):
+    d = GaussianDiffusion()
+    x0 = torch.randn(shape).clamp(-1, 1)
+    noise = torch.randn(shape)
+    t = torch.tensor([0, 17, 999])
+
+    def oracle(x_t, tt):  # exact eps; v = -1 -> log variance = the true posterior's (clipped)
+        return torch.cat([noise, -torch.ones_like(noise)], dim=-3)
+
+    out = d.training_losses(oracle, x0, t, noise)
+    assert set(out) == {"loss", "mse", "vb"} and all(v.shape == (3,) for v in out.values())
+    assert out["mse"].abs().max() < 1e-6
+    assert out["vb"][1:].abs().max() < 1e-4  # KL(true posterior || itself) = 0 for t > 0
+    zero = lambda x_t, tt: torch.zeros(*x_t.shape[:-3], 2 * x_t.shape[-3], *x_t.shape[-2:])  # noqa: E731
+    bad = d.training_losses(zero, x0, t, noise)
+    assert (bad["mse"] > 0.5).all() and (bad["vb"][1:] > out["vb"][1:]).all()
+
+
+def test_vb_does_not_train_the_mean():
+    d = GaussianDiffusion()
+    x0, noise, t = torch.randn(2, 4, 4, 4), torch.randn(2, 4, 4, 4), torch.tensor([5, 500])
+    w = torch.zeros(8, requires_grad=True)
+
+    def model(x_t, tt):
+        return x_t.repeat_interleave(2, dim=-3)[:, :8] * 0 + w.view(1, 8, 1, 1)
+
+    d.training_losses(model, x0, t, noise)["vb"].sum().backward()
+    assert w.grad[:4].abs().max() == 0 and w.grad[4:].abs().max() > 0
+
+
+def test_ddpm_respaced_variance_matches_iddpm():
+    steps = 25
+    sampler = make_sampler("ddpm", steps)
+    respaced, kept = GaussianDiffusion.respaced(steps)
+    assert sampler.timesteps == kept[::-1] and kept[0] == 0 and kept[-1] == 999
+    v = torch.rand(1, 4, 2, 2) * 2 - 1
+    for i in range(1, len(kept)):  # skip the last step (t = 0): no noise is added there
+        t = kept[i]
+        ours = sampler.scheduler._get_variance(t, predicted_variance=v)
+        frac = (v.double() + 1) / 2
+        want = frac * math.log(float(respaced.betas[i])) + (1 - frac) * float(respaced.posterior_log_variance_clipped[i])
+        torch.testing.assert_close(ours.double(), want, atol=2e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("kind", ["ddim", "ddpm"])
+def test_oracle_model_recovers_x0(kind):
+    d = GaussianDiffusion()
+    x0 = torch.rand(2, 3, 4, 4) * 2 - 1
+
+    def oracle(x_t, t):  # eps implied by x_t and the known x0; minimal variance
+        a = d._extract(d.alphas_cumprod, t, x_t)
+        eps = (x_t - a.sqrt() * x0) / (1 - a).sqrt()
+        return torch.cat([eps, -torch.ones_like(eps)], dim=-3)
+
+    sampler = make_sampler(kind, 20)
+    out = sampler.sample(oracle, torch.randn(2, 3, 4, 4, generator=torch.Generator().manual_seed(0)),
+                         generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(out, x0, atol=1e-3, rtol=0)
+
+
+def test_sampler_seeded_and_batched():
+    def model(x_t, t):
+        return torch.cat([0.1 * x_t, torch.zeros_like(x_t)], dim=-3)
+
+    s = make_sampler("ddpm", 10)
+    noise = torch.randn(3, 2, 3, 4, 4)  # (B, K, C, H, W)
+    a = s.sample(model, noise, generator=torch.Generator().manual_seed(7))
+    b = s.sample(model, noise, generator=torch.Generator().manual_seed(7))
+    c = s.sample(model, noise, generator=torch.Generator().manual_seed(8))
+    assert a.shape == noise.shape and torch.equal(a, b) and not torch.equal(a, c)
+    calls = []
+    make_sampler("ddim", 5).sample(lambda x, t: calls.append(t) or torch.cat([x, x], -3), torch.randn(2, 3, 4, 4))
+    assert [int(t[0]) for t in calls] == [999, 799, 599, 399, 199] and calls[0].shape == (2,)
+
+
+def test_space_timesteps():
+    assert space_timesteps(1000, 250)[:3] == [0, 4, 8] and len(space_timesteps(1000, 250)) == 250
+    with pytest.raises(ValueError):
+        space_timesteps(10, 20)
