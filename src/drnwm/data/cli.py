@@ -28,7 +28,7 @@ def register(app: typer.Typer) -> None:
         problems = check_dataset(root, context, horizon, splits_dir, decode=decode, progress=True)
         console = Console()
         if not problems:
-            console.print(f"[green]{root}: no problems found[/green]")
+            console.print(f"[green]{root}: no problems found[/green]", soft_wrap=True)
             raise typer.Exit(0)
         table = Table(title=f"{len(problems)} problem(s) in {root}")
         for col in ("kind", "trajectory", "frame", "detail"):
