@@ -1,0 +1,74 @@
+"""Rollout cases from a dataset: NWM's `splits/test/rollout.pkl` when present, else windows.
+
+A case at (traj, t) has observations at frames t-N+1..t (indices -N+1..0) and commanded poses /
+ground-truth frames t+1..t+horizon (the recorded trajectory). Index rows whose trajectory is too
+short for the horizon are skipped (NWM's index was built for its own horizons).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from drnwm.errors import DataError
+from drnwm.rollout.api import RolloutCase
+
+
+def index_rows(dataset, horizon: int, num_context: int = 4, split: str = "test", index: str = "rollout",
+               max_cases: int | None = None) -> list[tuple[str, int]]:
+    """(traj, time) of usable cases, in the order of the index (or of the fallback windows)."""
+    candidates = [dataset.root / "splits" / split / f"{index}.pkl"]
+    if getattr(dataset, "splits_dir", None) is not None:
+        candidates.insert(0, Path(dataset.splits_dir) / split / f"{index}.pkl")
+    rows: list[tuple[str, int]] = []
+    path = next((p for p in candidates if p.is_file()), None)
+    if path is not None:
+        from drnwm.data.splits import load_index
+
+        for traj, t, _lo, _hi in load_index(path):
+            try:
+                n = dataset.num_frames(traj)
+            except DataError:
+                continue
+            if t - num_context + 1 >= 0 and t + horizon < n:
+                rows.append((traj, t))
+    else:
+        try:
+            trajs = dataset.trajectories(split)
+        except DataError:
+            trajs = dataset.trajectories()
+        window = num_context + horizon
+        for traj in trajs:
+            n = dataset.num_frames(traj)
+            for start in range(0, n - window + 1, window):
+                rows.append((traj, start + num_context - 1))
+    if max_cases is not None:
+        rows = rows[:max_cases]
+    return rows
+
+
+def load_case(dataset, traj: str, t: int, horizon: int, num_context: int = 4, case_id: int = 0,
+              with_gt: bool = True) -> RolloutCase:
+    poses = dataset.poses(traj)
+    n = dataset.num_frames(traj)
+    if t - num_context + 1 < 0 or t + horizon >= n:
+        raise DataError(f"trajectory {traj!r} ({n} frames) cannot hold a case at t={t} with horizon {horizon}")
+    ctx_idx = list(range(t - num_context + 1, t + 1))
+    fut_idx = list(range(t + 1, t + horizon + 1))
+    return RolloutCase(
+        context=dataset.frames(traj, ctx_idx), context_poses=poses[ctx_idx].clone(),
+        future_poses=poses[fut_idx].clone(), gt_frames=dataset.frames(traj, fut_idx) if with_gt else None,
+        traj=traj, time=t, case_id=case_id,
+    )
+
+
+def load_cases(dataset, horizon: int, case_ids: list[int] | None = None, num_context: int = 4, split: str = "test",
+               index: str = "rollout", with_gt: bool = True) -> list[RolloutCase]:
+    """Cases by position in the usable index (case_ids None = all of them)."""
+    rows = index_rows(dataset, horizon, num_context, split, index)
+    if not rows:
+        raise DataError(f"{dataset.root}: no {split} case can hold a horizon of {horizon} frames")
+    ids = list(range(len(rows))) if case_ids is None else case_ids
+    for i in ids:
+        if not 0 <= i < len(rows):
+            raise DataError(f"case {i} out of range: {len(rows)} usable {split} cases for horizon {horizon}")
+    return [load_case(dataset, *rows[i], horizon, num_context, case_id=i, with_gt=with_gt) for i in ids]

@@ -1,0 +1,233 @@
+"""The model-backed world model: a CDiT or AC-DiT + tokenizer + sampler behind `WorldModel`.
+
+- CDiT: every request is split into single targets and generated one-shot from its past context
+  (anchors, AR steps, and - in anchor mode - chunk frames without a future anchor; this is the
+  ablation "AR vs anchor inference, same model").
+- AC-DiT: requests without a future anchor go through it with `future=None` (it is then a CDiT);
+  requests with one are generated as a chunk of K frames jointly, with forward / inverse actions
+  and, when the model uses masks and a camera is known, bidirectional epipolar masks built at
+  inference from the commanded poses (`drnwm.masks`, source "poses"): F from the commanded motion
+  and the camera, correspondences from matching the past frame with the generated anchor.
+
+Batched across requests; noise is drawn per request from `request.seed`, so with a deterministic
+sampler (DDIM, eta 0) a rollout gives the same frames however its requests are batched.
+"""
+
+from __future__ import annotations
+
+import inspect
+import os
+from collections import defaultdict
+from pathlib import Path
+from typing import Sequence
+
+import torch
+
+from drnwm.errors import CheckpointError, ConfigError
+from drnwm.rollout.api import GenerationRequest, WorldModel
+
+REL_T_SCALE = 128
+
+
+def _nwm_action(rel_pose: torch.Tensor, spacing: float) -> torch.Tensor:
+    from drnwm.data.actions import nwm_action
+
+    return nwm_action(rel_pose, spacing)
+
+
+class ModelWorldModel(WorldModel):
+    def __init__(self, model: torch.nn.Module, tokenizer, sampler, *, spacing: float, image_size: tuple[int, int],
+                 camera=None, device: str | torch.device = "cpu", max_batch: int | None = None,
+                 use_masks: bool | None = None, matcher=None, dtype: torch.dtype = torch.float32):
+        self.model = model.to(device).eval()
+        self.tokenizer = tokenizer
+        self.sampler = sampler
+        self.spacing = float(spacing)
+        self.image_size = tuple(image_size)
+        self.camera = camera
+        self.device = torch.device(device)
+        self.max_batch = max_batch
+        self.dtype = dtype
+        self.notes: list[str] = []
+        self.is_acdit = type(model).__name__ == "ACDiT"
+        cfg = getattr(model, "ac_cfg", None)
+        self.supports_future = bool(self.is_acdit and getattr(cfg, "use_future", True))
+        model_masks = bool(self.is_acdit and getattr(cfg, "use_mask", False))
+        self.use_masks = model_masks if use_masks is None else (use_masks and model_masks)
+        self.matcher = matcher
+        if not self.is_acdit:
+            self.notes.append("CDiT: chunk frames are generated one-shot from the past context (no future anchor)")
+        if self.use_masks and camera is None:
+            self.use_masks = False
+            self.notes.append("no epipolar masks at inference: no camera for this dataset")
+        if self.use_masks:
+            try:
+                from drnwm.masks import build_triplet_masks  # noqa: F401
+            except ImportError:
+                self.use_masks = False
+                self.notes.append("no epipolar masks at inference: drnwm.masks.build_triplet_masks is unavailable")
+
+    # ------------------------------------------------------------------------------------------
+    @classmethod
+    def from_pretrained(cls, path: str | os.PathLike, sampler: str = "ddim", steps: int = 50,
+                        device: str | torch.device = "cpu", *, spacing: float | None = None, camera=None,
+                        tokenizer=None, image_size: int | None = None, max_batch: int | None = None,
+                        use_masks: bool | None = None) -> "ModelWorldModel":
+        """A folder written by `drnwm.models.save_pretrained` (model.safetensors + config.json).
+
+        The tokenizer comes from config["tokenizer"] (default: pixel), the waypoint spacing from
+        `spacing`, else config["metric_waypoint_spacing"] / config["data"], else 0.25 (a note
+        says so); the image size from `image_size` or the config.
+        """
+        path = Path(path)
+        if not path.is_dir():
+            raise CheckpointError(f"{path}: not a checkpoint folder (expected model.safetensors + config.json)")
+        from drnwm.diffusion import make_sampler
+        from drnwm.models import from_pretrained
+
+        model, config = from_pretrained(path)
+        config = config or {}
+        notes = []
+        if tokenizer is None:
+            from drnwm.tokenizers import build_tokenizer
+
+            tok_cfg = _find(config, "tokenizer") or {"name": "pixel"}
+            if isinstance(tok_cfg, dict):
+                tok_cfg = {k: v for k, v in tok_cfg.items() if k in ("name", "path", "space_to_depth")}
+            tokenizer = build_tokenizer(tok_cfg)
+        if spacing is None:
+            spacing = _find(config, "metric_waypoint_spacing")
+            if spacing is None:
+                spacing = 0.25
+                notes.append("waypoint spacing not in the checkpoint config: using 0.25 m")
+        if image_size is None:
+            image_size = _find(config, "image_size")
+            if isinstance(image_size, (list, tuple)):
+                image_size = image_size[0]
+        if image_size is None:
+            raise ConfigError(f"{path}: config.json has no image_size; pass image_size=")
+        smp = make_sampler(sampler, steps)
+        wm = cls(model, tokenizer, smp, spacing=float(spacing), image_size=(int(image_size), int(image_size)),
+                 camera=camera, device=device, max_batch=max_batch, use_masks=use_masks)
+        wm.notes = notes + wm.notes
+        wm.notes.append(f"sampler {sampler}, {steps} steps")
+        return wm
+
+    # ------------------------------------------------------------------------------------------
+    def _encode(self, images: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return self.tokenizer.encode(images.to(self.device, self.dtype))
+
+    def _noise(self, req: GenerationRequest, shape, generator, part: int = 0) -> torch.Tensor:
+        g = generator
+        if req.seed is not None:
+            g = torch.Generator().manual_seed(int(req.seed) * 1000003 + part)
+        return torch.randn(shape, generator=g).to(self.device, self.dtype)
+
+    def _sample(self, model_fn, noise: torch.Tensor, generator):
+        kwargs = {}
+        if "generator" in inspect.signature(self.sampler.sample).parameters:
+            kwargs["generator"] = generator
+        with torch.no_grad():
+            return self.sampler.sample(model_fn, noise, **kwargs)
+
+    def generate(self, requests: Sequence[GenerationRequest], generator=None) -> list[torch.Tensor]:
+        out: list[torch.Tensor | None] = [None] * len(requests)
+        singles, chunks = [], defaultdict(list)
+        for i, r in enumerate(requests):
+            r.validate()
+            if r.future is not None and self.supports_future:
+                chunks[(r.num_targets, r.context.shape[0])].append(i)
+            else:
+                for j in range(r.num_targets):
+                    singles.append((i, j))
+        if singles:
+            self._generate_singles(requests, singles, out, generator)
+        for (_, _), idx in chunks.items():
+            frames = self._generate_chunks([requests[i] for i in idx], generator)
+            for i, f in zip(idx, frames):
+                out[i] = f
+        return out  # type: ignore[return-value]
+
+    def _generate_singles(self, requests, singles, out, generator):
+        """One-shot frames (anchors, AR steps, CDiT chunk frames): one target per batch row."""
+        by_n = defaultdict(list)
+        for i, j in singles:
+            by_n[requests[i].context.shape[0]].append((i, j))
+        parts: dict[int, list] = defaultdict(list)
+        for _, items in by_n.items():
+            ctx = torch.stack([requests[i].context for i, _ in items])  # (B, N, 3, H, W)
+            B, N = ctx.shape[:2]
+            lat_ctx = self._encode(ctx.flatten(0, 1))
+            lat_ctx = lat_ctx.view(B, N, *lat_ctx.shape[1:])
+            y = torch.stack([_nwm_action(requests[i].rel_poses[j].double(), self.spacing) for i, j in items])
+            y = y.to(self.device, self.dtype)
+            rel_t = torch.stack([requests[i].rel_t[j] for i, j in items]).to(self.device, self.dtype) / REL_T_SCALE
+            shape = lat_ctx.shape[2:]
+            noise = torch.stack([self._noise(requests[i], shape, generator, j) for i, j in items])
+            if self.is_acdit:
+                def model_fn(x, t):
+                    o = self.model(x[:, None], t, y[:, None], rel_t[:, None], lat_ctx, future=None)
+                    return o[:, 0]
+            else:
+                def model_fn(x, t):
+                    return self.model(x, t, y, lat_ctx, rel_t)
+            x0 = self._sample(model_fn, noise, generator)
+            with torch.no_grad():
+                imgs = self.tokenizer.decode(x0).float().cpu()
+            for (i, j), img in zip(items, imgs):
+                parts[i].append((j, img))
+        for i, lst in parts.items():
+            lst.sort(key=lambda p: p[0])
+            out[i] = torch.stack([img for _, img in lst])
+
+    def _generate_chunks(self, reqs: list[GenerationRequest], generator) -> list[torch.Tensor]:
+        """AC-DiT chunks: K frames jointly, conditioned on past context + future anchor."""
+        B, K, N = len(reqs), reqs[0].num_targets, reqs[0].context.shape[0]
+        ctx = torch.stack([r.context for r in reqs])
+        lat_ctx = self._encode(ctx.flatten(0, 1))
+        lat_ctx = lat_ctx.view(B, N, *lat_ctx.shape[1:])
+        lat_fut = self._encode(torch.stack([r.future for r in reqs]))
+        d = dict(device=self.device, dtype=self.dtype)
+        acts = torch.stack([_nwm_action(r.rel_poses.double(), self.spacing) for r in reqs]).to(**d)
+        acts_inv = torch.stack([_nwm_action(r.rel_poses_inv.double(), self.spacing) for r in reqs]).to(**d)
+        rel_t = torch.stack([r.rel_t for r in reqs]).to(**d) / REL_T_SCALE
+        rel_t_f = torch.stack([r.rel_t_future for r in reqs]).to(**d) / REL_T_SCALE
+        noise = torch.stack([self._noise(r, (K, *lat_ctx.shape[2:]), generator) for r in reqs])
+        masks = self._masks(reqs) if self.use_masks else None
+        mask_past, mask_fut = (masks if masks is not None else (None, None))
+
+        def model_fn(x, t):
+            return self.model(x, t, acts, rel_t, lat_ctx, future=lat_fut, actions_inv=acts_inv,
+                              rel_t_future=rel_t_f, mask_past=mask_past, mask_future=mask_fut)
+
+        x0 = self._sample(model_fn, noise, generator)
+        with torch.no_grad():
+            imgs = self.tokenizer.decode(x0.flatten(0, 1)).float().cpu()
+        return list(imgs.view(B, K, *imgs.shape[1:]))
+
+    def _masks(self, reqs: list[GenerationRequest]):
+        """(mask_past, mask_future) (B, K, L, L) bool from the commanded poses, or None."""
+        from drnwm.rollout.inference_masks import chunk_masks_from_poses
+
+        try:
+            return chunk_masks_from_poses(self, reqs)
+        except NotImplementedError as e:
+            if str(e) not in self.notes:
+                self.notes.append(str(e))
+            self.use_masks = False
+            return None
+
+
+def _find(config: dict, key: str):
+    """config[key], or the first nested dict's [key] (configs nest data/tokenizer sections)."""
+    if not isinstance(config, dict):
+        return None
+    if key in config:
+        return config[key]
+    for v in config.values():
+        if isinstance(v, dict):
+            found = _find(v, key)
+            if found is not None:
+                return found
+    return None

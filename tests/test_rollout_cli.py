@@ -1,0 +1,64 @@
+"""`drnwm rollout` and `drnwm plan` end to end on a tiny synthetic-world dataset."""
+
+import json
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+world = pytest.importorskip("drnwm.world")
+
+from drnwm.cli import build_app  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    world.generate_dataset(root, trajectories=3, frames=72, size=8, seed=0, test_fraction=0.34, progress=False)
+    return root
+
+
+def _run(args):
+    res = CliRunner().invoke(build_app(), args)
+    assert res.exit_code == 0, res.output + repr(res.exception)
+    return res
+
+
+@pytest.mark.parametrize("mode", ["ar", "anchor"])
+def test_rollout_cli_oracle_writes_everything(dataset, tmp_path, mode):
+    out = tmp_path / "out"
+    _run(["rollout", "--oracle", "--data", str(dataset), "--case", "0", "--horizon", "16s", "--mode", mode,
+          "--out", str(out), "--schedule-out", str(tmp_path / "s.json")])
+    assert len(list((out / "frames").glob("*.png"))) == 64
+    assert (out / "rollout.gif").stat().st_size > 0 and (out / "strip.png").stat().st_size > 0
+    sched = json.loads((tmp_path / "s.json").read_text())
+    assert sched["mode"] == mode and sched["horizon"] == 64
+    summary = json.loads((out / "summary.json").read_text())
+    assert max(summary["pixel_mse_per_frame"]) < 0.01  # only JPEG loss between oracle and dataset
+
+
+def test_rollout_cli_checkpoint(dataset, tmp_path):
+    models = pytest.importorskip("drnwm.models")
+    cfg = models.cdit_config("CDiT-micro", input_size=8, in_channels=3)
+    models.save_pretrained(models.ACDiT(models.ACDiTConfig(cdit=cfg)), tmp_path / "ckpt",
+                           extra_config={"tokenizer": {"name": "pixel"}, "image_size": 8})
+    out = tmp_path / "out"
+    _run(["rollout", "--checkpoint", str(tmp_path / "ckpt"), "--data", str(dataset), "--horizon", "16s",
+          "--mode", "anchor", "--chunk-context", "rolling", "--steps", "2", "--out", str(out)])
+    assert len(list((out / "frames").glob("*.png"))) == 64
+
+
+def test_rollout_cli_needs_one_world_model(dataset, tmp_path):
+    res = CliRunner().invoke(build_app(), ["rollout", "--data", str(dataset), "--out", str(tmp_path)])
+    assert res.exit_code != 0
+
+
+def test_plan_cli_oracle(dataset, tmp_path):
+    out = tmp_path / "plan"
+    _run(["plan", "--oracle", "--data", str(dataset), "--cases", "0", "--planner", "cem", "--cost", "pixel",
+          "--iterations", "1", "--out", str(out)])
+    summary = json.loads((out / "summary.json").read_text())
+    assert {"ate_m", "fde_m", "rpe_m", "ate_wp"} <= set(summary["planned"])
+    assert (out / "trajectories.png").is_file() and (out / "case_0000.json").is_file()
+    _run(["plan", "--oracle", "--data", str(dataset), "--cases", "0", "--planner", "rank", "--cost", "pixel",
+          "--out", str(tmp_path / "rank")])
