@@ -138,8 +138,9 @@ def test_degenerate_inputs(world, frames, case, source):
     _check_masks(t)
     if case in ("black", "no_matches"):
         assert t.gated and t.M_past.all() and t.M_fut.all()
-    if case == "rotation" and source == "poses":
-        assert t.gated  # F = 0 for a pure rotation: there is no epipolar geometry
+    if case == "rotation":
+        # poses: F = 0 (no baseline); matches: RANSAC fits some F, but a homography explains its inliers
+        assert t.gated
     if case == "identical":
         # No baseline: whatever RANSAC returns, the result must be finite and never all-False.
         assert t.gated or t.result.n_valid >= 0
@@ -181,3 +182,23 @@ def test_mask_config_validation_and_key():
     a, b = MaskConfig(), MaskConfig(alpha=0.5)
     assert a.key(source="matches") != b.key(source="matches") != a.key(source="poses")
     assert MaskConfig.from_dict(a.to_dict()) == a
+
+
+@pytest.mark.parametrize("turn", [0.15, -0.3])
+def test_matches_gates_turning_in_place_but_not_real_motion(world, frames, turn):
+    """RANSAC fits an arbitrary F with many inliers to a pure rotation; the homography test gates it."""
+    w, cam = world
+    start = torch.tensor([1.0, -0.5, 0.4], dtype=torch.float64)
+    poses = [start, start + torch.tensor([0, 0, turn]), start + torch.tensor([0, 0, 2 * turn])]
+    imgs = [w.render(p.numpy(), cam, supersample=1)[0] for p in poses]
+    cfg = MaskConfig()
+    t = build_triplet_masks(*imgs, source="matches", matcher=SiftMatcher(), cfg=cfg)
+    assert t.gated and t.M_past.all() and t.M_fut.all()
+    assert max(t.homography_ratio.values()) >= cfg.max_homography_ratio
+    # Without the test the same triplet passes as reliable: the failure this guards against.
+    off = build_triplet_masks(*imgs, source="matches", matcher=SiftMatcher(), cfg=MaskConfig(max_homography_ratio=None))
+    assert not off.gated and off.reliability > 0.5
+    # Forward + turn (the module's triplet P): real epipolar geometry, not gated.
+    normal = build_triplet_masks(*frames[0], source="matches", matcher=SiftMatcher(), cfg=cfg)
+    print("homography ratios: rotation", t.homography_ratio, "forward+turn", normal.homography_ratio)
+    assert not normal.gated and max(normal.homography_ratio.values()) < cfg.max_homography_ratio

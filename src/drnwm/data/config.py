@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -21,6 +22,19 @@ class DatasetConfig:
     camera: Camera | None = None  # intrinsics of the stored (uncropped) frames, when known
     fps: int = 4
 
+    def validate(self) -> "DatasetConfig":
+        """ConfigError unless every number is finite and in range (spacing, sizes, fps, crop)."""
+        def positive(name, v):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
+        positive("metric_waypoint_spacing", self.metric_waypoint_spacing)
+        positive("image_size", self.image_size)
+        positive("context_size", self.context_size)
+        positive("fps", self.fps)
+        if self.crop_aspect is not None:
+            positive("crop_aspect", self.crop_aspect)
+        return self
+
     def with_image_size(self, image_size: int | None) -> "DatasetConfig":
         return self if image_size is None else replace(self, image_size=int(image_size))
 
@@ -32,18 +46,24 @@ class DatasetConfig:
         if cam_file.is_file():
             try:
                 meta = json.loads(cam_file.read_text())
-                camera = Camera.from_dict(meta["camera"]) if meta.get("camera") else None
+                if not isinstance(meta, dict):
+                    raise TypeError(f"top level is a {type(meta).__name__}, expected an object")
+                cam_meta = meta.get("camera")
+                if cam_meta is not None and not isinstance(cam_meta, dict):
+                    raise TypeError(f"'camera' is a {type(cam_meta).__name__}, expected an object")
+                camera = validate_camera(Camera.from_dict(cam_meta)) if cam_meta else None
                 size = meta.get("image_size")
                 cfg = cls(
                     name=str(meta.get("dataset", "synthetic")),
                     metric_waypoint_spacing=float(meta["metric_waypoint_spacing"]),
-                    crop_aspect=meta.get("crop_aspect"),
+                    crop_aspect=None if meta.get("crop_aspect") is None else float(meta["crop_aspect"]),
                     image_size=int(size[0]) if size else (camera.height if camera else 224),
                     context_size=int(meta.get("context_size", 4)),
                     camera=camera,
                     fps=int(meta.get("fps", 4)),
                 )
-            except (ValueError, KeyError, TypeError) as e:
+                cfg.validate()
+            except (ValueError, KeyError, TypeError, ConfigError, OSError) as e:
                 raise DataError(f"{cam_file}: malformed ({type(e).__name__}: {e})") from e
             return cfg.with_image_size(image_size)
         name = root.name.lower()
@@ -54,6 +74,23 @@ class DatasetConfig:
             f"{root}: no camera.json and the folder name matches no known dataset "
             f"({', '.join(_REAL)}); pass a DatasetConfig explicitly"
         )
+
+
+def validate_camera(camera: Camera) -> Camera:
+    """ConfigError unless the intrinsics make sense: integer sizes > 0, focal lengths > 0, every
+    value a finite number (a negative or NaN focal length would silently mirror or poison F)."""
+    for name in ("width", "height"):
+        v = getattr(camera, name)
+        if not (isinstance(v, int) and not isinstance(v, bool) and v > 0):
+            raise ConfigError(f"camera {name} must be an integer > 0, got {v!r}")
+    for name in ("fx", "fy", "cx", "cy", "mount_height", "mount_forward", "pitch"):
+        v = getattr(camera, name)
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)):
+            raise ConfigError(f"camera {name} must be a finite number, got {v!r}")
+    for name in ("fx", "fy"):
+        if getattr(camera, name) <= 0:
+            raise ConfigError(f"camera {name} must be > 0, got {getattr(camera, name)!r}")
+    return camera
 
 
 _REAL = {

@@ -57,15 +57,55 @@ def transform_camera(camera: Camera, crop_aspect: float | None, size: int) -> Ca
     return cropped.resized(size, size)
 
 
+MAX_POSES = 10_000_000  # far beyond any real trajectory; bounds what a hostile pickle can make us allocate
+
+
+def _pose_array(value: object, name: str, source: str) -> np.ndarray:
+    """One traj_data field -> a float64 array, refusing anything that is not plain real numbers.
+
+    np.asarray alone would silently drop imaginary parts, parse numeric strings, or try to allocate
+    whatever a nested list built from shared (memoised) rows claims to be, so check first.
+    """
+    if isinstance(value, np.ndarray):
+        arr = value
+    elif isinstance(value, (list, tuple)):
+        if len(value) > MAX_POSES:
+            raise DataError(f"{source}: {name!r} has {len(value)} entries (more than {MAX_POSES})")
+        for item in value:
+            if isinstance(item, (list, tuple, np.ndarray)):
+                if len(item) > 3 or any(isinstance(v, (list, tuple, np.ndarray, dict)) for v in item):
+                    raise DataError(f"{source}: {name!r} is nested deeper than (T, 2) / (T,)")
+            elif isinstance(item, dict):
+                raise DataError(f"{source}: {name!r} holds dicts, not numbers")
+        try:
+            arr = np.asarray(value)
+        except (TypeError, ValueError) as e:
+            raise DataError(f"{source}: {name!r} is not a numeric array ({e})") from e
+    elif isinstance(value, (int, float, np.number)) and not isinstance(value, bool):
+        arr = np.asarray(value)
+    else:
+        raise DataError(f"{source}: {name!r} is a {type(value).__name__}, not a numeric array")
+    if arr.dtype.kind == "O":
+        flat = arr.reshape(-1)
+        if not all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) for v in flat):
+            raise DataError(f"{source}: {name!r} is an object array holding non-numbers")
+        arr = arr.astype(np.float64)
+    if arr.dtype.kind not in "iuf":
+        raise DataError(f"{source}: {name!r} has dtype {arr.dtype}, expected real numbers (float or int)")
+    return arr.astype(np.float64, copy=False)
+
+
 def parse_traj_data(data: object, source: str) -> np.ndarray:
-    """Validate a traj_data dict and return float64 (T, 3) poses (x, y, yaw)."""
+    """Validate a traj_data dict and return float64 (T, 3) poses (x, y, yaw).
+
+    Accepted: position (T, 2) and yaw (T,) or (T, 1), any real int/float dtype (or lists, or object
+    arrays of plain numbers); extra keys are ignored. Refused with DataError naming `source`:
+    anything else (complex, strings, nested objects, wrong shapes, empty, NaN/inf).
+    """
     if not isinstance(data, dict) or "position" not in data or "yaw" not in data:
         raise DataError(f"{source}: expected a dict with 'position' (T, 2) and 'yaw' (T,)")
-    try:
-        pos = np.asarray(data["position"], dtype=np.float64)
-        yaw = np.asarray(data["yaw"], dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise DataError(f"{source}: position/yaw are not numeric arrays ({e})") from e
+    pos = _pose_array(data["position"], "position", source)
+    yaw = _pose_array(data["yaw"], "yaw", source)
     if yaw.ndim == 2 and yaw.shape[1] == 1:  # some GNM exports store yaw as (T, 1)
         yaw = yaw[:, 0]
     if pos.ndim != 2 or pos.shape[1] != 2 or yaw.ndim != 1 or len(yaw) != len(pos):

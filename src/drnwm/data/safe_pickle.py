@@ -14,7 +14,12 @@ import pickle
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from drnwm.errors import DataError, UnsafePickleError
+
+MAX_PICKLE_BYTES = 512 * 2**20  # traj_data.pkl / index files are kB to MB; refuse before reading more
+MAX_RANGE = 10**7  # range() is allowed, but set(range(10**11)) must not be built while unpickling
 
 # (module, name) pairs that may be resolved. Listed explicitly, no wildcards.
 _NUMPY_GLOBALS = [
@@ -39,6 +44,93 @@ ALLOWED_GLOBALS: frozenset[tuple[str, str]] = frozenset(
 )
 
 
+class _CheckedArray(np.ndarray):
+    """What numpy's `_reconstruct` builds here: checks the claimed shape against the data it is given
+    before numpy allocates it (an object array of a claimed 10**10 elements would otherwise be
+    allocated and filled first). Turned back into plain ndarrays after loading."""
+
+    def __setstate__(self, state):
+        try:
+            shape, dtype, data = (state[1], state[2], state[4]) if len(state) == 5 else (state[0], state[1], state[3])
+            n = int(np.prod([int(v) for v in shape], dtype=object))
+            dtype = np.dtype(dtype)
+        except Exception as e:
+            raise UnsafePickleError(f"malformed numpy array state in pickle ({type(e).__name__}: {e})") from None
+        have = len(data) if dtype.hasobject else len(memoryview(data).cast("B")) // max(dtype.itemsize, 1)
+        if n < 0 or have != n:
+            raise UnsafePickleError(f"numpy array in pickle claims shape {tuple(shape)} but holds {have} elements")
+        super().__setstate__(state)
+
+
+class _NdarrayToken:
+    """Stands for numpy.ndarray, which pickles only pass to `_reconstruct`: calling ndarray(shape)
+    directly would allocate any shape the file names."""
+
+
+_NDARRAY = _NdarrayToken()
+
+
+def _safe_reconstruct(subtype, shape, dtype):
+    if subtype is not _NDARRAY:
+        raise UnsafePickleError("numpy _reconstruct of something other than numpy.ndarray")
+    if int(np.prod([int(v) for v in shape], dtype=object)) > 1:  # numpy itself always writes (0,)
+        raise UnsafePickleError(f"numpy _reconstruct with a pre-allocated shape {tuple(shape)}")
+    return _CheckedArray.__new__(_CheckedArray, (0,), dtype=np.uint8)
+
+
+def _safe_bytearray(*args):
+    if args and not isinstance(args[0], (bytes, bytearray, str)):
+        raise UnsafePickleError(f"bytearray({type(args[0]).__name__}) in pickle (only bytearray(bytes) is allowed)")
+    return bytearray(*args)
+
+
+def _safe_range(*args):
+    r = range(*args)
+    if len(r) > MAX_RANGE:
+        raise UnsafePickleError(f"range of {len(r)} elements in pickle (more than {MAX_RANGE})")
+    return r
+
+
+def _safe_encode(obj, encoding="utf-8", errors="strict"):
+    import _codecs
+
+    if not isinstance(obj, str) or encoding.lower().replace("-", "_") not in ("latin1", "latin_1", "utf_8", "utf8", "ascii"):
+        raise UnsafePickleError(f"_codecs.encode with {type(obj).__name__} / {encoding!r} in pickle")
+    return _codecs.encode(obj, encoding, errors)
+
+
+# Globals resolved to a checked stand-in instead of the real callable.
+_SUBSTITUTES = {
+    ("numpy", "ndarray"): _NDARRAY,
+    ("builtins", "bytearray"): _safe_bytearray,
+    ("builtins", "range"): _safe_range,
+    ("_codecs", "encode"): _safe_encode,
+    **{(f"{core}.multiarray", "_reconstruct"): _safe_reconstruct for core in ("numpy.core", "numpy._core")},
+}
+
+
+def _plain(obj, seen: dict):
+    """Replace _CheckedArray by plain ndarrays in place, visiting each shared container once."""
+    if isinstance(obj, _CheckedArray):
+        return obj.view(np.ndarray)
+    if isinstance(obj, (list, dict, tuple)):
+        if id(obj) in seen:
+            return seen[id(obj)]
+        seen[id(obj)] = obj
+        if isinstance(obj, list):
+            for i, v in enumerate(obj):
+                obj[i] = _plain(v, seen)
+        elif isinstance(obj, dict):
+            for k, v in obj.items():
+                obj[k] = _plain(v, seen)
+        else:
+            new = tuple(_plain(v, seen) for v in obj)
+            if any(a is not b for a, b in zip(new, obj)):
+                seen[id(obj)] = new
+                return new
+    return obj
+
+
 class _RestrictedUnpickler(pickle.Unpickler):
     def __init__(self, file, source: str):
         super().__init__(file)
@@ -52,6 +144,8 @@ class _RestrictedUnpickler(pickle.Unpickler):
         else:
             module = _compat_pickle.IMPORT_MAPPING.get(module, module)
         if (module, name) in ALLOWED_GLOBALS:
+            if (module, name) in _SUBSTITUTES:
+                return _SUBSTITUTES[(module, name)]
             return super().find_class(module, name)
         raise UnsafePickleError(
             f"{self._source}: refusing to unpickle global '{module}.{name}' "
@@ -64,10 +158,16 @@ class _RestrictedUnpickler(pickle.Unpickler):
 
 def loads(data: bytes, source: str = "<bytes>") -> Any:
     """Unpickle `data` with the restricted unpickler. Raises UnsafePickleError / DataError."""
+    if len(data) > MAX_PICKLE_BYTES:
+        raise DataError(f"{source}: {len(data)} bytes is larger than any pickle drnwm reads ({MAX_PICKLE_BYTES})")
     try:
-        return _RestrictedUnpickler(io.BytesIO(data), source).load()
-    except UnsafePickleError:
-        raise
+        return _plain(_RestrictedUnpickler(io.BytesIO(data), source).load(), {})
+    except UnsafePickleError as e:
+        if str(e).startswith(source):
+            raise
+        raise UnsafePickleError(f"{source}: {e}") from None
+    except RecursionError:
+        raise DataError(f"{source}: cannot unpickle (nested too deeply)") from None
     except Exception as e:  # truncated / corrupt pickles raise many different types
         raise DataError(f"{source}: cannot unpickle ({type(e).__name__}: {e})") from e
 
@@ -78,6 +178,9 @@ def load(path_or_bytes: str | os.PathLike | bytes) -> Any:
         return loads(bytes(path_or_bytes))
     path = Path(path_or_bytes)
     try:
+        if path.stat().st_size > MAX_PICKLE_BYTES:
+            raise DataError(f"{path}: {path.stat().st_size} bytes is larger than any pickle drnwm reads "
+                            f"({MAX_PICKLE_BYTES})")
         data = path.read_bytes()
     except OSError as e:
         raise DataError(f"{path}: cannot read ({e.strerror or e})") from e

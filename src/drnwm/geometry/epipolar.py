@@ -105,6 +105,43 @@ def estimate_fundamental(
     return F, torch.from_numpy(mask.reshape(-1).astype(bool))
 
 
+def homography_inlier_ratio(
+    x1: torch.Tensor | np.ndarray,
+    x2: torch.Tensor | np.ndarray,
+    inliers: torch.Tensor | np.ndarray,
+    threshold: float = 3.0,
+    confidence: float = 0.999,
+    max_iters: int = 2000,
+    seed: int = 0,
+) -> float:
+    """Share of the fundamental matrix's inliers that one homography explains equally well.
+
+    x1, x2 (N, 2) the matches given to `estimate_fundamental`, inliers (N,) bool its inlier mask ->
+    |H inliers & F inliers| / |F inliers| in [0, 1], with H fitted by OpenCV RANSAC on the same
+    matches and threshold (seeded). 0.0 when there are fewer than 4 F inliers or no H is found.
+    Near 1 means F is not determined by the data: a pure rotation (no baseline; x2 = K R K^-1 x1
+    for every point) or a (near-)planar scene both fit a homography, and RANSAC then returns one
+    of a whole family of F that pass through it, with many inliers (docs/masks.md has the
+    measured ratios). Hand-written because OpenCV exposes DEGENSAC's test only inside USAC.
+    """
+    import cv2
+
+    p1 = np.ascontiguousarray(torch.as_tensor(x1).detach().cpu().numpy(), dtype=np.float64).reshape(-1, 2)
+    p2 = np.ascontiguousarray(torch.as_tensor(x2).detach().cpu().numpy(), dtype=np.float64).reshape(-1, 2)
+    inl = torch.as_tensor(inliers).detach().cpu().numpy().astype(bool).reshape(-1)
+    n_f = int(inl.sum())
+    if n_f < 4 or len(p1) != len(inl) or not (np.isfinite(p1).all() and np.isfinite(p2).all()):
+        return 0.0
+    cv2.setRNGSeed(seed)
+    try:
+        H, mask = cv2.findHomography(p1, p2, cv2.RANSAC, threshold, maxIters=max_iters, confidence=confidence)
+    except cv2.error:
+        return 0.0
+    if H is None or mask is None or not np.isfinite(H).all():
+        return 0.0
+    return float((mask.reshape(-1).astype(bool) & inl).sum() / n_f)
+
+
 def epipolar_lines(F: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """Lines F x in the second image. F (..., 3, 3), x (..., N, 2) pixels of image 1 -> (..., N, 3)."""
     return to_homogeneous(x.to(F.dtype)) @ F.transpose(-1, -2)

@@ -22,6 +22,7 @@ from drnwm.geometry.epipolar import (
     estimate_fundamental,
     fundamental_from_se2,
     fundamental_is_degenerate,
+    homography_inlier_ratio,
     intersect_lines,
     lines_through_cells,
     pixel_to_token,
@@ -47,6 +48,11 @@ class MaskConfig:
     tau_temp: float = 0.5
     variant: str = "point"
     min_angle_deg: float = 5.0
+    # Ours (not in the paper): a RANSAC F whose inliers a homography explains this well (share of
+    # F inliers also H inliers >= max_homography_ratio) is a pure rotation or a planar view, with
+    # no usable epipolar geometry -> that pair's r = 0. None turns the test off. 0.94 from the
+    # measured ratios in docs/masks.md (pure rotations 0.95-1.00; real baselines mostly <= 0.93).
+    max_homography_ratio: float | None = 0.94
     seed: int = 0
 
     def __post_init__(self):
@@ -54,6 +60,8 @@ class MaskConfig:
             raise ConfigError(f"MaskConfig.variant must be 'point' or 'line', got {self.variant!r}")
         if self.n_sat <= self.n_min:
             raise ConfigError(f"MaskConfig needs n_sat > n_min, got {self.n_sat} <= {self.n_min}")
+        if self.max_homography_ratio is not None and not 0 < self.max_homography_ratio <= 1:
+            raise ConfigError(f"MaskConfig.max_homography_ratio must be in (0, 1] or None, got {self.max_homography_ratio}")
         if not 0 <= self.alpha < 1:
             raise ConfigError(f"MaskConfig.alpha must be in [0, 1), got {self.alpha}")
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
@@ -182,7 +190,8 @@ class TripletMasks:
 
     M_past, M_fut (L, L) bool (all True when `gated`); reliability = r_triplet; pair_reliability:
     {"p->g", "p->f", "f->g"} (matches) or {"p->f"} (poses); result: the ungated MaskResult;
-    pts_past, pts_fut: the correspondences used; F: the fundamental matrices into the goal.
+    pts_past, pts_fut: the correspondences used; F: the fundamental matrices into the goal;
+    homography_ratio: per pair, the share of F inliers a homography explains (matches only).
     """
 
     M_past: torch.Tensor
@@ -195,6 +204,7 @@ class TripletMasks:
     pts_fut: torch.Tensor | None = None
     F_past_goal: torch.Tensor | None = None
     F_fut_goal: torch.Tensor | None = None
+    homography_ratio: dict = field(default_factory=dict)
 
 
 def _image_size(img) -> tuple[int, int]:
@@ -202,12 +212,25 @@ def _image_size(img) -> tuple[int, int]:
     return (int(a[-2]), int(a[-1])) if (len(a) == 3 and a[0] == 3 and a[-1] != 3) else (int(a[0]), int(a[1]))
 
 
-def _pair_geometry(matcher, a, b, cfg: MaskConfig):
-    ka, kb, _ = matcher.match(a, b)
+def _fit_pair(ka, kb, cfg: MaskConfig):
+    """RANSAC F for one matched pair -> (F, inliers, r, homography ratio). r = 0 when a homography
+    explains (nearly) all of F's inliers: rotation-only or planar view, F is arbitrary."""
     F, inl = estimate_fundamental(ka, kb, threshold=cfg.ransac_threshold, min_matches=cfg.min_matches,
                                   method=cfg.ransac_method, confidence=cfg.ransac_confidence, seed=cfg.seed)
     r = reliability(int(inl.sum()), F is not None, cfg.n_min, cfg.n_sat)
-    return ka, kb, F, inl, r
+    ratio = 0.0
+    if F is not None and cfg.max_homography_ratio is not None:
+        ratio = homography_inlier_ratio(ka, kb, inl, threshold=cfg.ransac_threshold,
+                                        confidence=cfg.ransac_confidence, seed=cfg.seed)
+        if ratio >= cfg.max_homography_ratio:
+            r = 0.0
+    return F, inl, r, ratio
+
+
+def _pair_geometry(matcher, a, b, cfg: MaskConfig):
+    ka, kb, _ = matcher.match(a, b)
+    F, inl, r, ratio = _fit_pair(ka, kb, cfg)
+    return ka, kb, F, inl, r, ratio
 
 
 def build_triplet_masks(
@@ -226,7 +249,8 @@ def build_triplet_masks(
     """Masks for one triplet from images (uint8 (H, W, 3) or float (3, H, W) in [-1, 1]).
 
     source "matches" (the paper's training path): match p-g, p-f, f-g; RANSAC F for each pair;
-    r_triplet = min of the three reliabilities; the correspondences are the RANSAC inliers of p-f,
+    r_triplet = min of the three reliabilities (a pair whose F inliers a homography explains, share
+    >= cfg.max_homography_ratio, has r = 0: pure rotation or planar view); the correspondences are the RANSAC inliers of p-f,
     and the lines use F_p->g, F_f->g. source "poses": F_p->g and F_f->g from the SE(2) poses and the
     camera (img_g is not needed, as at inference); correspondences from matching p-f, kept when
     within `ransac_threshold` px of the pose-derived epipolar line F_p->f; r = reliability of that
@@ -244,15 +268,14 @@ def build_triplet_masks(
     if source == "matches":
         if img_g is None or img_f is None:
             raise ValueError("source='matches' needs the past, goal and future images")
-        _, _, F_pg, _, r_pg = _pair_geometry(matcher, img_p, img_g, cfg)
-        _, _, F_fg, _, r_fg = _pair_geometry(matcher, img_f, img_g, cfg)
+        _, _, F_pg, _, r_pg, h_pg = _pair_geometry(matcher, img_p, img_g, cfg)
+        _, _, F_fg, _, r_fg, h_fg = _pair_geometry(matcher, img_f, img_g, cfg)
         if pf_matches is None:
             pf_matches = matcher.match(img_p, img_f)[:2]
         kp, kf = pf_matches
-        F_pf, inl = estimate_fundamental(kp, kf, threshold=cfg.ransac_threshold, min_matches=cfg.min_matches,
-                                         method=cfg.ransac_method, confidence=cfg.ransac_confidence, seed=cfg.seed)
-        r_pf = reliability(int(inl.sum()), F_pf is not None, cfg.n_min, cfg.n_sat)
+        F_pf, inl, r_pf, h_pf = _fit_pair(kp, kf, cfg)
         pairs = {"p->g": r_pg, "p->f": r_pf, "f->g": r_fg}
+        h_ratio = {"p->g": h_pg, "p->f": h_pf, "f->g": h_fg}
     elif source == "poses":
         if camera is None or pose_p is None or pose_g is None or pose_f is None:
             raise ValueError("source='poses' needs camera, pose_p, pose_g and pose_f")
@@ -270,6 +293,7 @@ def build_triplet_masks(
         F_ok = not (fundamental_is_degenerate(F_pf) or fundamental_is_degenerate(F_pg)
                     or fundamental_is_degenerate(F_fg))
         pairs = {"p->f": reliability(int(inl.sum()), F_ok, cfg.n_min, cfg.n_sat)}
+        h_ratio = {}
     else:
         raise ValueError(f"source must be 'matches' or 'poses', got {source!r}")
 
@@ -282,7 +306,7 @@ def build_triplet_masks(
         M_past, M_fut = full_masks(L)
     else:
         M_past, M_fut = result.M_past, result.M_fut
-    return TripletMasks(M_past, M_fut, r, gated, pairs, result, pts_p, pts_f, F_pg, F_fg)
+    return TripletMasks(M_past, M_fut, r, gated, pairs, result, pts_p, pts_f, F_pg, F_fg, h_ratio)
 
 
 def smooth_chunk_masks(masks: torch.Tensor, alpha: float = 0.6, threshold: float = 0.5) -> torch.Tensor:

@@ -150,18 +150,28 @@ def from_pretrained(directory: str | Path, device: str | torch.device = "cpu") -
                                   "(or convert an NWM checkpoint with `drnwm convert-nwm`)")
     try:
         config = json.loads(cfg_path.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{cfg_path} is not valid JSON: {e}") from None
+    if not isinstance(config, dict) or not isinstance(config.get("model"), dict):
+        raise CheckpointError(f"{cfg_path}: expected an object with 'arch' and a 'model' object "
+                              "(as written by save_pretrained)")
     arch = config.get("arch")
-    if arch == "CDiT":
-        model = CDiT(CDiTConfig.from_dict(config["model"]))
-    elif arch == "ACDiT":
-        model = ACDiT(ACDiTConfig.from_dict(config["model"]))
-    else:
+    if arch not in ("CDiT", "ACDiT"):
         raise CheckpointError(f"{cfg_path}: unknown arch {arch!r} (expected CDiT or ACDiT)")
+    try:
+        model_cfg = (CDiTConfig if arch == "CDiT" else ACDiTConfig).from_dict(config["model"])
+        model = CDiT(model_cfg) if arch == "CDiT" else ACDiT(model_cfg)
+    except CheckpointError:
+        raise
+    except Exception as e:  # unknown fields, wrong types or values in the model section
+        raise CheckpointError(f"{cfg_path}: invalid 'model' section for {arch} ({type(e).__name__}: {e})") from None
     try:
         state = load_file(str(w_path))
     except Exception as e:
         raise CheckpointError(f"{w_path} is not a readable safetensors file: {e}") from None
+    nonfinite = sorted(k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all()))
+    if nonfinite:
+        raise CheckpointError(f"{w_path}: non-finite (NaN/inf) values in {', '.join(nonfinite[:8])}"
+                              f"{' ...' if len(nonfinite) > 8 else ''}")
     load_state_strict(model, state, str(w_path))
     return model.to(device).eval(), config

@@ -1,0 +1,406 @@
+"""Adversarial inputs for the loaders: each must end in a clear `drnwm.errors` error (or a clean
+report/skip), never a bare traceback, NaN, hang or silently wrong result, and must not touch the
+files it was given."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import pickle
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from drnwm.data import safe_pickle
+from drnwm.data.check import check_dataset
+from drnwm.data.config import DatasetConfig
+from drnwm.data.gnm import GNMDataset
+from drnwm.data.testing import make_tiny_dataset
+from drnwm.errors import CheckpointError, DataError, DrnwmError, UnsafePickleError
+
+T = 8
+
+
+def _digest(root: Path) -> dict:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file() and ".drnwm-cache" not in p.parts}
+
+
+@pytest.fixture()
+def ds_root(tmp_path):
+    root = tmp_path / "ds"
+    make_tiny_dataset(root, n_traj=1, length=T, size=(16, 16))
+    return root
+
+
+def _write_pkl(root: Path, obj, raw: bytes | None = None) -> None:
+    (root / "traj_0" / "traj_data.pkl").write_bytes(raw if raw is not None else pickle.dumps(obj))
+
+
+def _good_poses():
+    rng = np.random.default_rng(0)
+    return rng.normal(size=(T, 2)), rng.uniform(-3, 3, T)
+
+
+# ---- traj_data.pkl
+def _bad_traj_data():
+    pos, yaw = _good_poses()
+    return {
+        "list": [pos, yaw],
+        "position_T3": {"position": np.zeros((T, 3)), "yaw": yaw},
+        "nan": {"position": np.where(np.arange(T)[:, None] == 3, np.nan, pos), "yaw": yaw},
+        "inf": {"position": pos, "yaw": np.where(np.arange(T) == 5, np.inf, yaw)},
+        "empty": {"position": np.zeros((0, 2)), "yaw": np.zeros(0)},
+        "object_strings": {"position": np.array([["a", "b"]] * T, dtype=object), "yaw": yaw},
+        "object_nested": {"position": np.array([[[1.0, 2.0], None]] * T, dtype=object), "yaw": yaw},
+        "complex": {"position": pos.astype(np.complex128) * 1j, "yaw": yaw},
+        "strings": {"position": pos.astype(str), "yaw": yaw},
+        "yaw_scalar": {"position": pos, "yaw": 0.5},
+        "yaw_T2": {"position": pos, "yaw": np.zeros((T, 2))},
+        "missing_yaw": {"position": pos},
+        "dict_of_dicts": {"position": {"x": 1}, "yaw": {"y": 2}},
+        "length_differs": {"position": pos, "yaw": yaw[:-1]},
+        "not_pickle": b"\x00\x01 not a pickle at all",
+        "truncated": pickle.dumps({"position": pos, "yaw": yaw})[:40],
+        "empty_file": b"",
+    }
+
+
+@pytest.mark.parametrize("case", sorted(_bad_traj_data()))
+def test_bad_traj_data_is_a_clear_error(ds_root, case):
+    obj = _bad_traj_data()[case]
+    _write_pkl(ds_root, obj, obj if isinstance(obj, bytes) else None)
+    before = _digest(ds_root)
+    with pytest.raises(DataError, match="traj_0|traj_data"):
+        GNMDataset(ds_root).poses("traj_0")
+    problems = check_dataset(ds_root, context=1, horizon=1)
+    assert any(p.traj == "traj_0" and p.kind in ("malformed_pose_file", "bad_pose_shape", "nonfinite_pose")
+               for p in problems), problems
+    assert _digest(ds_root) == before
+
+
+@pytest.mark.parametrize("case", ["extra_keys", "int_dtype", "yaw_T1", "float32", "lists", "object_numbers"])
+def test_acceptable_traj_data_variants(ds_root, case):
+    pos, yaw = _good_poses()
+    obj = {
+        "extra_keys": {"position": pos, "yaw": yaw, "timestamps": np.arange(T), "note": "x"},
+        "int_dtype": {"position": np.round(pos * 10).astype(np.int64), "yaw": np.zeros(T, dtype=np.int32)},
+        "yaw_T1": {"position": pos, "yaw": yaw[:, None]},
+        "float32": {"position": pos.astype(np.float32), "yaw": yaw.astype(np.float32)},
+        "lists": {"position": pos.tolist(), "yaw": yaw.tolist()},
+        "object_numbers": {"position": pos.astype(object), "yaw": yaw.astype(object)},
+    }[case]
+    _write_pkl(ds_root, obj)
+    poses = GNMDataset(ds_root).poses("traj_0")
+    assert poses.shape == (T, 3) and poses.dtype == torch.float64 and torch.isfinite(poses).all()
+    want_pos = np.asarray(obj["position"], dtype=np.float64)
+    assert np.allclose(poses[:, :2].numpy(), want_pos)
+
+
+# ---- pickles that claim (or build) huge objects: refused fast, without allocating them
+def _proto2_reduce(module: str, name: str, args: bytes) -> bytes:
+    """A protocol-2 pickle calling module.name(*args) where args is a pickled tuple body."""
+    return b"\x80\x02c" + module.encode() + b"\n" + name.encode() + b"\n" + args + b"R."
+
+
+@pytest.mark.timeout(20)
+@pytest.mark.parametrize("case", ["huge_bytearray", "huge_range_set", "huge_object_array", "nested_memo", "huge_binbytes"])
+def test_gigantic_pickles_are_refused_cheaply(ds_root, case):
+    big = 10**11
+    if case == "huge_bytearray":  # bytearray(10**11): 100 GB of zeros
+        raw = _proto2_reduce("builtins", "bytearray", b"(\x8a\x05" + big.to_bytes(5, "little") + b"t")
+    elif case == "huge_range_set":  # set(range(10**11)) built while unpickling
+        rng = _proto2_reduce("builtins", "range", b"(\x8a\x05" + big.to_bytes(5, "little") + b"t")[2:-1]
+        raw = b"\x80\x02c__builtin__\nset\n(" + rng + b"tR."
+    elif case == "huge_object_array":  # numpy's _reconstruct with a claimed shape of 10**11 objects
+        raw = (b"\x80\x02cnumpy.core.multiarray\n_reconstruct\n(cnumpy\nndarray\n(\x8a\x05"
+               + big.to_bytes(5, "little") + b"tU\x01btR.")
+    elif case == "nested_memo":  # a 1000^3 nested list from a few kB: pickle's memo shares the rows
+        row = [1.0] * 1000
+        plane = [row] * 1000
+        raw = pickle.dumps({"position": [plane] * 1000, "yaw": [plane] * 1000}, protocol=2)
+        assert len(raw) < 20_000
+    else:  # BINBYTES8 claiming 2**62 bytes
+        raw = b"\x80\x04\x8e" + (2**62).to_bytes(8, "little") + b"abc."
+    _write_pkl(ds_root, None, raw)
+    with pytest.raises(DataError):
+        GNMDataset(ds_root).poses("traj_0")
+
+
+def test_nwm_index_pickles_still_load(shared_dir):
+    from drnwm.data.splits import load_index
+
+    files = sorted((shared_dir / "nwm_data_splits").rglob("*.pkl"))
+    if not files:
+        pytest.skip("no NWM index files in ../shared")
+    for f in files[:6]:
+        rows = load_index(f)
+        assert rows and all(isinstance(r[0], str) for r in rows)
+
+
+# ---- frames
+def _jpeg(ds_root: Path, i: int) -> Path:
+    return ds_root / "traj_0" / f"{i}.jpg"
+
+
+@pytest.mark.parametrize("case", ["zero_byte", "truncated", "garbage", "directory"])
+def test_bad_frames_are_clear_errors_and_reported(ds_root, case):
+    path = _jpeg(ds_root, 2)
+    data = path.read_bytes()
+    if case == "zero_byte":
+        path.write_bytes(b"")
+    elif case == "truncated":
+        path.write_bytes(data[: len(data) // 2])
+    elif case == "garbage":
+        path.write_bytes(b"\xff\xd8\xff" + bytes(range(256)) * 4)
+    else:
+        path.unlink()
+        path.mkdir()
+    ds = GNMDataset(ds_root)
+    with pytest.raises(DataError, match=r"traj_0.*frame 2"):
+        ds.frame("traj_0", 2)
+    problems = [p for p in check_dataset(ds_root, context=1, horizon=1) if p.frame == 2]
+    assert problems and problems[0].kind in ("undecodable_frame", "unreadable_frame")
+    assert ds.frame("traj_0", 1).shape == (3, 16, 16)  # the neighbours still load
+
+
+def test_png_renamed_jpg_is_accepted_by_reader_and_check(ds_root):
+    """Decision: frames are identified by content (PIL sniffs the format), so a PNG named .jpg is a
+    valid frame for the reader and for `data check` alike."""
+    path = _jpeg(ds_root, 3)
+    img = np.asarray(Image.open(path).convert("RGB"))
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG")
+    path.write_bytes(buf.getvalue())
+    x = GNMDataset(ds_root).frame("traj_0", 3)
+    assert torch.allclose(x, torch.from_numpy(img.copy()).permute(2, 0, 1).float() / 127.5 - 1)
+    assert not [p for p in check_dataset(ds_root, context=1, horizon=1) if p.frame == 3]
+
+
+@pytest.mark.parametrize("case", ["fewer_frames", "more_frames"])
+def test_frame_count_differs_from_pose_count(ds_root, case):
+    if case == "fewer_frames":
+        _jpeg(ds_root, T - 1).unlink()
+    else:
+        shutil.copy(_jpeg(ds_root, 0), _jpeg(ds_root, T))
+    with pytest.raises(DataError, match="frames but"):
+        GNMDataset(ds_root).num_frames("traj_0")
+    kinds = {p.kind for p in check_dataset(ds_root, context=1, horizon=1)}
+    assert "length_mismatch" in kinds
+
+
+def test_trajectory_shorter_than_context_gives_no_samples(tmp_path):
+    from drnwm.data.samples import AnchorSamples, ChunkSamples, OneShotSamples
+
+    root = tmp_path / "short"
+    make_tiny_dataset(root, n_traj=2, length=[3, 12], size=(16, 16))
+    ds = GNMDataset(root)
+    for cls, kw in ((OneShotSamples, dict(max_offset=2, end_margin=2)), (AnchorSamples, dict(max_jump=2)),
+                    (ChunkSamples, dict(chunk_size=2))):
+        s = cls(ds, context_size=4, use_cache=False, **kw)
+        assert {traj for traj, _ in s.samples} == {"traj_1"}, cls.__name__
+        item = s[len(s) - 1]
+        assert (item["context_idx"] >= 0).all()
+    only_short = OneShotSamples(ds, trajectories=["traj_0"], context_size=4, use_cache=False)
+    assert len(only_short) == 0
+    assert any(p.kind == "too_short" and p.traj == "traj_0" for p in check_dataset(root, context=4, horizon=2))
+
+
+# ---- index files
+def test_index_case_outside_trajectory_is_refused(ds_root, tmp_path):
+    from drnwm.data.splits import load_index, validate_index
+
+    good, bad_time, bad_offset, bad_traj = ("traj_0", 4, -2, 2), ("traj_0", T + 5, 0, 1), ("traj_0", 4, 0, T), ("nope", 1, 0, 1)
+    ds = GNMDataset(ds_root)
+    assert validate_index([good], ds) == [good]
+    for case in (bad_time, bad_offset, bad_traj, ("traj_0", 1, 3, 2)):
+        p = tmp_path / "idx.pkl"
+        p.write_bytes(pickle.dumps([good, case]))
+        rows = load_index(p)
+        with pytest.raises(DataError, match="entry 1"):
+            validate_index(rows, ds, source=str(p))
+    for raw in (pickle.dumps({"a": 1}), pickle.dumps([("t", "x", 0, 1)]), pickle.dumps([("t", 1, 0)]), b"junk"):
+        p.write_bytes(raw)
+        with pytest.raises(DataError):
+            load_index(p)
+
+
+# ---- camera.json
+def _camera_json(root: Path) -> dict:
+    return json.loads((root / "camera.json").read_text())
+
+
+@pytest.mark.parametrize("case", ["missing_field", "extra_field", "negative_focal", "zero_width", "nan_cx",
+                                  "string_fx", "not_json", "camera_list", "no_spacing", "negative_spacing",
+                                  "bad_image_size", "top_level_list"])
+def test_bad_camera_json_is_a_clear_error(ds_root, case):
+    meta = _camera_json(ds_root)
+    cam = meta["camera"]
+    text = None
+    if case == "missing_field":
+        del cam["fy"]
+    elif case == "extra_field":
+        cam["k1"] = 0.1
+    elif case == "negative_focal":
+        cam["fx"] = -16.0
+    elif case == "zero_width":
+        cam["width"] = 0
+    elif case == "nan_cx":
+        text = json.dumps(meta).replace(f'"cx": {cam["cx"]}', '"cx": NaN')
+    elif case == "string_fx":
+        cam["fx"] = "sixteen"
+    elif case == "not_json":
+        text = '{"camera": {'
+    elif case == "camera_list":
+        meta["camera"] = [1, 2, 3]
+    elif case == "no_spacing":
+        del meta["metric_waypoint_spacing"]
+    elif case == "negative_spacing":
+        meta["metric_waypoint_spacing"] = -0.25
+    elif case == "bad_image_size":
+        meta["image_size"] = [0, 16]
+    else:
+        text = "[1, 2]"
+    (ds_root / "camera.json").write_text(text if text is not None else json.dumps(meta))
+    before = _digest(ds_root)
+    with pytest.raises(DataError, match="camera.json"):
+        DatasetConfig.from_dir(ds_root)
+    with pytest.raises(DataError):
+        GNMDataset(ds_root)
+    assert any(p.kind == "bad_camera_json" for p in check_dataset(ds_root, context=1, horizon=1))
+    assert _digest(ds_root) == before
+
+
+# ---- model files
+@pytest.fixture(scope="module")
+def saved_model(tmp_path_factory):
+    from drnwm.models.cdit import CDiT, CDiTConfig
+    from drnwm.models.checkpoint import save_pretrained
+
+    cfg = CDiTConfig(input_size=8, in_channels=4, patch_size=2, hidden_size=32, depth=1, num_heads=2, context_size=1)
+    model = CDiT(cfg)
+    d = tmp_path_factory.mktemp("pretrained") / "m"
+    save_pretrained(model, d)
+    return d, model
+
+
+@pytest.mark.parametrize("case", ["malformed_json", "unknown_arch", "not_a_dict", "no_model_section",
+                                  "bad_model_field", "misshaped_tensor", "missing_tensor", "extra_tensor",
+                                  "nan_tensor", "garbage_safetensors", "missing_safetensors", "wrong_dtype_field"])
+def test_from_pretrained_bad_files(saved_model, tmp_path, case):
+    from safetensors.torch import load_file, save_file
+
+    from drnwm.models.checkpoint import from_pretrained
+
+    src, _ = saved_model
+    d = tmp_path / "m"
+    shutil.copytree(src, d)
+    cfg_path, w_path = d / "config.json", d / "model.safetensors"
+    cfg = json.loads(cfg_path.read_text())
+    state = load_file(str(w_path))
+    key = "x_embedder.proj.weight"
+    if case == "malformed_json":
+        cfg_path.write_text(cfg_path.read_text()[:-5])
+    elif case == "unknown_arch":
+        cfg["arch"] = "UNet"
+    elif case == "not_a_dict":
+        cfg = [cfg]
+    elif case == "no_model_section":
+        del cfg["model"]
+    elif case == "bad_model_field":
+        cfg["model"]["warp_drive"] = True
+    elif case == "wrong_dtype_field":
+        cfg["model"]["depth"] = "deep"
+    elif case == "misshaped_tensor":
+        state[key] = torch.zeros(3, 3)
+    elif case == "missing_tensor":
+        del state[key]
+    elif case == "extra_tensor":
+        state["bonus.weight"] = torch.zeros(1)
+    elif case == "nan_tensor":
+        state[key] = torch.full_like(state[key], float("nan"))
+    elif case == "garbage_safetensors":
+        w_path.write_bytes(b"\xff" * 64)
+    else:
+        w_path.unlink()
+    if case not in ("malformed_json",):
+        cfg_path.write_text(json.dumps(cfg))
+    if case in ("misshaped_tensor", "missing_tensor", "extra_tensor", "nan_tensor"):
+        save_file(state, str(w_path))
+    before = _digest(d)
+    with pytest.raises(CheckpointError, match=r"config\.json|model\.safetensors"):
+        from_pretrained(d)
+    assert _digest(d) == before
+
+
+def test_from_pretrained_round_trip_still_works(saved_model):
+    from drnwm.models.checkpoint import from_pretrained
+
+    d, model = saved_model
+    loaded, _ = from_pretrained(d)
+    for k, v in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v)
+
+
+class _Disallowed:
+    def __init__(self):
+        self.x = 1
+
+
+def _evil(path):
+    return path
+
+
+@pytest.mark.parametrize("case", ["lambda", "class", "function", "os_system", "not_a_zip"])
+def test_nwm_checkpoint_with_code_is_refused(tmp_path, case):
+    from drnwm.models.checkpoint import load_nwm_checkpoint, read_nwm_file
+
+    path = tmp_path / "nwm.pth.tar"
+    marker = tmp_path / "pwned"
+    if case == "not_a_zip":
+        path.write_bytes(b"PK\x03\x04 definitely not a checkpoint")
+    elif case == "os_system":
+        class Evil:
+            def __reduce__(self):
+                return (Path.touch, (marker,))
+
+        torch.save({"ema": {}, "args": Evil()}, path)
+    else:
+        payload = {"lambda": lambda x: x, "class": _Disallowed(), "function": _evil}[case]
+        try:
+            torch.save({"ema": {"w": torch.zeros(1)}, "args": payload}, path)
+        except (pickle.PicklingError, AttributeError, TypeError):
+            # torch.save cannot pickle a lambda: write the same checkpoint with the lambda's global
+            # (a module-level function standing in for it), which is what a hostile file would hold.
+            torch.save({"ema": {"w": torch.zeros(1)}, "args": _evil}, path)
+    with pytest.raises(CheckpointError, match="nwm.pth.tar"):
+        read_nwm_file(path)
+    with pytest.raises(CheckpointError):
+        load_nwm_checkpoint(path)
+    assert not marker.exists()
+
+
+def test_nwm_checkpoint_that_is_not_a_dict_or_lacks_ema(tmp_path):
+    from drnwm.models.checkpoint import load_nwm_checkpoint
+
+    path = tmp_path / "nwm.pth.tar"
+    torch.save([torch.zeros(1)], path)
+    with pytest.raises(CheckpointError, match="dict"):
+        load_nwm_checkpoint(path)
+    torch.save({"model": {}}, path)
+    with pytest.raises(CheckpointError, match="ema"):
+        load_nwm_checkpoint(path)
+    torch.save({"ema": {"pos_embed": torch.zeros(1)}}, path)
+    with pytest.raises(CheckpointError):
+        load_nwm_checkpoint(path)
+
+
+def test_errors_are_drnwm_errors():
+    assert issubclass(UnsafePickleError, DataError) and issubclass(DataError, DrnwmError)
+    with pytest.raises(UnsafePickleError, match="posix.system|os.system"):
+        safe_pickle.loads(b"cos\nsystem\n(S'true'\ntR.")
