@@ -156,6 +156,18 @@ class PatchEmbed(nn.Module):
         return self.proj(x).flatten(2).transpose(1, 2)
 
 
+def sdpa_mask(mask: torch.Tensor) -> torch.Tensor:
+    """Attention mask for SDPA, per head broadcast.
+
+    mask: (B, Lq, Lk) bool (True = may attend; all-False rows are opened, no NaN), or an additive
+    float mask already prepared once per sample (0 / -inf, `drnwm.inference.additive_mask`), of
+    shape (B, Lq, Lk) or (B, 1, Lq, Lk), used as is -> (B, 1, Lq, Lk).
+    """
+    if mask.dtype == torch.bool:
+        mask = ensure_nonempty_rows(mask)
+    return mask.unsqueeze(1) if mask.dim() == 3 else mask
+
+
 def _heads(x: torch.Tensor, num_heads: int) -> torch.Tensor:
     """(B, L, D) -> (B, heads, L, D/heads)."""
     B, L, D = x.shape
@@ -182,7 +194,7 @@ class SelfAttention(nn.Module):
         B, L, D = x.shape
         q, k, v = self.qkv(x).view(B, L, 3, self.num_heads, D // self.num_heads).permute(2, 0, 3, 1, 4)
         if attn_mask is not None:
-            attn_mask = ensure_nonempty_rows(attn_mask).unsqueeze(1)
+            attn_mask = sdpa_mask(attn_mask)
         return self.proj(_merge(F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)))
 
 
@@ -233,7 +245,7 @@ class CrossAttention(nn.Module):
         if attn_mask is not None:
             if attn_mask.shape[-1] != k.shape[1]:
                 raise ValueError(f"cross-attention mask has {attn_mask.shape[-1]} keys, expected {k.shape[1]}")
-            attn_mask = ensure_nonempty_rows(attn_mask).unsqueeze(1)
+            attn_mask = sdpa_mask(attn_mask)
         out = F.scaled_dot_product_attention(_heads(q, self.num_heads), _heads(k, self.num_heads),
                                              _heads(v, self.num_heads), attn_mask=attn_mask)
         return self.out_proj(_merge(out))
@@ -288,7 +300,7 @@ class CDiTBlock(nn.Module):
     def forward(self, x: torch.Tensor, c: torch.Tensor, ctx_normed: torch.Tensor,
                 cross_mask: torch.Tensor | None = None) -> torch.Tensor:
         """x (B, L, D) target tokens, c (B, D), ctx_normed (B, N*L, D) LayerNorm'd context tokens,
-        cross_mask (B, L, N*L + 1) bool | None -> (B, L, D)."""
+        cross_mask (B, L, N*L + 1) bool | None (or a prepared additive float mask) -> (B, L, D)."""
         mods = self.modulation(c)
         x = self.self_attention(x, mods)
         x = self.past_cross_attention(x, mods, ctx_normed, cross_mask)

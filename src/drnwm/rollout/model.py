@@ -38,7 +38,8 @@ def _nwm_action(rel_pose: torch.Tensor, spacing: float) -> torch.Tensor:
 class ModelWorldModel(WorldModel):
     def __init__(self, model: torch.nn.Module, tokenizer, sampler, *, spacing: float, image_size: tuple[int, int],
                  camera=None, device: str | torch.device = "cpu", max_batch: int | None = None,
-                 use_masks: bool | None = None, matcher=None, dtype: torch.dtype = torch.float32):
+                 use_masks: bool | None = None, matcher=None, dtype: torch.dtype = torch.float32,
+                 fast: bool = False):
         self.model = model.to(device).eval()
         self.tokenizer = tokenizer
         self.sampler = sampler
@@ -50,6 +51,10 @@ class ModelWorldModel(WorldModel):
         self.dtype = dtype
         self.notes: list[str] = []
         self.is_acdit = type(model).__name__ == "ACDiT"
+        if fast:  # opt-in fast path (drnwm.inference): bf16, step-invariant work cached; same call signature
+            from drnwm.inference import FastModel
+
+            self.model = FastModel(self.model)
         cfg = getattr(model, "ac_cfg", None)
         self.supports_future = bool(self.is_acdit and getattr(cfg, "use_future", True))
         model_masks = bool(self.is_acdit and getattr(cfg, "use_mask", False))
