@@ -1,0 +1,61 @@
+# DR-NWM fine-tuning on huron with the paper's settings: AC-DiT on NWM's CDiT-XL/2 checkpoint,
+# SD-VAE latents (4 x 28 x 28 for 224 px), AdamW lr 8e-6, batch 4, K = 3, the paper's mask
+# hyperparameters (LoFTR matches cached by `drnwm masks build`). Needs a GPU and local files:
+#   data/huron                 the dataset in the GNM layout (`drnwm data import`)
+#   data/huron-latents         `drnwm data encode` (optional: without it frames are encoded on the fly)
+#   data/huron-masks/KEY       `drnwm masks build` (the keyed folder it prints)
+#   weights/sd-vae-ft-ema      diffusers AutoencoderKL folder of stabilityai/sd-vae-ft-ema
+#   weights/nwm/cdit_xl_100000.pth.tar   NWM's public checkpoint (gated, CC-BY-NC)
+#   torchrun --nproc_per_node 8 -m drnwm.cli train --config configs/huron.yaml
+data:
+  root: data/huron
+  name: sacson
+  splits_dir: ../shared/nwm_data_splits/sacson
+  split: train
+  context_size: 4
+  image_size: 224
+  latent_cache: null
+  num_workers: 4
+model:
+  arch: CDiT-XL/2
+  use_future: true
+  use_mask: true
+  use_chunk_attn: true
+tokenizer:
+  name: sd-vae
+  path: weights/sd-vae-ft-ema
+  sample: true
+diffusion:
+  num_timesteps: 1000
+optim:
+  lr: 8.0e-6
+  weight_decay: 0.0
+  warmup_steps: 0
+  grad_clip: 0.0
+  ema_decay: 0.9999
+train:
+  out_dir: runs/huron-acdit
+  seed: 0
+  steps: 100000
+  batch_size: 4
+  ckpt_every: 2000
+  log_every: 50
+  preview_every: 2000
+  bf16: true
+  grad_checkpointing: false
+masks:
+  source: cache
+  cache: data/huron-masks
+  variant: point
+  alpha: 0.6
+  threshold: 0.5
+  n_min: 16
+  n_sat: 64
+  tau_rel: 0.1
+recipe:
+  name: acdit
+  init: weights/nwm/cdit_xl_100000.pth.tar
+  init_which: ema
+  chunk_size: 3
+  chunk_fraction: 0.5
+  max_jump: 64

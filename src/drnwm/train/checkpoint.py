@@ -1,0 +1,82 @@
+"""Training checkpoints: everything `--resume` needs to continue bit-exactly, loadable with
+`torch.load(weights_only=True)`.
+
+Layout of `<out_dir>/checkpoint.pt` (a plain dict of tensors and plain Python types):
+    version, step, world_size, config (dict), model, ema, optim, sched (state dicts),
+    rng: list over ranks of {torch, cuda, numpy, python} states, history (per-step mean loss),
+    dataset_meta (what export needs: image size, spacing, camera, context size).
+
+The data position is the step itself: the batch of step s is a pure function of (seed, s)
+(see `sampler.ResumableBatchSampler`), so nothing else about the data order has to be stored.
+"""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from drnwm.errors import CheckpointError
+from drnwm.utils.io import atomic_torch_save
+
+CHECKPOINT_NAME = "checkpoint.pt"
+FORMAT_VERSION = 1
+
+
+def capture_rng() -> dict:
+    """This process's RNG states as tensors / plain types (weights_only-loadable)."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    version, internal, gauss = random.getstate()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "cached": float(cached)},
+        "python": {"version": int(version), "internal": torch.tensor(internal, dtype=torch.int64),
+                   "gauss": gauss},
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state()
+    return state
+
+
+def restore_rng(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(int(v) for v in p["internal"].tolist()), p["gauss"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state(state["cuda"])
+
+
+def save_checkpoint(path: str | Path, state: dict) -> None:
+    atomic_torch_save(path, {"version": FORMAT_VERSION, **state})
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file to the user
+        raise CheckpointError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}") from None
+    if not isinstance(ckpt, dict) or ckpt.get("version") != FORMAT_VERSION or "model" not in ckpt:
+        raise CheckpointError(f"{path} is not a drnwm training checkpoint (format {FORMAT_VERSION})")
+    return ckpt
+
+
+def is_training_checkpoint(path: str | Path) -> bool:
+    """True for a file written by save_checkpoint (cheap check of the pickle's keys)."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception:  # noqa: BLE001
+        return False
+    return isinstance(ckpt, dict) and ckpt.get("version") == FORMAT_VERSION and "ema" in ckpt and "config" in ckpt
+
+
+def strip_prefix(state_dict: dict, prefix: str = "_orig_mod.") -> dict:
+    """Remove torch.compile's / DDP's key prefix."""
+    return {k[len(prefix):] if k.startswith(prefix) else k: v for k, v in state_dict.items()}

@@ -1,0 +1,334 @@
+"""Training config: YAML -> nested dataclasses, `key=value` dotted overrides, validation.
+
+Everything is checked before any work starts: unknown keys, wrong types, out-of-range values, and
+the files the run will read (dataset, init checkpoint, latent cache, mask cache). A problem is a
+`ConfigError` naming the key and what was expected.
+
+    cfg = load_config("configs/synthetic-tiny-cdit.yaml", ["train.steps=100", "optim.lr=1e-4"])
+    validate_paths(cfg)   # files exist (separate so that tests can build configs without data)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from drnwm.errors import ConfigError
+
+RECIPES = ("cdit", "acdit")
+
+
+@dataclass
+class DataConfig:
+    root: str = ""                    # dataset folder in the GNM layout (see docs/architecture.md)
+    name: str | None = None           # dataset settings preset (recon, scand, ...); None = camera.json
+    splits_dir: str | None = None     # NWM-style split folders; None = <root>/splits
+    split: str = "train"
+    context_size: int = 4             # N past frames
+    image_size: int | None = None     # None = the dataset preset's / camera.json's size
+    latent_cache: str | None = None   # folder written by `drnwm data encode`; None = encode on the fly
+    num_workers: int = 0              # DataLoader workers (0 = in the training process)
+
+
+@dataclass
+class ModelConfig:
+    arch: str = "CDiT-XL/2"           # a preset of drnwm.models.CDIT_CONFIGS
+    # Any of these replace the preset's value (None = keep the preset's).
+    depth: int | None = None
+    hidden_size: int | None = None
+    num_heads: int | None = None
+    patch_size: int | None = None
+    # AC-DiT ablation switches (acdit recipe only).
+    use_future: bool = True
+    use_mask: bool = True
+    use_chunk_attn: bool = True
+
+
+@dataclass
+class TokenizerConfig:
+    name: str = "pixel"               # pixel | sd-vae
+    path: str | None = None           # sd-vae: local diffusers folder
+    space_to_depth: int = 1           # pixel: fold s x s pixels into channels
+    sample: bool = True               # encode with latent_dist.sample() (NWM) rather than the mean
+
+
+@dataclass
+class DiffusionConfig:
+    num_timesteps: int = 1000
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 8e-5
+    weight_decay: float = 0.0
+    beta1: float = 0.9
+    beta2: float = 0.999
+    eps: float = 1e-8
+    warmup_steps: int = 0             # linear warm-up from 0 to lr, then constant
+    grad_clip: float = 0.0            # max global grad norm; 0 = off
+    ema_decay: float = 0.9999
+    new_params_lr_mult: float = 1.0   # acdit: lr multiplier of the new AC-DiT modules (1 = the paper)
+
+
+@dataclass
+class TrainConfig:
+    out_dir: str = "runs/default"
+    seed: int = 0
+    steps: int = 1000                 # optimiser steps in total (a resumed run stops at the same step)
+    batch_size: int = 16              # GLOBAL samples per optimiser step (all ranks, all micro-steps)
+    grad_accum: int = 1               # micro-steps per optimiser step
+    ckpt_every: int = 500             # also written at the end
+    log_every: int = 10
+    preview_every: int = 0            # preview PNG every N steps; 0 = off
+    device: str = "auto"              # auto | cpu | cuda
+    bf16: bool = True                 # bf16 autocast (GPU only; ignored on CPU)
+    compile: bool = False             # torch.compile the model
+    grad_checkpointing: bool = False
+    threads: int = 0                  # torch intra-op threads; 0 = leave torch's default
+    tensorboard: bool = True
+
+
+@dataclass
+class MaskSection:
+    source: str = "poses"             # poses (computed on the fly) | cache (read mask_cache) | none
+    cache: str | None = None          # folder of a mask cache (source = cache)
+    variant: str = "point"            # point | line
+    alpha: float = 0.6                # temporal smoothing
+    threshold: float = 0.5
+    n_min: int = 16
+    n_sat: int = 64
+    tau_rel: float = 0.1
+
+
+@dataclass
+class RecipeConfig:
+    name: str = "cdit"                # cdit | acdit
+    goals_per_sample: int = 4         # cdit: one-shot goals per sample (NWM)
+    goal_range: int = 64              # cdit: goal offsets in [-goal_range, goal_range] frames
+    init: str | None = None           # acdit: NWM .pth.tar, a from_pretrained dir, or our training ckpt
+    init_which: str = "ema"           # which weights of the init checkpoint: ema | model
+    chunk_size: int = 3               # K goal frames per chunk sample
+    chunk_fraction: float = 0.5       # share of chunk samples in the mixture (rest: anchor samples)
+    max_jump: int = 64                # anchor samples: the target k in [1, max_jump] frames ahead
+    anchor_interval: int = 4          # chunk samples: the future anchor sits K + 1 frames ahead
+
+
+@dataclass
+class Config:
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    masks: MaskSection = field(default_factory=MaskSection)
+    recipe: RecipeConfig = field(default_factory=RecipeConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# ---------------------------------------------------------------------------------------------
+# dict -> dataclass with type checks
+
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp)).replace("NoneType", "null")
+
+
+def _coerce(value: Any, tp, where: str) -> Any:
+    """Check `value` against the annotation `tp` (int, float, bool, str, X | None, nested dataclass)."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, where)
+            except ConfigError as e:
+                errors.append(e)
+        raise ConfigError(f"{where}: expected {' or '.join(_type_name(a) for a in args)}, got {value!r}")
+    if dataclasses.is_dataclass(tp):
+        if value is None:
+            value = {}
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping of {tp.__name__} fields, got {value!r}")
+        return _from_dict(tp, value, where)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            # YAML 1.1 reads "8e-6" (no dot) as a string: accept numeric strings.
+            if isinstance(value, str):
+                try:
+                    return float(value)
+                except ValueError:
+                    pass
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config annotation {tp} at {where}")  # a bug in this file
+
+
+def _from_dict(cls, d: dict, where: str):
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise ConfigError(f"{where or 'config'}: unknown key(s) {unknown}; valid keys: {names}")
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in d.items()}
+    return cls(**kwargs)
+
+
+def config_from_dict(d: dict) -> Config:
+    cfg = _from_dict(Config, d or {}, "")
+    check_values(cfg)
+    return cfg
+
+
+# ---------------------------------------------------------------------------------------------
+# overrides
+
+def _set_dotted(d: dict, key: str, value: Any) -> None:
+    parts = key.split(".")
+    node = d
+    for p in parts[:-1]:
+        child = node.get(p)
+        if child is None:
+            child = node[p] = {}
+        if not isinstance(child, dict):
+            raise ConfigError(f"override {key}: {p} is not a section")
+        node = child
+    node[parts[-1]] = value
+
+
+def apply_overrides(d: dict, overrides: list[str]) -> dict:
+    """`["train.steps=100", "data.root=/x"]` -> d updated in place; values are parsed as YAML."""
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not of the form section.key=value")
+        key, raw = item.split("=", 1)
+        key = key.strip()
+        if not key or len(key.split(".")) != 2:
+            raise ConfigError(f"override {item!r}: the key must be section.key, e.g. train.steps=100")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else None
+        except yaml.YAMLError as e:
+            raise ConfigError(f"override {item!r}: cannot parse the value ({e})") from None
+        _set_dotted(d, key, value)
+    return d
+
+
+def load_config(path: str | Path | None, overrides: list[str] = ()) -> Config:
+    d: dict = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"config file {path} does not exist")
+        try:
+            d = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
+        if not isinstance(d, dict):
+            raise ConfigError(f"config file {path}: the top level must be a mapping of sections")
+    apply_overrides(d, list(overrides))
+    return config_from_dict(d)
+
+
+# ---------------------------------------------------------------------------------------------
+# value checks (no file system) and path checks
+
+def _need(ok: bool, msg: str) -> None:
+    if not ok:
+        raise ConfigError(msg)
+
+
+def check_values(cfg: Config) -> None:
+    r, t, o, m, d = cfg.recipe, cfg.train, cfg.optim, cfg.masks, cfg.data
+    _need(r.name in RECIPES, f"recipe.name must be one of {list(RECIPES)}, got {r.name!r}")
+    _need(r.goals_per_sample >= 1, f"recipe.goals_per_sample must be >= 1, got {r.goals_per_sample}")
+    _need(1 <= r.goal_range <= 1024, f"recipe.goal_range must be in [1, 1024], got {r.goal_range}")
+    _need(r.chunk_size >= 1, f"recipe.chunk_size must be >= 1, got {r.chunk_size}")
+    _need(0.0 <= r.chunk_fraction <= 1.0, f"recipe.chunk_fraction must be in [0, 1], got {r.chunk_fraction}")
+    _need(r.max_jump >= 1, f"recipe.max_jump must be >= 1, got {r.max_jump}")
+    _need(r.anchor_interval >= 2, f"recipe.anchor_interval must be >= 2, got {r.anchor_interval}")
+    _need(r.init_which in ("ema", "model"), f"recipe.init_which must be ema or model, got {r.init_which!r}")
+    _need(d.context_size >= 1, f"data.context_size must be >= 1, got {d.context_size}")
+    _need(d.image_size is None or d.image_size >= 8, f"data.image_size must be >= 8, got {d.image_size}")
+    _need(d.num_workers >= 0, f"data.num_workers must be >= 0, got {d.num_workers}")
+    _need(o.lr > 0, f"optim.lr must be > 0, got {o.lr}")
+    _need(o.weight_decay >= 0, f"optim.weight_decay must be >= 0, got {o.weight_decay}")
+    _need(0 <= o.beta1 < 1 and 0 <= o.beta2 < 1, "optim.beta1 and optim.beta2 must be in [0, 1)")
+    _need(o.eps > 0, f"optim.eps must be > 0, got {o.eps}")
+    _need(o.warmup_steps >= 0, f"optim.warmup_steps must be >= 0, got {o.warmup_steps}")
+    _need(o.grad_clip >= 0, f"optim.grad_clip must be >= 0 (0 = off), got {o.grad_clip}")
+    _need(0.0 <= o.ema_decay < 1.0, f"optim.ema_decay must be in [0, 1), got {o.ema_decay}")
+    _need(o.new_params_lr_mult > 0, f"optim.new_params_lr_mult must be > 0, got {o.new_params_lr_mult}")
+    _need(t.steps >= 1, f"train.steps must be >= 1, got {t.steps}")
+    _need(t.batch_size >= 1, f"train.batch_size must be >= 1, got {t.batch_size}")
+    _need(t.grad_accum >= 1, f"train.grad_accum must be >= 1, got {t.grad_accum}")
+    _need(t.batch_size % t.grad_accum == 0,
+          f"train.batch_size ({t.batch_size}) must be divisible by train.grad_accum ({t.grad_accum})")
+    _need(t.ckpt_every >= 1, f"train.ckpt_every must be >= 1, got {t.ckpt_every}")
+    _need(t.log_every >= 1, f"train.log_every must be >= 1, got {t.log_every}")
+    _need(t.preview_every >= 0, f"train.preview_every must be >= 0, got {t.preview_every}")
+    _need(t.device in ("auto", "cpu", "cuda"), f"train.device must be auto, cpu or cuda, got {t.device!r}")
+    _need(t.threads >= 0, f"train.threads must be >= 0, got {t.threads}")
+    _need(bool(t.out_dir), "train.out_dir must not be empty")
+    _need(cfg.diffusion.num_timesteps >= 2, "diffusion.num_timesteps must be >= 2")
+    _need(cfg.tokenizer.name in ("pixel", "sd-vae"), f"tokenizer.name must be pixel or sd-vae, got {cfg.tokenizer.name!r}")
+    _need(cfg.tokenizer.space_to_depth >= 1, "tokenizer.space_to_depth must be >= 1")
+    _need(m.source in ("poses", "cache", "none"), f"masks.source must be poses, cache or none, got {m.source!r}")
+    _need(m.variant in ("point", "line"), f"masks.variant must be point or line, got {m.variant!r}")
+    _need(0.0 <= m.alpha < 1.0, f"masks.alpha must be in [0, 1), got {m.alpha}")
+    _need(0.0 < m.threshold < 1.0, f"masks.threshold must be in (0, 1), got {m.threshold}")
+    _need(0 <= m.n_min < m.n_sat, f"masks need 0 <= n_min < n_sat, got {m.n_min}, {m.n_sat}")
+    _need(0.0 <= m.tau_rel <= 1.0, f"masks.tau_rel must be in [0, 1], got {m.tau_rel}")
+    for k in ("depth", "hidden_size", "num_heads", "patch_size"):
+        v = getattr(cfg.model, k)
+        _need(v is None or v >= 1, f"model.{k} must be >= 1, got {v}")
+
+
+def validate_paths(cfg: Config) -> None:
+    """Every file the run reads exists (dataset, init checkpoint, caches, VAE), else ConfigError."""
+    d = cfg.data
+    _need(bool(d.root), "data.root is not set: give the dataset folder (data.root=DIR)")
+    _need(Path(d.root).is_dir(), f"data.root {d.root} is not a folder (generate one with `drnwm world generate`)")
+    if d.splits_dir is not None:
+        _need(Path(d.splits_dir).is_dir(), f"data.splits_dir {d.splits_dir} is not a folder")
+    if d.latent_cache is not None:
+        _need(Path(d.latent_cache).exists(),
+              f"data.latent_cache {d.latent_cache} does not exist (write it with `drnwm data encode`, "
+              "or set data.latent_cache=null to encode on the fly)")
+    if cfg.tokenizer.name == "sd-vae":
+        _need(cfg.tokenizer.path is not None and Path(cfg.tokenizer.path).is_dir(),
+              f"tokenizer.path {cfg.tokenizer.path} is not a folder: download stabilityai/sd-vae-ft-ema "
+              "(diffusers format) on a machine with network access and set tokenizer.path=DIR")
+    if cfg.recipe.name == "acdit":
+        _need(cfg.recipe.init is not None,
+              "recipe.init is not set: AC-DiT fine-tunes a CDiT (an NWM .pth.tar, a from_pretrained folder "
+              "or a drnwm training checkpoint)")
+    if cfg.recipe.init is not None:
+        _need(Path(cfg.recipe.init).exists(), f"recipe.init {cfg.recipe.init} does not exist")
+    if cfg.recipe.name == "acdit" and cfg.model.use_mask and cfg.masks.source == "cache":
+        _need(cfg.masks.cache is not None and Path(cfg.masks.cache).exists(),
+              f"masks.cache {cfg.masks.cache} does not exist (build it with `drnwm masks build`, or use "
+              "masks.source=poses when the dataset has poses and a camera)")

@@ -1,0 +1,51 @@
+"""Export a training checkpoint's EMA weights for inference (models.save_pretrained layout).
+
+    OUT_DIR/model.safetensors   EMA weights in fp16 / bf16 / fp32
+    OUT_DIR/config.json         {arch, model, tokenizer, dataset, diffusion, recipe, masks?, training}
+
+`drnwm.models.from_pretrained(OUT_DIR)` loads it (it casts nothing: call `.float()` for fp32 math).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from drnwm.errors import CheckpointError, ConfigError
+from drnwm.train import checkpoint as ckpt_io
+
+DTYPES = {"fp16": torch.float16, "bf16": torch.bfloat16, "fp32": torch.float32}
+
+
+def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path, dtype: str = "fp16", which: str = "ema") -> Path:
+    """Write the EMA (or `which="model"`) weights of a drnwm training checkpoint to `out_dir`."""
+    from drnwm.models import ACDiT, ACDiTConfig, CDiT, CDiTConfig, save_pretrained
+
+    if dtype not in DTYPES:
+        raise ConfigError(f"--dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+    if which not in ("ema", "model"):
+        raise ConfigError(f"which must be ema or model, got {which!r}")
+    ck = ckpt_io.load_checkpoint(ckpt_path)
+    meta = dict(ck.get("dataset_meta") or {})
+    spec = meta.pop("model", None)
+    if not spec:
+        raise CheckpointError(f"{ckpt_path} has no model description (dataset_meta.model)")
+    cls_name, mcfg = spec["class"], dict(spec["config"])
+    if cls_name == "CDiT":
+        mcfg["grad_checkpointing"] = False
+        model = CDiT(CDiTConfig.from_dict(mcfg))
+    elif cls_name == "ACDiT":
+        mcfg["cdit"] = {**mcfg["cdit"], "grad_checkpointing": False}
+        model = ACDiT(ACDiTConfig.from_dict(mcfg))
+    else:
+        raise CheckpointError(f"{ckpt_path}: unknown model class {cls_name!r}")
+    try:
+        model.load_state_dict(ckpt_io.strip_prefix(ck[which]))
+    except RuntimeError as e:
+        raise CheckpointError(f"{ckpt_path}: {which} weights do not fit {cls_name}: {e}") from None
+    model = model.to(DTYPES[dtype]).eval()
+    extra = {**meta, "training": {"step": int(ck["step"]), "weights": which, "dtype": dtype,
+                                  "final_loss": float(ck["history"][-1]) if ck["history"] else None,
+                                  "config": ck["config"]}}
+    return save_pretrained(model, out_dir, extra_config=extra)

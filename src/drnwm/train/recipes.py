@@ -1,0 +1,484 @@
+"""The two training recipes: what data, which model, which loss.
+
+- `cdit`: NWM-style base training. Each sample: N context frames ending at t and G = 4 goals at
+  offsets in [-64, 64]; every goal is one (context, goal) diffusion example.
+- `acdit`: DR-NWM fine-tuning of a CDiT. A mixture of anchor samples (one jump of k in
+  [1, max_jump] frames, no future anchor: the network acts as a CDiT) and chunk samples (K goal
+  frames between the past context and a future anchor, forward and inverse actions, epipolar masks
+  from a mask cache or computed from the poses). Ablations: model.use_future / use_mask /
+  use_chunk_attn.
+
+Each recipe gives the trainer a `Recipe`: the bare model (what EMA, checkpoints and export see),
+a `step` module whose forward(batch) -> scalar loss wraps the model (DDP wraps this, so one DDP
+forward per backward even when a micro-batch mixes anchor and chunk samples), the sample dataset,
+the collate function, a preview function and the settings export writes beside the weights.
+
+Noise and timesteps of sample b come from (train.seed, sample_key[b]) (sampler.per_sample_*).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn as nn
+from torch.utils.data import Dataset, default_collate
+
+from drnwm.errors import CheckpointError, ConfigError
+from drnwm.train.config import Config
+from drnwm.train.sampler import per_sample_randint, per_sample_randn
+
+_SALT_T, _SALT_NOISE, _SALT_VAE, _SALT_KIND = 1, 2, 3, 4
+
+
+@dataclass
+class Recipe:
+    model: nn.Module
+    step: nn.Module
+    dataset: Dataset
+    collate: Callable
+    preview: Callable | None
+    export_meta: dict = field(default_factory=dict)
+    find_unused_parameters: bool = False
+
+
+# ---------------------------------------------------------------------------------------------
+# shared pieces
+
+def build_tokenizer_from(cfg: Config):
+    from drnwm.tokenizers import build_tokenizer
+
+    t = cfg.tokenizer
+    spec = {"name": t.name}
+    if t.name == "pixel":
+        spec["space_to_depth"] = t.space_to_depth
+    else:
+        spec["path"] = t.path
+    return build_tokenizer(spec)
+
+
+def open_dataset(cfg: Config):
+    from drnwm.data.config import get_dataset_config
+    from drnwm.data.gnm import GNMDataset
+
+    d = cfg.data
+    ds_cfg = get_dataset_config(d.name, root=d.root) if d.name else None
+    return GNMDataset(d.root, config=ds_cfg, splits_dir=d.splits_dir, image_size=d.image_size)
+
+
+def open_latents(cfg: Config, tokenizer, dataset):
+    if cfg.data.latent_cache is None:
+        return None
+    from drnwm.data.latent_cache import LatentCache
+
+    cache = LatentCache(cfg.data.latent_cache)
+    if cache.tokenizer_config != tokenizer.config():
+        raise ConfigError(f"data.latent_cache {cfg.data.latent_cache} was encoded with tokenizer "
+                          f"{cache.tokenizer_config}, but the config uses {tokenizer.config()}")
+    cache.check_compatible(dataset)
+    return cache
+
+
+def dataset_meta(cfg: Config, dataset, tokenizer) -> dict:
+    """What a rollout needs to use the exported model: tokenizer, image transform, camera, spacing."""
+    c = dataset.config
+    cam = dataset.camera
+    return {
+        "tokenizer": tokenizer.config(),
+        "dataset": {"name": c.name, "image_size": int(c.image_size), "crop_aspect": c.crop_aspect,
+                    "metric_waypoint_spacing": float(c.metric_waypoint_spacing), "fps": int(c.fps),
+                    "context_size": int(cfg.data.context_size), "camera": cam.to_dict() if cam else None},
+        "diffusion": {"num_timesteps": cfg.diffusion.num_timesteps},
+        "recipe": cfg.recipe.name,
+    }
+
+
+def cdit_config_for(cfg: Config, tokenizer, image_size: int):
+    from drnwm.models.cdit import cdit_config
+
+    C, h, w = tokenizer.latent_shape(image_size)
+    if h != w:
+        raise ConfigError(f"the tokenizer gives a non-square latent {C}x{h}x{w}")
+    m = cfg.model
+    over = {k: getattr(m, k) for k in ("depth", "hidden_size", "num_heads", "patch_size") if getattr(m, k) is not None}
+    return cdit_config(m.arch, input_size=h, in_channels=C, context_size=cfg.data.context_size,
+                       grad_checkpointing=cfg.train.grad_checkpointing, **over)
+
+
+class _Frozen:
+    """Holds a module outside nn.Module registration (the tokenizer: no grads, not in DDP)."""
+
+    def __init__(self, obj):
+        self.obj = obj
+
+
+def _to_latents(step, frames: torch.Tensor, keys: torch.Tensor, is_latent: bool) -> torch.Tensor:
+    """(B, n, 3, H, W) images -> (B, n, C, h, w) latents (identity when the batch holds latents)."""
+    if is_latent:
+        return frames
+    tok = step._tok.obj
+    B, n = frames.shape[:2]
+    gen = None
+    if step.sample_latents:
+        gen = torch.Generator(device=frames.device).manual_seed(int(keys[0]) * 7919 + step.seed + _SALT_VAE)
+    with torch.no_grad():
+        z = tok.encode(frames.flatten(0, 1), sample=step.sample_latents, generator=gen)
+    return z.unflatten(0, (B, n)).float()
+
+
+def _noise_and_t(keys: torch.Tensor, x0: torch.Tensor, seed: int, num_timesteps: int, per_frame: bool):
+    """Per-sample seeded noise (like x0) and timesteps: (B,) or (B, G) when per_frame."""
+    shape = tuple(x0.shape[1:])
+    noise = per_sample_randn(keys.cpu(), shape, seed, _SALT_NOISE).to(x0.device, x0.dtype)
+    if per_frame:
+        G = x0.shape[1]
+        t = torch.stack([per_sample_randint(keys.cpu(), num_timesteps, seed, _SALT_T + 10 * g) for g in range(G)], 1)
+    else:
+        t = per_sample_randint(keys.cpu(), num_timesteps, seed, _SALT_T)
+    return noise, t.to(x0.device)
+
+
+def _predict_x0(diffusion, x_t, t, eps):
+    """x0 = (x_t - sqrt(1 - abar_t) eps) / sqrt(abar_t) (for previews)."""
+    if hasattr(diffusion, "predict_x0_from_eps"):
+        return diffusion.predict_x0_from_eps(x_t, t, eps)
+    abar = torch.as_tensor(np.asarray(diffusion.alphas_cumprod), dtype=torch.float64)[t.cpu()].to(x_t.device)
+    abar = abar.float().view(-1, *([1] * (x_t.dim() - 1)))
+    return (x_t - (1 - abar).sqrt() * eps) / abar.sqrt()
+
+
+# ---------------------------------------------------------------------------------------------
+# cdit
+
+class CDiTStep(nn.Module):
+    """forward(batch) -> mean diffusion loss over the batch's samples (each the mean of its G goals)."""
+
+    def __init__(self, model, diffusion, tokenizer, seed: int, sample_latents: bool, is_latent: bool):
+        super().__init__()
+        self.model, self.diffusion, self._tok = model, diffusion, _Frozen(tokenizer)
+        self.seed, self.sample_latents, self.is_latent = seed, sample_latents, is_latent
+
+    def flatten(self, batch):
+        keys = batch["sample_key"]
+        ctx = _to_latents(self, batch["context"], keys, self.is_latent)       # (B, N, C, h, w)
+        tgt = _to_latents(self, batch["targets"], keys, self.is_latent)       # (B, G, C, h, w)
+        B, G = tgt.shape[:2]
+        return keys, ctx, tgt, B, G
+
+    def forward(self, batch: dict) -> torch.Tensor:
+        keys, ctx, tgt, B, G = self.flatten(batch)
+        noise, t = _noise_and_t(keys, tgt, self.seed, self.diffusion.num_timesteps, per_frame=True)
+        x_cond = ctx.repeat_interleave(G, 0)
+        y, rel_t = batch["actions"].flatten(0, 1), batch["rel_t"].flatten(0, 1)
+
+        def model_fn(x_t, tt):
+            return self.model(x_t, tt, y, x_cond, rel_t)
+
+        out = self.diffusion.training_losses(model_fn, tgt.flatten(0, 1), t.flatten(), noise=noise.flatten(0, 1))
+        return out["loss"].float().view(B, G).mean(1).mean()
+
+    @torch.no_grad()
+    def preview(self, model, batch: dict):
+        keys, ctx, tgt, B, G = self.flatten(batch)
+        x0 = tgt[:, 0]
+        t = torch.full((B,), self.diffusion.num_timesteps // 4, device=x0.device, dtype=torch.long)
+        noise = per_sample_randn(keys.cpu(), tuple(x0.shape[1:]), self.seed, 99).to(x0)
+        x_t = self.diffusion.q_sample(x0, t, noise)
+        eps = model(x_t, t, batch["actions"][:, 0], ctx, batch["rel_t"][:, 0])[:, : x0.shape[1]]
+        pred = _predict_x0(self.diffusion, x_t, t, eps)
+        tok = self._tok.obj
+        return tok.decode(pred.float()), tok.decode(x0.float())
+
+
+def build_cdit(cfg: Config, device) -> Recipe:
+    from drnwm.data.samples import OneShotSamples
+    from drnwm.diffusion import GaussianDiffusion
+    from drnwm.models.cdit import CDiT
+
+    tok = build_tokenizer_from(cfg)
+    if hasattr(tok, "to"):
+        tok = tok.to(device)
+    ds = open_dataset(cfg)
+    latents = open_latents(cfg, tok, ds)
+    r = cfg.recipe
+    samples = OneShotSamples(ds, split=cfg.data.split, context_size=cfg.data.context_size, seed=cfg.train.seed,
+                             latents=latents, num_goals=r.goals_per_sample, max_offset=r.goal_range,
+                             end_margin=r.goal_range)
+    _need_samples(samples, cfg)
+    model = CDiT(cdit_config_for(cfg, tok, ds.image_size))
+    if r.init is not None:
+        model.load_state_dict(load_init_cdit(cfg, expect=model.cfg).state_dict())
+    diffusion = GaussianDiffusion(num_timesteps=cfg.diffusion.num_timesteps)
+    step = CDiTStep(model, diffusion, tok, cfg.train.seed, cfg.tokenizer.sample, latents is not None)
+    meta = {**dataset_meta(cfg, ds, tok), "model": {"class": "CDiT", "config": model.cfg.to_dict()}}
+    return Recipe(model, step, samples, collate_dicts, step.preview, meta)
+
+
+# ---------------------------------------------------------------------------------------------
+# acdit
+
+class MaskedChunks(Dataset):
+    """ChunkSamples + `mask_past`, `mask_future` (K, L, L) bool (+ `mask_reliability` (K,)).
+
+    source "poses": F from the SE(2) poses and the dataset camera, x_p <-> x_f from SIFT on the
+    past frame and the future anchor (shared by the chunk's goals), then temporal smoothing.
+    source "cache": read from a MaskCache (built by `drnwm masks build`).
+    """
+
+    def __init__(self, chunks, mask_cfg, source: str, cache=None, smooth=(0.6, 0.5)):
+        self.chunks, self.mask_cfg, self.source, self.cache, self.smooth = chunks, mask_cfg, source, cache, smooth
+        self._matcher = None
+        if source == "poses" and chunks.dataset.camera is None:
+            raise ConfigError("masks.source=poses needs a camera (camera.json); use masks.source=cache")
+
+    def __len__(self) -> int:
+        return len(self.chunks)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.chunks.set_epoch(epoch)
+
+    def __getitem__(self, index: int) -> dict:
+        from drnwm.masks.epipolar import build_triplet_masks, smooth_chunk_masks
+
+        item = self.chunks[index]
+        traj, c = item["traj"], int(item["context_idx"][-1])
+        goals, fut = item["target_idx"].tolist(), int(item["future_idx"])
+        past_list, fut_list, rel = [], [], []
+        if self.source == "cache":
+            for g in goals:
+                mp, mf, r = self.cache.get(traj, c, g)
+                past_list.append(mp), fut_list.append(mf), rel.append(r)
+        else:
+            if self._matcher is None:
+                from drnwm.matching import SiftMatcher
+
+                self._matcher = SiftMatcher()
+            ds = self.chunks.dataset
+            img_p, img_f = ds.frame(traj, c), ds.frame(traj, fut)
+            pf = self._matcher.match(img_p, img_f)[:2]
+            poses = ds.poses(traj)
+            for g in goals:
+                tm = build_triplet_masks(img_p, None, img_f, source="poses", matcher=self._matcher, camera=ds.camera,
+                                         pose_p=poses[c], pose_g=poses[g], pose_f=poses[fut], cfg=self.mask_cfg,
+                                         pf_matches=pf)
+                past_list.append(tm.M_past), fut_list.append(tm.M_fut), rel.append(tm.reliability)
+        alpha, thr = self.smooth
+        item["mask_past"] = smooth_chunk_masks(torch.stack(past_list), alpha, thr)
+        item["mask_future"] = smooth_chunk_masks(torch.stack(fut_list), alpha, thr)
+        item["mask_reliability"] = torch.tensor(rel, dtype=torch.float32)
+        return item
+
+
+class MixtureSamples(Dataset):
+    """Index i is a chunk sample with probability `chunk_fraction` (seeded by (seed, epoch, i)),
+    else an anchor sample; the item gets `kind` = "chunk" | "anchor"."""
+
+    def __init__(self, anchors, chunks, chunk_fraction: float, seed: int):
+        self.anchors, self.chunks, self.p, self.seed, self.epoch = anchors, chunks, chunk_fraction, seed, 0
+        self.n = len(anchors) + len(chunks)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+        for part in (self.anchors, self.chunks):
+            part.set_epoch(epoch)
+
+    def __getitem__(self, i: int) -> dict:
+        u = np.random.default_rng(np.random.SeedSequence([self.seed, _SALT_KIND, self.epoch, int(i)])).random()
+        if u < self.p:
+            return {**self.chunks[i % len(self.chunks)], "kind": "chunk"}
+        return {**self.anchors[i % len(self.anchors)], "kind": "anchor"}
+
+
+def collate_dicts(items: list[dict]) -> dict:
+    """default_collate for tensors; strings (trajectory names) stay lists."""
+    out = {}
+    for k in items[0]:
+        vals = [it[k] for it in items]
+        out[k] = vals if isinstance(vals[0], str) else default_collate(vals)
+    return out
+
+
+def collate_mixture(items: list[dict]) -> dict:
+    """-> {"anchor": batch | None, "chunk": batch | None, "n": number of samples}."""
+    out = {"n": torch.tensor(len(items))}
+    for kind in ("anchor", "chunk"):
+        part = [{k: v for k, v in it.items() if k != "kind"} for it in items if it["kind"] == kind]
+        out[kind] = collate_dicts(part) if part else None
+    return out
+
+
+class ACDiTStep(nn.Module):
+    """forward(mixture batch) -> mean diffusion loss over all samples (anchor and chunk)."""
+
+    def __init__(self, model, diffusion, tokenizer, seed, sample_latents, is_latent, use_future, use_mask):
+        super().__init__()
+        self.model, self.diffusion, self._tok = model, diffusion, _Frozen(tokenizer)
+        self.seed, self.sample_latents, self.is_latent = seed, sample_latents, is_latent
+        self.use_future, self.use_mask = use_future, use_mask
+
+    def _anchor_loss(self, b):
+        keys = b["sample_key"]
+        ctx = _to_latents(self, b["context"], keys, self.is_latent)
+        x0 = _to_latents(self, b["targets"], keys, self.is_latent)            # (B, 1, C, h, w)
+        noise, t = _noise_and_t(keys, x0, self.seed, self.diffusion.num_timesteps, per_frame=False)
+
+        def model_fn(x_t, tt):
+            return self.model(x_t, tt, b["actions"], b["rel_t"], ctx)
+
+        return self.diffusion.training_losses(model_fn, x0, t, noise=noise)["loss"].float()
+
+    def _chunk_inputs(self, b):
+        keys = b["sample_key"]
+        ctx = _to_latents(self, b["context"], keys, self.is_latent)
+        x0 = _to_latents(self, b["targets"], keys, self.is_latent)            # (B, K, C, h, w)
+        kw = {}
+        if self.use_future:
+            kw.update(future=_to_latents(self, b["future"][:, None], keys, self.is_latent)[:, 0],
+                      actions_inv=b["actions_inv"], rel_t_future=b["rel_t_future"])
+            if self.use_mask:
+                kw["mask_future"] = b["mask_future"]
+        if self.use_mask:
+            kw["mask_past"] = b["mask_past"]
+        return keys, ctx, x0, kw
+
+    def _chunk_loss(self, b):
+        keys, ctx, x0, kw = self._chunk_inputs(b)
+        noise, t = _noise_and_t(keys, x0, self.seed, self.diffusion.num_timesteps, per_frame=False)
+
+        def model_fn(x_t, tt):
+            return self.model(x_t, tt, b["actions"], b["rel_t"], ctx, **kw)
+
+        return self.diffusion.training_losses(model_fn, x0, t, noise=noise)["loss"].float()
+
+    def forward(self, batch: dict) -> torch.Tensor:
+        total = 0.0
+        for kind, fn in (("anchor", self._anchor_loss), ("chunk", self._chunk_loss)):
+            if batch[kind] is not None:
+                total = total + fn(batch[kind]).sum()
+        return total / batch["n"].float()
+
+    @torch.no_grad()
+    def preview(self, model, batch: dict):
+        b = batch["chunk"] if batch["chunk"] is not None else batch["anchor"]
+        keys, ctx, x0, kw = self._chunk_inputs(b) if batch["chunk"] is not None else (
+            b["sample_key"], _to_latents(self, b["context"], b["sample_key"], self.is_latent),
+            _to_latents(self, b["targets"], b["sample_key"], self.is_latent), {})
+        B = x0.shape[0]
+        t = torch.full((B,), self.diffusion.num_timesteps // 4, device=x0.device, dtype=torch.long)
+        noise = per_sample_randn(keys.cpu(), tuple(x0.shape[1:]), self.seed, 99).to(x0)
+        x_t = self.diffusion.q_sample(x0, t, noise)
+        eps = model(x_t, t, b["actions"], b["rel_t"], ctx, **kw)[:, :, : x0.shape[2]]
+        pred = _predict_x0(self.diffusion, x_t, t, eps)
+        tok = self._tok.obj
+        return tok.decode(pred[:, 0].float()), tok.decode(x0[:, 0].float())
+
+
+def load_init_cdit(cfg: Config, expect=None):
+    """The CDiT that `recipe.init` points at: a drnwm training checkpoint (its EMA or model), a
+    from_pretrained folder, or an NWM .pth.tar (via models.load_nwm_checkpoint)."""
+    from drnwm.models.cdit import CDiT, CDiTConfig
+    from drnwm.train import checkpoint as ckpt_io
+
+    path = Path(cfg.recipe.init)
+    which = cfg.recipe.init_which
+    if path.is_dir():
+        from drnwm.models import from_pretrained
+
+        model, _ = from_pretrained(path)
+    elif ckpt_io.is_training_checkpoint(path):
+        ck = ckpt_io.load_checkpoint(path)
+        mcfg = ck.get("dataset_meta", {}).get("model", {})
+        if mcfg.get("class") != "CDiT":
+            raise CheckpointError(f"recipe.init {path}: a {mcfg.get('class')} training checkpoint, expected a CDiT")
+        model = CDiT(CDiTConfig.from_dict(mcfg["config"]))
+        model.load_state_dict(ck[which])
+    else:
+        from drnwm.models import load_nwm_checkpoint
+
+        model = load_nwm_checkpoint(path, which=which, arch=expect)  # shapes checked against `expect`
+    if expect is not None:
+        got = {k: v for k, v in model.cfg.to_dict().items() if k != "grad_checkpointing"}
+        want = {k: v for k, v in expect.to_dict().items() if k != "grad_checkpointing"}
+        if got != want:
+            diff = {k: (got.get(k), want.get(k)) for k in want if got.get(k) != want.get(k)}
+            raise CheckpointError(f"recipe.init {path}: its CDiT config differs from the configured one "
+                                  f"(checkpoint, config): {diff}")
+    return model
+
+
+def build_acdit(cfg: Config, device) -> Recipe:
+    from drnwm.data.samples import AnchorSamples, ChunkSamples
+    from drnwm.diffusion import GaussianDiffusion
+    from drnwm.models.acdit import ACDiT
+
+    tok = build_tokenizer_from(cfg)
+    if hasattr(tok, "to"):
+        tok = tok.to(device)
+    ds = open_dataset(cfg)
+    latents = open_latents(cfg, tok, ds)
+    r, m = cfg.recipe, cfg.model
+    common = dict(split=cfg.data.split, context_size=cfg.data.context_size, seed=cfg.train.seed, latents=latents)
+    anchors = AnchorSamples(ds, max_jump=r.max_jump, **common)
+    chunks = ChunkSamples(ds, chunk_size=r.chunk_size, **common)
+    _need_samples(anchors, cfg)
+    _need_samples(chunks, cfg)
+    mcfg = cdit_config_for(cfg, tok, ds.image_size)
+    cdit = load_init_cdit(cfg, expect=mcfg)
+    model = ACDiT.from_cdit(cdit, chunk_size=r.chunk_size, use_future=m.use_future, use_mask=m.use_mask,
+                            use_chunk_attn=m.use_chunk_attn)
+    if cfg.train.grad_checkpointing:
+        from dataclasses import replace
+
+        model.cfg = replace(model.cfg, grad_checkpointing=True)
+    use_mask = m.use_mask and cfg.masks.source != "none"
+    if use_mask:
+        cache = open_mask_cache(cfg)
+        if cache is not None and tuple(cache.mask_config.grid) != (mcfg.grid_size, mcfg.grid_size):
+            raise ConfigError(f"masks.cache {cfg.masks.cache} has a {cache.mask_config.grid} token grid, the model "
+                              f"{mcfg.grid_size} x {mcfg.grid_size}: rebuild it with the model's grid")
+        chunks = MaskedChunks(chunks, mask_config_for(cfg, ds.image_size, mcfg.grid_size), cfg.masks.source,
+                              cache=cache, smooth=(cfg.masks.alpha, cfg.masks.threshold))
+    samples = MixtureSamples(anchors, chunks, r.chunk_fraction, cfg.train.seed)
+    diffusion = GaussianDiffusion(num_timesteps=cfg.diffusion.num_timesteps)
+    step = ACDiTStep(model, diffusion, tok, cfg.train.seed, cfg.tokenizer.sample, latents is not None,
+                     m.use_future, use_mask)
+    meta = {**dataset_meta(cfg, ds, tok), "model": {"class": "ACDiT", "config": model.ac_cfg.to_dict()},
+            "masks": {"source": cfg.masks.source, **(mask_config_for(cfg, ds.image_size, mcfg.grid_size).to_dict())}}
+    return Recipe(model, step, samples, collate_mixture, step.preview, meta, find_unused_parameters=True)
+
+
+def mask_config_for(cfg: Config, image_size: int, grid: int):
+    from drnwm.masks.epipolar import MaskConfig
+
+    mk = cfg.masks
+    return MaskConfig(image_size=(image_size, image_size), grid=(grid, grid), n_min=mk.n_min, n_sat=mk.n_sat,
+                      tau_rel=mk.tau_rel, alpha=mk.alpha, tau_temp=mk.threshold, variant=mk.variant,
+                      seed=cfg.train.seed)
+
+
+def open_mask_cache(cfg: Config):
+    if cfg.masks.source != "cache":
+        return None
+    from drnwm.masks.cache import MaskCache
+
+    return MaskCache(cfg.masks.cache)
+
+
+def _need_samples(samples, cfg: Config) -> None:
+    if len(samples) < cfg.train.batch_size:
+        raise ConfigError(f"{type(samples).__name__} over {cfg.data.root} (split {cfg.data.split}) has "
+                          f"{len(samples)} samples, fewer than train.batch_size {cfg.train.batch_size}: the "
+                          "trajectories are too short for the recipe's offsets, or the split is small")
+
+
+RECIPE_BUILDERS: dict[str, Callable[[Config, torch.device], Recipe]] = {"cdit": build_cdit, "acdit": build_acdit}
+
+
+def build_recipe(cfg: Config, device=torch.device("cpu")) -> Recipe:
+    return RECIPE_BUILDERS[cfg.recipe.name](cfg, device)

@@ -1,0 +1,317 @@
+"""The training loop (nanoGPT style): one function, single process or torchrun DDP.
+
+    drnwm train --config configs/synthetic-tiny-cdit.yaml train.steps=2000
+    torchrun --nproc_per_node 2 -m drnwm.cli train --config ... (gloo on CPU, nccl on GPU)
+
+Determinism: the model is built from `train.seed` on every rank (DDP also broadcasts it); each
+rank then seeds its own RNGs from (seed, rank); each sample's diffusion noise and timestep come
+from (seed, sample key) (sampler.KeyedSamples), and the data order from (seed, step). So a resumed
+run is bit-exact on CPU, and N processes match one process with the same global batch up to the
+order of floating-point reductions.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import random
+import time
+from contextlib import nullcontext
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel as DDP
+from torch.utils.data import DataLoader
+
+from drnwm.errors import CheckpointError, ConfigError
+from drnwm.train import checkpoint as ckpt_io
+from drnwm.train.config import Config, validate_paths
+from drnwm.train.sampler import KeyedSamples, ResumableBatchSampler
+from drnwm.utils.io import atomic_open, atomic_write_text
+
+
+# ---------------------------------------------------------------------------------------------
+# processes and devices
+
+class Dist:
+    """Rank / world size / device of this process (torchrun sets RANK, WORLD_SIZE, LOCAL_RANK)."""
+
+    def __init__(self, device_pref: str = "auto"):
+        self.world_size = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        use_cuda = torch.cuda.is_available() if device_pref == "auto" else device_pref == "cuda"
+        if use_cuda and not torch.cuda.is_available():
+            raise ConfigError("train.device=cuda but no CUDA device is available")
+        self.device = torch.device(f"cuda:{self.local_rank}") if use_cuda else torch.device("cpu")
+        if use_cuda:
+            torch.cuda.set_device(self.device)
+        self.ddp = self.world_size > 1
+        if self.ddp and not dist.is_initialized():
+            dist.init_process_group("nccl" if use_cuda else "gloo")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def mean(self, x: torch.Tensor) -> torch.Tensor:
+        if self.ddp:
+            x = x.clone()
+            dist.all_reduce(x)
+            x /= self.world_size
+        return x
+
+    def gather(self, obj):
+        if not self.ddp:
+            return [obj]
+        out = [None] * self.world_size
+        dist.all_gather_object(out, obj)
+        return out
+
+    def barrier(self) -> None:
+        if self.ddp:
+            dist.barrier()
+
+    def close(self) -> None:
+        if self.ddp and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def seed_all(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def to_device(batch, device: torch.device):
+    """Move every tensor of a (nested) batch to `device`."""
+    if isinstance(batch, torch.Tensor):
+        return batch.to(device, non_blocking=True)
+    if isinstance(batch, dict):
+        return {k: to_device(v, device) for k, v in batch.items()}
+    return batch
+
+
+@torch.no_grad()
+def update_ema(ema: torch.nn.Module, model: torch.nn.Module, decay: float) -> None:
+    """ema <- decay * ema + (1 - decay) * model, parameters only (as NWM / DiT)."""
+    ema_p = [p for p in ema.parameters()]
+    model_p = [p.detach() for p in model.parameters()]
+    torch._foreach_lerp_(ema_p, model_p, 1.0 - decay)
+
+
+# ---------------------------------------------------------------------------------------------
+# the loop
+
+def train(cfg: Config, resume: bool = False) -> dict:
+    """Train (or resume) per `cfg`; returns {"step", "history" (per-step mean loss), "out_dir"}."""
+    from drnwm.train.recipes import build_recipe  # heavy imports only when training
+
+    validate_paths(cfg)
+    tc, oc = cfg.train, cfg.optim
+    out_dir = Path(tc.out_dir)
+    ckpt_path = out_dir / ckpt_io.CHECKPOINT_NAME
+    if resume and not ckpt_path.is_file():
+        raise CheckpointError(f"--resume: no checkpoint at {ckpt_path}")
+    if not resume and ckpt_path.is_file():
+        raise ConfigError(f"{ckpt_path} exists: pass --resume to continue it, or choose another train.out_dir")
+    if tc.threads:
+        torch.set_num_threads(tc.threads)
+    env = Dist(tc.device)
+    try:
+        micro = tc.batch_size // (env.world_size * tc.grad_accum)
+        if micro * env.world_size * tc.grad_accum != tc.batch_size:
+            raise ConfigError(f"train.batch_size {tc.batch_size} is not divisible by world_size ({env.world_size}) "
+                              f"* grad_accum ({tc.grad_accum})")
+        return _train(cfg, env, resume, ckpt_path, build_recipe)
+    finally:
+        env.close()
+
+
+def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe) -> dict:
+    tc, oc = cfg.train, cfg.optim
+    out_dir = ckpt_path.parent
+    seed_all(tc.seed)  # identical model init on every rank
+    recipe = build_recipe(cfg, device=env.device)
+    model = recipe.model.to(env.device)
+    ema = copy.deepcopy(model).eval().requires_grad_(False)
+    params = [p for p in model.parameters() if p.requires_grad]
+    groups = [{"params": params}]
+    if oc.new_params_lr_mult != 1.0 and hasattr(model, "new_parameters"):
+        # AC-DiT's zero-gated new modules may get a larger lr than the pretrained backbone
+        new = set(model.new_parameters())
+        named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+        groups = [{"params": [p for n, p in named if n not in new]},
+                  {"params": [p for n, p in named if n in new], "lr": oc.lr * oc.new_params_lr_mult}]
+    opt = torch.optim.AdamW(groups, lr=oc.lr, betas=(oc.beta1, oc.beta2), eps=oc.eps,
+                            weight_decay=oc.weight_decay, fused=env.device.type == "cuda")
+    warm = oc.warmup_steps
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / warm) if warm else 1.0)
+
+    step, history = 0, []
+    if resume:
+        ck = ckpt_io.load_checkpoint(ckpt_path)
+        try:
+            model.load_state_dict(ck["model"])
+            ema.load_state_dict(ck["ema"])
+        except RuntimeError as e:
+            raise CheckpointError(f"{ckpt_path} does not match the configured model: {e}") from None
+        opt.load_state_dict(ck["optim"])
+        sched.load_state_dict(ck["sched"])
+        step, history = int(ck["step"]), list(ck["history"])
+        if ck["world_size"] == env.world_size:
+            ckpt_io.restore_rng(ck["rng"][env.rank])
+        else:  # the data order and per-sample noise do not depend on the world size; only these do
+            seed_all(tc.seed + 1000 * env.rank + step)
+        del ck
+    else:
+        seed_all(tc.seed + 1000 * env.rank)
+    if step >= tc.steps:
+        if env.main:
+            print(f"already at step {step} >= train.steps {tc.steps}; nothing to do")
+        return {"step": step, "history": history, "out_dir": str(out_dir)}
+
+    step_module = recipe.step.to(env.device)  # forward(batch) -> loss; holds `model`
+    net = step_module
+    if env.ddp:
+        net = DDP(step_module, device_ids=[env.device.index] if env.device.type == "cuda" else None,
+                  find_unused_parameters=recipe.find_unused_parameters)
+    if tc.compile:
+        net = torch.compile(net)
+    bf16 = tc.bf16 and env.device.type == "cuda"
+    autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if bf16 else nullcontext
+
+    samples = KeyedSamples(recipe.dataset)
+    sampler = ResumableBatchSampler(len(samples), tc.batch_size, env.world_size, env.rank, tc.seed,
+                                    start_step=step, grad_accum=tc.grad_accum, total_steps=tc.steps)
+    loader = DataLoader(samples, batch_sampler=sampler, num_workers=cfg.data.num_workers, collate_fn=recipe.collate,
+                        pin_memory=env.device.type == "cuda", persistent_workers=False)
+    batches = iter(loader)
+
+    writer = None
+    if env.main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out_dir / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
+        if tc.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(str(out_dir / "tb"), purge_step=step or None)
+        _rewrite_metrics(out_dir, history)
+
+    def save() -> None:
+        rng = env.gather(ckpt_io.capture_rng())
+        if env.main:
+            ckpt_io.save_checkpoint(ckpt_path, {
+                "step": step, "world_size": env.world_size, "config": cfg.to_dict(),
+                "model": model.state_dict(), "ema": ema.state_dict(), "optim": opt.state_dict(),
+                "sched": sched.state_dict(), "rng": rng, "history": history,
+                "dataset_meta": recipe.export_meta,
+            })
+        env.barrier()
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=tc.steps, initial=step, disable=not env.main, dynamic_ncols=True, desc=cfg.recipe.name)
+    t_last, n_last = time.perf_counter(), 0
+    model.train()
+    while step < tc.steps:
+        loss_sum = torch.zeros((), device=env.device)
+        for micro_step in range(tc.grad_accum):
+            batch = to_device(next(batches), env.device)
+            sync = micro_step == tc.grad_accum - 1 or not env.ddp
+            with (nullcontext() if sync else net.no_sync()), autocast():
+                loss = net(batch) / tc.grad_accum
+            loss.backward()
+            loss_sum += loss.detach().float()
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, oc.grad_clip if oc.grad_clip > 0 else math.inf)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        sched.step()
+        update_ema(ema, model, oc.ema_decay)
+        step += 1
+        n_last += tc.batch_size
+        mean_loss = env.mean(loss_sum).item()
+        history.append(mean_loss)
+
+        if env.main:
+            bar.update(1)
+            if step % tc.log_every == 0 or step == tc.steps:
+                dt = time.perf_counter() - t_last
+                sps = n_last / max(dt, 1e-9)
+                lr = sched.get_last_lr()[0]
+                bar.set_postfix(loss=f"{mean_loss:.4f}", samples_s=f"{sps:.1f}")
+                _append_metrics(out_dir, {"step": step, "loss": mean_loss, "lr": lr,
+                                          "grad_norm": float(grad_norm), "samples_per_s": sps})
+                if writer is not None:
+                    writer.add_scalar("train/loss", mean_loss, step)
+                    writer.add_scalar("train/lr", lr, step)
+                    writer.add_scalar("train/grad_norm", float(grad_norm), step)
+                    writer.add_scalar("train/samples_per_s", sps, step)
+                t_last, n_last = time.perf_counter(), 0
+            if tc.preview_every and step % tc.preview_every == 0 and recipe.preview is not None:
+                _write_preview(out_dir / "previews" / f"step_{step:07d}.png", recipe, ema, batch, autocast)
+        if step % tc.ckpt_every == 0 or step == tc.steps:
+            save()
+    bar.close()
+    if env.ddp:
+        _write_replica_check(out_dir, env, model)
+    if writer is not None:
+        writer.close()
+    return {"step": step, "history": history, "out_dir": str(out_dir)}
+
+
+def _write_replica_check(out_dir: Path, env: Dist, model: torch.nn.Module) -> None:
+    """DDP keeps the replicas identical; record each rank's weight digest in ddp_replicas.json."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for p in model.state_dict().values():
+        h.update(p.detach().cpu().contiguous().numpy().tobytes())
+    digests = env.gather(h.hexdigest())
+    if env.main:
+        atomic_write_text(out_dir / "ddp_replicas.json", json.dumps({"world_size": env.world_size,
+                                                                    "digests": digests}) + "\n")
+
+
+# ---------------------------------------------------------------------------------------------
+# logs
+
+def _rewrite_metrics(out_dir: Path, history: list[float]) -> None:
+    """On resume, drop log lines past the checkpoint (a killed run may have logged further)."""
+    path = out_dir / "metrics.jsonl"
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["step"] <= len(history):
+                keep.append(line)
+        except (ValueError, KeyError):
+            continue
+    atomic_write_text(path, "".join(s + "\n" for s in keep))
+
+
+def _append_metrics(out_dir: Path, row: dict) -> None:
+    with open(out_dir / "metrics.jsonl", "a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+@torch.no_grad()
+def _write_preview(path: Path, recipe, ema, batch: dict, autocast) -> None:
+    """One PNG: top row the true target frames, bottom row the EMA model's predicted x0."""
+    from torchvision.utils import make_grid
+
+    with autocast():
+        pred, true = recipe.preview(ema, batch)
+    n = min(8, len(true))
+    grid = make_grid(torch.cat([true[:n], pred[:n]]).float().cpu().clamp(-1, 1) * 0.5 + 0.5, nrow=n, padding=1)
+    img = (grid.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(path, "wb") as f:
+        Image.fromarray(img).save(f, format="PNG")

@@ -1,0 +1,94 @@
+"""Config loading, overrides and validation: clear ConfigErrors before any work starts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from test_train_common import REPO, cli, tiny_dataset, tiny_overrides
+
+from drnwm.errors import ConfigError
+from drnwm.train.config import Config, apply_overrides, config_from_dict, load_config, validate_paths
+
+CONFIGS = sorted((REPO / "configs").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
+def test_shipped_configs_parse(path):
+    cfg = load_config(path)
+    assert isinstance(cfg, Config) and cfg.recipe.name in ("cdit", "acdit")
+
+
+def test_paper_configs_carry_the_paper_settings():
+    for name in ("recon", "scand", "huron", "tartan_drive"):
+        cfg = load_config(REPO / "configs" / f"{name}.yaml")
+        assert cfg.model.arch == "CDiT-XL/2" and cfg.tokenizer.name == "sd-vae"
+        assert cfg.optim.lr == pytest.approx(8e-6) and cfg.train.batch_size == 4 and cfg.recipe.chunk_size == 3
+        assert (cfg.masks.n_min, cfg.masks.n_sat, cfg.masks.tau_rel, cfg.masks.alpha, cfg.masks.threshold) == \
+            (16, 64, pytest.approx(0.1), pytest.approx(0.6), pytest.approx(0.5))
+
+
+def test_overrides_are_typed_and_dotted():
+    cfg = load_config(REPO / "configs" / "synthetic-tiny-cdit.yaml",
+                      ["train.steps=7", "optim.lr=1e-3", "model.use_mask=false", "data.latent_cache=null"])
+    assert cfg.train.steps == 7 and cfg.optim.lr == 1e-3 and cfg.model.use_mask is False
+    assert cfg.data.latent_cache is None
+    assert apply_overrides({}, ["a.b=[1, 2]"]) == {"a": {"b": [1, 2]}}
+
+
+@pytest.mark.parametrize("bad, words", [
+    ({"train": {"stepz": 3}}, ["unknown key", "stepz", "steps"]),
+    ({"bogus": {}}, ["unknown key", "bogus"]),
+    ({"train": {"steps": "many"}}, ["train.steps", "integer"]),
+    ({"train": {"steps": 1.5}}, ["train.steps", "integer"]),
+    ({"model": {"use_mask": "yes"}}, ["model.use_mask", "true/false"]),
+    ({"optim": {"lr": -1.0}}, ["optim.lr", "> 0"]),
+    ({"optim": {"ema_decay": 1.0}}, ["optim.ema_decay"]),
+    ({"train": {"batch_size": 6, "grad_accum": 4}}, ["divisible"]),
+    ({"recipe": {"name": "gan"}}, ["recipe.name"]),
+    ({"masks": {"source": "magic"}}, ["masks.source"]),
+    ({"recipe": {"chunk_fraction": 2.0}}, ["chunk_fraction"]),
+])
+def test_bad_values_are_rejected(bad, words):
+    with pytest.raises(ConfigError) as e:
+        config_from_dict(bad)
+    for w in words:
+        assert w in str(e.value)
+
+
+@pytest.mark.parametrize("item", ["train.steps", "steps=3", "train.steps.x=3", "=3"])
+def test_bad_override_syntax(item):
+    with pytest.raises(ConfigError):
+        load_config(None, [item])
+
+
+def test_missing_files_are_named(tmp_path):
+    data = tiny_dataset(tmp_path / "ds", n_traj=1, length=12)
+    base = tiny_overrides(data, tmp_path / "run")
+    validate_paths(load_config(None, base))  # all present
+    cases = [
+        (["data.root=" + str(tmp_path / "nope")], "data.root"),
+        (["data.latent_cache=" + str(tmp_path / "no-latents")], "data.latent_cache"),
+        (["recipe.name=acdit", "recipe.init=" + str(tmp_path / "no.pth.tar")], "recipe.init"),
+        (["recipe.name=acdit"], "recipe.init is not set"),
+        (["recipe.name=acdit", f"recipe.init={data}", "masks.source=cache",
+          "masks.cache=" + str(tmp_path / "no-masks")], "masks.cache"),
+        (["tokenizer.name=sd-vae", "tokenizer.path=" + str(tmp_path / "no-vae")], "tokenizer.path"),
+    ]
+    for extra, word in cases:
+        with pytest.raises(ConfigError, match=word.replace(".", r"\.")):
+            validate_paths(load_config(None, base + extra))
+
+
+def test_cli_reports_errors_before_work(tmp_path):
+    data = tiny_dataset(tmp_path / "ds", n_traj=1, length=12)
+    run = tmp_path / "run"
+    r = cli("train", "--config", str(REPO / "configs" / "synthetic-tiny-acdit.yaml"),
+            *tiny_overrides(data, run, **{"recipe.init": tmp_path / "missing.pt"}))
+    assert r.returncode == 2 and "recipe.init" in r.stderr and "Traceback" not in r.stderr
+    assert not run.exists()  # nothing was started
+    r = cli("train", "--config", str(REPO / "configs" / "synthetic-tiny-cdit.yaml"), "train.lr=1")
+    assert r.returncode == 2 and "unknown key" in r.stderr
+    r = cli("train", "--config", str(REPO / "configs" / "synthetic-tiny-cdit.yaml"), "--resume",
+            *tiny_overrides(data, run))
+    assert r.returncode == 2 and "no checkpoint" in r.stderr

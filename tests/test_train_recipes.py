@@ -1,0 +1,149 @@
+"""Both recipes train (loss falls), the paper configs run one step with a tiny stand-in, latents
+from the cache give the same losses as encoding on the fly, masks come from a mask cache, and
+export writes EMA weights that from_pretrained loads."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+import torch
+from test_train_common import REPO, tiny_dataset, tiny_overrides
+
+from drnwm.train import export_checkpoint, load_config, train
+from drnwm.train.checkpoint import load_checkpoint
+
+CDIT_CFG = REPO / "configs" / "synthetic-tiny-cdit.yaml"
+ACDIT_CFG = REPO / "configs" / "synthetic-tiny-acdit.yaml"
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return tiny_dataset(tmp_path_factory.mktemp("train") / "ds")
+
+
+@pytest.fixture(scope="module")
+def base_ckpt(data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("base")
+    train(load_config(CDIT_CFG, tiny_overrides(data, out, **{"train.steps": 2, "train.ckpt_every": 2})))
+    return out / "checkpoint.pt"
+
+
+def _falls(history, n=8):
+    first, last = sum(history[:n]) / n, sum(history[-n:]) / n
+    return first, last
+
+
+def test_cdit_loss_falls(data, tmp_path):
+    cfg = load_config(CDIT_CFG, tiny_overrides(data, tmp_path / "run", **{"train.steps": 40, "train.ckpt_every": 40,
+                                                                           "train.preview_every": 40}))
+    first, last = _falls(train(cfg)["history"])
+    assert last < 0.8 * first, (first, last)
+    assert (tmp_path / "run" / "previews" / "step_0000040.png").is_file()
+
+
+def test_acdit_loss_falls(data, base_ckpt, tmp_path):
+    cfg = load_config(ACDIT_CFG, tiny_overrides(data, tmp_path / "run", **{
+        "train.steps": 40, "train.ckpt_every": 40, "train.preview_every": 40, "recipe.init": base_ckpt}))
+    first, last = _falls(train(cfg)["history"])
+    assert last < 0.8 * first, (first, last)
+    assert (tmp_path / "run" / "previews" / "step_0000040.png").is_file()
+
+
+@pytest.mark.parametrize("name", ["recon", "scand", "huron", "tartan_drive"])
+def test_paper_config_runs_one_step_with_a_tiny_stand_in(name, data, tmp_path):
+    """The paper's settings with the model, tokenizer, data and NWM checkpoint swapped for tiny ones."""
+    from drnwm.models import CDiT, cdit_config
+
+    cdit = CDiT(cdit_config("CDiT-micro", input_size=8, in_channels=12))
+    nwm = tmp_path / "cdit_micro.pth.tar"  # NWM's checkpoint layout
+    torch.save({"model": cdit.state_dict(), "ema": cdit.state_dict(), "opt": {}, "epoch": 0, "train_steps": 0,
+                "args": argparse.Namespace(model="CDiT-micro")}, nwm)
+    cfg = load_config(REPO / "configs" / f"{name}.yaml", tiny_overrides(data, tmp_path / "run", **{
+        "recipe.init": nwm, "masks.source": "poses", "train.steps": 1, "train.batch_size": 4}))
+    assert cfg.recipe.name == "acdit" and cfg.model.use_mask and cfg.recipe.chunk_size == 3
+    out = train(cfg)
+    assert out["step"] == 1 and torch.isfinite(torch.tensor(out["history"])).all()
+
+
+def test_latent_cache_matches_on_the_fly_encoding(data, tmp_path):
+    from drnwm.data.latent_cache import encode_dataset
+    from drnwm.tokenizers import build_tokenizer
+
+    cache = encode_dataset(data, build_tokenizer({"name": "pixel", "space_to_depth": 2}), out=tmp_path / "lat",
+                           progress=False)
+    over = {"train.steps": 2, "train.ckpt_every": 2}
+    a = train(load_config(CDIT_CFG, tiny_overrides(data, tmp_path / "a", **over)))
+    b = train(load_config(CDIT_CFG, tiny_overrides(data, tmp_path / "b", **over, **{"data.latent_cache": cache})))
+    assert a["history"] == pytest.approx(b["history"], rel=1e-5)
+
+
+def test_acdit_with_a_mask_cache(data, base_ckpt, tmp_path):
+    from drnwm.masks.cache import build_cache
+    from drnwm.masks.epipolar import MaskConfig
+
+    cache = build_cache(data, tmp_path / "masks", source="poses", cfg=MaskConfig(image_size=(16, 16), grid=(4, 4)),
+                        workers=1, progress=False)
+    cfg = load_config(ACDIT_CFG, tiny_overrides(data, tmp_path / "run", **{
+        "recipe.init": base_ckpt, "masks.source": "cache", "masks.cache": cache, "train.steps": 1,
+        "recipe.chunk_fraction": 1.0}))
+    assert train(cfg)["step"] == 1
+
+
+def test_export_writes_loadable_ema_weights(data, base_ckpt, tmp_path):
+    from drnwm.models import from_pretrained
+
+    out = export_checkpoint(base_ckpt, tmp_path / "export", dtype="fp16")
+    from safetensors.torch import load_file
+
+    stored = load_file(str(out / "model.safetensors"))
+    assert {v.dtype for v in stored.values()} == {torch.float16}
+    model, config = from_pretrained(out)
+    ck = load_checkpoint(base_ckpt)
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(v.float(), ck["ema"][k].half().float())
+    assert config["dataset"]["image_size"] == 16 and config["dataset"]["camera"] is not None
+    assert config["tokenizer"] == {"name": "pixel", "space_to_depth": 2}
+    assert config["diffusion"]["num_timesteps"] == 1000 and config["training"]["step"] == 2
+    json.dumps(config)  # plain data
+
+
+def test_cli_export_of_an_acdit_run(data, base_ckpt, tmp_path):
+    from typer.testing import CliRunner
+
+    from drnwm.cli import build_app
+    from drnwm.models import ACDiT, from_pretrained
+
+    run = tmp_path / "run"
+    train(load_config(ACDIT_CFG, tiny_overrides(data, run, **{"recipe.init": base_ckpt, "train.steps": 1})))
+    res = CliRunner().invoke(build_app(), ["train", "export", str(run / "checkpoint.pt"), str(tmp_path / "out"),
+                                           "--dtype", "bf16"])
+    assert res.exit_code == 0, res.output
+    model, config = from_pretrained(tmp_path / "out")
+    assert isinstance(model, ACDiT) and config["recipe"] == "acdit" and config["training"]["dtype"] == "bf16"
+    assert config["masks"]["source"] == "poses" and config["model"]["chunk_size"] == 3
+
+
+def test_grad_checkpointing_and_accumulation_keep_the_losses(data, tmp_path):
+    over = {"train.steps": 2, "train.ckpt_every": 2}
+    a = train(load_config(CDIT_CFG, tiny_overrides(data, tmp_path / "a", **over)))
+    b = train(load_config(CDIT_CFG, tiny_overrides(data, tmp_path / "b", **over, **{
+        "train.grad_checkpointing": "true", "train.grad_accum": 2})))
+    assert a["history"] == pytest.approx(b["history"], rel=1e-5)
+    wa, wb = load_checkpoint(tmp_path / "a" / "checkpoint.pt")["model"], load_checkpoint(tmp_path / "b" / "checkpoint.pt")["model"]
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], rtol=1e-4, atol=1e-6)
+
+
+def test_new_params_lr_mult_gives_the_new_modules_their_own_lr(data, base_ckpt, tmp_path):
+    from drnwm.models import ACDiT, ACDiTConfig, CDiTConfig
+
+    cfg = load_config(ACDIT_CFG, tiny_overrides(data, tmp_path / "run", **{
+        "recipe.init": base_ckpt, "train.steps": 1, "optim.new_params_lr_mult": 10}))
+    train(cfg)
+    ck = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    old, new = ck["optim"]["param_groups"]
+    assert new["lr"] == pytest.approx(10 * old["lr"])
+    model = ACDiT(ACDiTConfig(cdit=CDiTConfig.from_dict(ck["dataset_meta"]["model"]["config"]["cdit"])))
+    assert len(new["params"]) == len(model.new_parameters()) > 0

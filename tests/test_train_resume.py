@@ -1,0 +1,68 @@
+"""Exact resume: a run killed with SIGKILL after a checkpoint and resumed ends with the same
+per-step losses and bit-identical weights, EMA and optimiser state as an uninterrupted run."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+
+import torch
+from test_train_common import PY, REPO, tiny_dataset, tiny_overrides
+
+from drnwm.train import load_config, train
+from drnwm.train.checkpoint import load_checkpoint
+
+STEPS, EVERY = 16, 4
+CFG = str(REPO / "configs" / "synthetic-tiny-cdit.yaml")
+
+
+def _assert_same_state(a: dict, b: dict) -> None:
+    for key in ("model", "ema"):
+        assert a[key].keys() == b[key].keys()
+        for k in a[key]:
+            assert torch.equal(a[key][k], b[key][k]), f"{key}.{k} differs"
+    sa, sb = a["optim"]["state"], b["optim"]["state"]
+    assert sa.keys() == sb.keys()
+    for i in sa:
+        for k in sa[i]:
+            assert torch.equal(sa[i][k], sb[i][k]), f"optim state {i}.{k} differs"
+
+
+def test_sigkill_then_resume_is_bit_exact(tmp_path):
+    data = tiny_dataset(tmp_path / "ds")
+    common = dict(**{"train.steps": STEPS, "train.ckpt_every": EVERY, "recipe.name": "cdit"})
+    ref = tmp_path / "ref"
+    train(load_config(CFG, tiny_overrides(data, ref, **common)))  # uninterrupted reference
+
+    run = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([PY, "-m", "drnwm.cli", "train", "--config", CFG, *tiny_overrides(data, run, **common)], cwd=REPO,
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = run / "checkpoint.pt"
+    deadline = time.time() + 240
+    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
+    os.kill(proc.pid, signal.SIGKILL)  # right after the first checkpoint landed, mid-training
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    killed_at = load_checkpoint(ckpt)["step"]
+    assert 0 < killed_at < STEPS
+
+    train(load_config(CFG, tiny_overrides(data, run, **common)), resume=True)
+    a, b = load_checkpoint(ref / "checkpoint.pt"), load_checkpoint(ckpt)
+    assert a["step"] == b["step"] == STEPS
+    assert a["history"] == b["history"]  # every step's loss, bit for bit
+    _assert_same_state(a, b)
+    # the log was cut back to the checkpoint and continued: one line per step, no duplicates
+    steps = [int(line.split('"step": ')[1].split(",")[0]) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == list(range(1, STEPS + 1))
+
+
+def test_resume_of_a_finished_run_is_a_no_op(tmp_path):
+    data = tiny_dataset(tmp_path / "ds", n_traj=2)
+    cfg = load_config(None, tiny_overrides(data, tmp_path / "run", **{"train.steps": 2, "train.ckpt_every": 2}))
+    first = train(cfg)
+    again = train(cfg, resume=True)
+    assert again["step"] == 2 and again["history"] == first["history"]
