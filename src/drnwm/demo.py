@@ -1,0 +1,148 @@
+"""`drnwm demo --out DIR` (what `make demo` runs): the whole pipeline on the synthetic world.
+
+1. Render a small held-out split of the synthetic world the shipped checkpoints were trained on
+   (same world seed, new trajectories).
+2. Load the shipped tiny checkpoints (src/drnwm/assets/checkpoints/): the NWM baseline
+   (`synthetic-tiny-cdit-equal-compute`, a CDiT with the cdit recipe, autoregressive rollout) and
+   DR-NWM (`synthetic-tiny-acdit`, the same CDiT fine-tuned with the acdit recipe, anchor-guided
+   rollout). Without them (or with --random-weights) random-weight tiny models stand in, so the
+   pipeline still runs end to end; the report then says so in its title.
+3. Evaluate every metric that runs offline (PSNR, SSIM, FID, ED, SE, GT reprojection error;
+   LPIPS / DreamSim / MEt3R only with local weights) over sampling seeds.
+4. Write report.md + a self-contained report.html (tables, metric-vs-horizon plots, strips).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from drnwm.errors import ConfigError
+
+CHECKPOINTS = Path(__file__).resolve().parent / "assets" / "checkpoints"
+BASELINE = "synthetic-tiny-cdit-equal-compute"
+OURS = "synthetic-tiny-acdit"
+
+
+def _checkpoint_world(ckpt: Path) -> dict:
+    """World settings recorded with a shipped checkpoint (data section), if any."""
+    import json
+
+    try:
+        cfg = json.loads((ckpt / "config.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    found = {}
+
+    def walk(d):
+        if isinstance(d, dict):
+            for k, v in d.items():
+                if k in ("world_seed", "image_size") and k not in found and v is not None:
+                    found[k] = v
+                walk(v)
+
+    walk(cfg)
+    return found
+
+
+def make_random_checkpoints(out: Path, image_size: int = 64, space_to_depth: int = 4) -> tuple[Path, Path]:
+    """Random-weight tiny CDiT and AC-DiT folders (pipeline checks when no trained weights exist)."""
+    import torch
+
+    from drnwm.models import ACDiT, ACDiTConfig, CDiT, cdit_config, save_pretrained
+
+    torch.manual_seed(0)
+    latent = image_size // space_to_depth
+    cfg = cdit_config("CDiT-tiny", input_size=latent, in_channels=3 * space_to_depth ** 2)
+    extra = {"tokenizer": {"name": "pixel", "space_to_depth": space_to_depth}, "image_size": image_size,
+             "note": "RANDOM WEIGHTS (demo pipeline check, not a trained model)"}
+    cdit = CDiT(cfg)
+    a = save_pretrained(cdit, out / "random-cdit", extra)
+    acdit = ACDiT(ACDiTConfig(cdit=cfg))  # new branches at their init (zero gates): a CDiT until trained
+    acdit.load_state_dict(cdit.state_dict(), strict=False)
+    b = save_pretrained(acdit, out / "random-acdit", extra)
+    return Path(a), Path(b)
+
+
+def run_demo(out: str | Path, *, cases: int = 4, seeds=(0, 1), steps: int = 8, horizons=(1, 2, 4, 8, 16),
+             frames: int = 72, image_size: int | None = None, world_seed: int = 0, random_weights: bool = False,
+             ablation: bool = False, progress: bool = True) -> dict:
+    """Run the demo into `out`; returns {"report": html path, "markdown": md path, "runs": [...], ...}."""
+    from drnwm.eval.report import build_report, inference_ablation_table
+    from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
+    from drnwm.world import generate_dataset
+
+    t0 = time.perf_counter()
+    out = Path(out)
+    base, ours = CHECKPOINTS / BASELINE, CHECKPOINTS / OURS
+    trained = base.is_dir() and ours.is_dir() and not random_weights
+    if trained:
+        settings = _checkpoint_world(ours)
+        world_seed = int(settings.get("world_seed", world_seed))
+        size = image_size or settings.get("image_size", 64)
+        size = int(size[0] if isinstance(size, (list, tuple)) else size)
+    else:
+        size = image_size or 64
+        base, ours = make_random_checkpoints(out / "checkpoints", size)
+    max_h = max(horizons)
+    frames = max(frames, int(round(max_h * 4)) + 5)
+    data = out / "data"
+    if not (data / "camera.json").is_file():
+        # New trajectories (seed) in the training world (world_seed): a held-out split.
+        generate_dataset(data, trajectories=max(cases, 1) + 1, frames=frames, size=size, seed=world_seed + 1000,
+                         world_seed=world_seed, test_fraction=0.99, progress=progress)
+    metrics = MetricSet()
+    common = dict(data=str(data), cases=cases, seeds=list(seeds), steps=steps, horizons=list(horizons),
+                  protocols=["rollout"], progress=progress, n_strips=3)
+    runs = [
+        run_eval(EvalConfig(checkpoint=str(base), out=str(out / "runs" / "nwm-ar"), mode="ar",
+                            name="NWM (CDiT, AR)", **common), metrics),
+        run_eval(EvalConfig(checkpoint=str(ours), out=str(out / "runs" / "drnwm-anchor"), mode="anchor",
+                            name="DR-NWM (AC-DiT, anchor)", **common), metrics),
+    ]
+    extra = []
+    if ablation:
+        same = run_eval(EvalConfig(checkpoint=str(ours), out=str(out / "runs" / "acdit-ar"), mode="ar",
+                                   name="AC-DiT, AR", **common), metrics)
+        extra.append(inference_ablation_table([same, runs[1]]))
+    kind = "shipped tiny checkpoints" if trained else "RANDOM-WEIGHT tiny models (no trained checkpoints found)"
+    intro = (f"Synthetic world (world seed {world_seed}), held-out trajectories, {size}x{size} px; "
+             f"{kind}; {len(seeds)} sampling seeds, "
+             f"{runs[0]['protocols']['rollout']['n_cases']} cases, DDIM {steps} steps. "
+             f"Gain (%) compares DR-NWM with the NWM baseline.")
+    rep = build_report(runs, out / "report", title="drnwm demo: NWM vs DR-NWM on the synthetic world",
+                       extra_tables=extra, intro=intro)
+    return {"report": rep["html"], "markdown": rep["markdown"], "runs": runs, "trained": trained,
+            "plots": rep["plots"], "strips": rep["strips"], "tables": rep["tables"],
+            "wall_s": time.perf_counter() - t0}
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("demo")
+    def demo_cmd(
+        out: Path = typer.Option(Path("outputs/demo"), "--out", help="output folder"),
+        cases: int = typer.Option(4, "--cases", help="test cases"),
+        seeds: str = typer.Option("0,1", "--seeds", help="sampling seeds"),
+        steps: int = typer.Option(8, "--steps", help="DDIM steps"),
+        horizons: str = typer.Option("1,2,4,8,16", "--horizons", help="seconds"),
+        random_weights: bool = typer.Option(False, "--random-weights", help="use random-weight models"),
+        ablation: bool = typer.Option(False, "--ablation/--no-ablation",
+                                      help="also Table 5 (AC-DiT with AR rollout; adds a third run)"),
+    ) -> None:
+        """Generate a held-out synthetic split, run NWM vs DR-NWM, write an HTML + Markdown report."""
+        from drnwm.eval.cli import parse_list
+
+        s = parse_list(seeds, int)
+        if not s:
+            raise ConfigError("--seeds needs at least one seed")
+        res = run_demo(out, cases=cases, seeds=s, steps=steps, horizons=parse_list(horizons),
+                       random_weights=random_weights, ablation=ablation)
+        typer.echo(f"demo finished in {res['wall_s']:.0f} s ({'trained' if res['trained'] else 'random-weight'} models)")
+        typer.echo(f"report: {res['report']}\n        {res['markdown']}")
+
+
+def main(out: Optional[str] = None) -> None:  # pragma: no cover - convenience
+    print(run_demo(out or "outputs/demo")["report"])

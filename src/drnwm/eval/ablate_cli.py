@@ -1,0 +1,38 @@
+"""`drnwm ablate --checkpoint ACDIT --data DIR --out DIR`: the paper's Tables 5 and 6."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("ablate")
+    def ablate_cmd(
+        checkpoint: str = typer.Option(..., "--checkpoint", help="AC-DiT checkpoint folder"),
+        data: Path = typer.Option(..., "--data", help="dataset folder"),
+        out: Path = typer.Option(..., "--out", help="output folder"),
+        tables: str = typer.Option("5,6", "--tables", help="which tables: 5, 6 or 5,6"),
+        cases: Optional[int] = typer.Option(None, "--cases", help="first N cases of the rollout index"),
+        seeds: str = typer.Option("0,1,2", "--seeds"),
+        steps: int = typer.Option(50, "--steps"),
+        sampler: str = typer.Option("ddim", "--sampler"),
+        horizons: str = typer.Option("1,2,4,8,16", "--horizons", help="seconds"),
+        intervals: str = typer.Option("4,3,2", "--intervals", help="anchor intervals in frames (Int. = I - 1)"),
+        lpips_backbone: Optional[str] = typer.Option(None, "--lpips-backbone"),
+        device: str = typer.Option("cpu", "--device"),
+    ) -> None:
+        """Table 5 (AR vs anchor inference, same model) and Table 6 (future / mask / chunk on-off)."""
+        from drnwm.eval.ablate import run_ablation
+        from drnwm.eval.cli import parse_list
+
+        res = run_ablation(checkpoint, str(data), out, tables=tuple(parse_list(tables, str)), cases=cases,
+                           seeds=parse_list(seeds, int), steps=steps, sampler=sampler,
+                           horizons=parse_list(horizons), intervals=tuple(parse_list(intervals, int)),
+                           default_interval=parse_list(intervals, int)[0], lpips_backbone=lpips_backbone,
+                           device=device)
+        for t in res["tables"]:
+            typer.echo(t.markdown())
+        typer.echo(f"report: {res['report']}")

@@ -1,0 +1,88 @@
+"""`drnwm eval --checkpoint CKPT --data DIR ...` (run + report) and `drnwm eval compare RUN ...`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from drnwm.errors import ConfigError
+
+
+def parse_list(text: str, kind=float) -> list:
+    try:
+        return [kind(x) for x in str(text).replace(" ", "").split(",") if x != ""]
+    except ValueError as e:
+        raise ConfigError(f"cannot read the list {text!r} ({e})") from e
+
+
+def parse_protocols(text: str) -> list[str]:
+    items = parse_list(text, str)
+    if "all" in items:
+        return ["time", "rollout", "planning"]
+    return items
+
+
+def register(app: typer.Typer) -> None:
+    @app.callback(invoke_without_command=True)
+    def eval_cmd(
+        ctx: typer.Context,
+        checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="checkpoint folder (model.safetensors + config.json), 'oracle' or 'copy-last'"),
+        data: Optional[Path] = typer.Option(None, "--data", help="dataset folder (GNM layout)"),
+        protocol: str = typer.Option("rollout", "--protocol", help="time | rollout | planning | all (comma-separated ok)"),
+        mode: str = typer.Option("ar", "--mode", help="ar (NWM autoregressive) | anchor (DR-NWM anchor-guided)"),
+        out: Optional[Path] = typer.Option(None, "--out", help="output folder (results.json, tables, plots, report)"),
+        cases: Optional[int] = typer.Option(None, "--cases", help="use the first N cases of the index"),
+        seeds: str = typer.Option("0,1,2", "--seeds", help="sampling seeds, e.g. 0,1,2"),
+        steps: int = typer.Option(50, "--steps", help="sampler steps"),
+        sampler: str = typer.Option("ddim", "--sampler", help="ddim | ddpm"),
+        horizons: str = typer.Option("1,2,4,8,16", "--horizons", help="horizons in seconds"),
+        interval: int = typer.Option(4, "--interval", help="anchor interval in frames (anchor mode)"),
+        chunk_context: str = typer.Option("rolling", "--chunk-context", help="rolling (paper) | anchors"),
+        name: Optional[str] = typer.Option(None, "--name", help="method name in tables"),
+        lpips_backbone: Optional[str] = typer.Option(None, "--lpips-backbone", help="AlexNet weights file (else $DRNWM_LPIPS_BACKBONE)"),
+        dreamsim_dir: Optional[str] = typer.Option(None, "--dreamsim-dir", help="DreamSim weights folder (else $DRNWM_DREAMSIM_DIR)"),
+        fid: bool = typer.Option(True, "--fid/--no-fid", help="compute FID"),
+        geometric: bool = typer.Option(True, "--geometric/--no-geometric", help="compute ED / SE / GT-RE"),
+        device: str = typer.Option("cpu", "--device"),
+    ) -> None:
+        """Evaluate a world model on NWM's protocols; write results.json and a report."""
+        if ctx.invoked_subcommand is not None:
+            return
+        if not checkpoint or data is None or out is None:
+            raise ConfigError("drnwm eval needs --checkpoint, --data and --out (or use `drnwm eval compare`)")
+        from drnwm.eval.report import build_report
+        from drnwm.eval.runner import EvalConfig, run_eval
+
+        cfg = EvalConfig(checkpoint=checkpoint, data=str(data), out=str(out), protocols=parse_protocols(protocol),
+                         mode=mode, cases=cases, seeds=parse_list(seeds, int), steps=steps, sampler=sampler,
+                         horizons=parse_list(horizons), interval=interval, chunk_context=chunk_context, name=name,
+                         lpips_backbone=lpips_backbone, dreamsim_dir=dreamsim_dir, fid=fid, geometric=geometric,
+                         device=device)
+        res = run_eval(cfg)
+        rep = build_report([res], out / "report", title=f"drnwm eval: {res['name']}")
+        typer.echo(f"results: {out / 'results.json'}\nreport:  {rep['html']}")
+
+    @app.command("compare")
+    def compare_cmd(
+        runs: List[Path] = typer.Argument(..., help="run folders (or results.json files); the first is the baseline"),
+        out: Path = typer.Option(..., "--out", help="report folder"),
+        names: Optional[str] = typer.Option(None, "--names", help="comma-separated names overriding the runs'"),
+        title: str = typer.Option("drnwm comparison", "--title"),
+        table5: bool = typer.Option(False, "--table5", help="also lay the runs out as Table 5 (AR vs anchor, same model)"),
+    ) -> None:
+        """Side-by-side tables (Gain (%) = last run vs the first), plots and strips from saved runs."""
+        from drnwm.eval.report import build_report, inference_ablation_table
+        from drnwm.eval.results import load_results
+
+        loaded = [load_results(r) for r in runs]
+        if names:
+            new = parse_list(names, str)
+            if len(new) != len(loaded):
+                raise ConfigError(f"--names has {len(new)} names for {len(loaded)} runs")
+            for r, n in zip(loaded, new):
+                r["name"] = n
+        extra = [inference_ablation_table(loaded)] if table5 else []
+        rep = build_report(loaded, out, title=title, extra_tables=extra)
+        typer.echo(f"report: {rep['html']}\n        {rep['markdown']}")

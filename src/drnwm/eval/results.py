@@ -1,0 +1,94 @@
+"""The results file of one evaluation run (`results.json`) and the aggregation of seeds.
+
+Schema `drnwm-eval/1` (plain JSON):
+
+    {"schema": "drnwm-eval/1", "name": "NWM (AR)", "config": {...how it was made...},
+     "horizons": [1, 2, 4, 8, 16],                       # seconds
+     "protocols": {
+        "rollout": {"perceptual": {"1": {"lpips": M, "fid": M, ...}, ...},
+                    "geometric":  {"1": {"ed": M, "se": M, "gt_reproj": M}, ...},
+                    "met3r":      {"1": M, ...}},
+        "time":    {...same layout...},
+        "planning": {"ate": M, "fde": M, "rpe": M, "lpips": M}},
+     "unavailable": {"lpips": "reason", ...},
+     "notes": [...], "wall_s": seconds}
+
+M is {"mean", "std", "per_seed": [...], "n"} (std over sampling seeds, ddof 0; n = frames or
+cases per seed) or {"unavailable": reason}.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from drnwm.errors import DataError
+from drnwm.utils.io import atomic_write_json
+
+SCHEMA = "drnwm-eval/1"
+
+# name -> (label, lower is better)
+METRICS = {
+    "lpips": ("LPIPS", True), "dreamsim": ("DreamSim", True), "fid": ("FID", True),
+    "psnr": ("PSNR", False), "ssim": ("SSIM", False),
+    "ed": ("ED", True), "se": ("SE", True), "gt_reproj": ("GT-RE (px)", True),
+    "met3r": ("MEt3R", True),
+    "ate": ("ATE", True), "fde": ("FDE", True), "rpe": ("RPE", True),
+}
+
+
+def aggregate(per_seed: list[float], n: int) -> dict:
+    """Mean and spread over seeds of one metric (NaN seeds are dropped)."""
+    vals = [float(v) for v in per_seed]
+    finite = [v for v in vals if math.isfinite(v)]
+    if not finite:
+        return {"mean": math.nan, "std": math.nan, "per_seed": vals, "n": int(n)}
+    return {"mean": float(np.mean(finite)), "std": float(np.std(finite)), "per_seed": vals, "n": int(n)}
+
+
+def unavailable(reason: str) -> dict:
+    return {"unavailable": reason}
+
+
+def is_number(m) -> bool:
+    return isinstance(m, dict) and "mean" in m and m["mean"] is not None and math.isfinite(m["mean"])
+
+
+def _clean(obj):
+    """NaN/inf -> None so the file is strict JSON."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return _clean(obj.item())
+    return obj
+
+
+def save_results(path: str | os.PathLike, results: dict) -> None:
+    results = dict(results)
+    results.setdefault("schema", SCHEMA)
+    atomic_write_json(path, _clean(results))
+
+
+def load_results(path: str | os.PathLike) -> dict:
+    """A results.json file, or a run folder holding one."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "results.json"
+    if not p.is_file():
+        raise DataError(f"{path}: no results.json (run `drnwm eval` first)")
+    try:
+        data = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise DataError(f"{p}: not valid JSON ({e})") from e
+    if not isinstance(data, dict) or data.get("schema") != SCHEMA:
+        raise DataError(f"{p}: not a drnwm eval results file (schema {data.get('schema') if isinstance(data, dict) else None!r})")
+    data["_path"] = str(p)
+    return data

@@ -1,0 +1,423 @@
+"""`drnwm eval`: run NWM's evaluation protocols with a world model and write results.json.
+
+Protocols (the dataset's `splits/test/{time,rollout,navigation_eval}.pkl`; for a synthetic-world
+folder they are generated with `drnwm.data.index.make_index` when missing):
+- rollout: from each case's 4 observations, roll out to the longest horizon with the chosen mode
+  (`ar` = NWM's autoregressive rollout, `anchor` = DR-NWM's anchor-guided rollout) and score the
+  frames at 1/2/4/8/16 s.
+- time: one-shot prediction of the frame h seconds ahead directly from the observations (the
+  mode does not matter: every target is one jump).
+- planning: CEM planning with the world model (`drnwm.planning`), ATE / FDE / RPE.
+Per sampling seed every metric is computed over all cases; results report mean and std over seeds.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from drnwm.errors import ConfigError, DataError
+from drnwm.eval import drift
+from drnwm.eval.perceptual import (DreamSimMetric, InceptionFeatures, LPIPSMetric, Unavailable, frechet_distance,
+                                   psnr, ssim, try_build)
+from drnwm.eval.results import SCHEMA, aggregate, save_results, unavailable
+
+PROTOCOL_INDEX = {"rollout": "rollout", "time": "time", "planning": "navigation_eval"}
+
+
+@dataclass
+class EvalConfig:
+    checkpoint: str  # checkpoint folder (save_pretrained layout) or "oracle"
+    data: str
+    out: str
+    protocols: list[str] = field(default_factory=lambda: ["rollout"])
+    mode: str = "ar"
+    cases: int | None = None
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    steps: int = 50
+    sampler: str = "ddim"
+    horizons: list[float] = field(default_factory=lambda: [1, 2, 4, 8, 16])
+    interval: int = 4
+    chunk_context: str = "rolling"
+    name: str | None = None
+    lpips_backbone: str | None = None
+    lpips_random: bool = False  # tests only: LPIPS with a random backbone (not LPIPS)
+    dreamsim_dir: str | None = None
+    fid: bool = True
+    geometric: bool = True
+    n_strips: int = 3
+    device: str = "cpu"
+    max_batch: int | None = None
+    # AC-DiT component switches at inference (Table 6); None = as trained.
+    use_future: bool | None = None
+    use_mask: bool | None = None
+    use_chunk_attn: bool | None = None
+    progress: bool = True
+
+
+class MetricSet:
+    """The metrics that can run here, built once (weights loaded once) and shared across runs."""
+
+    def __init__(self, lpips_backbone=None, lpips_random=False, dreamsim_dir=None, fid=True, device="cpu"):
+        self.lpips = try_build(LPIPSMetric, lpips_backbone, random_backbone=lpips_random, device=device)
+        self.dreamsim = try_build(DreamSimMetric, dreamsim_dir, device=device)
+        self.inception = try_build(InceptionFeatures, device=device) if fid else Unavailable("disabled (--no-fid)")
+        self.met3r = Unavailable(_met3r_reason())
+        self._gt_feats: dict = {}
+
+    def unavailable(self) -> dict[str, str]:
+        out = {}
+        for name in ("lpips", "dreamsim", "met3r"):
+            m = getattr(self, name)
+            if isinstance(m, Unavailable):
+                out[name] = m.reason
+        if isinstance(self.inception, Unavailable):
+            out["fid"] = self.inception.reason
+        if isinstance(self.lpips, LPIPSMetric) and self.lpips.random_backbone:
+            out["lpips_note"] = "LPIPS computed with a RANDOM AlexNet backbone (pipeline test, not LPIPS)"
+        return out
+
+    def per_frame(self, pred: torch.Tensor, gt: torch.Tensor) -> dict[str, np.ndarray]:
+        out = {"psnr": psnr(pred, gt).numpy(), "ssim": ssim(pred, gt).numpy()}
+        if not isinstance(self.lpips, Unavailable):
+            out["lpips"] = self.lpips(pred, gt).numpy()
+        if not isinstance(self.dreamsim, Unavailable):
+            out["dreamsim"] = self.dreamsim(pred, gt).numpy()
+        return out
+
+    def fid(self, pred: torch.Tensor, gt: torch.Tensor, gt_key=None) -> float:
+        if isinstance(self.inception, Unavailable) or pred.shape[0] < 2:
+            return math.nan
+        if gt_key is not None and gt_key in self._gt_feats:
+            fg = self._gt_feats[gt_key]
+        else:
+            fg = self.inception(gt)
+            if gt_key is not None:
+                self._gt_feats[gt_key] = fg
+        return frechet_distance(self.inception(pred), fg)
+
+
+def _met3r_reason() -> str:
+    import importlib.util
+
+    if importlib.util.find_spec("met3r") is None:
+        return ("MEt3R needs the `met3r` package and DUSt3R weights (pip install met3r per its README, "
+                "weights from a local folder); not installed here")
+    return "MEt3R package found but no local DUSt3R weights adapter is configured in this build"
+
+
+# --------------------------------------------------------------------------- setup
+
+
+def ensure_index(root: Path, protocol: str, n: int | None, seed: int = 0) -> Path:
+    """splits/test/<protocol>.pkl; generated for a synthetic-world folder when missing."""
+    from drnwm.data.index import default_index_path, get_protocol, make_index, write_index
+
+    proto = "navigation" if protocol == "planning" else protocol
+    path = default_index_path(root, proto)
+    if path.is_file():
+        return path
+    if not (root / "world.json").is_file():
+        raise DataError(f"{path} is missing; real datasets need NWM's index files "
+                        "(copy them from NWM's splits or run `drnwm data make-index`)")
+    write_index(path, make_index(root, proto, n=max(n or get_protocol(proto).default_n, 1), seed=seed))
+    return path
+
+
+class CopyLastWorldModel:
+    """Trivial baseline: every predicted frame is the last conditioning frame (no motion at all).
+    A learned model that scores worse than this has not learned to predict yet."""
+
+    supports_future = False
+    max_batch = None
+
+    def __init__(self, image_size):
+        self.image_size = tuple(image_size)
+        self.notes = ["copy-last: every prediction = the last conditioning frame"]
+
+    def generate(self, requests, generator=None):
+        return [r.context[-1:].expand(r.num_targets, *r.context.shape[1:]).clone() for r in requests]
+
+
+def load_world_model(cfg: EvalConfig, dataset, camera):
+    """The world model named by cfg.checkpoint ('oracle', 'copy-last' or a checkpoint folder)."""
+    if cfg.checkpoint == "copy-last":
+        return CopyLastWorldModel((dataset.image_size, dataset.image_size))
+    if cfg.checkpoint == "oracle":
+        from drnwm.rollout.oracle import OracleWorldModel
+
+        return OracleWorldModel.from_dir(dataset.root, dataset.image_size)
+    from drnwm.rollout.model import ModelWorldModel
+
+    path = Path(cfg.checkpoint)
+    wm = ModelWorldModel.from_pretrained(path, sampler=cfg.sampler, steps=cfg.steps, device=cfg.device,
+                                         spacing=dataset.config.metric_waypoint_spacing, camera=camera,
+                                         image_size=dataset.image_size, max_batch=cfg.max_batch,
+                                         use_masks=cfg.use_mask)
+    apply_switches(wm, cfg)
+    return wm
+
+
+def apply_switches(wm, cfg: EvalConfig) -> None:
+    """Inference-time component switches of an AC-DiT (Table 6 ablation), applied to the model's
+    (frozen) ACDiTConfig and to the world model's own flags."""
+    import dataclasses
+
+    if not getattr(wm, "is_acdit", False):
+        if any(v is not None for v in (cfg.use_future, cfg.use_chunk_attn)):
+            wm.notes.append("component switches ignored: the model is a CDiT")
+        return
+    ac = wm.model.ac_cfg
+    ac = dataclasses.replace(
+        ac, use_future=ac.use_future if cfg.use_future is None else (ac.use_future and cfg.use_future),
+        use_mask=ac.use_mask if cfg.use_mask is None else (ac.use_mask and cfg.use_mask),
+        use_chunk_attn=ac.use_chunk_attn if cfg.use_chunk_attn is None else (ac.use_chunk_attn and cfg.use_chunk_attn))
+    wm.model.ac_cfg = ac
+    wm.supports_future = bool(ac.use_future)
+    # The world model reads its mask flag from the model's config at construction; set it from the
+    # AC-DiT config here so "as trained" really uses the masks when a camera is known.
+    masks_ok = wm.camera is not None
+    try:
+        from drnwm.masks import build_triplet_masks  # noqa: F401
+    except ImportError:
+        masks_ok = False
+    wm.use_masks = bool(ac.use_mask and ac.use_future and masks_ok)
+    for flag, label in ((ac.use_future, "future anchor"), (ac.use_mask, "epipolar masks"),
+                        (ac.use_chunk_attn, "chunk attention")):
+        if not flag:
+            wm.notes.append(f"ablation: {label} off")
+    wm.notes.append(f"AC-DiT at inference: future={ac.use_future}, masks={wm.use_masks}, chunk={ac.use_chunk_attn}")
+
+
+def _to_u8(x: torch.Tensor) -> np.ndarray:
+    return ((x.float().clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).movedim(-3, -1).cpu().numpy()
+
+
+class _GroundTruthGeometry:
+    """True depth of the synthetic world at any pose (cached), or None for real datasets."""
+
+    def __init__(self, root: Path, camera):
+        self.world = None
+        self.camera = camera
+        self._cache: dict = {}
+        self.reason = "ground-truth geometry needs a synthetic-world dataset (world.json + camera)"
+        if camera is not None and (root / "world.json").is_file():
+            try:
+                from drnwm.world import World
+
+                self.world = World.load(root)
+                self.reason = ""
+            except Exception as e:  # noqa: BLE001 - reported, never fatal
+                self.reason = f"could not load the synthetic world: {e}"
+
+    def depth(self, pose: torch.Tensor) -> torch.Tensor:
+        key = tuple(round(float(v), 9) for v in pose)
+        if key not in self._cache:
+            _, d = self.world.render(pose.double().numpy(), self.camera)
+            self._cache[key] = torch.from_numpy(np.asarray(d, dtype=np.float32))
+        return self._cache[key]
+
+
+# --------------------------------------------------------------------------- protocols
+
+
+def _time_schedule(horizons: list[int], num_context: int):
+    from drnwm.rollout.schedule import ModelCall, RequestSpec, Schedule
+
+    obs = list(range(-num_context + 1, 1))
+    sched = Schedule("time", max(horizons), num_context,
+                     [ModelCall("anchor", [RequestSpec([h], list(obs), None) for h in horizons])])
+    sched.validate()
+    return sched
+
+
+def _score_horizons(results_per_seed, cases, h_frames, h_secs, metrics: MetricSet, gtg, camera, cfg, tag):
+    """-> (perceptual {h: {metric: M}}, geometric {h: {metric: M}})."""
+    perceptual, geometric = {}, {}
+    matcher = None
+    for hf, hs in zip(h_frames, h_secs):
+        per_seed: dict[str, list[float]] = {}
+        n_frames = len(cases)
+        gt = torch.stack([c.gt_frames[hf - 1] for c in cases])
+        for seed_i, results in enumerate(results_per_seed):
+            pred = torch.stack([r.frame(hf) for r in results])
+            for k, v in metrics.per_frame(pred, gt).items():
+                per_seed.setdefault(k, []).append(float(np.nanmean(v)))
+            if not isinstance(metrics.inception, Unavailable):
+                per_seed.setdefault("fid", []).append(metrics.fid(pred, gt, gt_key=(tag, hf)))
+            if cfg.geometric and camera is not None:
+                if matcher is None:
+                    from drnwm.matching.sift import SiftMatcher
+
+                    matcher = SiftMatcher()
+                eds, ses, res = [], [], []
+                for c, p in zip(cases, pred):
+                    mt = drift.match_upscaled(matcher, c.context[-1], p)
+                    e = drift.epipolar_errors(c.context[-1], p, c.pose_at(0), c.pose_at(hf), camera, matches=mt)
+                    eds.append(e["ed"])
+                    ses.append(e["se"])
+                    if gtg.world is not None:
+                        g = drift.gt_reprojection_error(c.context[-1], gtg.depth(c.pose_at(0)), p, c.pose_at(0),
+                                                        c.pose_at(hf), camera, gtg.depth(c.pose_at(hf)), matches=mt)
+                        res.append(g["gt_reproj"])
+                per_seed.setdefault("ed", []).append(drift.nanmean(eds))
+                per_seed.setdefault("se", []).append(drift.nanmean(ses))
+                if gtg.world is not None:
+                    per_seed.setdefault("gt_reproj", []).append(drift.nanmean(res))
+        key = f"{hs:g}"
+        perceptual[key] = {k: aggregate(v, n_frames) for k, v in per_seed.items() if k not in ("ed", "se", "gt_reproj")}
+        if "fid" in perceptual[key] and n_frames < 2:
+            perceptual[key]["fid"] = unavailable(f"FID needs at least 2 cases per horizon, got {n_frames}")
+        for name in ("lpips", "dreamsim", "fid"):
+            if name not in perceptual[key]:
+                perceptual[key][name] = unavailable(metrics.unavailable().get(name, "not computed"))
+        geo = {k: aggregate(v, n_frames) for k, v in per_seed.items() if k in ("ed", "se", "gt_reproj")}
+        if cfg.geometric and camera is None:
+            geo = {"ed": unavailable("no camera for this dataset"), "se": unavailable("no camera for this dataset")}
+        if cfg.geometric and camera is not None and gtg.world is None:
+            geo["gt_reproj"] = unavailable(gtg.reason)
+        geometric[key] = geo
+    return perceptual, geometric
+
+
+def _strips(results, cases, h_frames, h_secs, n) -> dict:
+    n = min(n, len(cases))
+    if n == 0:
+        return {}
+    return {"obs": np.stack([_to_u8(c.context[-1]) for c in cases[:n]]),
+            "gt": np.stack([_to_u8(torch.stack([c.gt_frames[h - 1] for h in h_frames])) for c in cases[:n]]),
+            "pred": np.stack([_to_u8(torch.stack([r.frame(h) for h in h_frames])) for r in results[:n]]),
+            "horizons": np.asarray(h_secs, dtype=np.float64)}
+
+
+def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None) -> dict:
+    """Run cfg.protocols and write `cfg.out/results.json` (+ strips.npz). Returns the results dict."""
+    from drnwm.data.gnm import GNMDataset
+    from drnwm.rollout.cases import load_cases
+    from drnwm.rollout.rollout import build_schedule, rollout_batch
+
+    t_start = time.perf_counter()
+    if cfg.mode not in ("ar", "anchor"):
+        raise ConfigError(f"--mode must be ar or anchor, got {cfg.mode!r}")
+    for p in cfg.protocols:
+        if p not in PROTOCOL_INDEX:
+            raise ConfigError(f"unknown protocol {p!r}; use time, rollout, planning or all")
+    if not cfg.seeds:
+        raise ConfigError("at least one seed is needed")
+    root = Path(cfg.data)
+    dataset = GNMDataset(root)
+    fps = dataset.config.fps
+    camera = dataset.camera
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = metrics or MetricSet(cfg.lpips_backbone, cfg.lpips_random, cfg.dreamsim_dir, cfg.fid, cfg.device)
+    wm = world_model or load_world_model(cfg, dataset, camera)
+    gtg = _GroundTruthGeometry(root, camera)
+    h_secs = [float(h) for h in cfg.horizons]
+    h_frames = [int(round(h * fps)) for h in h_secs]
+    if any(h < 1 for h in h_frames):
+        raise ConfigError(f"horizons {cfg.horizons} s must each be at least one frame at {fps} fps")
+    name = cfg.name or f"{Path(cfg.checkpoint).name} ({cfg.mode})"
+    results = {"schema": SCHEMA, "name": name, "horizons": h_secs, "protocols": {},
+               "config": {k: v for k, v in asdict(cfg).items() if k not in ("progress",)},
+               "notes": list(getattr(wm, "notes", []))}
+    results["config"]["protocol"] = ",".join(cfg.protocols)
+    strips = {}
+    n_ctx = dataset.config.context_size
+    for protocol in cfg.protocols:
+        if protocol == "planning":
+            results["protocols"]["planning"] = _run_planning(cfg, dataset, wm, metrics)
+            continue
+        ensure_index(root, protocol, cfg.cases)
+        horizon = max(h_frames)
+        cases = load_cases(dataset, horizon, num_context=n_ctx, index=PROTOCOL_INDEX[protocol])
+        if cfg.cases is not None:
+            cases = cases[:cfg.cases]
+        if protocol == "rollout":
+            sched = build_schedule(cfg.mode, horizon, n_ctx, interval=cfg.interval, chunk_context=cfg.chunk_context)
+        else:
+            sched = _time_schedule(h_frames, n_ctx)
+        per_seed = []
+        for seed in tqdm(cfg.seeds, desc=f"{name}: {protocol}", disable=not cfg.progress, unit="seed"):
+            torch.manual_seed(seed)
+            per_seed.append(rollout_batch(wm, cases, sched, seed=seed, generator=torch.Generator().manual_seed(seed)))
+        perceptual, geometric = _score_horizons(per_seed, cases, h_frames, h_secs, metrics, gtg, camera, cfg, protocol)
+        section = {"perceptual": perceptual, "geometric": geometric, "n_cases": len(cases),
+                   "model_wall_s": float(sum(r[0].wall_s for r in per_seed if r))}
+        if protocol == "rollout":
+            section["met3r"] = {f"{h:g}": unavailable(metrics.met3r.reason) for h in h_secs if h in (1.0, 2.0, 4.0)}
+            strips = _strips(per_seed[0], cases, h_frames, h_secs, cfg.n_strips)
+        elif not strips:
+            strips = _strips(per_seed[0], cases, h_frames, h_secs, cfg.n_strips)
+        results["protocols"][protocol] = section
+    results["unavailable"] = metrics.unavailable()
+    results["wall_s"] = time.perf_counter() - t_start
+    if strips:
+        import io
+
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **strips)
+        from drnwm.utils.io import atomic_write_bytes
+
+        atomic_write_bytes(out / "strips.npz", buf.getvalue())
+    save_results(out / "results.json", results)
+    results["_path"] = str(out / "results.json")
+    return results
+
+
+def _run_planning(cfg: EvalConfig, dataset, wm, metrics: MetricSet) -> dict:
+    """CEM planning (drnwm.planning, the paper's preset: 32 samples, 4 s) towards each
+    navigation_eval case's goal image; ATE / FDE / RPE in metres against the recorded path, and
+    LPIPS between the plan's predicted final frame and the goal. Cost: LPIPS when its backbone is
+    available, else pixel MSE (noted)."""
+    import dataclasses
+
+    from drnwm.planning.cem import PRESETS, cem_plan, get_prior
+    from drnwm.planning.costs import pixel_mse
+    from drnwm.planning.metrics import trajectory_metrics
+    from drnwm.rollout.cases import load_cases
+    from drnwm.rollout.rollout import rollout_batch
+
+    ensure_index(dataset.root, "planning", cfg.cases)
+    base = dataclasses.replace(PRESETS["paper"], rollout=cfg.mode)
+    spacing = dataset.config.metric_waypoint_spacing
+    cases = load_cases(dataset, base.horizon, num_context=dataset.config.context_size, index="navigation_eval")
+    if cfg.cases is not None:
+        cases = cases[:cfg.cases]
+    lp = metrics.lpips
+    cost = (lambda p, g: lp(p, g.expand_as(p))) if not isinstance(lp, Unavailable) else pixel_mse
+    prior = get_prior(dataset.config.name, dataset)
+    per_seed = {"ate": [], "fde": [], "rpe": [], "lpips": []}
+    for seed in tqdm(cfg.seeds, desc="planning", disable=not cfg.progress, unit="seed"):
+        pc = dataclasses.replace(base, seed=seed)
+        rows = []
+        for case in cases:
+            goal = case.gt_frames[-1]
+            plan = cem_plan(wm, case, goal, cost, prior, spacing, pc)
+            tm = trajectory_metrics(plan.poses, case.future_poses, spacing)
+            row = {"ate": tm["ate_m"], "fde": tm["fde_m"], "rpe": tm.get("rpe_m", math.nan)}
+            if not isinstance(lp, Unavailable):
+                from dataclasses import replace
+
+                from drnwm.planning.cem import candidate_schedule
+
+                sched = candidate_schedule(pc.rollout, pc.horizon, case.num_context)
+                res = rollout_batch(wm, [replace(case, future_poses=plan.poses, gt_frames=None)], sched, seed=seed)[0]
+                row["lpips"] = float(lp(res.frame(pc.horizon)[None], goal[None])[0])
+            rows.append(row)
+        for k in per_seed:
+            vals = [r[k] for r in rows if k in r]
+            if vals:
+                per_seed[k].append(float(np.nanmean(vals)))
+    out = {k: aggregate(v, len(cases)) for k, v in per_seed.items() if v}
+    if "lpips" not in out:
+        out["lpips"] = unavailable(metrics.unavailable().get("lpips", "not computed"))
+    out["cost"] = "lpips" if not isinstance(lp, Unavailable) else "pixel_mse (LPIPS unavailable)"
+    out["units"] = "metres"
+    return out

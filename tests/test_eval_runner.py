@@ -1,0 +1,117 @@
+"""`drnwm eval` over rollouts on a tiny synthetic world: the oracle against a drifting oracle."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
+
+
+@pytest.fixture(scope="module")
+def world_dir(tmp_path_factory):
+    from drnwm.world import generate_dataset
+
+    root = tmp_path_factory.mktemp("evalworld") / "data"
+    generate_dataset(root, trajectories=3, frames=72, size=48, seed=0, test_fraction=0.67, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def metrics():
+    return MetricSet(lpips_random=True)
+
+
+def _drifting_oracle(root, yaw_per_frame=0.05):
+    """Renders frame t (1..horizon) at the commanded pose turned by t * yaw_per_frame: drift that grows."""
+    from drnwm.rollout.oracle import OracleWorldModel
+
+    base = OracleWorldModel.from_dir(root)
+
+    def render(poses):
+        return base.render_fn(poses)
+
+    class Drift(OracleWorldModel):
+        def generate(self, requests, generator=None):
+            out = []
+            for r in requests:
+                p = r.target_poses.clone()
+                p[:, 2] += torch.tensor([float(k) for k in r.meta["targets"]]) * yaw_per_frame
+                out.append(render(p))
+            return out
+
+    return Drift(render, base.image_size, base.camera)
+
+
+def test_oracle_beats_drifting_oracle(world_dir, metrics, tmp_path):
+    common = dict(data=str(world_dir), seeds=[0, 1], horizons=[1, 2], protocols=["rollout", "time"], progress=False)
+    good = run_eval(EvalConfig(checkpoint="oracle", out=str(tmp_path / "good"), name="oracle", **common), metrics)
+    bad = run_eval(EvalConfig(checkpoint="oracle", out=str(tmp_path / "bad"), name="drift", **common), metrics,
+                   world_model=_drifting_oracle(world_dir))
+    assert (world_dir / "splits" / "test" / "rollout.pkl").is_file()  # generated index
+    saved = json.loads((tmp_path / "good" / "results.json").read_text())
+    assert saved["schema"] == "drnwm-eval/1" and set(saved["protocols"]) == {"rollout", "time"}
+    for proto in ("rollout", "time"):
+        g, b = good["protocols"][proto], bad["protocols"][proto]
+        assert g["n_cases"] == 2
+        for h in ("1", "2"):
+            assert g["perceptual"][h]["psnr"]["mean"] > b["perceptual"][h]["psnr"]["mean"] + 3
+            assert g["perceptual"][h]["lpips"]["mean"] < b["perceptual"][h]["lpips"]["mean"]
+            assert g["perceptual"][h]["fid"]["mean"] < b["perceptual"][h]["fid"]["mean"]
+            assert "unavailable" in g["perceptual"][h]["dreamsim"]
+        ge, be = g["geometric"]["1"]["gt_reproj"]["mean"], b["geometric"]["1"]["gt_reproj"]["mean"]
+        assert ge < 1.5 and (math.isnan(be) or be > 3 * ge)
+    assert good["unavailable"]["lpips_note"].startswith("LPIPS computed with a RANDOM")
+    assert (tmp_path / "good" / "strips.npz").is_file()
+
+
+def test_eval_cli_writes_results_and_report(world_dir, tmp_path):
+    from typer.testing import CliRunner
+
+    from drnwm.cli import build_app
+
+    out = tmp_path / "cli"
+    res = CliRunner().invoke(build_app(), ["eval", "--checkpoint", "oracle", "--data", str(world_dir), "--out", str(out),
+                                           "--seeds", "0", "--horizons", "1", "--no-fid", "--cases", "1"])
+    assert res.exit_code == 0, res.output
+    data = json.loads((out / "results.json").read_text())
+    assert data["protocols"]["rollout"]["n_cases"] == 1
+    assert "disabled" in data["protocols"]["rollout"]["perceptual"]["1"]["fid"]["unavailable"]
+    assert (out / "report" / "report.html").is_file()
+    res = CliRunner().invoke(build_app(), ["eval", "--checkpoint", "oracle", "--data", str(world_dir), "--out",
+                                           str(out), "--mode", "sideways"])
+    assert res.exit_code != 0
+
+
+def test_ablate_builds_tables_5_and_6(world_dir, tmp_path):
+    from drnwm.eval.ablate import VARIANTS, run_ablation
+
+    res = run_ablation("oracle", str(world_dir), tmp_path / "abl", cases=2, seeds=(0,), steps=1, horizons=(1,),
+                       intervals=(4, 2), default_interval=4, metrics=MetricSet(fid=False), progress=False)
+    t5, t6 = res["tables"]
+    assert [r[0] for r in t5.rows] == ["AR", "Ours (anchor)"]
+    assert len(t6.rows) == len(VARIANTS) and t6.header[3:5] == ["SE Int.=3 ↓", "SE Int.=1 ↓"]
+    # the oracle ignores conditioning: every variant gives the same (finite) Sampson error
+    assert len({r[3] for r in t6.rows}) == 1 and t6.rows[0][3] not in ("-", "n/a")
+    assert "Table 6" in res["markdown"].read_text()
+
+
+def test_planning_protocol_with_the_oracle(world_dir, tmp_path):
+    res = run_eval(EvalConfig(checkpoint="oracle", data=str(world_dir), out=str(tmp_path / "plan"), seeds=[0],
+                              cases=1, protocols=["planning"], mode="ar", progress=False), MetricSet(fid=False))
+    p = res["protocols"]["planning"]
+    assert p["cost"] == "pixel_mse (LPIPS unavailable)" and "unavailable" in p["lpips"]
+    for k in ("ate", "fde", "rpe"):
+        assert p[k]["n"] == 1 and 0 <= p[k]["mean"] < 5.0
+
+
+def test_copy_last_baseline_is_worse_than_the_oracle(world_dir, tmp_path):
+    common = dict(data=str(world_dir), seeds=[0], cases=1, horizons=[2], geometric=False, progress=False)
+    m = MetricSet(fid=False)
+    copy = run_eval(EvalConfig(checkpoint="copy-last", out=str(tmp_path / "c"), **common), m)
+    good = run_eval(EvalConfig(checkpoint="oracle", out=str(tmp_path / "o"), **common), m)
+    p = lambda r: r["protocols"]["rollout"]["perceptual"]["2"]["psnr"]["mean"]  # noqa: E731
+    assert p(copy) < p(good) - 3
