@@ -97,3 +97,32 @@ def test_space_timesteps():
     assert space_timesteps(1000, 250)[:3] == [0, 4, 8] and len(space_timesteps(1000, 250)) == 250
     with pytest.raises(ValueError):
         space_timesteps(10, 20)
+
+
+def test_clip_x0_keeps_a_bad_model_in_range():
+    """A model whose eps is wrong drives unclipped DDIM/DDPM far outside the data range; with
+    clip_x0 = 1 (pixel latents) every sample stays in [-1, 1], and clipping never changes the
+    result of a perfect model on in-range data."""
+    from drnwm.diffusion import GaussianDiffusion, make_sampler
+
+    g = torch.Generator().manual_seed(0)
+    noise = torch.randn(2, 3, 8, 8, generator=g)
+    bad = lambda x, t: torch.cat([-3 * x, torch.zeros_like(x)], 1)  # noqa: E731
+    for kind in ("ddim", "ddpm"):
+        free = make_sampler(kind, 10).sample(bad, noise, generator=torch.Generator().manual_seed(1))
+        clipped = make_sampler(kind, 10, clip_x0=1.0).sample(bad, noise, generator=torch.Generator().manual_seed(1))
+        assert free.abs().max() > 2
+        assert clipped.abs().max() <= 1.0 + 1e-5
+    # Perfect model on data in [-0.9, 0.9]: clipping is a no-op for DDIM.
+    d = GaussianDiffusion()
+    x0 = torch.rand(2, 3, 8, 8, generator=g) * 1.8 - 0.9
+    abar = d.alphas_cumprod.float()
+
+    def perfect(x, t):
+        a = abar[t].view(-1, 1, 1, 1)
+        return torch.cat([(x - a.sqrt() * x0) / (1 - a).sqrt(), torch.zeros_like(x)], 1)
+
+    out_free = make_sampler("ddim", 10).sample(perfect, noise)
+    out_clip = make_sampler("ddim", 10, clip_x0=1.0).sample(perfect, noise)
+    torch.testing.assert_close(out_clip, out_free, atol=1e-4, rtol=0)
+    torch.testing.assert_close(out_clip, x0, atol=1e-3, rtol=0)

@@ -6,7 +6,9 @@
 - "ddim": deterministic DDIM (eta = 0) on eps, "trailing" spacing (starts at t = 999), for speed.
 
 `model_fn(x_t, t)` gets x_t of the noise's shape (B, ..., C, H, W) and t (B,) long on the original
-1000-step scale, and returns (B, ..., 2C, H, W). No clipping of x0 (latents are unbounded).
+1000-step scale, and returns (B, ..., 2C, H, W). No clipping of x0 by default (SD-VAE latents are
+unbounded, and NWM's evaluation does not clip); `clip_x0=b` clips the x0 estimate to [-b, b] at
+every step, for tokenizers whose latents are bounded (the pixel tokenizer: b = 1).
 """
 
 from __future__ import annotations
@@ -22,24 +24,26 @@ from drnwm.errors import ConfigError
 ModelFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
-def _scheduler_kwargs(num_train_timesteps: int) -> dict:
+def _scheduler_kwargs(num_train_timesteps: int, clip_x0: float | None = None) -> dict:
+    clip = {"clip_sample": True, "clip_sample_range": float(clip_x0)} if clip_x0 else {"clip_sample": False}
     return dict(num_train_timesteps=num_train_timesteps, beta_start=1e-4, beta_end=0.02, beta_schedule="linear",
-                clip_sample=False, prediction_type="epsilon")
+                prediction_type="epsilon", **clip)
 
 
 class Sampler:
     """Runs a diffusers scheduler's reverse process with a model callable."""
 
-    def __init__(self, kind: str = "ddpm", steps: int = 250, num_train_timesteps: int = 1000):
+    def __init__(self, kind: str = "ddpm", steps: int = 250, num_train_timesteps: int = 1000,
+                 clip_x0: float | None = None):
         from diffusers import DDIMScheduler, DDPMScheduler
 
-        self.kind, self.steps, self.num_train_timesteps = kind, steps, num_train_timesteps
+        self.kind, self.steps, self.num_train_timesteps, self.clip_x0 = kind, steps, num_train_timesteps, clip_x0
+        kwargs = _scheduler_kwargs(num_train_timesteps, clip_x0)
         if kind == "ddpm":
-            self.scheduler = DDPMScheduler(variance_type="learned_range", **_scheduler_kwargs(num_train_timesteps))
+            self.scheduler = DDPMScheduler(variance_type="learned_range", **kwargs)
             self.scheduler.set_timesteps(timesteps=space_timesteps(num_train_timesteps, steps)[::-1])
         elif kind == "ddim":
-            self.scheduler = DDIMScheduler(set_alpha_to_one=True, timestep_spacing="trailing",
-                                           **_scheduler_kwargs(num_train_timesteps))
+            self.scheduler = DDIMScheduler(set_alpha_to_one=True, timestep_spacing="trailing", **kwargs)
             self.scheduler.set_timesteps(steps)
         else:
             raise ConfigError(f"unknown sampler {kind!r}; use 'ddpm' or 'ddim'")
@@ -67,5 +71,6 @@ class Sampler:
         return x
 
 
-def make_sampler(kind: str = "ddpm", steps: int = 250, num_train_timesteps: int = 1000) -> Sampler:
-    return Sampler(kind, steps, num_train_timesteps)
+def make_sampler(kind: str = "ddpm", steps: int = 250, num_train_timesteps: int = 1000,
+                 clip_x0: float | None = None) -> Sampler:
+    return Sampler(kind, steps, num_train_timesteps, clip_x0)

@@ -111,7 +111,10 @@ class ModelWorldModel(WorldModel):
                 image_size = image_size[0]
         if image_size is None:
             raise ConfigError(f"{path}: config.json has no image_size; pass image_size=")
-        smp = make_sampler(sampler, steps)
+        bound = getattr(tokenizer, "latent_bound", None)
+        smp = make_sampler(sampler, steps, clip_x0=bound)
+        if bound:
+            notes.append(f"x0 estimate clipped to [-{bound:g}, {bound:g}] at every step (bounded {tokenizer.name} latents)")
         wm = cls(model, tokenizer, smp, spacing=float(spacing), image_size=(int(image_size), int(image_size)),
                  camera=camera, device=device, max_batch=max_batch, use_masks=use_masks)
         wm.notes = notes + wm.notes

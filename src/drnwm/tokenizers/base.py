@@ -10,6 +10,10 @@ class Tokenizer:
     clipped to [-1, 1]."""
 
     name: str = "base"
+    # Bound on |latent| known a priori (None = unbounded, as SD-VAE latents). Samplers clip their
+    # x0 estimate to it: harmless for a good model, and it stops an under-trained one from
+    # diverging to values no image can have.
+    latent_bound: float | None = None
 
     def encode(self, images: torch.Tensor, sample: bool = False, generator: torch.Generator | None = None) -> torch.Tensor:
         raise NotImplementedError

@@ -11,6 +11,7 @@ from drnwm.tokenizers.base import Tokenizer
 
 class PixelTokenizer(Tokenizer):
     name = "pixel"
+    latent_bound = 1.0  # the latents are the pixels, in [-1, 1]
 
     def __init__(self, space_to_depth: int = 1):
         if int(space_to_depth) < 1:
