@@ -115,3 +115,19 @@ def test_copy_last_baseline_is_worse_than_the_oracle(world_dir, tmp_path):
     good = run_eval(EvalConfig(checkpoint="oracle", out=str(tmp_path / "o"), **common), m)
     p = lambda r: r["protocols"]["rollout"]["perceptual"]["2"]["psnr"]["mean"]  # noqa: E731
     assert p(copy) < p(good) - 3
+
+
+def test_generated_index_has_the_standard_size_not_the_first_runs(tmp_path):
+    """The synthetic world's index is generated at the protocol's standard size; a run asking for
+    fewer cases takes a prefix instead of shrinking the index that later runs will read."""
+    from drnwm.data.index import candidate_cases, get_protocol, trajectory_lengths
+    from drnwm.data.splits import load_index
+    from drnwm.eval.runner import ensure_index
+    from drnwm.world import generate_dataset
+
+    root = tmp_path / "data"
+    generate_dataset(root, trajectories=4, frames=90, size=16, seed=1, test_fraction=0.5, progress=False)
+    path = ensure_index(root, "rollout", 1)
+    rows = load_index(path)
+    expected = min(get_protocol("rollout").default_n, len(candidate_cases(trajectory_lengths(root), "rollout")))
+    assert len(rows) == expected > 1

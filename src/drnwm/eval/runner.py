@@ -126,7 +126,9 @@ def ensure_index(root: Path, protocol: str, n: int | None, seed: int = 0) -> Pat
     if not (root / "world.json").is_file():
         raise DataError(f"{path} is missing; real datasets need NWM's index files "
                         "(copy them from NWM's splits or run `drnwm data make-index`)")
-    write_index(path, make_index(root, proto, n=max(n or get_protocol(proto).default_n, 1), seed=seed))
+    # Always the protocol's standard size (NWM: 500 / 150 / 100, fewer if the split is short), never
+    # the size of the run that happened to ask first: `--cases N` takes the first N of this index.
+    write_index(path, make_index(root, proto, n=get_protocol(proto).default_n, seed=seed))
     return path
 
 
@@ -338,6 +340,8 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
         horizon = max(h_frames)
         cases = load_cases(dataset, horizon, num_context=n_ctx, index=PROTOCOL_INDEX[protocol])
         if cfg.cases is not None:
+            if len(cases) < cfg.cases:
+                results["notes"].append(f"{protocol}: {cfg.cases} cases asked, the index has {len(cases)} usable")
             cases = cases[:cfg.cases]
         if protocol == "rollout":
             sched = build_schedule(cfg.mode, horizon, n_ctx, interval=cfg.interval, chunk_context=cfg.chunk_context)
