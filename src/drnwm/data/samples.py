@@ -96,7 +96,19 @@ class _SampleBase(Dataset):
         }
 
 
-class OneShotSamples(_SampleBase):
+class _EndMarginSamples(_SampleBase):
+    """Current times t in [N-1, T-end_margin): the samples need `end_margin` frames after t."""
+
+    end_margin: int
+
+    def _settings(self) -> dict:
+        return {**super()._settings(), "end_margin": self.end_margin}
+
+    def _valid_range(self, T: int) -> tuple[int, int]:
+        return self.context_size - 1, T - self.end_margin
+
+
+class OneShotSamples(_EndMarginSamples):
     """NWM training samples: N context frames ending at t, G goals at offsets in [-64, 64]."""
 
     kind = "oneshot"
@@ -105,11 +117,6 @@ class OneShotSamples(_SampleBase):
         self.num_goals, self.max_offset, self.end_margin = int(num_goals), int(max_offset), int(end_margin)
         super().__init__(dataset, **kw)
 
-    def _settings(self) -> dict:
-        return {**super()._settings(), "end_margin": self.end_margin}
-
-    def _valid_range(self, T: int) -> tuple[int, int]:
-        return self.context_size - 1, T - self.end_margin
 
     def __getitem__(self, index: int) -> dict:
         traj, t = self.samples[index]
@@ -119,7 +126,7 @@ class OneShotSamples(_SampleBase):
         return self._item(traj, t, offsets)
 
 
-class AnchorSamples(_SampleBase):
+class AnchorSamples(_EndMarginSamples):
     """One jump from the N observations ending at t to frame t + k, k in [1, max_jump] (or `jumps`)."""
 
     kind = "anchor"
@@ -134,11 +141,6 @@ class AnchorSamples(_SampleBase):
         self.end_margin = self.max_jump if end_margin is None else max(1, int(end_margin))
         super().__init__(dataset, **kw)
 
-    def _settings(self) -> dict:
-        return {**super()._settings(), "end_margin": self.end_margin}
-
-    def _valid_range(self, T: int) -> tuple[int, int]:
-        return self.context_size - 1, T - self.end_margin
 
     def __getitem__(self, index: int) -> dict:
         traj, t = self.samples[index]
