@@ -78,7 +78,7 @@ def check_trajectory(root: Path, traj: str, min_length: int, decode: bool = True
         out.append(Problem("missing_pose_file", traj, None, f"{pkl} does not exist"))
     else:
         try:
-            poses = parse_traj_data(safe_pickle.load(pkl), str(pkl))
+            poses = parse_traj_data(safe_pickle.load(pkl), str(pkl))  # safe: restricted unpickler
             n_poses = len(poses)
         except UnsafePickleError as e:
             out.append(Problem("unsafe_pickle", traj, None, str(e)))

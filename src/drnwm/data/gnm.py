@@ -189,7 +189,7 @@ class GNMDataset:
             path = self.traj_dir(traj) / POSE_FILE
             if not path.is_file():
                 raise DataError(f"trajectory {traj!r}: missing {path}")
-            poses = parse_traj_data(safe_pickle.load(path), f"trajectory {traj!r} ({path})")
+            poses = parse_traj_data(safe_pickle.load(path), f"trajectory {traj!r} ({path})")  # safe: restricted unpickler
             self._poses[traj] = torch.from_numpy(poses)
         return self._poses[traj]
 

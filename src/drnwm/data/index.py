@@ -71,7 +71,7 @@ def trajectory_lengths(dataset: str | os.PathLike | Mapping[str, int], split: st
         names = [n.strip() for n in split_file.read_text().splitlines() if n.strip()]
     lengths = {}
     for name in names:
-        data = safe_pickle.load(root / name / "traj_data.pkl")
+        data = safe_pickle.load(root / name / "traj_data.pkl")  # safe: restricted unpickler
         try:
             lengths[name] = len(data["position"])
         except (TypeError, KeyError) as e:

@@ -22,7 +22,7 @@ def read_traj_names(path: str | os.PathLike) -> list[str]:
 def load_index(path: str | os.PathLike) -> list[tuple[str, int, int, int]]:
     """NWM test index: list of (trajectory, current_time, min_offset, max_offset)."""
     path = Path(path)
-    data = safe_pickle.load(path)
+    data = safe_pickle.load(path)  # safe: restricted unpickler
     if not isinstance(data, (list, tuple)):
         raise DataError(f"{path}: expected a list of (traj, time, min_offset, max_offset), got {type(data).__name__}")
     out = []

@@ -193,16 +193,21 @@ class CDiTStep(nn.Module):
         return tok.decode(pred.float()), tok.decode(x0.float())
 
 
+def open_data(cfg: Config, device):
+    """The tokenizer (on `device`), the dataset and its latent cache (None without one)."""
+    tok = build_tokenizer_from(cfg)
+    if hasattr(tok, "to"):
+        tok = tok.to(device)
+    ds = open_dataset(cfg)
+    return tok, ds, open_latents(cfg, tok, ds)
+
+
 def build_cdit(cfg: Config, device) -> Recipe:
     from drnwm.data.samples import OneShotSamples
     from drnwm.diffusion import GaussianDiffusion
     from drnwm.models.cdit import CDiT
 
-    tok = build_tokenizer_from(cfg)
-    if hasattr(tok, "to"):
-        tok = tok.to(device)
-    ds = open_dataset(cfg)
-    latents = open_latents(cfg, tok, ds)
+    tok, ds, latents = open_data(cfg, device)
     r = cfg.recipe
     samples = OneShotSamples(ds, split=cfg.data.split, context_size=cfg.data.context_size, seed=cfg.train.seed,
                              latents=latents, num_goals=r.goals_per_sample, max_offset=r.goal_range,
@@ -417,11 +422,7 @@ def build_acdit(cfg: Config, device) -> Recipe:
     from drnwm.diffusion import GaussianDiffusion
     from drnwm.models.acdit import ACDiT
 
-    tok = build_tokenizer_from(cfg)
-    if hasattr(tok, "to"):
-        tok = tok.to(device)
-    ds = open_dataset(cfg)
-    latents = open_latents(cfg, tok, ds)
+    tok, ds, latents = open_data(cfg, device)
     r, m = cfg.recipe, cfg.model
     common = dict(split=cfg.data.split, context_size=cfg.data.context_size, seed=cfg.train.seed, latents=latents)
     anchors = AnchorSamples(ds, max_jump=r.max_jump, **common)
