@@ -17,7 +17,7 @@ embedders into the inverse ones and cttn into fttn (an option for experiments).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields
 
 import torch
 import torch.nn as nn
@@ -25,8 +25,8 @@ from torch.utils.checkpoint import checkpoint
 
 from drnwm.errors import ConfigError
 from drnwm.masks.attention import cross_attention_mask
-from drnwm.models.cdit import (ActionEmbedder, CDiT, CDiTBlock, CDiTConfig, CrossAttention, FinalLayer,
-                               PatchEmbed, SelfAttention, TimestepEmbedder, _layer_norm, cdit_config, modulate)
+from drnwm.models.cdit import (ActionEmbedder, CDiT, CDiTBlock, CDiTConfig, CrossAttention,
+                               SelfAttention, TimestepEmbedder, _layer_norm, cdit_config, modulate)
 
 
 @dataclass(frozen=True)
@@ -118,24 +118,19 @@ class ACDiT(CDiT):
         elif isinstance(cfg, CDiTConfig):
             cfg = ACDiTConfig(cdit=cfg)
         self.ac_cfg = cfg
-        nn.Module.__init__(self)
-        c = cfg.cdit
-        self.cfg = c
-        h = c.hidden_size
-        # --- exactly CDiT's modules (pretrained) ---
-        self.x_embedder = PatchEmbed(c.patch_size, c.in_channels, h)
-        self.t_embedder = TimestepEmbedder(h)
-        self.y_embedder = ActionEmbedder(h)
-        self.pos_embed = nn.Parameter(torch.zeros(c.context_size + 1, c.num_patches, h))
-        self.blocks = nn.ModuleList([ACDiTBlock(h, c.num_heads, c.mlp_ratio, cfg.chunk_size) for _ in range(c.depth)])
-        self.final_layer = FinalLayer(h, c.patch_size, c.out_channels)
-        self.time_embedder = TimestepEmbedder(h)
-        # --- new: backward-direction conditioning and the anchor's position embedding ---
+        super().__init__(cfg.cdit)  # CDiT's (pretrained) modules, then _add_modules, then init
+
+    def _make_block(self) -> nn.Module:
+        c = self.cfg
+        return ACDiTBlock(c.hidden_size, c.num_heads, c.mlp_ratio, self.ac_cfg.chunk_size)
+
+    def _add_modules(self) -> None:
+        """New: backward-direction conditioning and the anchor's position embedding."""
+        h = self.cfg.hidden_size
         self.inv_y_embedder = ActionEmbedder(h)
         self.future_time_embedder = TimestepEmbedder(h)
         self.gamma_cond = nn.Parameter(torch.zeros(()))
-        self.future_pos_embed = nn.Parameter(torch.zeros(c.num_patches, h))
-        self.initialize_weights()
+        self.future_pos_embed = nn.Parameter(torch.zeros(self.cfg.num_patches, h))
 
     def initialize_weights(self) -> None:
         super().initialize_weights()  # CDiT modules + xavier on every new Linear

@@ -326,7 +326,6 @@ class FinalLayer(nn.Module):
 class CDiT(nn.Module):
     """NWM's CDiT. forward(x, t, y, x_cond, rel_t) -> (B, 2C, H, W) (eps, variance interpolation)."""
 
-    block_class = CDiTBlock
 
     def __init__(self, cfg: CDiTConfig | str = "CDiT-XL/2"):
         super().__init__()
@@ -338,10 +337,18 @@ class CDiT(nn.Module):
         self.t_embedder = TimestepEmbedder(h)
         self.y_embedder = ActionEmbedder(h)
         self.pos_embed = nn.Parameter(torch.zeros(cfg.context_size + 1, cfg.num_patches, h))
-        self.blocks = nn.ModuleList([self.block_class(h, cfg.num_heads, cfg.mlp_ratio) for _ in range(cfg.depth)])
+        self.blocks = nn.ModuleList([self._make_block() for _ in range(cfg.depth)])
         self.final_layer = FinalLayer(h, cfg.patch_size, cfg.out_channels)
         self.time_embedder = TimestepEmbedder(h)
+        self._add_modules()
         self.initialize_weights()
+
+    # Subclass hooks (AC-DiT): the block type, and modules CDiT does not have, added before init.
+    def _make_block(self) -> nn.Module:
+        return CDiTBlock(self.cfg.hidden_size, self.cfg.num_heads, self.cfg.mlp_ratio)
+
+    def _add_modules(self) -> None:
+        pass
 
     def initialize_weights(self) -> None:
         """NWM's init: xavier Linear, pos_embed N(0, 0.02), embedder MLPs N(0, 0.02), adaLN and
