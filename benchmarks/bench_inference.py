@@ -1,22 +1,22 @@
-"""Fast inference benchmark (CPU): fp32 model vs the fast path (bf16 weights/activations, cached
-step-invariant work, prepared masks; optionally torch.compile) on
+"""Fast inference benchmark (CPU): the fp32 model vs the fast path (bf16 weights/activations, cached
+step-invariant work, prepared masks) in eager mode and compiled (torch.compile/inductor with frozen
+weights and the compile-only kernels of `drnwm.inference.kernels`) on
 
 - NWM-equivalent CDiT-S/2 denoising steps (224 px -> 4x28x28 latents, 4 context frames), batch 1, 8;
 - an AC-DiT-S/2 chunk step (K = 3 targets, epipolar masks, every gate non-zero as in a trained
-  model) vs a CDiT-S/2 step over the same number of target tokens (batch 3);
+  model) vs a CDiT-S/2 step over the same number of target tokens (batch 3), timed together;
 - a full 16 s anchor rollout (64 frames at 4 Hz: 16 anchors generated one after another, then the
-  16 chunks of 3 frames between them, DDIM 25) with AC-DiT-tiny: fp32 = one chunk at a time,
-  fast = the 16 chunks batched;
-- the agreement of fast-path and fp32 samples from the same noise on synthetic-world frames
-  (pixel tokenizer, so decoding is the identity; PSNR on [-1, 1]).
+  16 chunks of 3 frames between them, DDIM 25) with the shipped, trained AC-DiT-tiny checkpoint
+  (`synthetic-tiny-acdit`, pixel tokenizer): fp32 = one chunk at a time, fast = the 16 chunks batched;
+- the agreement of fast-path and fp32 samples of that rollout from the same noise, synthetic-world
+  context frames, PSNR after decoding on [-1, 1].
 
 GFLOP/s use `drnwm.inference.step_flops` (analytic, from the config; 2 FLOPs per MAC of every
-matmul/conv plus attention QK^T and PV), the peak is a 2048^3 matmul measured in the same run.
-Each configuration is timed `repeats` times after a warm-up; the median is reported. Weights are
-random (no trained checkpoint is needed for timing); the machine may be shared, so numbers vary.
-Set DRNWM_BENCH_COMPILE=1 to add torch.compile rows (inductor; compiling S/2 takes minutes here),
-DRNWM_BENCH_THREADS=N for the torch thread count (default 1: on a shared 2-core machine two OpenMP
-threads wait on each other and every small op slows down many times over).
+matmul/conv plus attention QK^T and PV). The bf16 / fp32 peaks are 2048^3 matmuls timed in the same
+rounds as the model steps (each round runs every variant once, in turn; medians over the rounds), so a
+slower or faster moment of the machine moves both. Weights of the S/2 models are random (timing does
+not depend on them). Environment: DRNWM_BENCH_THREADS (default: all cores), DRNWM_BENCH_COMPILE=0
+to skip the compiled rows (compiling S/2 takes ~20-60 s per shape here; --quick skips them too).
 """
 
 from __future__ import annotations
@@ -46,6 +46,31 @@ def _median_time(fn, repeats: int) -> float:
 def matmul_gflops(dtype, n=2048, repeats=5) -> float:
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     return 2 * n ** 3 / _median_time(lambda: a @ b, repeats) / 1e9
+
+
+PEAK_N = 2048
+
+
+def _interleaved(fns: dict, rounds: int) -> dict:
+    """Median seconds of each callable over `rounds` rounds; every round runs each once, in turn
+    (after one warm-up call each), so the variants see the same state of the machine. Two peak
+    matmuls (bf16, fp32) are added to every round: the result has 'peak bf16' / 'peak fp32' in GFLOP/s."""
+    a16, b16 = torch.randn(PEAK_N, PEAK_N, dtype=torch.bfloat16), torch.randn(PEAK_N, PEAK_N, dtype=torch.bfloat16)
+    a32, b32 = a16.float(), b16.float()
+    fns = {**fns, "peak bf16": lambda: a16 @ b16, "peak fp32": lambda: a32 @ b32}
+    times = {k: [] for k in fns}
+    with torch.no_grad():
+        for f in fns.values():
+            f()
+        for _ in range(rounds):
+            for k, f in fns.items():
+                t0 = time.perf_counter()
+                f()
+                times[k].append(time.perf_counter() - t0)
+    out = {k: statistics.median(v) for k, v in times.items()}
+    for k in ("peak bf16", "peak fp32"):
+        out[k] = 2 * PEAK_N ** 3 / out[k] / 1e9
+    return out
 
 
 def _randomize(model, std=0.02, seed=0):
@@ -81,13 +106,6 @@ def _call_ac(m, d):
              rel_t_future=d["rel_t_future"], mask_past=d["mask_past"], mask_future=d["mask_future"])
 
 
-def _row(metric, config, path, sec, flops, peak_bf16, peak_fp32, **extra):
-    gf = flops / sec / 1e9
-    peak = peak_bf16 if path.startswith("fast") else peak_fp32
-    return dict(metric=metric, config=config, path=path, value=sec * 1e3, unit="ms/step", gflops=gf,
-                frac_peak=gf / peak, peak="bf16" if path.startswith("fast") else "fp32", **extra)
-
-
 def psnr(a, b, peak=2.0):
     mse = (a - b).pow(2).mean().item()
     return float("inf") if mse == 0 else 10 * math.log10(peak ** 2 / mse)
@@ -96,67 +114,90 @@ def psnr(a, b, peak=2.0):
 def run(quick: bool = False) -> list[dict]:
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
-    repeats = 2 if quick else 3
-    do_compile = os.environ.get("DRNWM_BENCH_COMPILE") == "1"
-    threads = int(os.environ.get("DRNWM_BENCH_THREADS", "1"))
-    torch.set_num_threads(threads)  # on a shared 2-core machine, 2 OpenMP threads stall on each other
-    rows = []
-    peak_fp32, peak_bf16 = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16)
-    rows += [dict(metric="matmul 2048^3", config="fp32", path="-", value=peak_fp32, unit="GFLOP/s"),
-             dict(metric="matmul 2048^3", config="bf16", path="-", value=peak_bf16, unit="GFLOP/s")]
+    rounds = 3 if quick else 7
+    do_compile = not quick and os.environ.get("DRNWM_BENCH_COMPILE", "1") != "0"
+    threads = int(os.environ.get("DRNWM_BENCH_THREADS", str(os.cpu_count() or 1)))
+    torch.set_num_threads(threads)
+    rows, peaks = [], []
 
-    # --- CDiT-S/2 steps -------------------------------------------------------------------------
+    def add_rows(metric, config, t, flops, names, ref_out=None, outs=None, **extra):
+        """One row per path of a timed group (names: path -> key in t)."""
+        peak16, peak32 = t["peak bf16"], t["peak fp32"]
+        peaks.append((peak16, peak32))
+        base = t[names["fp32"]]
+        for path, key in names.items():
+            sec = t[key]
+            gf = flops / sec / 1e9
+            row = dict(metric=metric, config=config, path=path, value=sec * 1e3, unit="ms/step", gflops=gf,
+                       peak_gflops=peak32 if path == "fp32" else peak16,
+                       frac_peak=gf / (peak32 if path == "fp32" else peak16),
+                       peak="fp32" if path == "fp32" else "bf16", **extra.get(path, {}))
+            if path != "fp32":
+                row["speedup_vs_fp32"] = base / sec
+            if outs is not None and path in outs:
+                o = outs[path]
+                row["rel_rms_err_vs_fp32"] = ((o - ref_out).pow(2).mean() / ref_out.pow(2).mean()).sqrt().item()
+            rows.append(row)
+
     cfg = cdit_config("CDiT-S/2")
     cdit = _randomize(CDiT(cfg))
     fast = FastModel(cdit)
     fastc = FastModel(cdit, compile=True) if do_compile else None
-    times = {}
-    for B in ([1] if quick else [1, 8]) + [3]:
+
+    def cdit_group(B):
         x, t, y, xc, rt = _cdit_inputs(cfg, B, g)
-        fl = step_flops(cfg, B)
+        fns = {"fp32": lambda: cdit(x, t, y, xc, rt), "fast": lambda: fast(x, t, y, xc, rt)}
+        outs, first = {}, {}
         with torch.no_grad():
             ref = cdit(x, t, y, xc, rt)
-            s32 = _median_time(lambda: cdit(x, t, y, xc, rt), repeats)
-        out = fast(x, t, y, xc, rt)
-        sf = _median_time(lambda: fast(x, t, y, xc, rt), repeats)
-        err = ((out - ref).pow(2).mean() / ref.pow(2).mean()).sqrt().item()
-        times[("cdit", B, "fp32")], times[("cdit", B, "fast")] = s32, sf
-        rows.append(_row("CDiT-S/2 step", f"batch {B}", "fp32", s32, fl, peak_bf16, peak_fp32))
-        rows.append(_row("CDiT-S/2 step", f"batch {B}", "fast bf16", sf, fl, peak_bf16, peak_fp32,
-                         speedup=s32 / sf, rel_rms_err=err))
+        outs["fast bf16"] = fast(x, t, y, xc, rt)
         if fastc is not None:
             fastc.clear_cache()
             t0 = time.perf_counter()
-            fastc(x, t, y, xc, rt)
-            ctime = time.perf_counter() - t0
-            sc = _median_time(lambda: fastc(x, t, y, xc, rt), repeats)
-            times[("cdit", B, "fastc")] = sc
-            rows.append(_row("CDiT-S/2 step", f"batch {B}", "fast bf16+compile", sc, fl, peak_bf16, peak_fp32,
-                             speedup=s32 / sc, first_call_s=ctime, compiled=fastc.compiled))
+            outs["fast bf16 compiled"] = fastc(x, t, y, xc, rt)
+            first["fast bf16 compiled"] = dict(first_call_s=time.perf_counter() - t0, compiled=fastc.compiled)
+            fns["compiled"] = lambda: fastc(x, t, y, xc, rt)
+        return fns, ref, outs, first
 
-    # --- AC-DiT-S/2 chunk step vs CDiT step over the same target tokens (batch 3) ------------------
+    names = {"fp32": "fp32", "fast bf16": "fast"} | ({"fast bf16 compiled": "compiled"} if do_compile else {})
+    for B in ([1] if quick else [1, 8]):
+        fns, ref, outs, first = cdit_group(B)
+        t = _interleaved(fns, rounds)
+        add_rows("CDiT-S/2 step", f"batch {B}", t, step_flops(cfg, B), names, ref, outs, **first)
+
+    # --- AC-DiT-S/2 chunk step and the CDiT step over the same target tokens, timed together ---------
+    fns3, ref3, outs3, first3 = cdit_group(3)
     ac = _randomize(ACDiT(cfg))
     d = _acdit_inputs(cfg, 1, 3, g)
-    fl = step_flops(cfg, 1, K=3, future=True, chunk_attn=True)
-    with torch.no_grad():
-        a32 = _median_time(lambda: _call_ac(ac, d), repeats)
     fa = FastModel(ac)
-    af = _median_time(lambda: _call_ac(fa, d), repeats)
-    rows.append(_row("AC-DiT-S/2 chunk step K=3 masks", "batch 1", "fp32", a32, fl, peak_bf16, peak_fp32,
-                     ratio_vs_cdit=a32 / times[("cdit", 3, "fp32")],
-                     flop_ratio=fl / step_flops(cfg, 3)))
-    rows.append(_row("AC-DiT-S/2 chunk step K=3 masks", "batch 1", "fast bf16", af, fl, peak_bf16, peak_fp32,
-                     ratio_vs_cdit=af / times[("cdit", 3, "fast")], speedup=a32 / af))
+    fns = {"cdit " + k: v for k, v in fns3.items()}
+    fns |= {"ac fp32": lambda: _call_ac(ac, d), "ac fast": lambda: _call_ac(fa, d)}
+    with torch.no_grad():
+        ref_ac = _call_ac(ac, d)
+    outs_ac = {"fast bf16": _call_ac(fa, d)}
+    first_ac = {}
     if do_compile:
         fac = FastModel(ac, compile=True)
-        _call_ac(fac, d)
-        acc = _median_time(lambda: _call_ac(fac, d), repeats)
-        rows.append(_row("AC-DiT-S/2 chunk step K=3 masks", "batch 1", "fast bf16+compile", acc, fl, peak_bf16,
-                         peak_fp32, ratio_vs_cdit=acc / times[("cdit", 3, "fastc")], speedup=a32 / acc))
+        t0 = time.perf_counter()
+        outs_ac["fast bf16 compiled"] = _call_ac(fac, d)
+        first_ac["fast bf16 compiled"] = dict(first_call_s=time.perf_counter() - t0, compiled=fac.compiled)
+        fns["ac compiled"] = lambda: _call_ac(fac, d)
+    t = _interleaved(fns, rounds)
+    add_rows("CDiT-S/2 step", "batch 3", t, step_flops(cfg, 3), {p: "cdit " + k for p, k in names.items()},
+             ref3, outs3, **first3)
+    fl_ac = step_flops(cfg, 1, K=3, future=True, chunk_attn=True)
+    ratio = {p: dict(ratio_vs_cdit_batch3=t["ac " + k] / t["cdit " + k], flop_ratio=fl_ac / step_flops(cfg, 3),
+                     **first_ac.get(p, {})) for p, k in names.items()}
+    add_rows("AC-DiT-S/2 chunk step K=3 masks", "batch 1", t, fl_ac, {p: "ac " + k for p, k in names.items()},
+             ref_ac, outs_ac, **ratio)
     del cdit, fast, fastc, ac, fa
 
-    # --- 16 s anchor rollout with AC-DiT-tiny + fp32-vs-fast agreement on synthetic frames ----------
-    rows += _rollout_rows(quick)
+    rows.insert(0, dict(metric="matmul 2048^3 (median over the groups)", config="bf16", path="-",
+                        value=statistics.median(p[0] for p in peaks), unit="GFLOP/s"))
+    rows.insert(1, dict(metric="matmul 2048^3 (median over the groups)", config="fp32", path="-",
+                        value=statistics.median(p[1] for p in peaks), unit="GFLOP/s"))
+    # --- 16 s anchor rollout with the trained AC-DiT-tiny + fp32-vs-fast agreement ----------------------
+    rows += _rollout_rows(quick, do_compile)
     for r in rows:
         r["threads"] = threads
     return rows
@@ -172,16 +213,22 @@ def _world_frames(n: int, size: int):
         torch.from_numpy(rgb).float().permute(0, 3, 1, 2) * 2 - 1
 
 
-def _rollout_rows(quick: bool) -> list[dict]:
-    cfg = cdit_config("CDiT-tiny")
-    ac = _randomize(ACDiT(cfg), std=0.05, seed=1)
+def _rollout_rows(quick: bool, do_compile: bool) -> list[dict]:
+    from drnwm.demo import CHECKPOINTS
+    from drnwm.models import from_pretrained
+    from drnwm.tokenizers import build_tokenizer
+
+    ac, config = from_pretrained(CHECKPOINTS / "synthetic-tiny-acdit")   # trained weights
+    tok = build_tokenizer({k: v for k, v in config["tokenizer"].items() if k in ("name", "space_to_depth")})
+    cfg = ac.cfg
     steps, n_anchor, K = (10 if quick else 25), 16, 3
-    sampler = make_sampler("ddim", steps)
-    frames = _world_frames(5, cfg.input_size)                 # synthetic-world context
-    ctx = frames[None, :4]                                    # (1, 4, 3, 16, 16)
+    sampler = make_sampler("ddim", steps, clip_x0=tok.latent_bound)
+    size = config["dataset"]["image_size"]
+    ctx = tok.encode(_world_frames(4, size))[None]             # (1, 4, C, S, S) synthetic-world context
+    S, C = cfg.input_size, cfg.in_channels
     g = torch.Generator().manual_seed(3)
-    anchor_noise = torch.randn(n_anchor, 1, 1, 3, cfg.input_size, cfg.input_size, generator=g)
-    chunk_noise = torch.randn(n_anchor, K, 3, cfg.input_size, cfg.input_size, generator=g)
+    anchor_noise = torch.randn(n_anchor, 1, 1, C, S, S, generator=g)
+    chunk_noise = torch.randn(n_anchor, K, C, S, S, generator=g)
     act = torch.randn(n_anchor, K, 3, generator=g) * 0.3
     rel = torch.arange(1, K + 1).float()[None].expand(n_anchor, K) / 128
 
@@ -194,7 +241,7 @@ def _rollout_rows(quick: bool) -> list[dict]:
                  sampler.sample(lambda x, t: model_call(x, t, cond), anchor_noise[i]))[:, 0]
             anchors.append(a)
             history = torch.cat([history[:, 1:], a[:, None]], dim=1)
-        anchors = torch.cat(anchors)                                   # (16, 3, S, S)
+        anchors = torch.cat(anchors)                                   # (16, C, S, S)
         starts = ctx.expand(n_anchor, -1, -1, -1, -1).contiguous()  # same cost as each chunk's own context
         ccond = dict(actions=act, rel_t=rel, context=starts, future=anchors, actions_inv=-act,
                      rel_t_future=rel - (K + 1) / 128)
@@ -210,24 +257,29 @@ def _rollout_rows(quick: bool) -> list[dict]:
             return ac(x, t, cond["actions"], cond["rel_t"], cond["context"],
                       **{k: v for k, v in cond.items() if k not in ("actions", "rel_t", "context")})
 
-    fs = FastSampler(ac, sampler)
-    t0 = time.perf_counter()
-    ref_a, ref_c = rollout(plain_call, None)
-    t32 = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    fa, fc = rollout(None, fs)
-    tf = time.perf_counter() - t0
+    def timed(fn):
+        t0 = time.perf_counter()
+        out = fn()
+        return time.perf_counter() - t0, out
+
+    metric = "16 s anchor rollout (trained AC-DiT-tiny, 64 frames)"
+    t32, (ref_a, ref_c) = timed(lambda: rollout(plain_call, None))
     n_evals = steps * (n_anchor + n_anchor)
-    clip = lambda z: z.clamp(-1, 1)  # noqa: E731  (pixel tokenizer decode)
-    return [
-        dict(metric="16 s anchor rollout (AC-DiT-tiny, 64 frames)", config=f"ddim {steps}", path="fp32",
-             value=t32, unit="s", ms_per_model_call=t32 / n_evals * 1e3),
-        dict(metric="16 s anchor rollout (AC-DiT-tiny, 64 frames)", config=f"ddim {steps}",
-             path="fast bf16 + batched chunks", value=tf, unit="s", speedup=t32 / tf),
-        dict(metric="PSNR fast vs fp32 samples (synthetic world ctx)", config="anchors", path="fast bf16",
-             value=psnr(clip(fa), clip(ref_a)), unit="dB"),
-        dict(metric="PSNR fast vs fp32 samples (synthetic world ctx)", config="chunks", path="fast bf16",
-             value=psnr(clip(fc), clip(ref_c)), unit="dB",
-             latent_mse=(fc - ref_c).pow(2).mean().item(),
-             rel_latent_mse=((fc - ref_c).pow(2).mean() / ref_c.pow(2).mean()).item()),
-    ]
+    rows = [dict(metric=metric, config=f"ddim {steps}", path="fp32", value=t32, unit="s",
+                 ms_per_model_call=t32 / n_evals * 1e3)]
+    variants = [("fast bf16 + batched chunks", FastSampler(ac, sampler))]
+    if do_compile:
+        variants.append(("fast bf16 compiled + batched chunks", FastSampler(ac, sampler, compile=True)))
+    for path, fs in variants:
+        extra = {}
+        if fs.model.compiled:  # the first rollout compiles (two shapes: anchors and chunks)
+            extra["first_rollout_s"], _ = timed(lambda: rollout(None, fs))
+        tf, (fa, fc) = timed(lambda: rollout(None, fs))
+        rows.append(dict(metric=metric, config=f"ddim {steps}", path=path, value=tf, unit="s",
+                         speedup_vs_fp32=t32 / tf, **extra))
+        for name, ours, ref in (("anchors", fa, ref_a), ("chunks", fc, ref_c)):
+            rows.append(dict(metric="PSNR fast vs fp32 samples, decoded (synthetic-world ctx)", config=name,
+                             path=path.replace(" + batched chunks", ""),
+                             value=psnr(tok.decode(ours), tok.decode(ref)), unit="dB",
+                             rel_latent_mse=((ours - ref).pow(2).mean() / ref.pow(2).mean()).item()))
+    return rows

@@ -131,3 +131,23 @@ def test_generated_index_has_the_standard_size_not_the_first_runs(tmp_path):
     rows = load_index(path)
     expected = min(get_protocol("rollout").default_n, len(candidate_cases(trajectory_lengths(root), "rollout")))
     assert len(rows) == expected > 1
+
+
+def test_fast_path_and_component_switches_reach_the_model(world_dir, tmp_path):
+    """EvalConfig(fast=True): the world model samples through FastModel, and the Table 6 switches
+    still reach it (FastModel keeps its own ac_cfg)."""
+    from drnwm.eval.runner import load_world_model
+    from drnwm.inference import FastModel
+    from drnwm.models import ACDiT, ACDiTConfig, cdit_config, save_pretrained
+
+    cfg = cdit_config("CDiT-micro", input_size=48, in_channels=3, patch_size=4)
+    save_pretrained(ACDiT(ACDiTConfig(cdit=cfg)), tmp_path / "ckpt",
+                    extra_config={"tokenizer": {"name": "pixel"}, "image_size": 48})
+    ecfg = EvalConfig(checkpoint=str(tmp_path / "ckpt"), data=str(world_dir), out=str(tmp_path / "o"),
+                      fast=True, use_chunk_attn=False)
+    from drnwm.data.gnm import GNMDataset
+
+    ds = GNMDataset(world_dir)
+    wm = load_world_model(ecfg, ds, ds.camera)
+    assert isinstance(wm.model, FastModel) and wm.model.ac_cfg.use_chunk_attn is False
+    assert any("fast inference path" in n for n in wm.notes)

@@ -72,7 +72,7 @@ def test_cached_context_is_exact_in_fp32(cdit):
         ref = _call_cdit(cdit, d)
         tokens = cdit.embed_context(d["x_cond"])
         assert torch.equal(_call_cdit(cdit, d, context_tokens=tokens), ref)
-    fm = FastModel(cdit, dtype=torch.float32)
+    fm = FastModel(cdit, dtype=torch.float32, fast_kernels=False)  # the model's own attention code
     for t in (999, 500, 3):  # several steps reuse the cache: each equals the full forward
         d2 = {**d, "x": d["x"] + t / 1000, "t": torch.full_like(d["t"], t)}
         with torch.no_grad():
@@ -94,7 +94,7 @@ def test_acdit_fast_fp32_exact_with_masks_and_gates(acdit):
 def test_zero_gate_skipping_is_exact():
     base = randomize(CDiT(MICRO))
     ac = ACDiT.from_cdit(base).eval()  # gates and gamma_cond at zero
-    fm = FastModel(ac, dtype=torch.float32)
+    fm = FastModel(ac, dtype=torch.float32, fast_kernels=False)
     assert not any(fm.use_fa) and not any(fm.use_ta) and not fm.use_inverse_cond
     d = acdit_inputs()
     with torch.no_grad():
@@ -102,7 +102,7 @@ def test_zero_gate_skipping_is_exact():
 
 
 def test_cache_invalidated_when_conditioning_changes(cdit):
-    fm = FastModel(cdit, dtype=torch.float32)
+    fm = FastModel(cdit, dtype=torch.float32, fast_kernels=False)
     d = cdit_inputs()
     a = _call_cdit(fm, d)
     d["x_cond"].add_(1.0)  # in-place change: version bump must rebuild the cache
@@ -209,7 +209,7 @@ def test_compile_falls_back_to_eager(cdit, monkeypatch):
     def broken(*a, **k):
         raise RuntimeError("no compiler here")
 
-    fm = FastModel(cdit, dtype=torch.float32)
+    fm = FastModel(cdit, dtype=torch.float32, fast_kernels=False)
     fm._core, fm.compiled = broken, True  # as if torch.compile produced a failing graph
     d = cdit_inputs()
     with pytest.warns(UserWarning, match="falling back"):
@@ -224,7 +224,7 @@ def test_compile_falls_back_to_eager(cdit, monkeypatch):
 
 
 def test_cache_hit_for_fresh_views_of_the_same_tensors(acdit):
-    fm = FastModel(acdit, dtype=torch.float32)
+    fm = FastModel(acdit, dtype=torch.float32, fast_kernels=False)
     d = acdit_inputs(K=1, masks=False)
     y, rel = d["actions"][:, 0], d["rel_t"][:, 0]
     x = d["x"]

@@ -37,15 +37,19 @@ def test_rollout_cli_oracle_writes_everything(dataset, tmp_path, mode):
     assert max(summary["pixel_mse_per_frame"]) < 0.01  # only JPEG loss between oracle and dataset
 
 
-def test_rollout_cli_checkpoint(dataset, tmp_path):
+@pytest.mark.parametrize("fast", [False, True])
+def test_rollout_cli_checkpoint(dataset, tmp_path, fast):
     models = pytest.importorskip("drnwm.models")
     cfg = models.cdit_config("CDiT-micro", input_size=8, in_channels=3)
     models.save_pretrained(models.ACDiT(models.ACDiTConfig(cdit=cfg)), tmp_path / "ckpt",
                            extra_config={"tokenizer": {"name": "pixel"}, "image_size": 8})
     out = tmp_path / "out"
     _run(["rollout", "--checkpoint", str(tmp_path / "ckpt"), "--data", str(dataset), "--horizon", "16s",
-          "--mode", "anchor", "--chunk-context", "rolling", "--steps", "2", "--out", str(out)])
+          "--mode", "anchor", "--chunk-context", "rolling", "--steps", "2", "--out", str(out)]
+         + (["--fast"] if fast else []))
     assert len(list((out / "frames").glob("*.png"))) == 64
+    notes = json.loads((out / "summary.json").read_text())["notes"]
+    assert any("fast inference path" in n for n in notes) == fast
 
 
 def test_rollout_cli_needs_one_world_model(dataset, tmp_path):

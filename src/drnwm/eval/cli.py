@@ -8,6 +8,7 @@ from typing import List, Optional
 import typer
 
 from drnwm.errors import ConfigError
+from drnwm.rollout.cli import COMPILE_HELP, FAST_HELP
 
 
 def parse_list(text: str, kind=float) -> list:
@@ -46,6 +47,8 @@ def register(app: typer.Typer) -> None:
         fid: bool = typer.Option(True, "--fid/--no-fid", help="compute FID"),
         geometric: bool = typer.Option(True, "--geometric/--no-geometric", help="compute ED / SE / GT-RE"),
         device: str = typer.Option("cpu", "--device"),
+        fast: bool = typer.Option(False, "--fast", help=FAST_HELP),
+        compile: bool = typer.Option(False, "--compile", help=COMPILE_HELP),
     ) -> None:
         """Evaluate a world model on NWM's protocols; write results.json and a report."""
         if ctx.invoked_subcommand is not None:
@@ -59,7 +62,7 @@ def register(app: typer.Typer) -> None:
                          mode=mode, cases=cases, seeds=parse_list(seeds, int), steps=steps, sampler=sampler,
                          horizons=parse_list(horizons), interval=interval, chunk_context=chunk_context, name=name,
                          lpips_backbone=lpips_backbone, dreamsim_dir=dreamsim_dir, fid=fid, geometric=geometric,
-                         device=device)
+                         device=device, fast=fast or compile, compile=compile)
         res = run_eval(cfg)
         rep = build_report([res], out / "report", title=f"drnwm eval: {res['name']}")
         typer.echo(f"results: {out / 'results.json'}\nreport:  {rep['html']}")

@@ -54,6 +54,8 @@ class EvalConfig:
     n_strips: int = 3
     device: str = "cpu"
     max_batch: int | None = None
+    fast: bool = False     # bf16 fast inference path (drnwm.inference)
+    compile: bool = False  # fast path + torch.compile
     # AC-DiT component switches at inference (Table 6); None = as trained.
     use_future: bool | None = None
     use_mask: bool | None = None
@@ -161,7 +163,7 @@ def load_world_model(cfg: EvalConfig, dataset, camera):
     wm = ModelWorldModel.from_pretrained(path, sampler=cfg.sampler, steps=cfg.steps, device=cfg.device,
                                          spacing=dataset.config.metric_waypoint_spacing, camera=camera,
                                          image_size=dataset.image_size, max_batch=cfg.max_batch,
-                                         use_masks=cfg.use_mask)
+                                         use_masks=cfg.use_mask, fast=cfg.fast, compile=cfg.compile)
     apply_switches(wm, cfg)
     return wm
 

@@ -31,6 +31,7 @@ import warnings
 import torch
 import torch.nn as nn
 
+from drnwm.inference.kernels import install_fast_kernels, split_bias_mask
 from drnwm.masks.attention import cross_attention_mask, ensure_nonempty_rows
 
 log = logging.getLogger(__name__)
@@ -78,15 +79,23 @@ class FastModel:
     Args:
         model: a CDiT or ACDiT (fp32). It is copied; the copy is cast and frozen.
         dtype: compute dtype (torch.bfloat16 for the fast path, torch.float32 for exact reuse).
-        compile: run the blocks through torch.compile (inductor); falls back to eager with a warning
-            when compilation fails or torch.compile is unavailable.
+        compile: run the blocks through torch.compile (inductor, with weight freezing: constant
+            weights let inductor pre-pack them for oneDNN and fuse bias/GELU into the matmul);
+            falls back to eager with a warning when compilation fails or is unavailable.
         skip_zero_gates: skip AC-DiT branches whose gate is exactly zero (exact: they add 0).
+        fast_kernels: use `drnwm.inference.kernels` (TA without SDPA; when compiled also the bias key
+            folded in by log-sum-exp and the exp-form GELU); False keeps the model's own code.
+        compiled_kernels: force the compile-only kernels on or off (default: on when compiling,
+            where their elementwise work fuses; in eager the separate passes cost more than they save).
     """
 
     def __init__(self, model: nn.Module, dtype: torch.dtype = torch.bfloat16, compile: bool = False,
-                 skip_zero_gates: bool = True):
+                 skip_zero_gates: bool = True, fast_kernels: bool = True, compiled_kernels: bool | None = None):
         self.is_acdit = hasattr(model, "ac_cfg")
         self.model = cast_for_inference(model, dtype)
+        self.compiled_kernels = fast_kernels and (compile if compiled_kernels is None else compiled_kernels)
+        if fast_kernels:
+            install_fast_kernels(self.model, compiled=self.compiled_kernels)
         self.cfg = model.cfg
         self.ac_cfg = getattr(model, "ac_cfg", None)
         self.dtype = dtype
@@ -116,8 +125,13 @@ class FastModel:
             self._core = self._core_eager
 
     def _run_core(self, *args):
+        if not self.compiled:
+            return self._core_eager(*args)
         try:
-            return self._core(*args)
+            # Freezing (weights as constants: oneDNN pre-packing, bias/GELU fused into the matmul)
+            # is read when a graph is compiled, i.e. inside a call; `options=` does not reach it.
+            with torch._inductor.config.patch(freezing=True):
+                return self._core(*args)
         except Exception as e:
             if not self.compiled:
                 raise
@@ -146,8 +160,8 @@ class FastModel:
                 context_tokens = m.embed_context(x_cond.to(dt))
             return dict(ctx=context_tokens.to(dt), time=m.time_embedder(rel_t.float()),
                         act=None if y is None else m.y_embedder(y.float()),
-                        cross_mask=None if cross_mask is None else
-                        (additive_mask(cross_mask, dt) if cross_mask.dtype == torch.bool else cross_mask.to(dt)))
+                        cross_mask=None if cross_mask is None else self._prepare_mask(
+                            additive_mask(cross_mask, dt) if cross_mask.dtype == torch.bool else cross_mask.to(dt)))
 
     def prepare_acdit(self, K, actions, rel_t, context, future=None, actions_inv=None, rel_t_future=None,
                       mask_past=None, mask_future=None, context_tokens=None, future_tokens=None) -> dict:
@@ -171,12 +185,16 @@ class FastModel:
                 fut = future_tokens if future_tokens is not None else m.embed_future(future.to(dt))
                 out["fut"] = rep(fut.to(dt))
             if cfg.use_mask and mask_past is not None:
-                out["cross_mask"] = additive_mask(cross_attention_mask(
-                    mask_past.flatten(0, 1), n_context=self.cfg.context_size, geometry_frame=-1, n_extra_keys=1), dt)
+                out["cross_mask"] = self._prepare_mask(additive_mask(cross_attention_mask(
+                    mask_past.flatten(0, 1), n_context=self.cfg.context_size, geometry_frame=-1, n_extra_keys=1), dt))
             if cfg.use_mask and use_future and mask_future is not None:
-                out["fut_mask"] = additive_mask(cross_attention_mask(
-                    mask_future.flatten(0, 1), n_context=1, geometry_frame=0, n_extra_keys=1), dt)
+                out["fut_mask"] = self._prepare_mask(additive_mask(cross_attention_mask(
+                    mask_future.flatten(0, 1), n_context=1, geometry_frame=0, n_extra_keys=1), dt))
         return out
+
+    def _prepare_mask(self, mask: torch.Tensor) -> torch.Tensor | dict:
+        """An additive (B, 1, Lq, Lk + 1) mask -> the form the installed attention takes."""
+        return split_bias_mask(mask) if self.compiled_kernels else mask
 
     def _cached(self, key_tensors: tuple, build) -> dict:
         key = tuple(_signature(z) for z in key_tensors)

@@ -9,6 +9,7 @@ from typing import Optional
 import typer
 
 from drnwm.errors import ConfigError
+from drnwm.rollout.cli import COMPILE_HELP, FAST_HELP
 
 
 def _parse_cases(text: str) -> list[int]:
@@ -70,6 +71,8 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed"),
         device: str = typer.Option("cpu", "--device"),
         split: str = typer.Option("test", "--split"),
+        fast: bool = typer.Option(False, "--fast", help=FAST_HELP),
+        compile: bool = typer.Option(False, "--compile", help=COMPILE_HELP),
     ) -> None:
         """Plan towards each case's goal image (the true frame at the horizon) and score the plans."""
         import dataclasses
@@ -94,7 +97,8 @@ def register(app: typer.Typer) -> None:
             cfg = dataclasses.replace(cfg, iterations=iterations)
         ds = GNMDataset(data)
         spacing = ds.config.metric_waypoint_spacing
-        wm = build_world_model(checkpoint, oracle, data, sampler=sampler, steps=steps, device=device, dataset=ds)
+        wm = build_world_model(checkpoint, oracle, data, sampler=sampler, steps=steps, device=device, dataset=ds,
+                               fast=fast, compile=compile)
         cost_fn = make_cost(cost, lpips_backbone=lpips_backbone, tokenizer=getattr(wm, "tokenizer", None), device=device)
         prior = get_prior(ds.config.name, ds)
         props = json.loads(candidates.read_text()) if candidates else {}

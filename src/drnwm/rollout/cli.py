@@ -11,8 +11,9 @@ from drnwm.errors import ConfigError
 
 
 def build_world_model(checkpoint: Optional[Path], oracle: bool, data: Path, *, sampler: str = "ddim", steps: int = 50,
-                      device: str = "cpu", dataset=None):
-    """The world model a command asked for: exactly one of --checkpoint / --oracle."""
+                      device: str = "cpu", dataset=None, fast: bool = False, compile: bool = False):
+    """The world model a command asked for: exactly one of --checkpoint / --oracle (fast / compile:
+    the bf16 inference path of drnwm.inference, for a checkpoint)."""
     if bool(checkpoint) == bool(oracle):
         raise ConfigError("give exactly one of --checkpoint CKPT or --oracle")
     if oracle:
@@ -26,7 +27,12 @@ def build_world_model(checkpoint: Optional[Path], oracle: bool, data: Path, *, s
         spacing=dataset.config.metric_waypoint_spacing if dataset is not None else None,
         camera=dataset.camera if dataset is not None else None,
         image_size=dataset.image_size if dataset is not None else None,
+        fast=fast or compile, compile=compile,
     )
+
+
+FAST_HELP = "bf16 fast inference path (drnwm.inference; ~2.5x faster on CPUs with bf16 units)"
+COMPILE_HELP = "fast path + torch.compile (first call compiles for ~20-60 s; pays off on long runs)"
 
 
 def register(app: typer.Typer) -> None:
@@ -48,6 +54,8 @@ def register(app: typer.Typer) -> None:
         device: str = typer.Option("cpu", "--device"),
         split: str = typer.Option("test", "--split"),
         schedule_out: Optional[Path] = typer.Option(None, "--schedule-out", help="also write the schedule here"),
+        fast: bool = typer.Option(False, "--fast", help=FAST_HELP),
+        compile: bool = typer.Option(False, "--compile", help=COMPILE_HELP),
     ) -> None:
         """Roll a world model out on one case; writes frames, a GIF, a strip PNG and the schedule."""
         from drnwm.data.gnm import GNMDataset
@@ -58,7 +66,8 @@ def register(app: typer.Typer) -> None:
 
         ds = GNMDataset(data)
         n_frames = parse_horizon(horizon, ds.config.fps)
-        wm = build_world_model(checkpoint, oracle, data, sampler=sampler, steps=steps, device=device, dataset=ds)
+        wm = build_world_model(checkpoint, oracle, data, sampler=sampler, steps=steps, device=device, dataset=ds,
+                               fast=fast, compile=compile)
         (c,) = load_cases(ds, n_frames, [case], num_context=ds.config.context_size, split=split)
         sched = build_schedule(mode, n_frames, ds.config.context_size, step=step, interval=interval,
                                chunk_context=chunk_context)

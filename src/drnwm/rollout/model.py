@@ -39,7 +39,7 @@ class ModelWorldModel(WorldModel):
     def __init__(self, model: torch.nn.Module, tokenizer, sampler, *, spacing: float, image_size: tuple[int, int],
                  camera=None, device: str | torch.device = "cpu", max_batch: int | None = None,
                  use_masks: bool | None = None, matcher=None, dtype: torch.dtype = torch.float32,
-                 fast: bool = False):
+                 fast: bool = False, compile: bool = False):
         self.model = model.to(device).eval()
         self.tokenizer = tokenizer
         self.sampler = sampler
@@ -51,10 +51,11 @@ class ModelWorldModel(WorldModel):
         self.dtype = dtype
         self.notes: list[str] = []
         self.is_acdit = type(model).__name__ == "ACDiT"
-        if fast:  # opt-in fast path (drnwm.inference): bf16, step-invariant work cached; same call signature
+        if fast or compile:  # opt-in fast path (drnwm.inference): bf16, step-invariant work cached
             from drnwm.inference import FastModel
 
-            self.model = FastModel(self.model)
+            self.model = FastModel(self.model, compile=compile)
+            self.notes.append("fast inference path: bf16" + (" + torch.compile" if compile else ""))
         cfg = getattr(model, "ac_cfg", None)
         self.supports_future = bool(self.is_acdit and getattr(cfg, "use_future", True))
         model_masks = bool(self.is_acdit and getattr(cfg, "use_mask", False))
@@ -77,7 +78,7 @@ class ModelWorldModel(WorldModel):
     def from_pretrained(cls, path: str | os.PathLike, sampler: str = "ddim", steps: int = 50,
                         device: str | torch.device = "cpu", *, spacing: float | None = None, camera=None,
                         tokenizer=None, image_size: int | None = None, max_batch: int | None = None,
-                        use_masks: bool | None = None) -> "ModelWorldModel":
+                        use_masks: bool | None = None, fast: bool = False, compile: bool = False) -> "ModelWorldModel":
         """A folder written by `drnwm.models.save_pretrained` (model.safetensors + config.json).
 
         The tokenizer comes from config["tokenizer"] (default: pixel), the waypoint spacing from
@@ -116,7 +117,7 @@ class ModelWorldModel(WorldModel):
         if bound:
             notes.append(f"x0 estimate clipped to [-{bound:g}, {bound:g}] at every step (bounded {tokenizer.name} latents)")
         wm = cls(model, tokenizer, smp, spacing=float(spacing), image_size=(int(image_size), int(image_size)),
-                 camera=camera, device=device, max_batch=max_batch, use_masks=use_masks)
+                 camera=camera, device=device, max_batch=max_batch, use_masks=use_masks, fast=fast, compile=compile)
         wm.notes = notes + wm.notes
         wm.notes.append(f"sampler {sampler}, {steps} steps")
         return wm
