@@ -16,7 +16,10 @@ matmul/conv plus attention QK^T and PV). The bf16 / fp32 peaks are 2048^3 matmul
 rounds as the model steps (each round runs every variant once, in turn; medians over the rounds), so a
 slower or faster moment of the machine moves both. Weights of the S/2 models are random (timing does
 not depend on them). Environment: DRNWM_BENCH_THREADS (default: all cores), DRNWM_BENCH_COMPILE=0
-to skip the compiled rows (compiling S/2 takes ~20-60 s per shape here; --quick skips them too).
+to skip the compiled rows (compiling S/2 takes ~20-60 s per shape here; --quick skips them too),
+DRNWM_BENCH_DEVICE=cuda to run everything on a GPU (timings synchronise the device; there SDPA picks
+its flash / memory-efficient bf16 kernels itself). `benchmarks/gpu_check.sh` is the prepared
+one-shot GPU run.
 """
 
 from __future__ import annotations
@@ -51,11 +54,32 @@ def matmul_gflops(dtype, n=2048, repeats=5) -> float:
 PEAK_N = 2048
 
 
+DEVICE = torch.device(os.environ.get("DRNWM_BENCH_DEVICE", "cpu"))
+
+
+def _sync() -> None:
+    if DEVICE.type == "cuda":
+        torch.cuda.synchronize(DEVICE)
+
+
+def _to_device(obj):
+    """A tensor, or a tuple / dict of them, moved to the benchmark device."""
+    if isinstance(obj, torch.Tensor):
+        return obj.to(DEVICE)
+    if isinstance(obj, tuple):
+        return tuple(_to_device(o) for o in obj)
+    if isinstance(obj, dict):
+        return {k: _to_device(v) for k, v in obj.items()}
+    return obj
+
+
 def _interleaved(fns: dict, rounds: int) -> dict:
     """Median seconds of each callable over `rounds` rounds; every round runs each once, in turn
     (after one warm-up call each), so the variants see the same state of the machine. Two peak
     matmuls (bf16, fp32) are added to every round: the result has 'peak bf16' / 'peak fp32' in GFLOP/s."""
-    a16, b16 = torch.randn(PEAK_N, PEAK_N, dtype=torch.bfloat16), torch.randn(PEAK_N, PEAK_N, dtype=torch.bfloat16)
+    n = PEAK_N if DEVICE.type == "cpu" else 8192  # a GPU needs a larger product to reach its peak
+    a16 = torch.randn(n, n, dtype=torch.bfloat16, device=DEVICE)
+    b16 = torch.randn(n, n, dtype=torch.bfloat16, device=DEVICE)
     a32, b32 = a16.float(), b16.float()
     fns = {**fns, "peak bf16": lambda: a16 @ b16, "peak fp32": lambda: a32 @ b32}
     times = {k: [] for k in fns}
@@ -64,12 +88,14 @@ def _interleaved(fns: dict, rounds: int) -> dict:
             f()
         for _ in range(rounds):
             for k, f in fns.items():
+                _sync()
                 t0 = time.perf_counter()
                 f()
+                _sync()
                 times[k].append(time.perf_counter() - t0)
     out = {k: statistics.median(v) for k, v in times.items()}
     for k in ("peak bf16", "peak fp32"):
-        out[k] = 2 * PEAK_N ** 3 / out[k] / 1e9
+        out[k] = 2 * n ** 3 / out[k] / 1e9
     return out
 
 
@@ -83,22 +109,22 @@ def _randomize(model, std=0.02, seed=0):
             for b in model.blocks:
                 b.gate_fut.fill_(0.1)
                 b.gate_chunk.fill_(0.1)
-    return model.eval()
+    return model.eval().to(DEVICE)
 
 
 def _cdit_inputs(cfg, B, g):
     S, C = cfg.input_size, cfg.in_channels
-    return (torch.randn(B, C, S, S, generator=g), torch.full((B,), 500), torch.randn(B, 3, generator=g),
-            torch.randn(B, cfg.context_size, C, S, S, generator=g), torch.rand(B, generator=g))
+    return _to_device((torch.randn(B, C, S, S, generator=g), torch.full((B,), 500), torch.randn(B, 3, generator=g),
+                       torch.randn(B, cfg.context_size, C, S, S, generator=g), torch.rand(B, generator=g)))
 
 
 def _acdit_inputs(cfg, B, K, g):
     S, C, L = cfg.input_size, cfg.in_channels, cfg.num_patches
     r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
-    return dict(x=r(B, K, C, S, S), t=torch.full((B,), 500), actions=r(B, K, 3), rel_t=torch.rand(B, K, generator=g),
+    return _to_device(dict(x=r(B, K, C, S, S), t=torch.full((B,), 500), actions=r(B, K, 3), rel_t=torch.rand(B, K, generator=g),
                 context=r(B, cfg.context_size, C, S, S), future=r(B, C, S, S), actions_inv=r(B, K, 3),
                 rel_t_future=torch.rand(B, K, generator=g),
-                mask_past=torch.rand(B, K, L, L, generator=g) > 0.5, mask_future=torch.rand(B, K, L, L, generator=g) > 0.5)
+                mask_past=torch.rand(B, K, L, L, generator=g) > 0.5, mask_future=torch.rand(B, K, L, L, generator=g) > 0.5))
 
 
 def _call_ac(m, d):
@@ -118,6 +144,8 @@ def run(quick: bool = False) -> list[dict]:
     do_compile = not quick and os.environ.get("DRNWM_BENCH_COMPILE", "1") != "0"
     threads = int(os.environ.get("DRNWM_BENCH_THREADS", str(os.cpu_count() or 1)))
     torch.set_num_threads(threads)
+    if DEVICE.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = False  # the fp32 rows are fp32
     rows, peaks = [], []
 
     def add_rows(metric, config, t, flops, names, ref_out=None, outs=None, **extra):
@@ -200,6 +228,7 @@ def run(quick: bool = False) -> list[dict]:
     rows += _rollout_rows(quick, do_compile)
     for r in rows:
         r["threads"] = threads
+        r["device"] = torch.cuda.get_device_name(DEVICE) if DEVICE.type == "cuda" else "cpu"
     return rows
 
 
@@ -218,25 +247,25 @@ def _rollout_rows(quick: bool, do_compile: bool) -> list[dict]:
     from drnwm.models import from_pretrained
     from drnwm.tokenizers import build_tokenizer
 
-    ac, config = from_pretrained(CHECKPOINTS / "synthetic-tiny-acdit")   # trained weights
+    ac, config = from_pretrained(CHECKPOINTS / "synthetic-tiny-acdit", device=DEVICE)   # trained weights
     tok = build_tokenizer({k: v for k, v in config["tokenizer"].items() if k in ("name", "space_to_depth")})
     cfg = ac.cfg
     steps, n_anchor, K = (10 if quick else 25), 16, 3
     sampler = make_sampler("ddim", steps, clip_x0=tok.latent_bound)
     size = config["dataset"]["image_size"]
-    ctx = tok.encode(_world_frames(4, size))[None]             # (1, 4, C, S, S) synthetic-world context
+    ctx = tok.encode(_world_frames(4, size))[None].to(DEVICE)  # (1, 4, C, S, S) synthetic-world context
     S, C = cfg.input_size, cfg.in_channels
     g = torch.Generator().manual_seed(3)
-    anchor_noise = torch.randn(n_anchor, 1, 1, C, S, S, generator=g)
-    chunk_noise = torch.randn(n_anchor, K, C, S, S, generator=g)
-    act = torch.randn(n_anchor, K, 3, generator=g) * 0.3
-    rel = torch.arange(1, K + 1).float()[None].expand(n_anchor, K) / 128
+    anchor_noise, chunk_noise, act, rel = _to_device((
+        torch.randn(n_anchor, 1, 1, C, S, S, generator=g), torch.randn(n_anchor, K, C, S, S, generator=g),
+        torch.randn(n_anchor, K, 3, generator=g) * 0.3, torch.arange(1, K + 1).float()[None].expand(n_anchor, K) / 128))
 
     def rollout(model_call, fast_sampler):
         history = ctx
         anchors = []
         for i in range(n_anchor):  # anchors depend on the previous ones: sequential, K = 1, no future
-            cond = dict(actions=act[i:i + 1, :1] * 4, rel_t=torch.full((1, 1), (K + 1) / 128), context=history)
+            cond = dict(actions=act[i:i + 1, :1] * 4, rel_t=torch.full((1, 1), (K + 1) / 128, device=DEVICE),
+                        context=history)
             a = (fast_sampler.sample(anchor_noise[i], **cond) if fast_sampler is not None else
                  sampler.sample(lambda x, t: model_call(x, t, cond), anchor_noise[i]))[:, 0]
             anchors.append(a)
@@ -258,8 +287,10 @@ def _rollout_rows(quick: bool, do_compile: bool) -> list[dict]:
                       **{k: v for k, v in cond.items() if k not in ("actions", "rel_t", "context")})
 
     def timed(fn):
+        _sync()
         t0 = time.perf_counter()
         out = fn()
+        _sync()
         return time.perf_counter() - t0, out
 
     metric = "16 s anchor rollout (trained AC-DiT-tiny, 64 frames)"

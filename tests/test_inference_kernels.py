@@ -132,3 +132,16 @@ def test_compiled_fast_path_agrees_with_fp32():
     with torch.no_grad():
         ref_a = _call_acdit(ac, da)
     assert fa.compiled and rel_err(out_a, ref_a) < 2e-2
+
+
+def test_bias_key_fold_without_the_cpu_kernel(monkeypatch):
+    """Devices without the CPU flash op (CUDA) take the concatenation path: same result."""
+    import drnwm.inference.kernels as kernels
+
+    monkeypatch.setattr(kernels, "_cpu_flash", None)
+    q, k, v, kb, vb = _qkv(seed=2)
+    keep = torch.rand(2, 1, 7, 10, generator=torch.Generator().manual_seed(1)) > 0.5
+    keep[..., 0] = True
+    add = torch.where(keep, 0.0, float("-inf"))
+    torch.testing.assert_close(kernels.attention_with_bias_key(q, k, v, kb, vb, add),
+                               _reference(q, k, v, kb, vb, keep), atol=1e-5, rtol=1e-4)
