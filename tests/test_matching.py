@@ -97,3 +97,24 @@ def test_loftr_wiring_random_weights(tmp_path, pair):
     torch.save({"not": torch.zeros(1)}, bad)
     with pytest.raises(MissingWeightsError, match="not a LoFTR state dict"):
         LoFTRMatcher(bad)
+
+
+def test_sift_upscale_finds_more_correct_matches_on_small_images():
+    """64 px frames: detecting on a 4x enlarged image gives more matches, returned in the original
+    pixel grid and consistent with the true epipolar geometry of the two poses."""
+    scene = pytest.importorskip("drnwm.world.scene")
+    from drnwm.geometry.epipolar import epipolar_distance, fundamental_from_se2
+
+    world, cam = scene.World.from_seed(0), scene.default_camera(64)
+    pa, pb = np.array([0.0, 0.0, 0.0]), np.array([0.4, 0.1, 0.15])
+    a, b = (world.render(p, cam, supersample=2)[0] for p in (pa, pb))
+    ka1, _, _ = SiftMatcher().match(a, b)
+    ka4, kb4, _ = SiftMatcher(upscale=4).match(a, b)
+    assert len(ka4) >= 10 and len(ka4) > len(ka1)
+    assert (ka4 >= -0.5).all() and (ka4 <= 63.5).all()  # original pixel grid, not the enlarged one
+    F = fundamental_from_se2(torch.tensor(pa), torch.tensor(pb), cam)
+    d = epipolar_distance(F, ka4.double(), kb4.double())
+    assert d.median() < 1.0  # px at 64 px
+    assert SiftMatcher(upscale=4).spec()["upscale"] == 4 and "upscale" not in SiftMatcher().spec()
+    with pytest.raises(ValueError):
+        SiftMatcher(upscale=0.5)

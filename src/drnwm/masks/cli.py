@@ -20,12 +20,16 @@ def register(app: typer.Typer) -> None:
         loftr_weights: Optional[Path] = typer.Option(None, "--loftr-weights", help="local LoFTR state dict"),
         variant: str = typer.Option("point", "--variant", help="point | line"),
         split: str = typer.Option("train", "--split"),
+        sift_upscale: float = typer.Option(1.0, "--sift-upscale",
+                                           help="SIFT on images enlarged this much (small images: e.g. 4 for 64 px)"),
     ) -> None:
         """Precompute the masks of every training triplet (resumable, atomic shards)."""
         from drnwm.masks.cache import MaskCache, build_cache
         from drnwm.masks.epipolar import MaskConfig
 
         spec = {"name": matcher}
+        if matcher == "sift" and sift_upscale != 1:
+            spec["upscale"] = sift_upscale
         if matcher == "loftr":
             spec["weights_path"] = str(loftr_weights)
         folder = build_cache(data, out, source=source, matcher_spec=spec, cfg=MaskConfig(variant=variant),
@@ -42,6 +46,7 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(..., "--out", help="PNG path"),
         source: str = typer.Option("matches", "--source"),
         variant: str = typer.Option("point", "--variant"),
+        sift_upscale: float = typer.Option(1.0, "--sift-upscale", help="SIFT on images enlarged this much"),
     ) -> None:
         """Draw a triplet: matches, both epipolar lines, their intersection, and the mask."""
         from drnwm.data.gnm import GNMDataset
@@ -53,7 +58,7 @@ def register(app: typer.Typer) -> None:
         ds = GNMDataset(data, image_size=cfg.image_size[0])
         imgs = [ds.frame(traj, i) for i in (past, goal, future)]
         poses = ds.poses(traj)
-        t = build_triplet_masks(imgs[0], imgs[1], imgs[2], source=source, matcher=build_matcher("sift"),
+        t = build_triplet_masks(imgs[0], imgs[1], imgs[2], source=source, matcher=build_matcher({"name": "sift", "upscale": sift_upscale}),
                                 camera=ds.camera, pose_p=poses[past], pose_g=poses[goal], pose_f=poses[future],
                                 cfg=cfg)
         draw_triplet(*imgs, t, out, title=f"{traj}: p={past} g={goal} f={future} ({source})")
