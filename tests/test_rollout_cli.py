@@ -66,3 +66,33 @@ def test_plan_cli_oracle(dataset, tmp_path):
     assert (out / "trajectories.png").is_file() and (out / "case_0000.json").is_file()
     _run(["plan", "--oracle", "--data", str(dataset), "--cases", "0", "--planner", "rank", "--cost", "pixel",
           "--out", str(tmp_path / "rank")])
+
+
+def _index_dataset(tmp_path, rows):
+    """A copy of the module's dataset layout with its own splits/test/rollout.pkl."""
+    from drnwm.data.index import write_index
+
+    root = tmp_path / "ds"
+    world.generate_dataset(root, trajectories=2, frames=30, size=8, seed=1, test_fraction=0.5, progress=False)
+    write_index(root / "splits" / "test" / "rollout.pkl", rows)
+    from drnwm.data.gnm import GNMDataset
+
+    return GNMDataset(root)
+
+
+def test_rollout_index_rows_are_checked(tmp_path):
+    from drnwm.errors import DataError
+    from drnwm.rollout.cases import index_rows
+
+    ds = _index_dataset(tmp_path / "a", [])
+    traj = ds.trajectories()[0]
+    ds = _index_dataset(tmp_path / "b", [(traj, 5, -3, 8), ("not_here", 5, -3, 8), (traj, 28, -3, 1)])
+    with pytest.warns(UserWarning, match="1 of 3 rows name trajectories"):
+        rows = index_rows(ds, horizon=8)
+    assert rows == [(traj, 5)]  # t=28 cannot hold 8 future frames: skipped (documented), not an error
+    bad = _index_dataset(tmp_path / "c", [(traj, 5, -3, 8), (traj, 500, -3, 8)])
+    with pytest.raises(DataError, match="outside"):
+        index_rows(bad, horizon=8)
+    other = _index_dataset(tmp_path / "d", [("elsewhere_0", 5, -3, 8), ("elsewhere_1", 5, -3, 8)])
+    with pytest.raises(DataError, match="none of its 2 rows"):
+        index_rows(other, horizon=8)

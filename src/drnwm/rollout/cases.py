@@ -2,11 +2,16 @@
 
 A case at (traj, t) has observations at frames t-N+1..t (indices -N+1..0) and commanded poses /
 ground-truth frames t+1..t+horizon (the recorded trajectory). Index rows whose trajectory is too
-short for the horizon are skipped (NWM's index was built for its own horizons).
+short for the horizon are skipped (NWM's index was built for its own horizons); rows naming a
+trajectory the dataset lacks are skipped with a warning (a partial copy of a benchmark), or are an
+error when none is left; a row that is malformed for its own trajectory (time or offsets outside
+its frames) is an error (`drnwm.data.splits.validate_index`): a wrong index must not evaluate
+other frames silently.
 """
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 from drnwm.errors import DataError
@@ -22,14 +27,25 @@ def index_rows(dataset, horizon: int, num_context: int = 4, split: str = "test",
     rows: list[tuple[str, int]] = []
     path = next((p for p in candidates if p.is_file()), None)
     if path is not None:
-        from drnwm.data.splits import load_index
+        from drnwm.data.splits import load_index, validate_index
 
-        for traj, t, _lo, _hi in load_index(path):
+        entries = load_index(path)
+        present, missing = [], []
+        for row in entries:
             try:
-                n = dataset.num_frames(traj)
+                dataset.num_frames(row[0])
+                present.append(row)
             except DataError:
-                continue
-            if t - num_context + 1 >= 0 and t + horizon < n:
+                missing.append(row[0])
+        if entries and not present:
+            raise DataError(f"{path}: none of its {len(entries)} rows names a trajectory of {dataset.root} "
+                            f"(e.g. {missing[0]!r}): is it the index of another dataset?")
+        if missing:
+            warnings.warn(f"{path}: {len(missing)} of {len(entries)} rows name trajectories that "
+                          f"{dataset.root} lacks (e.g. {missing[0]!r}); they are skipped", stacklevel=2)
+        validate_index(present, dataset, source=str(path))
+        for traj, t, _lo, _hi in present:
+            if t - num_context + 1 >= 0 and t + horizon < dataset.num_frames(traj):
                 rows.append((traj, t))
     else:
         try:
