@@ -78,3 +78,44 @@ def test_shipped_checkpoints_roll_out(name):
     for mode in ("ar", "anchor"):
         res = rollout(wm, case, mode, 64, chunk_context="anchors")
         assert res.frames.shape == (64, 3, s, s)
+
+
+def test_inference_masks_use_the_checkpoints_mask_settings(tmp_path, monkeypatch):
+    """A checkpoint trained with line masks and its own gating thresholds gets the same settings at
+    inference (only image size and grid come from the model); a bad section falls back with a note."""
+    from types import SimpleNamespace
+
+    import drnwm.masks as masks_pkg
+    from drnwm.rollout.inference_masks import chunk_masks_from_poses
+
+    path = _save(tmp_path, "acdit")
+    import json
+
+    cfg = json.loads((path / "config.json").read_text())
+    cfg["masks"] = {"variant": "line", "n_min": 4, "n_sat": 9, "tau_rel": 0.3, "alpha": 0.5, "source": "poses"}
+    (path / "config.json").write_text(json.dumps(cfg))
+    wm = ModelWorldModel.from_pretrained(path, sampler="ddim", steps=2)
+    assert (wm.mask_config.variant, wm.mask_config.n_min, wm.mask_config.n_sat) == ("line", 4, 9)
+
+    seen = []
+
+    def fake_build(*a, cfg=None, **k):
+        seen.append(cfg)
+        return SimpleNamespace(M_past=torch.ones(16, 16, dtype=torch.bool), M_fut=torch.ones(16, 16, dtype=torch.bool))
+
+    monkeypatch.setattr(masks_pkg, "build_triplet_masks", fake_build)
+    matcher = SimpleNamespace(match=lambda a, b: (torch.zeros(0, 2), torch.zeros(0, 2), torch.zeros(0)))
+    fake_wm = SimpleNamespace(model=wm.model, image_size=(SIZE, SIZE), matcher=matcher, camera=object(),
+                              mask_config=wm.mask_config, device=torch.device("cpu"))
+    pose = torch.zeros(3, dtype=torch.float64)
+    req = SimpleNamespace(context_poses=pose.expand(4, 3), target_poses=pose.expand(2, 3), future_pose=pose,
+                          context=torch.zeros(4, 3, SIZE, SIZE), future=torch.zeros(3, SIZE, SIZE), num_targets=2)
+    mp, mf = chunk_masks_from_poses(fake_wm, [req])
+    assert mp.shape == (1, 2, 16, 16) and len(seen) == 2
+    assert seen[0].variant == "line" and seen[0].tau_rel == 0.3 and seen[0].image_size == (SIZE, SIZE)
+    assert seen[0].grid == (4, 4)  # CDiT-micro at 8 px, patch 2
+
+    cfg["masks"] = {"variant": "bogus"}
+    (path / "config.json").write_text(json.dumps(cfg))
+    wm2 = ModelWorldModel.from_pretrained(path, sampler="ddim", steps=2)
+    assert wm2.mask_config is None and any("mask settings not used" in n for n in wm2.notes)

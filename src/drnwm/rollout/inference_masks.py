@@ -3,10 +3,15 @@
 For a chunk request: p = the last past-context frame, f = the generated future anchor, g = each
 target. F_{p->g}, F_{f->g} come from the commanded world poses and the camera; correspondences
 x_p <-> x_f from matching p with the generated anchor (once per chunk, shared by its K goals).
-The K masks of a chunk are then smoothed in time (alpha 0.6, threshold 0.5), as in training.
+The K masks of a chunk are then smoothed in time (alpha 0.6, threshold 0.5), as in training. The
+settings (variant, gating thresholds, smoothing) are the checkpoint's training settings when the world
+model has them (`ModelWorldModel.mask_config`), else MaskConfig's defaults; image size and token grid
+are always the model's.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import torch
 
@@ -18,7 +23,8 @@ def chunk_masks_from_poses(world_model, reqs) -> tuple[torch.Tensor, torch.Tenso
     model = world_model.model
     grid = model.cfg.input_size // model.cfg.patch_size
     H, W = world_model.image_size
-    cfg = MaskConfig(image_size=(H, W), grid=(grid, grid))
+    base = getattr(world_model, "mask_config", None) or MaskConfig()
+    cfg = dataclasses.replace(base, image_size=(H, W), grid=(grid, grid))
     if world_model.matcher is None:
         from drnwm.matching import SiftMatcher
 

@@ -39,7 +39,7 @@ class ModelWorldModel(WorldModel):
     def __init__(self, model: torch.nn.Module, tokenizer, sampler, *, spacing: float, image_size: tuple[int, int],
                  camera=None, device: str | torch.device = "cpu", max_batch: int | None = None,
                  use_masks: bool | None = None, matcher=None, dtype: torch.dtype = torch.float32,
-                 fast: bool = False, compile: bool = False):
+                 fast: bool = False, compile: bool = False, mask_config=None):
         self.model = model.to(device).eval()
         self.tokenizer = tokenizer
         self.sampler = sampler
@@ -61,6 +61,7 @@ class ModelWorldModel(WorldModel):
         model_masks = bool(self.is_acdit and getattr(cfg, "use_mask", False))
         self.use_masks = model_masks if use_masks is None else (use_masks and model_masks)
         self.matcher = matcher
+        self.mask_config = mask_config  # a drnwm.masks.MaskConfig (the training run's), or None = defaults
         if not self.is_acdit:
             self.notes.append("CDiT: chunk frames are generated one-shot from the past context (no future anchor)")
         if self.use_masks and camera is None:
@@ -116,8 +117,10 @@ class ModelWorldModel(WorldModel):
         smp = make_sampler(sampler, steps, clip_x0=bound)
         if bound:
             notes.append(f"x0 estimate clipped to [-{bound:g}, {bound:g}] at every step (bounded {tokenizer.name} latents)")
+        mask_cfg = _mask_config(config.get("masks"), notes)
         wm = cls(model, tokenizer, smp, spacing=float(spacing), image_size=(int(image_size), int(image_size)),
-                 camera=camera, device=device, max_batch=max_batch, use_masks=use_masks, fast=fast, compile=compile)
+                 camera=camera, device=device, max_batch=max_batch, use_masks=use_masks, fast=fast, compile=compile,
+                 mask_config=mask_cfg)
         wm.notes = notes + wm.notes
         wm.notes.append(f"sampler {sampler}, {steps} steps")
         return wm
@@ -226,6 +229,23 @@ class ModelWorldModel(WorldModel):
                 self.notes.append(str(e))
             self.use_masks = False
             return None
+
+
+def _mask_config(section, notes: list):
+    """The training run's mask settings (checkpoint config["masks"]: MaskConfig fields + "source"), so
+    that inference builds its masks as training did (variant, gating thresholds, smoothing); None
+    (defaults) when the checkpoint has none or they do not parse (a note says so)."""
+    if not isinstance(section, dict):
+        return None
+    from drnwm.errors import ConfigError
+    from drnwm.masks import MaskConfig
+
+    fields = {k: v for k, v in section.items() if k != "source"}
+    try:
+        return MaskConfig.from_dict(fields)
+    except (ConfigError, TypeError, ValueError) as e:
+        notes.append(f"checkpoint mask settings not used ({e}); inference masks use the defaults")
+        return None
 
 
 def _find(config: dict, key: str):
