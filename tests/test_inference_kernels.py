@@ -145,3 +145,12 @@ def test_bias_key_fold_without_the_cpu_kernel(monkeypatch):
     add = torch.where(keep, 0.0, float("-inf"))
     torch.testing.assert_close(kernels.attention_with_bias_key(q, k, v, kb, vb, add),
                                _reference(q, k, v, kb, vb, keep), atol=1e-5, rtol=1e-4)
+
+
+def test_wrong_mask_width_is_a_clear_error():
+    cdit = randomize(CDiT(MICRO))
+    fm = FastModel(cdit, dtype=torch.float32, compiled_kernels=True)
+    d = cdit_inputs()
+    wrong = torch.ones(3, 16, 4 * 16, dtype=torch.bool)  # forgot the bias key column
+    with pytest.raises(ValueError, match="keys"):
+        _call_cdit(fm, d, cross_mask=wrong)

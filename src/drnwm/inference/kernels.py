@@ -95,6 +95,9 @@ class FastCrossAttention(CrossAttention):
         k_bias = self.bias_k.view(H, D // H)
         v_bias = self.bias_v.view(H, D // H)
         mask = None if attn_mask is None else attn_mask["keys"]
+        if mask is not None and mask.shape[-1] != k.shape[2]:
+            raise ValueError(f"cross-attention mask has {mask.shape[-1]} context keys (+ the bias key), "
+                             f"expected {k.shape[2]}")
         return self.out_proj(_merge(attention_with_bias_key(q, k, v, k_bias, v_bias, mask)))
 
 
