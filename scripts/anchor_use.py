@@ -35,8 +35,8 @@ def main() -> None:
     acdit = acdit.float().eval()
     size = acfg.get("dataset", {}).get("image_size", 64)
     ds = GNMDataset(args.data, image_size=size)
-    grid = acdit.cfg.cdit.input_size // acdit.cfg.cdit.patch_size
-    chunks = MaskedChunks(ChunkSamples(ds, split="test", chunk_size=acdit.cfg.chunk_size, seed=123),
+    grid = acdit.cfg.input_size // acdit.cfg.patch_size  # acdit.cfg: the CDiT config; ac_cfg: AC-DiT's
+    chunks = MaskedChunks(ChunkSamples(ds, split="test", chunk_size=acdit.ac_cfg.chunk_size, seed=123),
                           MaskConfig(image_size=(size, size), grid=(grid, grid)), "poses")
     tok = build_tokenizer(acfg["tokenizer"])
     cdits = {path: from_pretrained(path)[0].float().eval() for path in args.cdit}
@@ -68,9 +68,14 @@ def main() -> None:
                 mse = diffusion.training_losses(one_shot, x0.flatten(0, 1), t.repeat_interleave(K),
                                                 noise.flatten(0, 1))["mse"]
                 res[path].append(mse.view(B, K).mean(1))
+    res = {name: torch.cat(v) for name, v in res.items()}
     for name, v in res.items():
-        v = torch.cat(v)
         print(f"{name:60s} eps-MSE {v.mean():.4f} +- {v.std() / len(v) ** 0.5:.4f} (n={len(v)})")
+    # Paired over the same samples, x_t and noise: the part of the error the anchor removes.
+    d = res["acdit (no future anchor)"] - res["acdit (anchor + masks)"]
+    print(f"{'paired: no-anchor minus anchor':60s} {d.mean():.4f} +- {d.std() / len(d) ** 0.5:.4f} "
+          f"({(d.mean() / res['acdit (no future anchor)'].mean()):.1%} of the no-anchor error)")
+    return res
 
 
 if __name__ == "__main__":

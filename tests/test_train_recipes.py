@@ -147,3 +147,17 @@ def test_new_params_lr_mult_gives_the_new_modules_their_own_lr(data, base_ckpt, 
     assert new["lr"] == pytest.approx(10 * old["lr"])
     model = ACDiT(ACDiTConfig(cdit=CDiTConfig.from_dict(ck["dataset_meta"]["model"]["config"]["cdit"])))
     assert len(new["params"]) == len(model.new_parameters()) > 0
+
+
+def test_init_new_from_pretrained_reaches_the_model(data, base_ckpt, tmp_path):
+    """model.init_new_from_pretrained: FA starts as a copy of the past cross-attention (after one
+    step at a negligible lr the two are still equal); the default starts it from scratch."""
+    for flag in (True, False):
+        run = tmp_path / f"run_{flag}"
+        cfg = load_config(ACDIT_CFG, tiny_overrides(data, run, **{
+            "recipe.init": base_ckpt, "train.steps": 1, "optim.lr": 1e-12,
+            "model.init_new_from_pretrained": flag}))
+        train(cfg)
+        state = load_checkpoint(run / "checkpoint.pt")["model"]
+        same = torch.allclose(state["blocks.0.fttn.in_proj_weight"], state["blocks.0.cttn.in_proj_weight"], atol=1e-8)
+        assert same == flag

@@ -48,6 +48,9 @@ class ModelConfig:
     use_future: bool = True
     use_mask: bool = True
     use_chunk_attn: bool = True
+    # acdit: start the new modules from the CDiT's (FA from the past cross-attention, the inverse
+    # embedders from the forward ones) instead of from scratch (the paper's choice: False).
+    init_new_from_pretrained: bool = False
 
 
 @dataclass
