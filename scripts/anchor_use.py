@@ -32,7 +32,7 @@ def main() -> None:
     args = ap.parse_args()
 
     acdit, acfg = from_pretrained(args.acdit)
-    acdit = acdit.float().eval()
+    acdit = acdit.float().eval().requires_grad_(False)
     size = acfg.get("dataset", {}).get("image_size", 64)
     ds = GNMDataset(args.data, image_size=size)
     grid = acdit.cfg.input_size // acdit.cfg.patch_size  # acdit.cfg: the CDiT config; ac_cfg: AC-DiT's
