@@ -80,7 +80,7 @@ class FastModel:
         model: a CDiT or ACDiT (fp32). It is copied; the copy is cast and frozen.
         dtype: compute dtype (torch.bfloat16 for the fast path, torch.float32 for exact reuse).
         compile: run the blocks through torch.compile (inductor, with weight freezing: constant
-            weights let inductor pre-pack them for oneDNN and fuse bias/GELU into the matmul);
+            weights let inductor pre-pack them for oneDNN matmuls with the bias fused in);
             falls back to eager with a warning when compilation fails or is unavailable.
         skip_zero_gates: skip AC-DiT branches whose gate is exactly zero (exact: they add 0).
         fast_kernels: use `drnwm.inference.kernels` (TA without SDPA; when compiled also the bias key
@@ -128,13 +128,11 @@ class FastModel:
         if not self.compiled:
             return self._core_eager(*args)
         try:
-            # Freezing (weights as constants: oneDNN pre-packing, bias/GELU fused into the matmul)
-            # is read when a graph is compiled, i.e. inside a call; `options=` does not reach it.
+            # Freezing (weights as constants: oneDNN pre-packing, bias fused into the matmul) is
+            # read when a graph is compiled, i.e. inside a call; `options=` does not reach it.
             with torch._inductor.config.patch(freezing=True):
                 return self._core(*args)
         except Exception as e:
-            if not self.compiled:
-                raise
             warnings.warn(f"torch.compile failed ({type(e).__name__}: {e}); falling back to eager")
             self._core, self.compiled = self._core_eager, False
             return self._core_eager(*args)

@@ -5,8 +5,8 @@ files keep the plain code.
 Why these exist (measured on the 2-core AMX CPU, bf16, 2 threads, docs/inference.md):
 - NWM's cross-attention appends one learnt bias key/value (nn.MultiheadAttention's add_bias_kv) to
   the N*L context keys: 785 keys for 4 frames of 196 tokens. The CPU flash kernel is markedly
-  slower on that odd key count (bf16 VNNI packing wants pairs of keys) than on 784, and the
-  concatenation itself copies the K/V every step. `attention_with_bias_key` runs flash attention
+  slower on that odd key count than on 784 (measured 7.4 vs 5.6 ms at batch 8; bf16 VNNI packs
+  keys in pairs, a likely reason), and the concatenation itself copies the K/V every step. `attention_with_bias_key` runs flash attention
   over the N*L keys, gets its log-sum-exp, and folds the single bias key in exactly:
       out = (o * e^lse + e^s_b * v_b) / (e^lse + e^s_b),   s_b = q . k_b / sqrt(d)
   (computed with the max subtracted, in fp32). On other devices it is the concatenation + SDPA.
