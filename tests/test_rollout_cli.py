@@ -96,3 +96,7 @@ def test_rollout_index_rows_are_checked(tmp_path):
     other = _index_dataset(tmp_path / "d", [("elsewhere_0", 5, -3, 8), ("elsewhere_1", 5, -3, 8)])
     with pytest.raises(DataError, match="none of its 2 rows"):
         index_rows(other, horizon=8)
+    broken = _index_dataset(tmp_path / "e", [(traj, 5, -3, 8), ("broken", 5, -3, 8)])
+    (broken.root / "broken").mkdir()  # a trajectory folder without traj_data.pkl: an error, not "missing"
+    with pytest.raises(DataError, match="broken"):
+        index_rows(broken, horizon=8)

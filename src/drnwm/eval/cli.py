@@ -62,7 +62,7 @@ def register(app: typer.Typer) -> None:
                          mode=mode, cases=cases, seeds=parse_list(seeds, int), steps=steps, sampler=sampler,
                          horizons=parse_list(horizons), interval=interval, chunk_context=chunk_context, name=name,
                          lpips_backbone=lpips_backbone, dreamsim_dir=dreamsim_dir, fid=fid, geometric=geometric,
-                         device=device, fast=fast or compile, compile=compile)
+                         device=device, fast=fast, compile=compile)
         res = run_eval(cfg)
         rep = build_report([res], out / "report", title=f"drnwm eval: {res['name']}")
         typer.echo(f"results: {out / 'results.json'}\nreport:  {rep['html']}")

@@ -58,8 +58,8 @@ def register(app: typer.Typer) -> None:
         ds = GNMDataset(data, image_size=cfg.image_size[0])
         imgs = [ds.frame(traj, i) for i in (past, goal, future)]
         poses = ds.poses(traj)
-        t = build_triplet_masks(imgs[0], imgs[1], imgs[2], source=source, matcher=build_matcher({"name": "sift", "upscale": sift_upscale}),
-                                camera=ds.camera, pose_p=poses[past], pose_g=poses[goal], pose_f=poses[future],
-                                cfg=cfg)
+        matcher = build_matcher({"name": "sift", "upscale": sift_upscale})
+        t = build_triplet_masks(imgs[0], imgs[1], imgs[2], source=source, matcher=matcher, camera=ds.camera,
+                                pose_p=poses[past], pose_g=poses[goal], pose_f=poses[future], cfg=cfg)
         draw_triplet(*imgs, t, out, title=f"{traj}: p={past} g={goal} f={future} ({source})")
         typer.echo(f"wrote {out} (r={t.reliability:.2f}, valid={t.result.n_valid}, gated={t.gated})")

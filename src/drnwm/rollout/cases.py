@@ -31,12 +31,9 @@ def index_rows(dataset, horizon: int, num_context: int = 4, split: str = "test",
 
         entries = load_index(path)
         present, missing = [], []
-        for row in entries:
-            try:
-                dataset.num_frames(row[0])
-                present.append(row)
-            except DataError:
-                missing.append(row[0])
+        for row in entries:  # a missing folder is "not in this copy"; a broken one still raises below
+            (present if (Path(dataset.root) / row[0]).is_dir() else missing).append(row)
+        missing = [row[0] for row in missing]
         if entries and not present:
             raise DataError(f"{path}: none of its {len(entries)} rows names a trajectory of {dataset.root} "
                             f"(e.g. {missing[0]!r}): is it the index of another dataset?")

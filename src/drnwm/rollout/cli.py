@@ -27,11 +27,11 @@ def build_world_model(checkpoint: Optional[Path], oracle: bool, data: Path, *, s
         spacing=dataset.config.metric_waypoint_spacing if dataset is not None else None,
         camera=dataset.camera if dataset is not None else None,
         image_size=dataset.image_size if dataset is not None else None,
-        fast=fast or compile, compile=compile,
+        fast=fast, compile=compile,
     )
 
 
-FAST_HELP = "bf16 fast inference path (drnwm.inference; ~2.5x faster on CPUs with bf16 units)"
+FAST_HELP = "bf16 fast inference path (drnwm.inference; 2-3x faster CDiT-S/2 steps on CPUs with bf16 units)"
 COMPILE_HELP = "fast path + torch.compile (first call compiles for ~20-60 s; pays off on long runs)"
 
 
