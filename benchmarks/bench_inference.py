@@ -36,21 +36,6 @@ from drnwm.inference import FastModel, FastSampler, step_flops
 from drnwm.models import ACDiT, CDiT, cdit_config
 
 
-def _median_time(fn, repeats: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
-
-
-def matmul_gflops(dtype, n=2048, repeats=5) -> float:
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    return 2 * n ** 3 / _median_time(lambda: a @ b, repeats) / 1e9
-
-
 PEAK_N = 2048
 
 
@@ -60,6 +45,15 @@ DEVICE = torch.device(os.environ.get("DRNWM_BENCH_DEVICE", "cpu"))
 def _sync() -> None:
     if DEVICE.type == "cuda":
         torch.cuda.synchronize(DEVICE)
+
+
+def _timed(fn):
+    """(seconds, result) of one call, the device synchronised around it."""
+    _sync()
+    t0 = time.perf_counter()
+    out = fn()
+    _sync()
+    return time.perf_counter() - t0, out
 
 
 def _to_device(obj):
@@ -181,9 +175,8 @@ def run(quick: bool = False) -> list[dict]:
         outs["fast bf16"] = fast(x, t, y, xc, rt)
         if fastc is not None:
             fastc.clear_cache()
-            t0 = time.perf_counter()
-            outs["fast bf16 compiled"] = fastc(x, t, y, xc, rt)
-            first["fast bf16 compiled"] = dict(first_call_s=time.perf_counter() - t0, compiled=fastc.compiled)
+            sec, outs["fast bf16 compiled"] = _timed(lambda: fastc(x, t, y, xc, rt))
+            first["fast bf16 compiled"] = dict(first_call_s=sec, compiled=fastc.compiled)
             fns["compiled"] = lambda: fastc(x, t, y, xc, rt)
         return fns, ref, outs, first
 
@@ -206,9 +199,8 @@ def run(quick: bool = False) -> list[dict]:
     first_ac = {}
     if do_compile:
         fac = FastModel(ac, compile=True)
-        t0 = time.perf_counter()
-        outs_ac["fast bf16 compiled"] = _call_ac(fac, d)
-        first_ac["fast bf16 compiled"] = dict(first_call_s=time.perf_counter() - t0, compiled=fac.compiled)
+        sec, outs_ac["fast bf16 compiled"] = _timed(lambda: _call_ac(fac, d))
+        first_ac["fast bf16 compiled"] = dict(first_call_s=sec, compiled=fac.compiled)
         fns["ac compiled"] = lambda: _call_ac(fac, d)
     t = _interleaved(fns, rounds)
     add_rows("CDiT-S/2 step", "batch 3", t, step_flops(cfg, 3), {p: "cdit " + k for p, k in names.items()},
@@ -286,15 +278,8 @@ def _rollout_rows(quick: bool, do_compile: bool) -> list[dict]:
             return ac(x, t, cond["actions"], cond["rel_t"], cond["context"],
                       **{k: v for k, v in cond.items() if k not in ("actions", "rel_t", "context")})
 
-    def timed(fn):
-        _sync()
-        t0 = time.perf_counter()
-        out = fn()
-        _sync()
-        return time.perf_counter() - t0, out
-
     metric = "16 s anchor rollout (trained AC-DiT-tiny, 64 frames)"
-    t32, (ref_a, ref_c) = timed(lambda: rollout(plain_call, None))
+    t32, (ref_a, ref_c) = _timed(lambda: rollout(plain_call, None))
     n_evals = steps * (n_anchor + n_anchor)
     rows = [dict(metric=metric, config=f"ddim {steps}", path="fp32", value=t32, unit="s",
                  ms_per_model_call=t32 / n_evals * 1e3)]
@@ -304,8 +289,8 @@ def _rollout_rows(quick: bool, do_compile: bool) -> list[dict]:
     for path, fs in variants:
         extra = {}
         if fs.model.compiled:  # the first rollout compiles (two shapes: anchors and chunks)
-            extra["first_rollout_s"], _ = timed(lambda: rollout(None, fs))
-        tf, (fa, fc) = timed(lambda: rollout(None, fs))
+            extra["first_rollout_s"], _ = _timed(lambda: rollout(None, fs))
+        tf, (fa, fc) = _timed(lambda: rollout(None, fs))
         rows.append(dict(metric=metric, config=f"ddim {steps}", path=path, value=tf, unit="s",
                          speedup_vs_fp32=t32 / tf, **extra))
         for name, ours, ref in (("anchors", fa, ref_a), ("chunks", fc, ref_c)):
