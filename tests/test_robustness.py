@@ -404,3 +404,89 @@ def test_errors_are_drnwm_errors():
     assert issubclass(UnsafePickleError, DataError) and issubclass(DataError, DrnwmError)
     with pytest.raises(UnsafePickleError, match="posix.system|os.system"):
         safe_pickle.loads(b"cos\nsystem\n(S'true'\ntR.")
+
+
+# ---- S3: non-finite training (absurd poses, lr=inf) stops with a clear error; nothing non-finite is saved
+def _train_cfg(data: Path, out: Path, **extra):
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_train_common import REPO, tiny_overrides
+
+    from drnwm.train import load_config
+
+    over = {"train.steps": 2, "train.ckpt_every": 1, **extra}
+    return load_config(REPO / "configs" / "synthetic-tiny-cdit.yaml", tiny_overrides(data, out, **over))
+
+
+def _absurd_poses(root: Path, names: list[str], length: int) -> None:
+    pos = np.zeros((length, 2))
+    pos[:, 0] = np.where(np.arange(length) % 2 == 0, 1e308, -1e308)  # finite, but the steps overflow
+    for name in names:
+        (root / name / "traj_data.pkl").write_bytes(pickle.dumps({"position": pos, "yaw": np.zeros(length)}))
+
+
+@pytest.fixture()
+def train_root(tmp_path):
+    root = tmp_path / "train_ds"
+    make_tiny_dataset(root, n_traj=2, length=20, size=(16, 16), splits={"train": ["traj_0", "traj_1"]})
+    return root
+
+
+def test_absurd_poses_stop_training_with_a_clear_error(train_root, tmp_path):
+    from drnwm.errors import TrainingError
+    from drnwm.train import train
+
+    _absurd_poses(train_root, ["traj_0", "traj_1"], 20)
+    with pytest.raises(TrainingError, match=r"step 1: non-finite loss.*traj_[01]"):
+        train(_train_cfg(train_root, tmp_path / "run"))
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_nonfinite_weights_are_never_saved(train_root, tmp_path):
+    from drnwm.errors import TrainingError
+    from drnwm.train import train
+
+    cfg = _train_cfg(train_root, tmp_path / "run")
+    cfg.optim.lr = float("inf")  # past the config check: the first update makes every weight non-finite
+    with pytest.raises(TrainingError, match=r"step 1: non-finite weights"):
+        train(cfg)
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+@pytest.mark.parametrize("value", [".inf", "-.inf", ".nan", "inf", "nan", "1e400"])
+def test_config_rejects_nonfinite_numbers(value):
+    from drnwm.errors import ConfigError
+    from drnwm.train import load_config
+
+    with pytest.raises(ConfigError, match="optim.lr"):
+        load_config(None, [f"optim.lr={value}"])
+    with pytest.raises(ConfigError, match="masks.alpha"):
+        load_config(None, [f"masks.alpha={value}"])
+
+
+def test_config_rejects_an_absurd_lr():
+    from drnwm.errors import ConfigError
+    from drnwm.train import load_config
+
+    with pytest.raises(ConfigError, match="optim.lr"):
+        load_config(None, ["optim.lr=1e38"])  # torch's AdamW raised a bare RuntimeError (float overflow)
+
+
+def test_export_refuses_nonfinite_weights(train_root, tmp_path):
+    from drnwm.train import export_checkpoint, train
+
+    train(_train_cfg(train_root, tmp_path / "run", **{"train.steps": 1}))
+    ckpt = tmp_path / "run" / "checkpoint.pt"
+    ck = torch.load(ckpt, weights_only=True)
+    key = next(k for k, v in ck["ema"].items() if v.is_floating_point())
+    ck["ema"][key] = torch.full_like(ck["ema"][key], float("nan"))
+    torch.save(ck, ckpt)
+    with pytest.raises(CheckpointError, match="NaN or infinite"):
+        export_checkpoint(ckpt, tmp_path / "out")
+    assert not (tmp_path / "out" / "model.safetensors").exists()
+    export_checkpoint(ckpt, tmp_path / "out_model", which="model")  # the raw weights are still fine
+    ck["model"][key] = torch.full_like(ck["model"][key], 1e6)  # finite in fp32, inf in fp16
+    torch.save(ck, ckpt)
+    with pytest.raises(CheckpointError, match="overflow fp16"):
+        export_checkpoint(ckpt, tmp_path / "out16", which="model")

@@ -24,3 +24,8 @@ class CheckpointError(DrnwmError):
 class MissingWeightsError(DrnwmError):
     """Pretrained weights (SD-VAE, LoFTR, LPIPS backbone, DreamSim, DUSt3R, NWM...) were not found
     at the local path given; the message says what is missing and how to provide it."""
+
+
+class TrainingError(DrnwmError):
+    """Training cannot go on: a non-finite loss, gradient norm or weight (the message names the step
+    and the batch's trajectories). No checkpoint with non-finite weights is ever written."""

@@ -51,6 +51,12 @@ def restore_rng(state: dict) -> None:
         torch.cuda.set_rng_state(state["cuda"])
 
 
+def nonfinite_tensors(state_dict: dict) -> list[str]:
+    """Names of the floating-point tensors of `state_dict` holding a NaN or an infinity."""
+    return [k for k, v in state_dict.items()
+            if isinstance(v, torch.Tensor) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+
+
 def save_checkpoint(path: str | Path, state: dict) -> None:
     atomic_torch_save(path, {"version": FORMAT_VERSION, **state})
 

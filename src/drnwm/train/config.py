@@ -11,6 +11,7 @@ the files the run will read (dataset, init checkpoint, latent cache, mask cache)
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -177,13 +178,22 @@ def _coerce(value: Any, tp, where: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             # YAML 1.1 reads "8e-6" (no dot) as a string: accept numeric strings.
+            number = None
             if isinstance(value, str):
                 try:
-                    return float(value)
+                    number = float(value)
                 except ValueError:
                     pass
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
+            if number is None:
+                raise ConfigError(f"{where}: expected a number, got {value!r}")
+            value = number
+        try:
+            value = float(value)
+        except OverflowError:  # an int like 10**400
+            raise ConfigError(f"{where}: {value!r} is too large for a number") from None
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+        return value
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{where}: expected a string, got {value!r}")
@@ -277,7 +287,7 @@ def check_values(cfg: Config) -> None:
     _need(d.context_size >= 1, f"data.context_size must be >= 1, got {d.context_size}")
     _need(d.image_size is None or d.image_size >= 8, f"data.image_size must be >= 8, got {d.image_size}")
     _need(d.num_workers >= 0, f"data.num_workers must be >= 0, got {d.num_workers}")
-    _need(o.lr > 0, f"optim.lr must be > 0, got {o.lr}")
+    _need(0 < o.lr <= 1, f"optim.lr must be > 0 and <= 1, got {o.lr}")
     _need(o.weight_decay >= 0, f"optim.weight_decay must be >= 0, got {o.weight_decay}")
     _need(0 <= o.beta1 < 1 and 0 <= o.beta2 < 1, "optim.beta1 and optim.beta2 must be in [0, 1)")
     _need(o.eps > 0, f"optim.eps must be > 0, got {o.eps}")

@@ -27,6 +27,12 @@ def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path, dtype: str = "
     if which not in ("ema", "model"):
         raise ConfigError(f"which must be ema or model, got {which!r}")
     ck = ckpt_io.load_checkpoint(ckpt_path)
+    if not isinstance(ck.get(which), dict):
+        raise CheckpointError(f"{ckpt_path} has no {which} weights")
+    bad = ckpt_io.nonfinite_tensors(ck[which])
+    if bad:
+        raise CheckpointError(f"{ckpt_path}: the {which} weights hold NaN or infinite values "
+                              f"({', '.join(bad[:5])}{' ...' if len(bad) > 5 else ''}); refusing to export them")
     meta = dict(ck.get("dataset_meta") or {})
     spec = meta.pop("model", None)
     if not spec:
@@ -45,6 +51,10 @@ def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path, dtype: str = "
     except RuntimeError as e:
         raise CheckpointError(f"{ckpt_path}: {which} weights do not fit {cls_name}: {e}") from None
     model = model.to(DTYPES[dtype]).eval()
+    bad = ckpt_io.nonfinite_tensors(model.state_dict())
+    if bad:
+        raise CheckpointError(f"{ckpt_path}: the {which} weights overflow {dtype} ({', '.join(bad[:5])}); "
+                              "export with --dtype fp32 or bf16")
     extra = {**meta, "training": {"step": int(ck["step"]), "weights": which, "dtype": dtype,
                                   "final_loss": float(ck["history"][-1]) if ck["history"] else None,
                                   "config": ck["config"]}}

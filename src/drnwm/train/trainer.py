@@ -27,7 +27,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 from torch.utils.data import DataLoader
 
-from drnwm.errors import CheckpointError, ConfigError
+from drnwm.errors import CheckpointError, ConfigError, TrainingError
 from drnwm.train import checkpoint as ckpt_io
 from drnwm.train.config import Config, validate_paths
 from drnwm.train.sampler import KeyedSamples, ResumableBatchSampler
@@ -94,6 +94,14 @@ def to_device(batch, device: torch.device):
     if isinstance(batch, dict):
         return {k: to_device(v, device) for k, v in batch.items()}
     return batch
+
+
+def _batch_trajs(batch) -> list[str]:
+    """Trajectory names found under "traj" keys of a (nested) batch."""
+    if not isinstance(batch, dict):
+        return []
+    names = [t for t in batch.get("traj", []) if isinstance(t, str)] if isinstance(batch.get("traj"), list) else []
+    return names + [t for k, v in batch.items() if k != "traj" for t in _batch_trajs(v)]
 
 
 @torch.no_grad()
@@ -203,6 +211,10 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe) 
         _rewrite_metrics(out_dir, history)
 
     def save() -> None:
+        bad = ckpt_io.nonfinite_tensors(model.state_dict()) + ckpt_io.nonfinite_tensors(ema.state_dict())
+        if bad:  # the replicas are identical, so every rank raises here
+            raise TrainingError(f"step {step}: non-finite weights ({', '.join(bad[:5])}); "
+                                f"no checkpoint written (the last one in {out_dir} is kept)")
         rng = env.gather(ckpt_io.capture_rng())
         if env.main:
             ckpt_io.save_checkpoint(ckpt_path, {
@@ -220,21 +232,31 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe) 
     model.train()
     while step < tc.steps:
         loss_sum = torch.zeros((), device=env.device)
+        step_trajs: list[str] = []
         for micro_step in range(tc.grad_accum):
             batch = to_device(next(batches), env.device)
+            step_trajs += _batch_trajs(batch)
             sync = micro_step == tc.grad_accum - 1 or not env.ddp
             with (nullcontext() if sync else net.no_sync()), autocast():
                 loss = net(batch) / tc.grad_accum
             loss.backward()
             loss_sum += loss.detach().float()
         grad_norm = torch.nn.utils.clip_grad_norm_(params, oc.grad_clip if oc.grad_clip > 0 else math.inf)
+        # one all-reduce for both: a NaN on any rank makes the mean NaN on every rank, so all stop together
+        mean_loss, mean_gn = env.mean(torch.stack([loss_sum, grad_norm.detach().float()])).tolist()
+        if not (math.isfinite(mean_loss) and math.isfinite(mean_gn)):
+            names = sorted(set(step_trajs))
+            raise TrainingError(
+                f"step {step + 1}: non-finite {'loss' if not math.isfinite(mean_loss) else 'gradient norm'} "
+                f"(loss {mean_loss}, grad norm {mean_gn}); batch trajectories on rank {env.rank}: "
+                f"{', '.join(names[:10]) or 'unknown'}{' ...' if len(names) > 10 else ''}. The weights were not "
+                f"updated and no checkpoint was written (run `drnwm data check`, lower optim.lr)")
         opt.step()
         opt.zero_grad(set_to_none=True)
         sched.step()
         update_ema(ema, model, oc.ema_decay)
         step += 1
         n_last += tc.batch_size
-        mean_loss = env.mean(loss_sum).item()
         history.append(mean_loss)
 
         if env.main:
