@@ -490,3 +490,105 @@ def test_export_refuses_nonfinite_weights(train_root, tmp_path):
     torch.save(ck, ckpt)
     with pytest.raises(CheckpointError, match="overflow fp16"):
         export_checkpoint(ckpt, tmp_path / "out16", which="model")
+
+
+# ---- S3: `data check` flags physically absurd poses and non-finite actions
+def test_absurd_poses_are_flagged_by_check(ds_root):
+    _absurd_poses(ds_root, ["traj_0"], T)  # finite, so the reader accepts them; the steps overflow to inf
+    problems = check_dataset(ds_root, context=1, horizon=1)
+    kinds = {p.kind for p in problems if p.traj == "traj_0"}
+    assert {"absurd_pose_step", "nonfinite_action"} <= kinds, problems
+    step = next(p for p in problems if p.kind == "absurd_pose_step")
+    assert step.frame == 1 and "7 pose step(s)" in step.message
+
+
+def test_check_pose_step_bound_is_configurable(ds_root):
+    pos, yaw = _good_poses()
+    pos[5:] += 150.0  # one 150 m jump between frames 4 and 5
+    _write_pkl(ds_root, {"position": pos, "yaw": yaw})
+    flagged = [p for p in check_dataset(ds_root, context=1, horizon=1) if p.kind == "absurd_pose_step"]
+    assert [p.frame for p in flagged] == [5]
+    assert not [p for p in check_dataset(ds_root, context=1, horizon=1, max_step=1000.0)
+                if p.kind in ("absurd_pose_step", "nonfinite_action")]
+    with pytest.raises(DrnwmError, match="max-step"):
+        check_dataset(ds_root, max_step=float("nan"))
+
+
+def test_check_on_a_clean_dataset_has_no_motion_problems(ds_root):
+    assert check_dataset(ds_root, context=1, horizon=4) == []
+
+
+# ---- S4: frames of other PIL modes are converted with scaling (16-bit is not clipped to white) or refused
+def _frame_in_mode(mode: str) -> tuple[bytes, np.ndarray]:
+    """(file bytes, the RGB uint8 picture the reader must produce) for a 16 x 16 frame in `mode`."""
+    yy, xx = np.mgrid[0:16, 0:16]
+    g8 = (xx * 16 + yy).astype(np.uint8)
+    buf = io.BytesIO()
+    if mode == "I;16":
+        g16 = g8.astype(np.uint16) * 256 + 200  # >> 8 gives g8 back (convert("RGB") clipped it to 255)
+        Image.fromarray(g16).save(buf, format="PNG")
+        want = np.repeat(g8[..., None], 3, 2)
+    elif mode == "I":
+        Image.fromarray(g8.astype(np.int32) * 256).save(buf, format="TIFF")
+        want = np.repeat(g8[..., None], 3, 2)
+    elif mode == "L":
+        Image.fromarray(g8).save(buf, format="PNG")
+        want = np.repeat(g8[..., None], 3, 2)
+    elif mode == "LA":
+        Image.fromarray(np.stack([g8, np.full_like(g8, 128)], -1), mode="LA").save(buf, format="PNG")
+        want = np.repeat(g8[..., None], 3, 2)
+    elif mode == "RGBA":
+        rgb = np.stack([g8, 255 - g8, np.full_like(g8, 9)], -1)
+        Image.fromarray(np.concatenate([rgb, np.full_like(g8, 7)[..., None]], -1), mode="RGBA").save(buf, format="PNG")
+        want = rgb
+    elif mode == "P":
+        p = Image.fromarray((g8 // 16).astype(np.uint8), mode="L").convert("P")
+        p.putpalette([v for i in range(256) for v in (i * 16 % 256, 255 - i * 16 % 256, 3)])
+        p.info["transparency"] = bytes([0] + [255] * 255)  # index 0 transparent, as bytes
+        p.save(buf, format="PNG", transparency=bytes([0] + [255] * 255))
+        idx = (g8 // 16).astype(np.int64)
+        want = np.stack([idx * 16 % 256, 255 - idx * 16 % 256, np.full_like(idx, 3)], -1).astype(np.uint8)
+    elif mode == "CMYK":
+        Image.new("CMYK", (16, 16), (0, 255, 255, 0)).save(buf, format="TIFF")
+        want = np.tile(np.array([255, 0, 0], np.uint8), (16, 16, 1))
+    elif mode == "1":
+        Image.fromarray(g8 >= 128).save(buf, format="PNG")
+        want = np.repeat(np.where(g8 >= 128, 255, 0).astype(np.uint8)[..., None], 3, 2)
+    else:
+        raise AssertionError(mode)
+    return buf.getvalue(), want
+
+
+@pytest.mark.parametrize("mode", ["I;16", "I", "L", "LA", "RGBA", "P", "CMYK", "1"])
+def test_frame_modes_are_converted_with_scaling(ds_root, mode):
+    import warnings
+
+    raw, want = _frame_in_mode(mode)
+    _jpeg(ds_root, 2).write_bytes(raw)
+    with Image.open(_jpeg(ds_root, 2)) as im:
+        assert im.mode == mode
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # e.g. PIL's "palette images with transparency ..." warning
+        x = GNMDataset(ds_root).frame("traj_0", 2)
+    got = ((x + 1) * 127.5).round().to(torch.uint8).permute(1, 2, 0).numpy()
+    assert np.array_equal(got, want), (mode, got[..., 0], want[..., 0])
+    assert not [p for p in check_dataset(ds_root, context=1, horizon=1) if p.frame == 2]
+
+
+def test_sixteen_bit_white_is_white_and_mid_grey_is_mid_grey(ds_root):
+    buf = io.BytesIO()
+    Image.fromarray(np.where(np.arange(16)[None, :] < 8, 65535, 32896).astype(np.uint16).repeat(16, 0)).save(buf, format="PNG")
+    _jpeg(ds_root, 1).write_bytes(buf.getvalue())
+    x = GNMDataset(ds_root).frame("traj_0", 1)
+    assert torch.allclose(x[:, :, :8], torch.ones(())) and torch.allclose(x[:, :, 8:], torch.tensor(128 / 127.5 - 1), atol=1e-6)
+
+
+@pytest.mark.parametrize("decode", [True, False])
+def test_float_frames_are_refused_by_reader_and_check(ds_root, decode):
+    buf = io.BytesIO()
+    Image.fromarray(np.random.default_rng(0).random((16, 16)).astype(np.float32)).save(buf, format="TIFF")
+    _jpeg(ds_root, 4).write_bytes(buf.getvalue())
+    with pytest.raises(DataError, match=r"traj_0.*frame 4.*float"):
+        GNMDataset(ds_root).frame("traj_0", 4)
+    problems = [p for p in check_dataset(ds_root, context=1, horizon=1, decode=decode) if p.frame == 4]
+    assert [p.kind for p in problems] == ["unsupported_frame_mode"]

@@ -7,13 +7,14 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
 from drnwm.data import safe_pickle
-from drnwm.data.gnm import POSE_FILE, parse_traj_data
+from drnwm.data.gnm import POSE_FILE, frame_mode_problem, parse_traj_data, to_rgb
 from drnwm.data.splits import read_traj_names
-from drnwm.errors import DataError, UnsafePickleError
+from drnwm.errors import ConfigError, DataError, UnsafePickleError
 
 _FRAME_RE = re.compile(r"^(\d+)\.jpg$")
 
@@ -21,7 +22,8 @@ _FRAME_RE = re.compile(r"^(\d+)\.jpg$")
 KINDS = (
     "missing_pose_file", "unsafe_pickle", "malformed_pose_file", "bad_pose_shape", "nonfinite_pose",
     "missing_frame", "unreadable_frame", "undecodable_frame", "length_mismatch", "too_short",
-    "missing_split_traj", "bad_split_file", "bad_camera_json", "empty_dataset",
+    "missing_split_traj", "bad_split_file", "bad_camera_json", "empty_dataset", "unsupported_frame_mode",
+    "absurd_pose_step", "nonfinite_action",
 )
 
 
@@ -59,8 +61,13 @@ def _check_frames(tdir: Path, traj: str, n_poses: int | None, decode: bool) -> l
             with Image.open(path) as im:
                 if decode:
                     im.load()
+                    to_rgb(im, str(path))  # the reader's conversion: a refused mode is a problem here too
                 else:
+                    if (why := frame_mode_problem(im.mode)) is not None:
+                        raise DataError(f"{path}: {why}")
                     im.verify()
+        except DataError as e:
+            out.append(Problem("unsupported_frame_mode", traj, i, str(e)))
         except PermissionError as e:
             out.append(Problem("unreadable_frame", traj, i, f"{path}: {e}"))
         except (OSError, SyntaxError, ValueError) as e:
@@ -69,7 +76,45 @@ def _check_frames(tdir: Path, traj: str, n_poses: int | None, decode: bool) -> l
     return out
 
 
-def check_trajectory(root: Path, traj: str, min_length: int, decode: bool = True) -> list[Problem]:
+MAX_STEP_M = 100.0  # default bound on the frame-to-frame translation (metres): far beyond any robot or car
+
+
+def _check_motion(traj: str, poses: np.ndarray, max_step: float, spacing: float | None,
+                  horizon: int | None) -> list[Problem]:
+    """Finite but physically absurd poses: steps beyond `max_step` metres, and actions (as training
+    computes them, in float32) that are not finite, between neighbours and `horizon` frames apart."""
+    out: list[Problem] = []
+    if len(poses) < 2:
+        return out
+    with np.errstate(over="ignore", invalid="ignore"):
+        d = np.diff(poses[:, :2], axis=0)
+        step = np.hypot(d[:, 0], d[:, 1])
+    bad = np.flatnonzero(~(step <= max_step))  # also catches inf / NaN from an overflowing difference
+    if bad.size:
+        i = int(bad[0])
+        out.append(Problem("absurd_pose_step", traj, i + 1,
+                           f"{bad.size} pose step(s) longer than {max_step:g} m (first: frame {i} -> {i + 1}, "
+                           f"{step[i]:.3g} m); pass a larger --max-step if the poses really move that far"))
+    if spacing is not None:
+        import torch
+
+        from drnwm.data.actions import action_between
+
+        p = torch.from_numpy(np.ascontiguousarray(poses, dtype=np.float64))
+        for k in sorted({1, max(1, min(horizon or 1, len(poses) - 1))}):
+            a = action_between(p[:-k], p[k:], spacing).float()
+            bad = torch.nonzero(~torch.isfinite(a).all(-1)).flatten()
+            if bad.numel():
+                i = int(bad[0])
+                out.append(Problem("nonfinite_action", traj, i,
+                                   f"{bad.numel()} action(s) over {k} frame(s) are not finite (first: frame {i} -> "
+                                   f"{i + k}); the poses are too large for the waypoint spacing {spacing:g}"))
+                break
+    return out
+
+
+def check_trajectory(root: Path, traj: str, min_length: int, decode: bool = True, max_step: float = MAX_STEP_M,
+                     spacing: float | None = None, horizon: int | None = None) -> list[Problem]:
     tdir = root / traj
     out: list[Problem] = []
     n_poses = None
@@ -80,6 +125,7 @@ def check_trajectory(root: Path, traj: str, min_length: int, decode: bool = True
         try:
             poses = parse_traj_data(safe_pickle.load(pkl), str(pkl))  # safe: restricted unpickler
             n_poses = len(poses)
+            out += _check_motion(traj, poses, max_step, spacing, horizon)
         except UnsafePickleError as e:
             out.append(Problem("unsafe_pickle", traj, None, str(e)))
         except DataError as e:
@@ -103,23 +149,28 @@ def check_dataset(
     splits_dir: str | os.PathLike | None = None,
     decode: bool = True,
     progress: bool = False,
+    max_step: float = MAX_STEP_M,
 ) -> list[Problem]:
     """Every problem found in the dataset at `root` (empty list = clean).
 
     A trajectory is any non-hidden folder holding a traj_data.pkl or .jpg frames. Frames are
-    fully decoded unless decode=False (then only headers are verified).
+    fully decoded unless decode=False (then only headers are verified). A pose step longer than
+    `max_step` metres, or a non-finite action, is a problem.
     """
+    if isinstance(max_step, bool) or not isinstance(max_step, (int, float)) or not 0 < max_step < float("inf"):
+        raise ConfigError(f"--max-step must be a finite number of metres > 0, got {max_step!r}")
     root = Path(root)
     if not root.is_dir():
         return [Problem("empty_dataset", None, None, f"{root} is not a folder")]
     problems: list[Problem] = []
-    cam = root / "camera.json"
-    if cam.is_file():
-        from drnwm.data.config import DatasetConfig
+    spacing = None
+    from drnwm.data.config import DatasetConfig
 
-        try:
-            DatasetConfig.from_dir(root)
-        except DataError as e:
+    cam = root / "camera.json"
+    try:
+        spacing = DatasetConfig.from_dir(root).metric_waypoint_spacing
+    except (DataError, ConfigError) as e:
+        if cam.is_file():
             problems.append(Problem("bad_camera_json", None, None, str(e)))
     trajs = sorted(
         p.name for p in root.iterdir()
@@ -129,7 +180,7 @@ def check_dataset(
     if not trajs:
         problems.append(Problem("empty_dataset", None, None, f"{root}: no trajectory folders found"))
     for traj in tqdm(trajs, desc="checking", unit="traj", disable=not progress):
-        problems += check_trajectory(root, traj, context + horizon, decode)
+        problems += check_trajectory(root, traj, context + horizon, decode, max_step, spacing, horizon)
     split_roots = [root / "splits"] + ([Path(splits_dir)] if splits_dir else [])
     on_disk = set(trajs)
     for sroot in split_roots:

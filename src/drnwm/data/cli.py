@@ -18,6 +18,7 @@ def register(app: typer.Typer) -> None:
         horizon: int = typer.Option(64, help="Frames ahead a sample needs."),
         splits_dir: Optional[Path] = typer.Option(None, help="NWM split folder <splits>/<dataset> to check too."),
         decode: bool = typer.Option(True, help="Fully decode every JPEG (--no-decode: headers only)."),
+        max_step: float = typer.Option(100.0, "--max-step", help="Longest plausible frame-to-frame move (metres)."),
     ) -> None:
         """Validate a dataset and list every problem; exit code 1 when any is found."""
         from rich.console import Console
@@ -25,7 +26,7 @@ def register(app: typer.Typer) -> None:
 
         from drnwm.data.check import check_dataset
 
-        problems = check_dataset(root, context, horizon, splits_dir, decode=decode, progress=True)
+        problems = check_dataset(root, context, horizon, splits_dir, decode=decode, progress=True, max_step=max_step)
         console = Console()
         if not problems:
             console.print(f"[green]{root}: no problems found[/green]", soft_wrap=True)

@@ -50,6 +50,45 @@ def transform_image(img: Image.Image, crop_aspect: float | None, size: int) -> t
     return torch.from_numpy(arr).permute(2, 0, 1).div(127.5).sub(1.0).contiguous()
 
 
+_SIXTEEN_BIT = ("I;16", "I;16L", "I;16B", "I;16N")
+_PIL_TO_RGB = ("RGBA", "RGBX", "RGBa", "L", "LA", "La", "1", "CMYK", "YCbCr", "HSV")  # PIL converts these exactly
+
+
+def frame_mode_problem(mode: str) -> str | None:
+    """Why frames of PIL mode `mode` are refused (None: they are read, see to_rgb)."""
+    if mode == "RGB" or mode in _SIXTEEN_BIT or mode == "I" or mode in ("P", "PA") or mode in _PIL_TO_RGB:
+        return None
+    what = "32-bit float" if mode == "F" else f"PIL mode {mode!r}"
+    return f"{what} images are not supported as frames (their value range is ambiguous); store 8-bit RGB frames"
+
+
+def to_rgb(im: Image.Image, source: str) -> Image.Image:
+    """A decoded frame of any supported mode -> 8-bit RGB, without silent loss of the picture.
+
+    16-bit grey (I;16*, and I holding values in [0, 65535], as PNG / TIFF decode to) is scaled
+    to 8 bits (v >> 8, as PIL does for 16-bit RGB PNGs) instead of being clipped to white by
+    `convert("RGB")`; palette images go through RGBA (transparency honoured, then dropped);
+    alpha is dropped as NWM's `convert("RGB")` does; CMYK / YCbCr / 1-bit / grey use PIL's
+    conversions. Anything else (32-bit float, ...) is a DataError naming `source`.
+    """
+    mode = im.mode
+    if mode == "RGB":
+        return im
+    problem = frame_mode_problem(mode)
+    if problem is not None:
+        raise DataError(f"{source}: {problem}")
+    if mode in _SIXTEEN_BIT or mode == "I":
+        arr = np.asarray(im)
+        if arr.size and (int(arr.min()) < 0 or int(arr.max()) > 65535):
+            raise DataError(f"{source}: 32-bit integer image with values outside [0, 65535]; store 8-bit RGB frames")
+        grey = (arr.astype(np.uint32) >> 8).astype(np.uint8)
+        return Image.fromarray(np.repeat(grey[..., None], 3, axis=2))
+    try:
+        return (im.convert("RGBA") if mode in ("P", "PA") else im).convert("RGB")
+    except ValueError as e:
+        raise DataError(f"{source}: cannot convert a {mode} image to RGB ({e})") from e
+
+
 def transform_camera(camera: Camera, crop_aspect: float | None, size: int) -> Camera:
     """The camera of the stored frames, after the same centre crop and resize as the images."""
     left, top, cw, ch = crop_box(camera.width, camera.height, crop_aspect)
@@ -215,7 +254,7 @@ class GNMDataset:
         try:
             with Image.open(path) as im:
                 im.load()
-                img = im.convert("RGB")
+                img = to_rgb(im, f"trajectory {traj!r}: frame {i} ({path})")
         except FileNotFoundError as e:
             raise DataError(f"trajectory {traj!r}: missing frame {i} ({path})") from e
         except (OSError, SyntaxError, ValueError) as e:  # PIL raises these for corrupt/truncated files
