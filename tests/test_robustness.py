@@ -592,3 +592,62 @@ def test_float_frames_are_refused_by_reader_and_check(ds_root, decode):
         GNMDataset(ds_root).frame("traj_0", 4)
     problems = [p for p in check_dataset(ds_root, context=1, horizon=1, decode=decode) if p.frame == 4]
     assert [p.kind for p in problems] == ["unsupported_frame_mode"]
+
+
+# ---- S5: a missing split is an error naming the split and the splits that exist
+def _main(monkeypatch, capsys, *args: str) -> tuple[int, str]:
+    """`drnwm ARGS` in-process through the real entry point: (exit code, stderr)."""
+    import sys
+
+    from drnwm.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["drnwm", *args])
+    with pytest.raises(SystemExit) as e:
+        main()
+    return e.value.code, capsys.readouterr().err
+
+
+@pytest.fixture()
+def split_root(tmp_path):
+    root = tmp_path / "split_ds"
+    make_tiny_dataset(root, n_traj=3, length=20, size=(16, 16), splits={"train": ["traj_0", "traj_1"], "test": ["traj_2"]})
+    return root
+
+
+def test_missing_split_is_an_error_for_rollout_cases(split_root):
+    from drnwm.rollout.cases import index_rows, load_cases
+
+    ds = GNMDataset(split_root)
+    with pytest.raises(DataError, match=r"no split 'nosuch'.*'test', 'train'"):
+        index_rows(ds, horizon=4, split="nosuch")
+    with pytest.raises(DataError, match="nosuch"):
+        load_cases(ds, 4, [0], split="nosuch")
+    assert {t for t, _ in index_rows(ds, horizon=4, split="test")} == {"traj_2"}  # the split that exists
+
+
+def test_dataset_without_splits_says_so(tmp_path):
+    root = tmp_path / "nosplits"
+    make_tiny_dataset(root, n_traj=1, length=12, size=(16, 16))
+    with pytest.raises(DataError, match="no split exists"):
+        GNMDataset(root).trajectories("test")
+
+
+def test_rollout_cli_with_a_missing_split_exits_2(tmp_path, monkeypatch, capsys):
+    world = pytest.importorskip("drnwm.world")
+    root = tmp_path / "synth"
+    world.generate_dataset(root, trajectories=2, frames=24, size=8, seed=0, test_fraction=0.5, progress=False)
+    code, err = _main(monkeypatch, capsys, "rollout", "--oracle", "--data", str(root), "--split", "nosuch",
+                      "--horizon", "4", "--out", str(tmp_path / "out"))
+    assert code == 2 and "nosuch" in err and "'test', 'train'" in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_planning_prior_from_a_missing_split_is_an_error(tmp_path):
+    from drnwm.planning.cem import prior_from_dataset
+
+    root = tmp_path / "only_test"
+    make_tiny_dataset(root, n_traj=2, length=12, size=(16, 16), splits={"test": ["traj_0"]})
+    ds = GNMDataset(root)
+    with pytest.raises(DataError, match=r"no split 'train'.*'test'"):  # was: silently fitted on the test split
+        prior_from_dataset(ds)
+    assert "all trajectories" in prior_from_dataset(ds, split=None).source

@@ -198,14 +198,27 @@ class GNMDataset:
             return None
         return transform_camera(self.config.camera, self.config.crop_aspect, self.config.image_size)
 
+    def split_dirs(self) -> list[Path]:
+        """Folders holding `<split>/traj_names.txt`, searched in this order."""
+        return ([self.splits_dir] if self.splits_dir is not None else []) + [self.root / "splits"]
+
+    def splits(self) -> list[str]:
+        """Names of the splits that have a traj_names.txt (in any split folder)."""
+        found = set()
+        for d in self.split_dirs():
+            if d.is_dir():
+                found.update(p.parent.name for p in d.glob("*/traj_names.txt") if p.is_file())
+        return sorted(found)
+
     def split_file(self, split: str) -> Path:
-        candidates = [self.root / "splits" / split / "traj_names.txt"]
-        if self.splits_dir is not None:
-            candidates.insert(0, self.splits_dir / split / "traj_names.txt")
+        candidates = [d / split / "traj_names.txt" for d in self.split_dirs()]
         for path in candidates:
             if path.is_file():
                 return path
-        raise DataError(f"no split file for split {split!r}; looked at {', '.join(map(str, candidates))}")
+        have = self.splits()
+        raise DataError(f"no split {split!r} in {self.root}: looked at {', '.join(map(str, candidates))}; "
+                        + (f"the splits that exist are {', '.join(map(repr, have))}" if have else
+                           "no split exists (write them with `drnwm data split`)"))
 
     def trajectories(self, split: str | None = None) -> list[str]:
         """Trajectory names: those listed in the split file, or every folder with a traj_data.pkl."""

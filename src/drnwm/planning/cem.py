@@ -56,13 +56,10 @@ def prior_from_poses(trajectories: list[torch.Tensor], spacing: float, source: s
 def prior_from_dataset(dataset, split: str | None = "train", max_trajectories: int = 200) -> ActionPrior:
     """The synthetic world's prior (it has no NWM value): mean / std of the per-frame actions of
     the (training) trajectories - the same statistic NWM's numbers describe, fitted on the data."""
-    try:
-        trajs = dataset.trajectories(split)
-    except Exception:  # no split file: every trajectory
-        trajs = dataset.trajectories()
+    trajs = dataset.trajectories(split)  # split None: every trajectory; a missing split is a DataError
     trajs = trajs[:max_trajectories]
     return prior_from_poses([dataset.poses(t) for t in trajs], dataset.config.metric_waypoint_spacing,
-                            f"fitted on {len(trajs)} {split} trajectories of {dataset.root.name}")
+                            f"fitted on {len(trajs)} {split or 'all'} trajectories of {dataset.root.name}")
 
 
 def get_prior(name: str, dataset=None) -> ActionPrior:

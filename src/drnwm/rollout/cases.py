@@ -1,4 +1,5 @@
-"""Rollout cases from a dataset: NWM's `splits/test/rollout.pkl` when present, else windows.
+"""Rollout cases from a dataset: NWM's `splits/test/rollout.pkl` when present, else windows over
+the split's trajectories (a split with neither is a DataError naming the splits that exist).
 
 A case at (traj, t) has observations at frames t-N+1..t (indices -N+1..0) and commanded poses /
 ground-truth frames t+1..t+horizon (the recorded trajectory). Index rows whose trajectory is too
@@ -45,10 +46,7 @@ def index_rows(dataset, horizon: int, num_context: int = 4, split: str = "test",
             if t - num_context + 1 >= 0 and t + horizon < dataset.num_frames(traj):
                 rows.append((traj, t))
     else:
-        try:
-            trajs = dataset.trajectories(split)
-        except DataError:
-            trajs = dataset.trajectories()
+        trajs = dataset.trajectories(split)  # a missing split is an error, never "every trajectory"
         window = num_context + horizon
         for traj in trajs:
             n = dataset.num_frames(traj)
