@@ -651,3 +651,112 @@ def test_planning_prior_from_a_missing_split_is_an_error(tmp_path):
     with pytest.raises(DataError, match=r"no split 'train'.*'test'"):  # was: silently fitted on the test split
         prior_from_dataset(ds)
     assert "all trajectories" in prior_from_dataset(ds, split=None).source
+
+
+# ---- S1: the latent cache is keyed by its inputs; a stale shard is re-encoded, never reused
+def _pixel():
+    from drnwm.tokenizers import build_tokenizer
+
+    return build_tokenizer({"name": "pixel", "space_to_depth": 2})
+
+
+def _assert_latents_match_frames(cache_dir: Path, root: Path) -> None:
+    from drnwm.data.latent_cache import LatentCache
+
+    ds, cache, tok = GNMDataset(root), LatentCache(cache_dir), _pixel()
+    for traj in ds.trajectories():
+        n = ds.num_frames(traj)
+        want = tok.encode(ds.frames(traj, range(n)), sample=False)
+        assert torch.allclose(cache.frames(traj, range(n)), want, atol=1e-6), traj
+    cache.check_compatible(ds)
+
+
+def test_regenerated_dataset_is_reencoded_not_reused(tmp_path, monkeypatch, capsys):
+    """The issue's reproduction: world generate --seed 1; data encode; world generate --seed 2; data encode."""
+    pytest.importorskip("drnwm.world")
+    d, lat = tmp_path / "D", tmp_path / "lat"
+    gen = ["world", "generate", "--out", str(d), "--trajectories", "2", "--frames", "6", "--size", "16",
+           "--no-progress", "--test-fraction", "0.5"]
+    enc = ["data", "encode", str(d), "--space-to-depth", "2", "--out", str(lat)]
+    assert _main(monkeypatch, capsys, *gen, "--seed", "1")[0] == 0
+    assert _main(monkeypatch, capsys, *enc)[0] == 0
+    _assert_latents_match_frames(lat, d)
+    assert _main(monkeypatch, capsys, *gen, "--seed", "2")[0] == 0
+    assert _main(monkeypatch, capsys, *enc)[0] == 0
+    _assert_latents_match_frames(lat, d)  # was: up to 1.9 off (the seed-1 latents)
+
+
+def test_edited_frame_or_pose_file_makes_its_shard_stale(tmp_path):
+    import os
+
+    from drnwm.data.latent_cache import LatentCache, encode_dataset
+
+    root = tmp_path / "ds"
+    make_tiny_dataset(root, n_traj=3, length=6, size=(16, 16), seed=0)
+    lat = encode_dataset(root, _pixel(), out=tmp_path / "lat", shard_size=1, progress=False)
+    shards = {p.name: p.stat().st_mtime_ns for p in lat.glob("shard-*.safetensors")}
+    # an edited pose file of the same size, saved later
+    pkl = root / "traj_1" / "traj_data.pkl"
+    data = pickle.loads(pkl.read_bytes())
+    data["yaw"] = data["yaw"][::-1].copy()
+    raw = pickle.dumps(data)
+    assert len(raw) == pkl.stat().st_size
+    st = pkl.stat()
+    pkl.write_bytes(raw)
+    os.utime(pkl, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+    with pytest.raises(DataError, match=r"changed since they were encoded.*'traj_1'"):
+        LatentCache(lat).check_compatible(GNMDataset(root))
+    # a replaced frame (another picture)
+    shutil.copy(root / "traj_2" / "0.jpg", root / "traj_2" / "3.jpg")
+    with pytest.raises(DataError, match=r"2 trajectory\(ies\).*'traj_1', 'traj_2'"):
+        LatentCache(lat).check_compatible(GNMDataset(root))
+    encode_dataset(root, _pixel(), out=lat, shard_size=1, progress=False)
+    now = {p.name: p.stat().st_mtime_ns for p in lat.glob("shard-*.safetensors")}
+    assert now["shard-00000.safetensors"] == shards["shard-00000.safetensors"]  # traj_0 unchanged: reused
+    assert now["shard-00001.safetensors"] != shards["shard-00001.safetensors"]
+    assert now["shard-00002.safetensors"] != shards["shard-00002.safetensors"]
+    _assert_latents_match_frames(lat, root)
+
+
+def test_training_refuses_a_stale_latent_cache(train_root, tmp_path):
+    from drnwm.data.latent_cache import encode_dataset
+    from drnwm.train import train
+
+    lat = encode_dataset(train_root, _pixel(), out=tmp_path / "lat", progress=False)
+    make_tiny_dataset(train_root, n_traj=2, length=20, size=(16, 16), seed=5)  # regenerated in place
+    with pytest.raises(DataError, match=r"changed since they were encoded.*traj_"):
+        train(_train_cfg(train_root, tmp_path / "run", **{"data.latent_cache": str(lat)}))
+
+
+def test_latent_cache_without_fingerprints_is_refused_for_training(tmp_path):
+    from drnwm.data.latent_cache import LatentCache, encode_dataset
+
+    root = tmp_path / "ds"
+    make_tiny_dataset(root, n_traj=1, length=6, size=(16, 16))
+    lat = encode_dataset(root, _pixel(), out=tmp_path / "lat", progress=False)
+    m = json.loads((lat / "manifest.json").read_text())
+    del m["inputs"]  # as an older drnwm wrote it
+    (lat / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DataError, match="no fingerprints"):
+        LatentCache(lat).check_compatible(GNMDataset(root))
+    encode_dataset(root, _pixel(), out=lat, progress=False)  # re-encodes (nothing provably fresh)
+    LatentCache(lat).check_compatible(GNMDataset(root))
+
+
+@pytest.mark.parametrize("opt", [["--shard-size", "-1"], ["--shard-size", "0"], ["--batch-size", "0"],
+                                 ["--dtype", "float64"], ["--image-size", "0"]])
+def test_invalid_encode_options_exit_2(ds_root, tmp_path, monkeypatch, capsys, opt):
+    code, err = _main(monkeypatch, capsys, "data", "encode", str(ds_root), "--out", str(tmp_path / "lat"), *opt)
+    assert code == 2 and (opt[0] in err or "dtype" in err), err
+    assert "Traceback" not in err and not (tmp_path / "lat").exists()
+
+
+def test_encode_shard_size_one_keeps_every_trajectory(tmp_path):
+    from drnwm.data.latent_cache import LatentCache, encode_dataset
+
+    root = tmp_path / "ds"
+    make_tiny_dataset(root, n_traj=3, length=5, size=(16, 16))
+    with pytest.raises(DrnwmError, match="shard-size"):
+        encode_dataset(root, _pixel(), out=tmp_path / "bad", shard_size=-1, progress=False)
+    lat = encode_dataset(root, _pixel(), out=tmp_path / "lat", shard_size=1, progress=False)
+    assert sorted(LatentCache(lat).trajectories()) == ["traj_0", "traj_1", "traj_2"]

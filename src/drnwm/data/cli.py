@@ -54,8 +54,11 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Pre-encode every frame into sharded safetensors latents (resumable)."""
         from drnwm.data.gnm import GNMDataset
-        from drnwm.data.latent_cache import encode_dataset
+        from drnwm.data.latent_cache import check_encode_options, encode_dataset
 
+        check_encode_options(shard_size, batch_size, dtype)  # before loading a tokenizer
+        if image_size is not None and image_size < 8:
+            raise ConfigError(f"--image-size must be >= 8, got {image_size}")
         try:
             from drnwm.tokenizers import build_tokenizer
         except ModuleNotFoundError as e:

@@ -1,11 +1,16 @@
 """Pre-encoded latents: sharded safetensors files, one shard per group of trajectories.
 
 Layout of a cache folder:
-  manifest.json          {"key", "tokenizer", "transform", "dtype", "shards": [{"file", "trajectories"}],
-                          "complete": [shard files written]}
+  manifest.json          {"key", "tokenizer", "tokenizer_files", "transform", "dtype",
+                          "shards": [{"file", "trajectories"}], "complete": [shard files written],
+                          "inputs": {trajectory: fingerprint of its frames and pose file}}
   shard-00000.safetensors  one tensor per trajectory, named by the trajectory, (T, C, h, w)
 The key hashes the tokenizer config, the image transform and the dtype: a cache is only reused for
-the same encoding. Each shard is written atomically; a rerun skips the shards listed as complete.
+the same encoding. Each trajectory's inputs are fingerprinted (drnwm.data.fingerprint: size and
+mtime of every frame and of the pose file), and so are the tokenizer's weight files. Each shard is
+written atomically; a rerun skips a shard listed as complete only while the fingerprints of its
+trajectories and of the tokenizer are unchanged (a stale shard is re-encoded), and training
+(`LatentCache.check_compatible`) refuses a cache whose inputs changed since encoding.
 """
 
 from __future__ import annotations
@@ -20,7 +25,8 @@ from typing import Sequence
 import torch
 from tqdm import tqdm
 
-from drnwm.errors import DataError
+from drnwm.data.fingerprint import files_fingerprint, trajectory_fingerprint
+from drnwm.errors import ConfigError, DataError
 from drnwm.utils.io import atomic_save_safetensors, atomic_write_json
 
 MANIFEST = "manifest.json"
@@ -50,33 +56,41 @@ def encode_dataset(
     """
     from drnwm.data.gnm import GNMDataset
 
+    check_encode_options(shard_size, batch_size, dtype)
     ds = dataset or (root if isinstance(root, GNMDataset) else GNMDataset(root))
-    if dtype not in _DTYPES:
-        raise DataError(f"unknown latent dtype {dtype!r}; choose from {', '.join(_DTYPES)}")
     tok_cfg, transform = tokenizer.config(), ds.transform_config()
+    tok_files = files_fingerprint(tok_cfg.get("path"))
     key = cache_key(tok_cfg, transform, dtype)
     out = Path(out) if out is not None else ds.root / ".drnwm-cache" / f"latents-{key}"
     trajs = sorted(trajectories) if trajectories is not None else ds.trajectories()
     shards = [{"file": f"shard-{i // shard_size:05d}.safetensors", "trajectories": trajs[i: i + shard_size]}
-              for i in range(0, len(trajs), max(1, shard_size))]
-    manifest = {"key": key, "tokenizer": tok_cfg, "transform": transform, "dtype": dtype,
-                "dataset": str(ds.root), "shards": shards, "complete": []}
+              for i in range(0, len(trajs), shard_size)]
+    manifest = {"key": key, "tokenizer": tok_cfg, "tokenizer_files": tok_files, "transform": transform,
+                "dtype": dtype, "dataset": str(ds.root), "shards": shards, "complete": [], "inputs": {}}
     mpath = out / MANIFEST
     if mpath.is_file():
         old = _read_manifest(mpath)
         if old.get("key") != key:
             raise DataError(f"{out} holds latents of another tokenizer/transform (key {old.get('key')} != {key}); "
                             "choose another --out or delete it")
-        if old.get("shards") == shards:
-            manifest["complete"] = [f for f in old.get("complete", []) if (out / f).is_file()]
+        old_inputs = old.get("inputs") if isinstance(old.get("inputs"), dict) else {}
+        if old.get("shards") == shards and old.get("tokenizer_files") == tok_files:
+            for shard in shards:  # reuse a complete shard only while none of its inputs changed
+                if shard["file"] not in old.get("complete", []) or not (out / shard["file"]).is_file():
+                    continue
+                now = {t: trajectory_fingerprint(ds.root, t) for t in shard["trajectories"]}
+                if all(old_inputs.get(t) == fp for t, fp in now.items()):
+                    manifest["complete"].append(shard["file"])
+                    manifest["inputs"].update(now)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(mpath, manifest)
     todo = [s for s in shards if s["file"] not in manifest["complete"]]
     n_frames = sum(ds.num_frames(t) for s in todo for t in s["trajectories"])
     bar = tqdm(total=n_frames, desc="encoding", unit="frame", disable=not progress)
     for shard in todo:
-        tensors = {}
+        tensors, inputs = {}, {}
         for traj in shard["trajectories"]:
+            inputs[traj] = trajectory_fingerprint(ds.root, traj)  # before reading: a later change is seen
             T, chunks = ds.num_frames(traj), []
             for start in range(0, T, batch_size):
                 idx = list(range(start, min(T, start + batch_size)))
@@ -87,9 +101,19 @@ def encode_dataset(
             tensors[traj] = torch.cat(chunks)
         atomic_save_safetensors(out / shard["file"], tensors, metadata={"key": key})
         manifest["complete"].append(shard["file"])
+        manifest["inputs"].update(inputs)
         atomic_write_json(mpath, manifest)
     bar.close()
     return out
+
+
+def check_encode_options(shard_size: int, batch_size: int, dtype: str) -> None:
+    """ConfigError for settings `drnwm data encode` cannot honour (checked before any work)."""
+    for name, v in (("--shard-size", shard_size), ("--batch-size", batch_size)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"{name} must be an integer >= 1, got {v!r}")
+    if dtype not in _DTYPES:
+        raise ConfigError(f"unknown latent dtype {dtype!r}; choose from {', '.join(_DTYPES)}")
 
 
 def _read_manifest(path: Path) -> dict:
@@ -132,11 +156,29 @@ class LatentCache:
     def trajectories(self) -> list[str]:
         return list(self._where)
 
-    def check_compatible(self, dataset) -> None:
-        """Raise DataError when the cache was made with another image transform than `dataset`'s."""
+    def check_compatible(self, dataset, trajectories: Sequence[str] | None = None) -> None:
+        """Raise DataError when the cache was made with another image transform than `dataset`'s,
+        or when the frames / pose file of a cached trajectory (default: every cached trajectory the
+        dataset has), or the tokenizer's weight files, changed since they were encoded."""
         if self.transform != dataset.transform_config():
             raise DataError(f"{self.path}: latents were encoded with transform {self.transform}, "
                             f"but the dataset uses {dataset.transform_config()}")
+        inputs = self.manifest.get("inputs")
+        if not isinstance(inputs, dict):
+            raise DataError(f"{self.path}: this latent cache records no fingerprints of its input frames (written "
+                            f"by an older drnwm), so it cannot be checked against {dataset.root}; rerun "
+                            "`drnwm data encode` to refresh it")
+        tok_files = self.manifest.get("tokenizer_files")
+        if tok_files is not None and files_fingerprint(self.tokenizer_config.get("path")) not in (None, tok_files):
+            raise DataError(f"{self.path}: the tokenizer's weight files at {self.tokenizer_config.get('path')} "
+                            "changed since the latents were encoded; rerun `drnwm data encode`")
+        root = Path(dataset.root)
+        names = list(trajectories) if trajectories is not None else [t for t in self._where if (root / t).is_dir()]
+        stale = [t for t in names if t in self._where and inputs.get(t) != trajectory_fingerprint(root, t)]
+        if stale:
+            raise DataError(f"{self.path}: the frames or pose file of {len(stale)} trajectory(ies) changed since "
+                            f"they were encoded (e.g. {stale[0]!r}{', ' + repr(stale[1]) if len(stale) > 1 else ''}); "
+                            f"rerun `drnwm data encode` to re-encode the stale shards")
 
     def latents(self, traj: str) -> torch.Tensor:
         """(T, C, h, w) latents of a whole trajectory."""

@@ -1,0 +1,65 @@
+"""Cheap fingerprints of the files a cache was built from (latent cache, mask cache).
+
+A trajectory's fingerprint hashes (name, size, mtime_ns) of its pose file and of every frame file
+(`<i>.jpg`), so regenerating, editing, adding or removing any of them changes it, without reading
+the pixels. A cache records the fingerprint of each trajectory it holds and reuses (or accepts)
+an entry only while the fingerprint is unchanged.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import stat
+from pathlib import Path
+
+from drnwm.data.gnm import _FRAME_RE, POSE_FILE
+from drnwm.errors import DataError
+
+
+def _stat_line(name: str, st: os.stat_result) -> str:
+    return f"{name}\0{st.st_size}\0{st.st_mtime_ns}\n"
+
+
+def trajectory_fingerprint(root: str | os.PathLike, traj: str) -> str:
+    """sha256 (hex, 32 chars) of the (name, size, mtime_ns) of `root/traj`'s frames and pose file."""
+    tdir = Path(root) / traj
+    lines = []
+    try:
+        with os.scandir(tdir) as it:
+            for entry in it:
+                if entry.name == POSE_FILE or _FRAME_RE.match(entry.name):
+                    lines.append(_stat_line(entry.name, entry.stat()))
+    except OSError as e:
+        raise DataError(f"trajectory {traj!r}: cannot list {tdir} to fingerprint it ({e.strerror or e})") from e
+    h = hashlib.sha256()
+    for line in sorted(lines):
+        h.update(line.encode("utf-8", "surrogateescape"))
+    return h.hexdigest()[:32]
+
+
+def files_fingerprint(path: str | os.PathLike | None) -> str | None:
+    """Fingerprint of a file or of every file under a folder (e.g. tokenizer / matcher weights);
+    None when `path` is None or does not exist."""
+    if path is None:
+        return None
+    path = Path(path)
+    if not path.exists():
+        return None
+    h = hashlib.sha256()
+    if path.is_file():
+        h.update(_stat_line(path.name, path.stat()).encode("utf-8", "surrogateescape"))
+        return h.hexdigest()[:32]
+    lines = []
+    for dirpath, _dirs, files in os.walk(path):
+        for name in files:
+            p = Path(dirpath) / name
+            try:
+                st = p.stat()
+            except OSError:
+                continue
+            if stat.S_ISREG(st.st_mode):
+                lines.append(_stat_line(str(p.relative_to(path)), st))
+    for line in sorted(lines):
+        h.update(line.encode("utf-8", "surrogateescape"))
+    return h.hexdigest()[:32]
