@@ -760,3 +760,101 @@ def test_encode_shard_size_one_keeps_every_trajectory(tmp_path):
         encode_dataset(root, _pixel(), out=tmp_path / "bad", shard_size=-1, progress=False)
     lat = encode_dataset(root, _pixel(), out=tmp_path / "lat", shard_size=1, progress=False)
     assert sorted(LatentCache(lat).trajectories()) == ["traj_0", "traj_1", "traj_2"]
+
+
+# ---- S2: the mask cache is keyed by its chunk, stride and data; training checks them
+def _mask_cache(root: Path, out: Path, chunk: int = 3):
+    from drnwm.masks.cache import build_cache
+    from drnwm.masks.epipolar import MaskConfig
+
+    return build_cache(root, out, source="poses", cfg=MaskConfig(image_size=(16, 16), grid=(4, 4)), chunk=chunk,
+                       workers=1, split="train", progress=False)
+
+
+@pytest.fixture()
+def mask_root(tmp_path):
+    root = tmp_path / "mask_ds"
+    make_tiny_dataset(root, n_traj=2, length=10, size=(16, 16), splits={"train": ["traj_0", "traj_1"]})
+    return root
+
+
+def test_mask_cache_chunk_change_rebuilds(mask_root, tmp_path):
+    from safetensors.numpy import load_file
+
+    from drnwm.masks.cache import triplets
+
+    a = _mask_cache(mask_root, tmp_path / "mc", chunk=3)
+    b = _mask_cache(mask_root, tmp_path / "mc", chunk=2)
+    assert a != b  # was: the same folder, its chunk-3 shards untouched, config.json saying chunk 2
+    for folder, k in ((a, 3), (b, 2)):
+        assert json.loads((folder / "config.json").read_text())["chunk"] == k
+        index = load_file(str(folder / "traj_0.safetensors"))["index"]
+        assert [tuple(r) for r in index.tolist()] == [(p, g) for p, g, _ in triplets(10, k)]
+
+
+def test_mask_cache_rebuilds_shards_of_changed_data(mask_root, tmp_path):
+    from drnwm.data.fingerprint import trajectory_fingerprint
+    from drnwm.masks.cache import MaskCache, _shard_inputs
+
+    folder = _mask_cache(mask_root, tmp_path / "mc")
+    t0 = (folder / "traj_0.safetensors").stat().st_mtime_ns
+    make_tiny_dataset(mask_root, n_traj=2, length=10, size=(16, 16), seed=7)  # regenerated in place
+    with pytest.raises(DataError, match=r"changed since their masks were built.*'traj_0', 'traj_1'"):
+        MaskCache(folder).check_compatible(GNMDataset(mask_root), chunk_size=3)
+    assert _mask_cache(mask_root, tmp_path / "mc") == folder
+    assert (folder / "traj_0.safetensors").stat().st_mtime_ns != t0
+    for t in ("traj_0", "traj_1"):
+        assert _shard_inputs(folder / f"{t}.safetensors") == trajectory_fingerprint(mask_root, t)
+    MaskCache(folder).check_compatible(GNMDataset(mask_root), chunk_size=3)
+
+
+def test_mask_cache_check_refuses_other_chunks_strides_and_old_caches(mask_root, tmp_path):
+    from drnwm.errors import ConfigError
+    from drnwm.masks.cache import MaskCache
+
+    folder = _mask_cache(mask_root, tmp_path / "mc", chunk=2)
+    cache, ds = MaskCache(folder), GNMDataset(mask_root)
+    cache.check_compatible(ds, chunk_size=2, context_size=4)
+    with pytest.raises(ConfigError, match=r"K = 2.*chunk_size = 3.*--chunk 3"):
+        cache.check_compatible(ds, chunk_size=3)
+    with pytest.raises(ConfigError, match="stride"):
+        cache.check_compatible(ds, chunk_size=2, strides=(1, 2))
+    with pytest.raises(ConfigError, match="context"):
+        cache.check_compatible(ds, chunk_size=2, context_size=2)
+    cfg = json.loads((folder / "config.json").read_text())
+    for k in ("format", "chunk"):
+        cfg.pop(k)
+    (folder / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(DataError, match="older drnwm"):
+        MaskCache(folder).check_compatible(ds, chunk_size=2)
+
+
+def test_acdit_training_refuses_a_mask_cache_of_another_chunk(train_root, tmp_path):
+    from drnwm.errors import ConfigError
+    from drnwm.train import train
+
+    base = tmp_path / "base"
+    train(_train_cfg(train_root, base, **{"train.steps": 1}))
+    folder = _mask_cache(train_root, tmp_path / "mc", chunk=2)
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_train_common import REPO, tiny_overrides
+
+    from drnwm.train import load_config
+
+    cfg = load_config(REPO / "configs" / "synthetic-tiny-acdit.yaml", tiny_overrides(train_root, tmp_path / "run", **{
+        "recipe.init": base / "checkpoint.pt", "masks.source": "cache", "masks.cache": folder, "train.steps": 1,
+        "recipe.chunk_fraction": 1.0, "recipe.chunk_size": 3}))
+    with pytest.raises(ConfigError, match=r"built for chunks of K = 2.*chunk_size = 3"):
+        train(cfg)
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+@pytest.mark.parametrize("opt", [["--chunk", "0"], ["--workers", "0"], ["--sift-upscale", "-1"],
+                                 ["--source", "nosuch"], ["--matcher", "nosuch"], ["--matcher", "loftr"]])
+def test_invalid_masks_build_options_exit_2(mask_root, tmp_path, monkeypatch, capsys, opt):
+    code, err = _main(monkeypatch, capsys, "masks", "build", "--data", str(mask_root), "--out", str(tmp_path / "mc"),
+                      *opt)
+    assert code == 2 and opt[0] in err and "Traceback" not in err, err
+    assert not (tmp_path / "mc").exists()

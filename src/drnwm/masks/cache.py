@@ -3,12 +3,18 @@
 Triplet for chunk start c (= last context frame p): goals g = c+1..c+K, future f = c+K+1; c runs
 over N-1 .. T-K-2 of every train trajectory. Layout:
 
-    CACHE/<key>/config.json            the settings that produced the masks (key = their hash)
+    CACHE/<key>/config.json            the settings that produced the masks (key = their hash):
+        mask config, source, matcher (and a fingerprint of its weight file), image transform,
+        camera, chunk K, stride, context
     CACHE/<key>/<traj>.safetensors     one atomic shard per trajectory:
         index (n, 2) int64 [c, g]; reliability (n,) float32; gated (n,) uint8;
         M_past, M_fut (n, ceil(L*L/8)) uint8 = numpy.packbits of the row-major L x L bool masks
+        metadata: traj, L, inputs (drnwm.data.fingerprint of the trajectory's frames and poses)
 
-A trajectory whose shard exists is skipped, so an interrupted build resumes where it stopped.
+A trajectory whose shard exists with the fingerprint of its current frames and poses is skipped,
+so an interrupted build resumes where it stopped; a stale shard is rebuilt. Training checks the
+chunk, stride, context and grid against its config and refuses shards whose inputs changed
+(`MaskCache.check_compatible`).
 """
 
 from __future__ import annotations
@@ -21,11 +27,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from drnwm.errors import DataError
+from drnwm.data.fingerprint import files_fingerprint, trajectory_fingerprint
+from drnwm.errors import ConfigError, DataError
 from drnwm.masks.epipolar import MaskConfig, build_triplet_masks
 from drnwm.utils.io import atomic_save_safetensors, atomic_write_json
 
 CONTEXT_SIZE = 4
+STRIDE = 1  # goals c+1..c+K, future c+K+1 (ChunkSamples with strides (1,))
+FORMAT = 2  # config.json / shard metadata with input fingerprints, chunk and stride
+SOURCES = ("matches", "poses")
+MATCHERS = ("sift", "loftr")
 
 
 def shard_name(traj: str) -> str:
@@ -49,8 +60,39 @@ def unpack(packed: np.ndarray, L: int) -> torch.Tensor:
     return torch.from_numpy(bits.astype(bool)).reshape(len(packed), L, L)
 
 
-def cache_key(cfg: MaskConfig, source: str, matcher_spec: dict, image_size: int) -> str:
-    return cfg.key(source=source, matcher=matcher_spec, image_size=image_size)
+def cache_key(cfg: MaskConfig, source: str, matcher_spec: dict, image_size: int, **settings) -> str:
+    """Hash of everything that changes a mask but the data (chunk, stride, transform, camera, ...
+    go in `settings`); the data is fingerprinted per shard."""
+    return cfg.key(source=source, matcher=matcher_spec, image_size=image_size, **settings)
+
+
+def _shard_inputs(path: Path) -> str | None:
+    """The input fingerprint stored in a shard's metadata (None: unreadable or none recorded)."""
+    from safetensors import SafetensorError, safe_open
+
+    try:
+        with safe_open(str(path), framework="np") as f:
+            return (f.metadata() or {}).get("inputs")
+    except (OSError, SafetensorError, ValueError):
+        return None
+
+
+def check_build_options(source: str, matcher_spec: dict, chunk: int, workers: int) -> None:
+    """ConfigError for settings `drnwm masks build` cannot honour (checked before any work)."""
+    if source not in SOURCES:
+        raise ConfigError(f"--source must be one of {', '.join(SOURCES)}, got {source!r}")
+    if not isinstance(matcher_spec, dict) or matcher_spec.get("name") not in MATCHERS:
+        raise ConfigError(f"--matcher must be one of {', '.join(MATCHERS)}, got {matcher_spec!r}")
+    if matcher_spec["name"] == "loftr" and not (matcher_spec.get("weights_path") not in (None, "None")
+                                                and Path(matcher_spec["weights_path"]).is_file()):
+        raise ConfigError(f"--matcher loftr needs --loftr-weights FILE (a local LoFTR state dict), got "
+                          f"{matcher_spec.get('weights_path')!r}")
+    up = matcher_spec.get("upscale", 1.0)
+    if isinstance(up, bool) or not isinstance(up, (int, float)) or not 0 < up <= 16:
+        raise ConfigError(f"--sift-upscale must be a number in (0, 16], got {up!r}")
+    for name, v in (("--chunk", chunk), ("--workers", workers)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"{name} must be an integer >= 1, got {v!r}")
 
 
 def _build_traj(data: str, traj: str, cfg_dict: dict, source: str, matcher_spec: dict, chunk: int,
@@ -62,6 +104,7 @@ def _build_traj(data: str, traj: str, cfg_dict: dict, source: str, matcher_spec:
 
     cfg = MaskConfig.from_dict(cfg_dict)
     ds = GNMDataset(data, image_size=image_size)
+    inputs = trajectory_fingerprint(ds.root, traj)  # before reading: a later change is seen as stale
     matcher = build_matcher(matcher_spec)
     camera = ds.camera
     poses = ds.poses(traj)
@@ -92,7 +135,8 @@ def _build_traj(data: str, traj: str, cfg_dict: dict, source: str, matcher_spec:
         "M_past": torch.from_numpy(pack(torch.stack(mp) if mp else empty)),
         "M_fut": torch.from_numpy(pack(torch.stack(mf) if mf else empty)),
     }
-    atomic_save_safetensors(out_file, tensors, metadata={"traj": traj, "L": str(L)})
+    atomic_save_safetensors(out_file, tensors, metadata={"traj": traj, "L": str(L), "inputs": inputs,
+                                                         "chunk": str(chunk), "stride": str(STRIDE)})
     return traj, len(index)
 
 
@@ -106,17 +150,23 @@ def build_cache(data: str | os.PathLike, out: str | os.PathLike | None = None, s
 
     cfg = cfg or MaskConfig()
     matcher_spec = matcher_spec or {"name": "sift"}
+    check_build_options(source, matcher_spec, chunk, workers)
     ds = GNMDataset(data, image_size=cfg.image_size[0])
     if ds.camera is None and source == "poses":
         raise DataError(f"{data}: source 'poses' needs camera intrinsics (camera.json or the dataset config)")
     trajs = ds.trajectories(split)
-    key = cache_key(cfg, source, matcher_spec, ds.image_size)
+    settings = {"chunk": chunk, "stride": STRIDE, "context": CONTEXT_SIZE, "transform": ds.transform_config(),
+                "camera": ds.camera.to_dict() if ds.camera is not None else None,
+                "matcher_files": files_fingerprint(matcher_spec.get("weights_path"))}
+    key = cache_key(cfg, source, matcher_spec, ds.image_size, **settings)
     folder = Path(out or Path(data) / "mask_cache") / key
     folder.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(folder / "config.json", {"key": key, "mask_config": cfg.to_dict(), "source": source,
-                                               "matcher": matcher_spec, "image_size": ds.image_size,
-                                               "chunk": chunk, "context": CONTEXT_SIZE, "data": str(data)})
-    todo = [t for t in trajs if not (folder / shard_name(t)).is_file()]
+    atomic_write_json(folder / "config.json", {"key": key, "format": FORMAT, "mask_config": cfg.to_dict(),
+                                               "source": source, "matcher": matcher_spec, "image_size": ds.image_size,
+                                               **settings, "data": str(data)})
+    # a shard is reused only while it records the fingerprint of its trajectory's current inputs
+    todo = [t for t in trajs if not (folder / shard_name(t)).is_file()
+            or _shard_inputs(folder / shard_name(t)) != trajectory_fingerprint(ds.root, t)]
     args = [(str(data), t, cfg.to_dict(), source, matcher_spec, chunk, str(folder / shard_name(t)),
              ds.image_size) for t in todo]
     bar = tqdm(total=len(trajs), initial=len(trajs) - len(todo), desc="masks", unit="traj", disable=not progress)
@@ -144,10 +194,46 @@ class MaskCache:
         cfg_file = self.path / "config.json"
         if not cfg_file.is_file():
             raise DataError(f"{self.path}: not a mask cache (no config.json); run `drnwm masks build`")
-        self.config = json.loads(cfg_file.read_text())
-        self.mask_config = MaskConfig.from_dict(self.config["mask_config"])
+        try:
+            self.config = json.loads(cfg_file.read_text())
+            self.mask_config = MaskConfig.from_dict(self.config["mask_config"])
+        except (OSError, ValueError, KeyError, TypeError, ConfigError) as e:
+            raise DataError(f"{cfg_file}: unreadable mask-cache config ({type(e).__name__}: {e})") from None
         self.L = self.mask_config.num_tokens
         self._shards: dict[str, dict] = {}
+
+    def check_compatible(self, dataset, *, chunk_size: int, strides=(STRIDE,), context_size: int | None = None,
+                         split: str | None = "train", trajectories=None) -> None:
+        """Refuse a cache built for other chunks (ConfigError: chunk K, stride, context) or whose
+        shards are missing or stale for the trajectories training will read (DataError naming them:
+        their frames or poses changed since the masks were built)."""
+        c = self.config
+        if c.get("format") != FORMAT or "chunk" not in c:
+            raise DataError(f"mask cache {self.path} records neither its chunk size nor its input fingerprints "
+                            "(written by an older drnwm): rebuild it with `drnwm masks build`")
+        if int(c["chunk"]) != int(chunk_size):
+            raise ConfigError(f"masks.cache {self.path} was built for chunks of K = {c['chunk']} goals, the recipe "
+                              f"uses recipe.chunk_size = {chunk_size}: rebuild it with `drnwm masks build --chunk "
+                              f"{chunk_size}`")
+        if tuple(int(s) for s in strides) != (int(c.get("stride", STRIDE)),):
+            raise ConfigError(f"masks.cache {self.path} holds stride-{c.get('stride', STRIDE)} chunks, the recipe "
+                              f"samples strides {list(strides)}")
+        if context_size is not None and int(context_size) < int(c.get("context", CONTEXT_SIZE)):
+            raise ConfigError(f"masks.cache {self.path} holds chunks from frame {int(c['context']) - 1} on (context "
+                              f"{c['context']}), data.context_size = {context_size} needs earlier ones")
+        if self.config.get("transform") not in (None, dataset.transform_config()):
+            raise ConfigError(f"masks.cache {self.path} was built with image transform {c['transform']}, the dataset "
+                              f"uses {dataset.transform_config()}")
+        names = list(trajectories) if trajectories is not None else dataset.trajectories(split)
+        missing = [t for t in names if not (self.path / shard_name(t)).is_file()]
+        if missing:
+            raise DataError(f"mask cache {self.path}: no shard for {len(missing)} trajectory(ies) (e.g. {missing[0]!r}); "
+                            "run `drnwm masks build` for this split")
+        stale = [t for t in names if _shard_inputs(self.path / shard_name(t)) != trajectory_fingerprint(dataset.root, t)]
+        if stale:
+            raise DataError(f"mask cache {self.path}: the frames or poses of {len(stale)} trajectory(ies) changed since "
+                            f"their masks were built (e.g. {stale[0]!r}{', ' + repr(stale[1]) if len(stale) > 1 else ''});"
+                            " rerun `drnwm masks build` to rebuild the stale shards")
 
     def _shard(self, traj: str) -> dict:
         if traj not in self._shards:

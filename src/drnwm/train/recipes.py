@@ -443,6 +443,9 @@ def build_acdit(cfg: Config, device) -> Recipe:
         if cache is not None and tuple(cache.mask_config.grid) != (mcfg.grid_size, mcfg.grid_size):
             raise ConfigError(f"masks.cache {cfg.masks.cache} has a {cache.mask_config.grid} token grid, the model "
                               f"{mcfg.grid_size} x {mcfg.grid_size}: rebuild it with the model's grid")
+        if cache is not None:  # chunk K, stride, context, and the data the masks were built from
+            cache.check_compatible(ds, chunk_size=chunks.chunk_size, strides=chunks.strides,
+                                   context_size=cfg.data.context_size, split=cfg.data.split)
         chunks = MaskedChunks(chunks, mask_config_for(cfg, ds.image_size, mcfg.grid_size), cfg.masks.source,
                               cache=cache, smooth=(cfg.masks.alpha, cfg.masks.threshold))
     samples = MixtureSamples(anchors, chunks, r.chunk_fraction, cfg.train.seed)
