@@ -23,7 +23,7 @@ def test_psnr_matches_hand_computation():
     x, y = (a.numpy() + 1) / 2, (b.numpy() + 1) / 2
     want = [10 * math.log10(1.0 / np.mean((x[i] - y[i]) ** 2)) for i in range(3)]
     np.testing.assert_allclose(P.psnr(a, b).numpy(), want, rtol=1e-5)
-    assert float(P.psnr(a, a)[0]) == pytest.approx(100.0)
+    assert float(P.psnr(a, a)[0]) == pytest.approx(50.0)  # capped: identical frames
 
 
 def test_ssim_matches_kornia():

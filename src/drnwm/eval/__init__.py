@@ -3,12 +3,16 @@
     from drnwm.eval import psnr, ssim, LPIPSMetric, InceptionFeatures, frechet_distance
     from drnwm.eval.runner import EvalConfig, run_eval       # `drnwm eval`
     from drnwm.eval.report import build_report               # `drnwm eval compare`
+    from drnwm.eval.stats import paired_difference, win_rate  # paired bootstrap CI over cases
+    from drnwm.eval.flow import flow_error                   # dense flow EPE (synthetic world)
 ED / SE per pair live in `drnwm.eval.geometric` (geometry module); the synthetic world's
 ground-truth reprojection error in `drnwm.eval.drift`.
 """
 
-from drnwm.eval.perceptual import (DreamSimMetric, InceptionFeatures, LPIPSMetric, Unavailable, frechet_distance,
-                                   psnr, ssim, try_build)
+from drnwm.eval.perceptual import (DreamSimMetric, InceptionFeatures, LPIPSMetric, Unavailable, feature_distance,
+                                   frechet_distance, kernel_inception_distance, map_distance, psnr, ssim, try_build)
+from drnwm.eval.stats import paired_difference, win_rate
 
-__all__ = ["psnr", "ssim", "LPIPSMetric", "DreamSimMetric", "InceptionFeatures", "frechet_distance", "Unavailable",
-           "try_build"]
+__all__ = ["psnr", "ssim", "LPIPSMetric", "DreamSimMetric", "InceptionFeatures", "frechet_distance",
+           "kernel_inception_distance", "feature_distance", "map_distance", "paired_difference", "win_rate",
+           "Unavailable", "try_build"]

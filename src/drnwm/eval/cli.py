@@ -44,8 +44,13 @@ def register(app: typer.Typer) -> None:
         name: Optional[str] = typer.Option(None, "--name", help="method name in tables"),
         lpips_backbone: Optional[str] = typer.Option(None, "--lpips-backbone", help="AlexNet weights file (else $DRNWM_LPIPS_BACKBONE)"),
         dreamsim_dir: Optional[str] = typer.Option(None, "--dreamsim-dir", help="DreamSim weights folder (else $DRNWM_DREAMSIM_DIR)"),
-        fid: bool = typer.Option(True, "--fid/--no-fid", help="compute FID"),
+        fid: bool = typer.Option(True, "--fid/--no-fid", help="compute the Inception metrics (FID, KID, feature distances)"),
         geometric: bool = typer.Option(True, "--geometric/--no-geometric", help="compute ED / SE / GT-RE"),
+        baselines: bool = typer.Option(True, "--baselines/--no-baselines",
+                                       help="also score copy-last (+ the oracle on the synthetic world) through the "
+                                            "model's tokenizer, with paired 95% CIs and win rates vs copy-last"),
+        flow: bool = typer.Option(True, "--flow/--no-flow", help="flow EPE vs the exact flow (synthetic world)"),
+        bootstrap: int = typer.Option(2000, "--bootstrap", help="paired bootstrap resamples"),
         device: str = typer.Option("cpu", "--device"),
         fast: bool = typer.Option(False, "--fast", help=FAST_HELP),
         compile: bool = typer.Option(False, "--compile", help=COMPILE_HELP),
@@ -62,7 +67,8 @@ def register(app: typer.Typer) -> None:
                          mode=mode, cases=cases, seeds=parse_list(seeds, int), steps=steps, sampler=sampler,
                          horizons=parse_list(horizons), interval=interval, chunk_context=chunk_context, name=name,
                          lpips_backbone=lpips_backbone, dreamsim_dir=dreamsim_dir, fid=fid, geometric=geometric,
-                         device=device, fast=fast, compile=compile)
+                         baselines=baselines, flow=flow, bootstrap=bootstrap, device=device, fast=fast,
+                         compile=compile)
         res = run_eval(cfg)
         rep = build_report([res], out / "report", title=f"drnwm eval: {res['name']}")
         typer.echo(f"results: {out / 'results.json'}\nreport:  {rep['html']}")
@@ -75,7 +81,8 @@ def register(app: typer.Typer) -> None:
         title: str = typer.Option("drnwm comparison", "--title"),
         table5: bool = typer.Option(False, "--table5", help="also lay the runs out as Table 5 (AR vs anchor, same model)"),
     ) -> None:
-        """Side-by-side tables (Gain (%) = last run vs the first), plots and strips from saved runs."""
+        """Side-by-side tables (Gain (%) = last run vs the first; paired 95% CI and win rate when both were
+        scored on the same cases), each run's table vs copy-last, plots and strips from saved runs."""
         from drnwm.eval.report import build_report, inference_ablation_table
         from drnwm.eval.results import load_results
 

@@ -9,9 +9,15 @@ Tables follow the paper's layouts:
 - Table 5 (inference ablation): rows = AR / anchor, columns = horizon x (LPIPS, FID, SE).
 - Table 6 (component ablation): rows = (future, mask, chunk) switches, columns = SE per anchor
   interval + average, average LPIPS and FID over horizons.
+- Model vs copy-last (per run and protocol, when the run has reference rows): rows horizon x
+  metric; columns model, copy-last, oracle, the paired difference model - copy-last with its
+  bootstrap 95 % CI over cases, the per-case win rate of the model and model / copy-last.
 Cells are "mean ± std" over sampling seeds; a metric that could not run shows "n/a" and the
-reason is listed under the table. Gain (%) = (base - ours) / base * 100 for lower-is-better
-metrics and (ours - base) / base * 100 for higher-is-better ones (positive = better).
+reason is listed under the table; "†" marks a flagged value (FID with fewer than 2048 samples).
+Gain (%) = (base - ours) / base * 100 for lower-is-better metrics and (ours - base) / base * 100
+for higher-is-better ones (positive = better). When the first and last runs were scored on the
+same cases, Tables 1 / 2 add the paired difference last - first with its 95 % CI and win rate
+(`drnwm.eval.stats`, computed from the per-case values in results.json).
 """
 
 from __future__ import annotations
@@ -28,10 +34,12 @@ from pathlib import Path
 import numpy as np
 
 from drnwm.eval.results import METRICS, is_number
+from drnwm.eval.stats import ci_excludes_zero, paired_difference
 from drnwm.utils.io import atomic_write_bytes, atomic_write_text
 
-PERCEPTUAL = ["lpips", "dreamsim", "fid", "psnr", "ssim"]
-GEOMETRIC = ["ed", "se", "gt_reproj"]
+PERCEPTUAL = ["lpips", "dreamsim", "incep_pool", "incep_mixed", "fid", "kid", "psnr", "ssim"]
+GEOMETRIC = ["ed", "se", "gt_reproj", "flow_epe"]
+SET_METRICS = ("fid", "kid")
 PLANNING = ["ate", "fde", "rpe", "lpips"]
 
 
@@ -42,6 +50,7 @@ class Table:
     rows: list[list[str]]
     numeric: list[list] = field(default_factory=list)  # same layout, means (for the CSV)
     notes: list[str] = field(default_factory=list)
+    csv_header: list[str] | None = None  # when the numeric rows have another layout than `header`
 
     def markdown(self) -> str:
         out = [f"### {self.title}", "", "| " + " | ".join(self.header) + " |",
@@ -54,7 +63,7 @@ class Table:
     def csv(self) -> str:
         buf = io.StringIO()
         w = csv.writer(buf)
-        w.writerow(self.header)
+        w.writerow(self.csv_header if (self.csv_header and self.numeric) else self.header)
         for r in (self.numeric or self.rows):
             w.writerow(["" if v is None else v for v in r])
         return buf.getvalue()
@@ -74,13 +83,60 @@ def fmt(m, digits: int = 3) -> str:
         return "n/a"
     if not is_number(m):
         return "-"
+    flag = " †" if m.get("warning") else ""
     if m.get("std") is not None and len(m.get("per_seed", [])) > 1:
-        return f"{m['mean']:.{digits}f} ± {m['std']:.{digits}f}"
-    return f"{m['mean']:.{digits}f}"
+        return f"{m['mean']:.{digits}f} ± {m['std']:.{digits}f}{flag}"
+    return f"{m['mean']:.{digits}f}{flag}"
 
 
 def _digits(metric: str) -> int:
-    return {"fid": 2, "psnr": 2, "se": 2, "ed": 2, "gt_reproj": 2, "ate": 2, "fde": 2, "rpe": 3}.get(metric, 3)
+    return {"fid": 2, "psnr": 2, "se": 2, "ed": 2, "gt_reproj": 2, "flow_epe": 2, "ate": 2, "fde": 2, "rpe": 3,
+            "kid": 4, "incep_pool": 4, "incep_mixed": 4}.get(metric, 3)
+
+
+def fmt_paired(pd: dict | None, digits: int = 3) -> tuple[str, str]:
+    """("diff [lo, hi]" with a * when the CI excludes 0, "win% (wins/n)") of a paired_difference."""
+    if not pd or pd.get("diff") is None or not math.isfinite(pd["diff"]):
+        return "-", "-"
+    lo, hi = pd.get("ci_low"), pd.get("ci_high")
+    ci = (f" [{lo:+.{digits}f}, {hi:+.{digits}f}]" if lo is not None and hi is not None and math.isfinite(lo)
+          and math.isfinite(hi) else "")
+    star = "*" if ci_excludes_zero(pd) else ""
+    wr = pd.get("win_rate")
+    win = "-" if wr is None or not math.isfinite(wr) else \
+        f"{100 * wr:.0f}% ({pd.get('wins', 0)}+{pd.get('ties', 0)}/2 of {pd.get('n_cases', 0)})" if pd.get("ties") \
+        else f"{100 * wr:.0f}% ({pd.get('wins', 0)}/{pd.get('n_cases', 0)})"
+    return f"{pd['diff']:+.{digits}f}{ci}{star}", win
+
+
+PAIRED_NOTE = ("Δ = paired difference of the per-case means (seeds averaged within a case), with its 95 % "
+               "percentile-bootstrap CI over cases; * = the CI excludes 0. Win = share of cases where the first-named "
+               "side is better (ties count 1/2).")
+PSNR_NOTE = "PSNR is capped at 50 dB per frame (identical frames would make the mean infinite)."
+FID_NOTE = ("† FID over fewer than 2048 frames per set: biased upwards (rank-deficient 2048-d covariances); "
+            "compare FIDs only at equal N and read KID (unbiased) instead.")
+INCEP_NOTE = ("Inception feature distance = cosine distance between the prediction's and its ground truth's "
+              "features of the FID Inception (pool3, and the Mixed_6e map averaged over positions); a paired "
+              "perceptual distance, not LPIPS.")
+
+
+def _per_case(run, protocol, h, metric):
+    return (((((run.get("protocols") or {}).get(protocol) or {}).get("per_case") or {}).get(str(h))) or {}).get(metric)
+
+
+def _same_cases(a: dict, b: dict, protocol: str) -> bool:
+    ca = ((a.get("protocols") or {}).get(protocol) or {}).get("cases")
+    cb = ((b.get("protocols") or {}).get(protocol) or {}).get("cases")
+    return bool(ca) and ca == cb
+
+
+def _metric_notes(present) -> list[str]:
+    notes = []
+    if "psnr" in present:
+        notes.append(PSNR_NOTE)
+    if any(m in present for m in ("incep_pool", "incep_mixed")):
+        notes.append(INCEP_NOTE)
+    return notes
 
 
 def gain(base, ours, lower_is_better: bool) -> float | None:
@@ -123,7 +179,10 @@ def horizon_table(runs: list[dict], protocol: str, section: str, metrics: list[s
     """Tables 1 / 2: rows horizon x metric, one column per run, Gain (%) with >= 2 runs."""
     names = [r.get("name", f"run{i}") for i, r in enumerate(runs)]
     with_gain = len(runs) >= 2
-    header = ["Horizon", "Metric"] + names + (["Gain (%)"] if with_gain else [])
+    with_paired = with_gain and _same_cases(runs[0], runs[-1], protocol)
+    header = ["Horizon", "Metric"] + names + (["Gain (%)"] if with_gain else []) + \
+        ([f"Δ {names[-1]} − {names[0]} [95% CI]", f"Win ({names[-1]})"] if with_paired else [])
+    flagged = False
     rows, numeric = [], []
     present = [m for m in metrics if any(_get(r, protocol, section, h, m) is not None
                                          for r in runs for h in _horizons(runs, protocol, section))]
@@ -134,16 +193,83 @@ def horizon_table(runs: list[dict], protocol: str, section: str, metrics: list[s
             cells = [_get(r, protocol, section, h, m) for r in runs]
             row = [_hlabel(h), f"{label} {arrow}"] + [fmt(c, _digits(m)) for c in cells]
             nrow = [_hlabel(h), label] + [_mean(c) for c in cells]
+            flagged |= any(isinstance(c, dict) and c.get("warning") for c in cells)
             if with_gain:
                 g = gain(cells[0], cells[-1], lower)
                 row.append("-" if g is None else f"{g:.1f}")
                 nrow.append(g)
+            if with_paired:
+                a, b = _per_case(runs[-1], protocol, h, m), _per_case(runs[0], protocol, h, m)
+                pd = paired_difference(a, b, lower) if a is not None and b is not None and len(a) == len(b) >= 2 else None
+                d, w = fmt_paired(pd, _digits(m))
+                row += [d, w]
+                nrow += [None if pd is None else pd["diff"], None if pd is None else pd["win_rate"]]
             rows.append(row)
             numeric.append(nrow)
-    notes = _collect_unavailable(runs, present)
+    notes = _collect_unavailable(runs, present) + _metric_notes(present)
+    if flagged:
+        notes.append(FID_NOTE)
     if with_gain:
         notes.append(f"Gain (%): {names[-1]} relative to {names[0]} (positive = better).")
+    if with_paired:
+        notes.append(PAIRED_NOTE + f" Set metrics (FID, KID) have no per-case values: no Δ.")
+    elif with_gain:
+        notes.append(f"No paired CI: {names[0]} and {names[-1]} were not scored on the same recorded cases.")
     return Table(title, header, rows, numeric, notes)
+
+
+def baseline_table(run: dict, protocol: str) -> Table | None:
+    """Model vs the copy-last reference (and the oracle) of one run: None when the run has none."""
+    sec = (run.get("protocols") or {}).get(protocol) or {}
+    refs = sec.get("references") or {}
+    if "copy_last" not in refs:
+        return None
+    paired = (sec.get("paired") or {}).get("copy_last") or {}
+    with_oracle = "oracle" in refs
+    header = ["Horizon", "Metric", "Model", "Copy-last"] + (["Oracle"] if with_oracle else []) + \
+        ["Δ model − copy-last [95% CI]", "Win (model)", "Model / copy-last"]
+    rows, numeric = [], []
+    hs = sorted(set(sec.get("perceptual") or {}) | set(sec.get("geometric") or {}), key=float)
+    present = []
+    flagged = False
+    for h in hs:
+        for section, metrics in (("perceptual", PERCEPTUAL), ("geometric", GEOMETRIC)):
+            for m in metrics:
+                cell = ((sec.get(section) or {}).get(h) or {}).get(m)
+                if not is_number(cell):
+                    continue
+                present.append(m)
+                label, lower = METRICS[m]
+                ref = lambda name: (((refs.get(name) or {}).get(section) or {}).get(h) or {}).get(m)  # noqa: E731
+                cl, orc = ref("copy_last"), ref("oracle")
+                flagged |= any(isinstance(c, dict) and c.get("warning") for c in (cell, cl, orc))
+                dg = _digits(m)
+                pd = paired.get(h, {}).get(m)
+                d, w = fmt_paired(pd, dg) if m not in SET_METRICS else ("set metric: no paired CI", "-")
+                ratio = (cell["mean"] / cl["mean"] if lower and m not in SET_METRICS and is_number(cl) and cl["mean"] > 0
+                         else None)
+                rows.append([_hlabel(h), f"{label} {'↓' if lower else '↑'}", fmt(cell, dg), fmt(cl, dg)] +
+                            ([fmt(orc, dg)] if with_oracle else []) + [d, w, "-" if ratio is None else f"{ratio:.2f}"])
+                numeric.append([_hlabel(h), label, _mean(cell), _mean(cl)] + ([_mean(orc)] if with_oracle else []) +
+                               [None if pd is None else pd.get("diff"), None if pd is None else pd.get("ci_low"),
+                                None if pd is None else pd.get("ci_high"), None if pd is None else pd.get("win_rate"),
+                                ratio])
+    notes = [refs["copy_last"].get("note", "copy-last: the last context frame for every horizon")]
+    if with_oracle:
+        notes.append(refs["oracle"].get("note", "oracle"))
+    notes += [PAIRED_NOTE.replace("first-named side", "model"), f"{sec.get('n_cases', '?')} cases x "
+              f"{len((run.get('config') or {}).get('seeds') or []) or '?'} seeds (copy-last and oracle are deterministic)."]
+    notes += _metric_notes(set(present))
+    if flagged:
+        notes.append(FID_NOTE)
+    if "flow_epe" in present:
+        notes.append("Flow EPE: mean end-point error (px) of OpenCV Farneback flow last real frame -> prediction "
+                     "against the exact flow from true depth and the commanded pose, over pixels with valid exact "
+                     "flow; the oracle row is the estimator's floor.")
+    t = Table(f"{run.get('name', 'model')} vs copy-last ({protocol} protocol)", header, rows, numeric, notes)
+    # CSV: spell the CI columns out.
+    t.csv_header = header[:-3] + ["diff", "ci_low", "ci_high", "win_rate", "ratio"]
+    return t
 
 
 def met3r_table(runs: list[dict], protocol: str = "rollout") -> Table:
@@ -332,6 +458,11 @@ def build_report(runs: list[dict], out: str | os.PathLike, title: str = "drnwm e
                                                           f"Table 1: Perceptual drift ({protocol} protocol)")))
             tables.append((f"table2_{tag}", horizon_table(runs, protocol, "geometric", GEOMETRIC,
                                                           f"Table 2: Geometric drift ({protocol} protocol)")))
+    for protocol in ("time", "rollout"):
+        for i, r in enumerate(runs):
+            t = baseline_table(r, protocol)
+            if t is not None:
+                tables.append((f"vs_copy_last_{protocol}" + (f"_{i + 1}" if len(runs) > 1 else ""), t))
     if any("met3r" in ((r.get("protocols") or {}).get("rollout") or {}) for r in runs):
         tables.append(("table3_met3r", met3r_table(runs)))
     if any("planning" in (r.get("protocols") or {}) for r in runs):

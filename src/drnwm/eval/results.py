@@ -5,16 +5,26 @@ Schema `drnwm-eval/1` (plain JSON):
     {"schema": "drnwm-eval/1", "name": "NWM (AR)", "config": {...how it was made...},
      "horizons": [1, 2, 4, 8, 16],                       # seconds
      "protocols": {
-        "rollout": {"perceptual": {"1": {"lpips": M, "fid": M, ...}, ...},
-                    "geometric":  {"1": {"ed": M, "se": M, "gt_reproj": M}, ...},
-                    "met3r":      {"1": M, ...}},
+        "rollout": {"perceptual": {"1": {"lpips": M, "fid": M, "kid": M, "psnr": M, "incep_pool": M, ...}, ...},
+                    "geometric":  {"1": {"ed": M, "se": M, "gt_reproj": M, "flow_epe": M}, ...},
+                    "met3r":      {"1": M, ...},
+                    "n_cases": N, "cases": [[traj, time], ...],          # the cases, in order
+                    "per_case": {"1": {"psnr": [[seed values] per case], ...}, ...},
+                    "references": {"copy_last": {"perceptual", "geometric", "per_case", "note"},
+                                   "oracle": {...same...}},             # synthetic world only
+                    "paired": {"copy_last": {"1": {"psnr": P, ...}, ...}}},
         "time":    {...same layout...},
         "planning": {"ate": M, "fde": M, "rpe": M, "lpips": M}},
      "unavailable": {"lpips": "reason", ...},
      "notes": [...], "wall_s": seconds}
 
 M is {"mean", "std", "per_seed": [...], "n"} (std over sampling seeds, ddof 0; n = frames or
-cases per seed) or {"unavailable": reason}.
+cases per seed) or {"unavailable": reason}; FID's M carries a "warning" when N < 2048, KID's its
+"subset_std" / "subset_size". P is `drnwm.eval.stats.paired_difference(model, reference)`: {"diff"
+(model - reference, the metric's own sign), "ci_low", "ci_high" (paired bootstrap 95 % CI over
+cases), "win_rate" (share of cases where the model is better, ties 1/2), "wins", "ties", "losses",
+"n_cases", "a_mean", "b_mean", "ratio", ...}. Set metrics (FID, KID) have no per-case values and
+so no paired CI. "psnr_cap_db": PSNR is capped at 50 dB per frame.
 """
 
 from __future__ import annotations
@@ -34,8 +44,11 @@ SCHEMA = "drnwm-eval/1"
 # name -> (label, lower is better)
 METRICS = {
     "lpips": ("LPIPS", True), "dreamsim": ("DreamSim", True), "fid": ("FID", True),
-    "psnr": ("PSNR", False), "ssim": ("SSIM", False),
+    "kid": ("KID", True), "psnr": ("PSNR", False), "ssim": ("SSIM", False),
+    "incep_pool": ("Inception feature distance (pool3 cosine)", True),
+    "incep_mixed": ("Inception feature distance (Mixed_6e cosine)", True),
     "ed": ("ED", True), "se": ("SE", True), "gt_reproj": ("GT-RE (px)", True),
+    "flow_epe": ("Flow EPE (px)", True),
     "met3r": ("MEt3R", True),
     "ate": ("ATE", True), "fde": ("FDE", True), "rpe": ("RPE", True),
 }

@@ -9,6 +9,14 @@ folder they are generated with `drnwm.data.index.make_index` when missing):
   mode does not matter: every target is one jump).
 - planning: CEM planning with the world model (`drnwm.planning`), ATE / FDE / RPE.
 Per sampling seed every metric is computed over all cases; results report mean and std over seeds.
+
+Beside the model, each time / rollout section scores reference rows through the SAME tokenizer
+and metrics (`reference_predictions`): copy-last (the last context frame for every horizon) and,
+on the synthetic world, the oracle (the frame rendered at the commanded pose). Per-case values
+(cases x seeds) of every paired metric are stored, and the model's paired difference to copy-last
+gets a bootstrap 95 % CI over cases and a win rate (`drnwm.eval.stats`). On the synthetic world a
+dense geometric metric is added: Farneback flow from the last real frame to the prediction vs the
+exact flow from true depth and the commanded pose (`drnwm.eval.flow`).
 """
 
 from __future__ import annotations
@@ -24,9 +32,11 @@ from tqdm.auto import tqdm
 
 from drnwm.errors import ConfigError, DataError
 from drnwm.eval import drift
-from drnwm.eval.perceptual import (DreamSimMetric, InceptionFeatures, LPIPSMetric, Unavailable, frechet_distance,
-                                   psnr, ssim, try_build)
-from drnwm.eval.results import SCHEMA, aggregate, save_results, unavailable
+from drnwm.eval.perceptual import (FID_MIN_SAMPLES, PSNR_CAP_DB, DreamSimMetric, InceptionFeatures, LPIPSMetric,
+                                   Unavailable, feature_distance, frechet_distance, kernel_inception_distance,
+                                   map_distance, psnr, ssim, try_build)
+from drnwm.eval.results import METRICS, SCHEMA, aggregate, save_results, unavailable
+from drnwm.eval.stats import N_RESAMPLES, paired_difference
 
 PROTOCOL_INDEX = {"rollout": "rollout", "time": "time", "planning": "navigation_eval"}
 
@@ -52,6 +62,9 @@ class EvalConfig:
     fid: bool = True
     geometric: bool = True
     n_strips: int = 3
+    baselines: bool = True  # copy-last (+ oracle on the synthetic world) rows through the same tokenizer
+    flow: bool = True       # dense flow EPE vs the exact flow (synthetic world)
+    bootstrap: int = N_RESAMPLES  # resamples of the paired bootstrap CIs
     device: str = "cpu"
     max_batch: int | None = None
     fast: bool = False     # bf16 fast inference path (drnwm.inference)
@@ -80,7 +93,8 @@ class MetricSet:
             if isinstance(m, Unavailable):
                 out[name] = m.reason
         if isinstance(self.inception, Unavailable):
-            out["fid"] = self.inception.reason
+            for name in ("fid", "kid", "incep_pool", "incep_mixed"):
+                out[name] = self.inception.reason
         if isinstance(self.lpips, LPIPSMetric) and self.lpips.random_backbone:
             out["lpips_note"] = "LPIPS computed with a RANDOM AlexNet backbone (pipeline test, not LPIPS)"
         return out
@@ -93,16 +107,35 @@ class MetricSet:
             out["dreamsim"] = self.dreamsim(pred, gt).numpy()
         return out
 
-    def fid(self, pred: torch.Tensor, gt: torch.Tensor, gt_key=None) -> float:
-        if isinstance(self.inception, Unavailable) or pred.shape[0] < 2:
-            return math.nan
-        if gt_key is not None and gt_key in self._gt_feats:
-            fg = self._gt_feats[gt_key]
-        else:
-            fg = self.inception(gt)
-            if gt_key is not None:
-                self._gt_feats[gt_key] = fg
-        return frechet_distance(self.inception(pred), fg)
+    def features(self, images: torch.Tensor, key=None) -> dict | None:
+        """Inception pool3 features + the Mixed_6e map (`InceptionFeatures.extract`), cached by key."""
+        if isinstance(self.inception, Unavailable):
+            return None
+        if key is not None and key in self._gt_feats:
+            return self._gt_feats[key]
+        f = self.inception.extract(images)
+        if key is not None:
+            self._gt_feats[key] = f
+        return f
+
+    def inception_metrics(self, pred: torch.Tensor, gt: torch.Tensor, gt_key=None) -> tuple[dict, dict]:
+        """-> (paired per frame {"incep_pool": (B,), "incep_mixed": (B,)}, set {"fid", "kid", ...});
+        ({}, {}) when the Inception is unavailable."""
+        fg = self.features(gt, gt_key)
+        if fg is None:
+            return {}, {}
+        fp = self.inception.extract(pred)
+        paired = {"incep_pool": feature_distance(fp["pool"], fg["pool"])}
+        if "mixed_7" in fp and "mixed_7" in fg:
+            paired["incep_mixed"] = map_distance(fp["mixed_7"], fg["mixed_7"])
+        sets = {}
+        if pred.shape[0] >= 2:
+            sets["fid"] = frechet_distance(fp["pool"], fg["pool"])
+            k = kernel_inception_distance(fp["pool"], fg["pool"])
+            sets["kid"] = k["kid"]
+            sets["kid_subset_std"] = k["kid_subset_std"]
+            sets["kid_subset_size"] = k["subset_size"]
+        return paired, sets
 
 
 def _met3r_reason() -> str:
@@ -241,20 +274,49 @@ def _time_schedule(horizons: list[int], num_context: int):
     return sched
 
 
-def _score_horizons(results_per_seed, cases, h_frames, h_secs, metrics: MetricSet, gtg, camera, cfg, tag):
-    """-> (perceptual {h: {metric: M}}, geometric {h: {metric: M}})."""
-    perceptual, geometric = {}, {}
+PERCEPTUAL_PAIRED = ("psnr", "ssim", "lpips", "dreamsim", "incep_pool", "incep_mixed")
+GEOMETRIC_KEYS = ("ed", "se", "gt_reproj", "flow_epe")
+FID_FEW = (f"too few samples for FID (N={{n}} < {FID_MIN_SAMPLES} per set: the 2048-d covariances are rank-deficient "
+           "and FID is biased upwards); compare FIDs only at equal N and read KID")
+
+
+def _score_predictions(preds_per_seed: list[dict], cases, h_frames, h_secs, metrics: MetricSet, gtg, camera,
+                       cfg, tag) -> dict:
+    """Score predictions against the cases' ground truth.
+
+    preds_per_seed: one {frame offset: (N, 3, H, W)} per sampling seed (one entry for a
+    deterministic reference row). -> {"perceptual": {h: {metric: M}}, "geometric": {h: {metric: M}},
+    "per_case": {h: {metric: [[value per seed] per case]}}}. Set metrics (FID, KID) are per seed
+    only; every other metric is also kept per case for the paired statistics.
+    """
+    perceptual, geometric, per_case = {}, {}, {}
     matcher = None
+    n_frames = len(cases)
+    n_seeds = len(preds_per_seed)
     for hf, hs in zip(h_frames, h_secs):
         per_seed: dict[str, list[float]] = {}
-        n_frames = len(cases)
+        cells: dict[str, np.ndarray] = {}
+        extra: dict[str, list] = {}
+
+        def put(name, seed_i, values):
+            v = np.asarray(values, dtype=np.float64).reshape(-1)
+            cells.setdefault(name, np.full((n_frames, n_seeds), np.nan))[:, seed_i] = v
+            per_seed.setdefault(name, []).append(float(np.nanmean(v)) if np.isfinite(v).any() else math.nan)
+
         gt = torch.stack([c.gt_frames[hf - 1] for c in cases])
-        for seed_i, results in enumerate(results_per_seed):
-            pred = torch.stack([r.frame(hf) for r in results])
+        for seed_i, preds in enumerate(preds_per_seed):
+            pred = preds[hf]
             for k, v in metrics.per_frame(pred, gt).items():
-                per_seed.setdefault(k, []).append(float(np.nanmean(v)))
-            if not isinstance(metrics.inception, Unavailable):
-                per_seed.setdefault("fid", []).append(metrics.fid(pred, gt, gt_key=(tag, hf)))
+                put(k, seed_i, v)
+            paired, sets = metrics.inception_metrics(pred, gt, gt_key=(tag, hf, n_frames))
+            for k, v in paired.items():
+                put(k, seed_i, v)
+            for k in ("fid", "kid"):
+                if k in sets:
+                    per_seed.setdefault(k, []).append(sets[k])
+            if "kid" in sets:
+                extra.setdefault("kid_subset_std", []).append(sets["kid_subset_std"])
+                extra.setdefault("kid_subset_size", []).append(sets["kid_subset_size"])
             if cfg.geometric and camera is not None:
                 if matcher is None:
                     from drnwm.matching.sift import SiftMatcher
@@ -270,24 +332,99 @@ def _score_horizons(results_per_seed, cases, h_frames, h_secs, metrics: MetricSe
                         g = drift.gt_reprojection_error(c.context[-1], gtg.depth(c.pose_at(0)), p, c.pose_at(0),
                                                         c.pose_at(hf), camera, gtg.depth(c.pose_at(hf)), matches=mt)
                         res.append(g["gt_reproj"])
-                per_seed.setdefault("ed", []).append(drift.nanmean(eds))
-                per_seed.setdefault("se", []).append(drift.nanmean(ses))
+                put("ed", seed_i, eds)
+                put("se", seed_i, ses)
                 if gtg.world is not None:
-                    per_seed.setdefault("gt_reproj", []).append(drift.nanmean(res))
+                    put("gt_reproj", seed_i, res)
+            if cfg.flow and camera is not None and gtg.world is not None:
+                from drnwm.eval.flow import flow_error
+
+                put("flow_epe", seed_i, [flow_error(c.context[-1], p, gtg.depth(c.pose_at(0)), c.pose_at(0),
+                                                    c.pose_at(hf), camera, gtg.depth(c.pose_at(hf)))["flow_epe"]
+                                         for c, p in zip(cases, pred)])
         key = f"{hs:g}"
-        perceptual[key] = {k: aggregate(v, n_frames) for k, v in per_seed.items() if k not in ("ed", "se", "gt_reproj")}
-        if "fid" in perceptual[key] and n_frames < 2:
-            perceptual[key]["fid"] = unavailable(f"FID needs at least 2 cases per horizon, got {n_frames}")
-        for name in ("lpips", "dreamsim", "fid"):
+        perceptual[key] = {k: aggregate(v, n_frames) for k, v in per_seed.items() if k not in GEOMETRIC_KEYS}
+        if "fid" in perceptual[key]:
+            if n_frames < 2:
+                perceptual[key]["fid"] = unavailable(f"FID needs at least 2 cases per horizon, got {n_frames}")
+                perceptual[key].pop("kid", None)
+            elif n_frames < FID_MIN_SAMPLES:
+                perceptual[key]["fid"]["warning"] = FID_FEW.format(n=n_frames)
+        if "kid" in perceptual[key]:
+            perceptual[key]["kid"].update({"subset_std": extra.get("kid_subset_std", []),
+                                           "subset_size": (extra.get("kid_subset_size") or [None])[0]})
+        for name in ("lpips", "dreamsim", "fid", "kid", "incep_pool", "incep_mixed"):
             if name not in perceptual[key]:
                 perceptual[key][name] = unavailable(metrics.unavailable().get(name, "not computed"))
-        geo = {k: aggregate(v, n_frames) for k, v in per_seed.items() if k in ("ed", "se", "gt_reproj")}
+        geo = {k: aggregate(v, n_frames) for k, v in per_seed.items() if k in GEOMETRIC_KEYS}
         if cfg.geometric and camera is None:
-            geo = {"ed": unavailable("no camera for this dataset"), "se": unavailable("no camera for this dataset")}
+            geo.update({"ed": unavailable("no camera for this dataset"), "se": unavailable("no camera for this dataset")})
         if cfg.geometric and camera is not None and gtg.world is None:
             geo["gt_reproj"] = unavailable(gtg.reason)
+        if cfg.flow and (camera is None or gtg.world is None):
+            geo["flow_epe"] = unavailable(gtg.reason if camera is not None else "no camera for this dataset")
         geometric[key] = geo
-    return perceptual, geometric
+        per_case[key] = {k: v.tolist() for k, v in cells.items()}
+    return {"perceptual": perceptual, "geometric": geometric, "per_case": per_case}
+
+
+def _predictions(results_per_seed, h_frames) -> list[dict]:
+    return [{hf: torch.stack([r.frame(hf) for r in results]) for hf in h_frames} for results in results_per_seed]
+
+
+def tokenizer_roundtrip(wm, images: torch.Tensor, batch: int = 32) -> tuple[torch.Tensor, str]:
+    """`images` through the world model's tokenizer (encode, then decode; deterministic: the
+    posterior mean for a VAE), or unchanged when it has none. -> (images, description)."""
+    tok = getattr(wm, "tokenizer", None)
+    if tok is None:
+        return images, "as is (the world model has no tokenizer)"
+    device = getattr(wm, "device", torch.device("cpu"))
+    dtype = getattr(wm, "dtype", torch.float32)
+    out = []
+    with torch.no_grad():
+        for i in range(0, images.shape[0], batch):
+            lat = tok.encode(images[i:i + batch].to(device, dtype))
+            out.append(tok.decode(lat).float().cpu().clamp(-1, 1))
+    return torch.cat(out) if out else images, f"through the model's tokenizer ({getattr(tok, 'name', type(tok).__name__)}: encode + decode)"
+
+
+def reference_predictions(wm, cases, h_frames, root: Path, image_size: int) -> dict:
+    """The reference rows scored beside the model, each through the model's tokenizer:
+    - copy_last: the last context frame, for every horizon (prediction = no motion at all);
+    - oracle (synthetic world only): the world rendered at the commanded pose (the best any model
+      can do through this tokenizer: its reconstruction bound).
+    -> {name: {"preds": [{frame offset: (N, 3, H, W)}], "note": str}}."""
+    out = {}
+    last, how = tokenizer_roundtrip(wm, torch.stack([c.context[-1] for c in cases]))
+    out["copy_last"] = {"preds": [{hf: last for hf in h_frames}],
+                        "note": f"copy-last: the last context frame {how}, for every horizon"}
+    if (Path(root) / "world.json").is_file():
+        try:
+            from drnwm.rollout.oracle import OracleWorldModel
+
+            oracle = OracleWorldModel.from_dir(root, image_size)
+        except Exception as e:  # noqa: BLE001 - the oracle row is optional; say why it is missing
+            out["oracle_unavailable"] = str(e)
+        else:
+            preds = {}
+            for hf in h_frames:
+                frames = oracle.render(torch.stack([c.pose_at(hf) for c in cases]).double()).float()
+                preds[hf], _ = tokenizer_roundtrip(wm, frames)
+            out["oracle"] = {"preds": [preds], "note": f"oracle: the world rendered at the commanded pose {how}"}
+    return out
+
+
+def paired_vs(model: dict, ref: dict, n_resamples: int = N_RESAMPLES) -> dict:
+    """{h: {metric: paired_difference(model, ref)}} over every per-case metric both rows have."""
+    out = {}
+    for h, mets in model.get("per_case", {}).items():
+        rh = ref.get("per_case", {}).get(h, {})
+        row = {}
+        for m, vals in mets.items():
+            if m in rh and len(vals) == len(rh[m]) and len(vals) >= 2:
+                row[m] = paired_difference(vals, rh[m], METRICS[m][1], n_resamples=n_resamples)
+        out[h] = row
+    return out
 
 
 def _strips(results, cases, h_frames, h_secs, n) -> dict:
@@ -353,9 +490,24 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
         for seed in tqdm(cfg.seeds, desc=f"{name}: {protocol}", disable=not cfg.progress, unit="seed"):
             torch.manual_seed(seed)
             per_seed.append(rollout_batch(wm, cases, sched, seed=seed, generator=torch.Generator().manual_seed(seed)))
-        perceptual, geometric = _score_horizons(per_seed, cases, h_frames, h_secs, metrics, gtg, camera, cfg, protocol)
-        section = {"perceptual": perceptual, "geometric": geometric, "n_cases": len(cases),
-                   "model_wall_s": float(sum(r[0].wall_s for r in per_seed if r))}
+        scored = _score_predictions(_predictions(per_seed, h_frames), cases, h_frames, h_secs, metrics, gtg, camera,
+                                    cfg, protocol)
+        section = {"perceptual": scored["perceptual"], "geometric": scored["geometric"], "n_cases": len(cases),
+                   "model_wall_s": float(sum(r[0].wall_s for r in per_seed if r)),
+                   "cases": [[str(c.traj), int(c.time)] for c in cases], "per_case": scored["per_case"]}
+        if cfg.baselines and cases:
+            refs = reference_predictions(wm, cases, h_frames, root, dataset.image_size)
+            section["references"], section["paired"] = {}, {}
+            for ref_name, ref in refs.items():
+                if ref_name.endswith("_unavailable"):
+                    results["notes"].append(f"{protocol}: no {ref_name[:-12]} row: {ref}")
+                    continue
+                rs = _score_predictions(ref["preds"], cases, h_frames, h_secs, metrics, gtg, camera, cfg,
+                                        protocol)
+                rs["note"] = ref["note"]
+                section["references"][ref_name] = rs
+            if "copy_last" in section["references"]:
+                section["paired"]["copy_last"] = paired_vs(scored, section["references"]["copy_last"], cfg.bootstrap)
         if protocol == "rollout":
             section["met3r"] = {f"{h:g}": unavailable(metrics.met3r.reason) for h in h_secs if h in (1.0, 2.0, 4.0)}
             strips = _strips(per_seed[0], cases, h_frames, h_secs, cfg.n_strips)
@@ -363,6 +515,7 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
             strips = _strips(per_seed[0], cases, h_frames, h_secs, cfg.n_strips)
         results["protocols"][protocol] = section
     results["unavailable"] = metrics.unavailable()
+    results["psnr_cap_db"] = PSNR_CAP_DB
     results["wall_s"] = time.perf_counter() - t_start
     if strips:
         import io
