@@ -40,7 +40,7 @@ def _checkpoint_world(ckpt: Path) -> dict:
     def walk(d):
         if isinstance(d, dict):
             for k, v in d.items():
-                if k in ("world_seed", "image_size") and k not in found and v is not None:
+                if k in ("world_seed", "image_size", "motion_profile") and k not in found and v is not None:
                     found[k] = v
                 walk(v)
 
@@ -79,11 +79,13 @@ def run_demo(out: str | Path, *, cases: int = 4, seeds=(0, 1), steps: int = 8, h
     out = Path(out)
     base, ours = CHECKPOINTS / BASELINE, CHECKPOINTS / OURS
     trained = base.is_dir() and ours.is_dir() and not random_weights
+    profile = "classic"
     if trained:
         settings = _checkpoint_world(ours)
         world_seed = int(settings.get("world_seed", world_seed))
         size = image_size or settings.get("image_size", 64)
         size = int(size[0] if isinstance(size, (list, tuple)) else size)
+        profile = settings.get("motion_profile", profile)
     else:
         size = image_size or 64
         base, ours = make_random_checkpoints(out / "checkpoints", size)
@@ -93,7 +95,7 @@ def run_demo(out: str | Path, *, cases: int = 4, seeds=(0, 1), steps: int = 8, h
     if not (data / "camera.json").is_file():
         # New trajectories (seed) in the training world (world_seed): a held-out split.
         generate_dataset(data, trajectories=max(cases, 1) + 1, frames=frames, size=size, seed=world_seed + 1000,
-                         world_seed=world_seed, test_fraction=0.99, progress=progress)
+                         world_seed=world_seed, test_fraction=0.99, progress=progress, profile=profile)
     metrics = MetricSet()
     common = dict(data=str(data), cases=cases, seeds=list(seeds), steps=steps, horizons=list(horizons),
                   protocols=["rollout"], progress=progress, n_strips=3)

@@ -36,6 +36,19 @@ def from_nwm_action(action: torch.Tensor, spacing: float) -> torch.Tensor:
     return torch.cat([xy * spacing, wrap_angle(action[..., 2:3])], -1)
 
 
+def model_inputs(rel_pose: torch.Tensor, offsets, spacing: float, rel_t_scale: float = REL_T_SCALE) -> tuple[torch.Tensor, torch.Tensor]:
+    """The one input contract of CDiT / AC-DiT conditioning, used by the training samples and by
+    `ModelWorldModel` alike: relative poses (..., 3) of the targets in the reference frame (metres,
+    radians) and their offsets (...,) in frames from the reference -> (actions (..., 3) float32,
+    rel_t (...,) float32 = offsets / rel_t_scale). For AC-DiT's inverse conditioning pass the
+    targets' poses in the anchor's frame and their (negative) offsets from the anchor.
+    """
+    if spacing <= 0:
+        raise ValueError(f"metric waypoint spacing must be > 0, got {spacing}")
+    offsets = torch.as_tensor(offsets, dtype=torch.float64)
+    return nwm_action(rel_pose.double(), spacing).float(), (offsets / float(rel_t_scale)).float()
+
+
 def action_between(reference: torch.Tensor, target: torch.Tensor, spacing: float) -> torch.Tensor:
     """Action of pose `target` (..., 3) seen from pose `reference` (..., 3) (composed SE(2))."""
     return nwm_action(relative_pose(reference, target), spacing)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from drnwm.data.actions import REL_T_SCALE, nwm_action
+from drnwm.data.actions import REL_T_SCALE, model_inputs
 from drnwm.data.gnm import GNMDataset
 from drnwm.data.sample_index import build_sample_index
 from drnwm.errors import ConfigError
@@ -40,8 +40,10 @@ class _SampleBase(Dataset):
         latents=None,
         cache_dir: str | os.PathLike | None = None,
         use_cache: bool = True,
+        rel_t_scale: float = REL_T_SCALE,
     ):
         self.dataset = dataset
+        self.rel_t_scale = float(rel_t_scale)
         self.context_size = int(context_size or dataset.config.context_size)
         if self.context_size < 1:
             raise ConfigError(f"context_size must be >= 1, got {self.context_size}")
@@ -85,11 +87,12 @@ class _SampleBase(Dataset):
         tgt = [t + o for o in offsets]
         frames = self._frames(traj, ctx + tgt)
         rel = relative_pose(poses[t].expand(len(tgt), 3), poses[tgt])
+        actions, rel_t = model_inputs(rel, offsets, self.spacing, self.rel_t_scale)
         return {
             "context": frames[: len(ctx)],
             "targets": frames[len(ctx):],
-            "actions": nwm_action(rel, self.spacing).float(),
-            "rel_t": torch.tensor(offsets, dtype=torch.float32) / REL_T_SCALE,
+            "actions": actions,
+            "rel_t": rel_t,
             "context_idx": torch.tensor(ctx, dtype=torch.long),
             "target_idx": torch.tensor(tgt, dtype=torch.long),
             "traj": traj,
@@ -113,17 +116,32 @@ class OneShotSamples(_EndMarginSamples):
 
     kind = "oneshot"
 
-    def __init__(self, dataset: GNMDataset, *, num_goals: int = 4, max_offset: int = 64, end_margin: int = 64, **kw):
+    def __init__(self, dataset: GNMDataset, *, num_goals: int = 4, max_offset: int = 64, end_margin: int = 64,
+                 goal_offsets: str = "uniform", short_goal_max: int = 4, short_goal_share: float = 0.4,
+                 anchor_interval: int = 4, anchor_goal_share: float = 0.35, **kw):
         self.num_goals, self.max_offset, self.end_margin = int(num_goals), int(max_offset), int(end_margin)
+        if goal_offsets not in ("uniform", "mixed"):
+            raise ConfigError(f"goal_offsets must be uniform or mixed, got {goal_offsets!r}")
+        self.goal_offsets = goal_offsets
+        self.short_goal_max, self.short_goal_share = int(short_goal_max), float(short_goal_share)
+        self.anchor_interval, self.anchor_goal_share = int(anchor_interval), float(anchor_goal_share)
         super().__init__(dataset, **kw)
-
 
     def __getitem__(self, index: int) -> dict:
         traj, t = self.samples[index]
         T = self.lengths[traj]
         lo, hi = max(-self.max_offset, -t), min(self.max_offset, T - t - 1)
-        offsets = self.rng(index).integers(lo, hi + 1, size=self.num_goals).tolist()
-        return self._item(traj, t, offsets)
+        rng = self.rng(index)
+        offsets = rng.integers(lo, hi + 1, size=self.num_goals)
+        if self.goal_offsets == "mixed":
+            # short offsets and multiples of the anchor interval, where the rollouts query the model
+            u = rng.random(self.num_goals)
+            short = rng.integers(1, self.short_goal_max + 1, size=self.num_goals)
+            multiple = self.anchor_interval * rng.integers(1, 5, size=self.num_goals)
+            offsets = np.where(u < self.short_goal_share, short,
+                               np.where(u < self.short_goal_share + self.anchor_goal_share, multiple, offsets))
+            offsets = np.clip(offsets, lo, hi)
+        return self._item(traj, t, offsets.tolist())
 
 
 class AnchorSamples(_EndMarginSamples):
@@ -180,15 +198,16 @@ class ChunkSamples(_SampleBase):
         p_tgt = poses[tgt]
         fwd = relative_pose(poses[c].expand(K, 3), p_tgt)
         inv = relative_pose(poses[fut].expand(K, 3), p_tgt)
-        tgt_t = torch.tensor(tgt, dtype=torch.float32)
+        actions, rel_t = model_inputs(fwd, [g - c for g in tgt], self.spacing, self.rel_t_scale)
+        actions_inv, rel_t_future = model_inputs(inv, [g - fut for g in tgt], self.spacing, self.rel_t_scale)
         return {
             "context": frames[: len(ctx)],
             "targets": frames[len(ctx): len(ctx) + K],
             "future": frames[-1],
-            "actions": nwm_action(fwd, self.spacing).float(),
-            "actions_inv": nwm_action(inv, self.spacing).float(),
-            "rel_t": (tgt_t - c) / REL_T_SCALE,
-            "rel_t_future": (tgt_t - fut) / REL_T_SCALE,
+            "actions": actions,
+            "actions_inv": actions_inv,
+            "rel_t": rel_t,
+            "rel_t_future": rel_t_future,
             "context_idx": torch.tensor(ctx, dtype=torch.long),
             "target_idx": torch.tensor(tgt, dtype=torch.long),
             "future_idx": torch.tensor(fut, dtype=torch.long),

@@ -62,10 +62,28 @@ def discretized_gaussian_log_likelihood(x, means, log_scales):
                        torch.where(x > 0.999, log_one_minus_cdf_min, torch.log(cdf_delta.clamp(min=1e-12))))
 
 
-class GaussianDiffusion:
-    """Schedule tensors are float64 on the CPU; `_extract` moves/casts the needed entries."""
+PREDICTIONS = ("eps", "x0", "v")
+LOSS_WEIGHTINGS = ("none", "min_snr")
 
-    def __init__(self, num_timesteps: int = 1000, beta_start: float = 1e-4, beta_end: float = 0.02):
+
+class GaussianDiffusion:
+    """Schedule tensors are float64 on the CPU; `_extract` moves/casts the needed entries.
+
+    prediction: what the network's first C output channels are. "eps" (NWM: with learned-range
+    variance in the next C channels, hybrid loss) or, for models without learned sigma, "x0" (the
+    clean latent: pixel-space transformers denoise well when they predict the image, JiT 2025) or
+    "v" (sqrt(acp) eps - sqrt(1 - acp) x0). loss_weighting for "x0" / "v": "none" (plain MSE on the
+    predicted quantity; for x0 this weights the high-noise steps that decide the layout far more
+    than the eps loss does) or "min_snr" (Min-SNR-5, Hang et al. 2023, expressed for that target).
+    """
+
+    def __init__(self, num_timesteps: int = 1000, beta_start: float = 1e-4, beta_end: float = 0.02,
+                 prediction: str = "eps", loss_weighting: str = "none", min_snr_gamma: float = 5.0):
+        if prediction not in PREDICTIONS:
+            raise ValueError(f"unknown prediction {prediction!r}; known: {list(PREDICTIONS)}")
+        if loss_weighting not in LOSS_WEIGHTINGS:
+            raise ValueError(f"unknown loss_weighting {loss_weighting!r}; known: {list(LOSS_WEIGHTINGS)}")
+        self.prediction, self.loss_weighting, self.min_snr_gamma = prediction, loss_weighting, float(min_snr_gamma)
         self.num_timesteps = num_timesteps
         betas = linear_betas(num_timesteps, beta_start, beta_end)
         self._set_betas(betas)
@@ -131,6 +149,36 @@ class GaussianDiffusion:
         mean, _ = self.q_posterior(pred_xstart, x_t, t)
         return {"mean": mean, "log_variance": log_variance, "pred_xstart": pred_xstart, "eps": eps}
 
+    def predict_x0(self, model_output: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """The x0 estimate from the first C channels of the model output, whatever the prediction."""
+        C = x_t.shape[-3]
+        out = model_output.narrow(-3, 0, C)
+        if self.prediction == "x0":
+            return out
+        if self.prediction == "v":
+            return self._extract(self.sqrt_alphas_cumprod, t, x_t) * x_t - self._extract(self.sqrt_one_minus_alphas_cumprod, t, x_t) * out
+        return self._extract(self.sqrt_recip_alphas_cumprod, t, x_t) * x_t - self._extract(self.sqrt_recipm1_alphas_cumprod, t, x_t) * out
+
+    def predict_x0_from_eps(self, x_t, t, eps):
+        return self._extract(self.sqrt_recip_alphas_cumprod, t, x_t) * x_t - self._extract(self.sqrt_recipm1_alphas_cumprod, t, x_t) * eps
+
+    def _direct_losses(self, out, x0, x_t, t, noise) -> dict[str, torch.Tensor]:
+        """x0 / v prediction (no learned variance): weighted MSE on the predicted quantity."""
+        C = x0.shape[-3]
+        pred = out.narrow(-3, 0, C)
+        a, s = self._extract(self.sqrt_alphas_cumprod, t, x0), self._extract(self.sqrt_one_minus_alphas_cumprod, t, x0)
+        target = x0 if self.prediction == "x0" else a * noise - s * x0
+        mse = mean_flat((pred.float() - target.float()) ** 2)
+        if self.loss_weighting == "min_snr":
+            snr = (self.alphas_cumprod / (1 - self.alphas_cumprod)).to(t.device)[t].float()
+            w = snr.clamp(max=self.min_snr_gamma)                 # on the x0 loss
+            if self.prediction == "v":
+                w = w / (snr + 1)                                 # v-MSE = (snr + 1) x0-MSE
+            loss = w * mse
+        else:
+            loss = mse
+        return {"loss": loss, "mse": mse, "vb": torch.zeros_like(mse)}
+
     # -- loss ----------------------------------------------------------------------------------
     def training_losses(self, model_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x0: torch.Tensor,
                         t: torch.Tensor, noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
@@ -140,6 +188,8 @@ class GaussianDiffusion:
         x_t = self.q_sample(x0, t, noise)
         out = model_fn(x_t, t)
         C = x0.shape[-3]
+        if self.prediction != "eps":
+            return self._direct_losses(out, x0, x_t, t, noise)
         if out.shape[-3] != 2 * C:
             raise ValueError(f"model output has {out.shape[-3]} channels on dim -3, expected {2 * C} (learn_sigma)")
         eps, v = out.split(C, dim=-3)

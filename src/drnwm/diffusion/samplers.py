@@ -24,23 +24,31 @@ from drnwm.errors import ConfigError
 ModelFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
-def _scheduler_kwargs(num_train_timesteps: int, clip_x0: float | None = None) -> dict:
+_PREDICTION_TYPES = {"eps": "epsilon", "x0": "sample", "v": "v_prediction"}  # ours -> diffusers'
+
+
+def _scheduler_kwargs(num_train_timesteps: int, clip_x0: float | None = None, prediction: str = "eps") -> dict:
     clip = {"clip_sample": True, "clip_sample_range": float(clip_x0)} if clip_x0 else {"clip_sample": False}
+    if prediction not in _PREDICTION_TYPES:
+        raise ConfigError(f"unknown prediction {prediction!r}; known: {sorted(_PREDICTION_TYPES)}")
     return dict(num_train_timesteps=num_train_timesteps, beta_start=1e-4, beta_end=0.02, beta_schedule="linear",
-                prediction_type="epsilon", **clip)
+                prediction_type=_PREDICTION_TYPES[prediction], **clip)
 
 
 class Sampler:
     """Runs a diffusers scheduler's reverse process with a model callable."""
 
     def __init__(self, kind: str = "ddpm", steps: int = 250, num_train_timesteps: int = 1000,
-                 clip_x0: float | None = None):
+                 clip_x0: float | None = None, prediction: str = "eps"):
         from diffusers import DDIMScheduler, DDPMScheduler
 
         self.kind, self.steps, self.num_train_timesteps, self.clip_x0 = kind, steps, num_train_timesteps, clip_x0
-        kwargs = _scheduler_kwargs(num_train_timesteps, clip_x0)
+        self.prediction = prediction
+        kwargs = _scheduler_kwargs(num_train_timesteps, clip_x0, prediction)
         if kind == "ddpm":
-            self.scheduler = DDPMScheduler(variance_type="learned_range", **kwargs)
+            # eps models carry the learned-range variance (NWM); x0 / v models have none
+            variance = "learned_range" if prediction == "eps" else "fixed_small"
+            self.scheduler = DDPMScheduler(variance_type=variance, **kwargs)
             self.scheduler.set_timesteps(timesteps=space_timesteps(num_train_timesteps, steps)[::-1])
         elif kind == "ddim":
             self.scheduler = DDIMScheduler(set_alpha_to_one=True, timestep_spacing="trailing", **kwargs)
@@ -64,7 +72,8 @@ class Sampler:
             flat_x = x.reshape(-1, C, H, W)  # the scheduler splits eps/variance on dim 1
             flat_out = out.reshape(-1, out.shape[-3], H, W)
             if self.kind == "ddpm":
-                x = self.scheduler.step(flat_out, t, flat_x, generator=generator).prev_sample
+                step_out = flat_out if self.prediction == "eps" else flat_out[:, :C]
+                x = self.scheduler.step(step_out, t, flat_x, generator=generator).prev_sample
             else:
                 x = self.scheduler.step(flat_out[:, :C], t, flat_x, eta=0.0).prev_sample
             x = x.reshape(noise.shape)
@@ -72,5 +81,5 @@ class Sampler:
 
 
 def make_sampler(kind: str = "ddpm", steps: int = 250, num_train_timesteps: int = 1000,
-                 clip_x0: float | None = None) -> Sampler:
-    return Sampler(kind, steps, num_train_timesteps, clip_x0)
+                 clip_x0: float | None = None, prediction: str = "eps") -> Sampler:
+    return Sampler(kind, steps, num_train_timesteps, clip_x0, prediction)

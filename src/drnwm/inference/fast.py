@@ -156,7 +156,8 @@ class FastModel:
         with torch.no_grad():
             if context_tokens is None:
                 context_tokens = m.embed_context(x_cond.to(dt))
-            return dict(ctx=context_tokens.to(dt), time=m.time_embedder(rel_t.float()),
+            cat = m.embed_concat(None if x_cond is None else x_cond.to(dt))
+            return dict(ctx=context_tokens.to(dt), time=m.time_embedder(rel_t.float()), concat=cat,
                         act=None if y is None else m.y_embedder(y.float()),
                         cross_mask=None if cross_mask is None else self._prepare_mask(
                             additive_mask(cross_mask, dt) if cross_mask.dtype == torch.bool else cross_mask.to(dt)))
@@ -171,7 +172,9 @@ class FastModel:
         with torch.no_grad():
             if context_tokens is None:
                 context_tokens = m.embed_context(context.to(dt))
+            cat = m.embed_concat(None if context is None else context.to(dt))
             out = dict(ctx=rep(context_tokens.to(dt)), time=m.time_embedder(rel_t.flatten(0, 1).float()),
+                       concat=None if cat is None else rep(cat),
                        act=None if actions is None else m.y_embedder(actions.flatten(0, 1).float()),
                        inverse=None, fut=None, fut_mask=None, cross_mask=None, use_future=use_future)
             if use_future:
@@ -221,7 +224,7 @@ class FastModel:
         c = m.t_embedder(t) + st["time"]        # same summation order as CDiT.condition
         if st["act"] is not None:
             c = c + st["act"]
-        h = m.embed_target(x.to(self.dtype))
+        h = m.embed_target(x.to(self.dtype), st["concat"])
         return self._run_core(h, c.to(self.dtype), st["ctx"], st["cross_mask"], None, None, 1).float()
 
     @torch.no_grad()
@@ -248,6 +251,6 @@ class FastModel:
             c = c + st["act"]
         if st["use_future"] and self.use_inverse_cond:
             c = c + st["inverse"]
-        h = m.embed_target(x.flatten(0, 1).to(self.dtype))
+        h = m.embed_target(x.flatten(0, 1).to(self.dtype), st["concat"])
         out = self._run_core(h, c.to(self.dtype), st["ctx"], st["cross_mask"], st["fut"], st["fut_mask"], K)
         return out.float().unflatten(0, (B, K))

@@ -127,7 +127,7 @@ class ACDiT(CDiT):
     def _add_modules(self) -> None:
         """New: backward-direction conditioning and the anchor's position embedding."""
         h = self.cfg.hidden_size
-        self.inv_y_embedder = ActionEmbedder(h)
+        self.inv_y_embedder = ActionEmbedder(h, scale=self.cfg.action_scale)
         self.future_time_embedder = TimestepEmbedder(h)
         self.gamma_cond = nn.Parameter(torch.zeros(()))
         self.future_pos_embed = nn.Parameter(torch.zeros(self.cfg.num_patches, h))
@@ -219,7 +219,8 @@ class ACDiT(CDiT):
         if cfg.use_mask and use_future and mask_future is not None:
             fut_mask = cross_attention_mask(mask_future.flatten(0, 1), n_context=1, geometry_frame=0, n_extra_keys=1)
 
-        h = self.embed_target(x.flatten(0, 1))
+        concat = self.embed_concat(context)
+        h = self.embed_target(x.flatten(0, 1), None if concat is None else rep(concat))
         for block in self.blocks:
             args = (h, c, ctx, cross_mask, fut, fut_mask, K, cfg.use_chunk_attn)
             if self.cfg.grad_checkpointing and self.training and torch.is_grad_enabled():

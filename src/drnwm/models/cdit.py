@@ -42,6 +42,17 @@ class CDiTConfig:
     context_size: int = 4
     learn_sigma: bool = True
     grad_checkpointing: bool = False  # recompute each block in backward (training memory)
+    # Deviation from CDiT (off for NWM checkpoints): the last context frame's patch embedding is
+    # added to every noisy target token (= concatenating it channel-wise before the patch
+    # embedding), as DIAMOND / GameNGen condition their world models. docs/models.md.
+    concat_context: bool = False
+    # rel_t = goal offset in frames / rel_t_scale. NWM: 128 (frames 1 and 3 of a chunk then differ by
+    # 0.4% of the embedding); 1 feeds the offset in frames to the sinusoids, like the timestep.
+    rel_t_scale: float = 128.0
+    # The action (dx, dy normalised to [-1, 1], dyaw rad) is multiplied by this before its
+    # sinusoidal features (NWM: 1). At 1, actions of a few hundredths (one frame of motion) move
+    # the features by well under 1% (the same problem as rel_t / 128): the model cannot see them.
+    action_scale: float = 1.0
 
     @property
     def out_channels(self) -> int:
@@ -131,10 +142,11 @@ class TimestepEmbedder(nn.Module):
 
 
 class ActionEmbedder(nn.Module):
-    """(dx, dy, dyaw) -> concat of three scalar embedders of widths h//3, h//3, h - 2*(h//3)."""
+    """(dx, dy, dyaw) * scale -> concat of three scalar embedders of widths h//3, h//3, h - 2*(h//3)."""
 
-    def __init__(self, hidden_size: int, frequency_embedding_size: int = 256):
+    def __init__(self, hidden_size: int, frequency_embedding_size: int = 256, scale: float = 1.0):
         super().__init__()
+        self.scale = float(scale)
         third = hidden_size // 3
         self.x_emb = TimestepEmbedder(third, frequency_embedding_size)
         self.y_emb = TimestepEmbedder(third, frequency_embedding_size)
@@ -142,6 +154,8 @@ class ActionEmbedder(nn.Module):
 
     def forward(self, a: torch.Tensor) -> torch.Tensor:
         """a (B, 3) -> (B, hidden)."""
+        if self.scale != 1.0:
+            a = a * self.scale
         return torch.cat([self.x_emb(a[..., 0]), self.y_emb(a[..., 1]), self.angle_emb(a[..., 2])], dim=-1)
 
 
@@ -335,11 +349,13 @@ class CDiT(nn.Module):
         h = cfg.hidden_size
         self.x_embedder = PatchEmbed(cfg.patch_size, cfg.in_channels, h)
         self.t_embedder = TimestepEmbedder(h)
-        self.y_embedder = ActionEmbedder(h)
+        self.y_embedder = ActionEmbedder(h, scale=cfg.action_scale)
         self.pos_embed = nn.Parameter(torch.zeros(cfg.context_size + 1, cfg.num_patches, h))
         self.blocks = nn.ModuleList([self._make_block() for _ in range(cfg.depth)])
         self.final_layer = FinalLayer(h, cfg.patch_size, cfg.out_channels)
         self.time_embedder = TimestepEmbedder(h)
+        if cfg.concat_context:
+            self.concat_embedder = PatchEmbed(cfg.patch_size, cfg.in_channels, h)
         self._add_modules()
         self.initialize_weights()
 
@@ -359,9 +375,11 @@ class CDiT(nn.Module):
                 if m.bias is not None:
                     nn.init.zeros_(m.bias)
         nn.init.normal_(self.pos_embed, std=0.02)
-        w = self.x_embedder.proj.weight.data
-        nn.init.xavier_uniform_(w.view(w.shape[0], -1))
-        nn.init.zeros_(self.x_embedder.proj.bias)
+        for emb in (self.x_embedder, getattr(self, "concat_embedder", None)):
+            if emb is not None:
+                w = emb.proj.weight.data
+                nn.init.xavier_uniform_(w.view(w.shape[0], -1))
+                nn.init.zeros_(emb.proj.bias)
         for emb in (self.t_embedder, self.time_embedder, self.y_embedder.x_emb, self.y_embedder.y_emb,
                     self.y_embedder.angle_emb):
             nn.init.normal_(emb.mlp[0].weight, std=0.02)
@@ -374,9 +392,25 @@ class CDiT(nn.Module):
             nn.init.zeros_(lin.bias)
 
     # -- pieces a sampler can reuse ------------------------------------------------------------
-    def embed_target(self, x: torch.Tensor) -> torch.Tensor:
-        """x (B, C, H, W) -> (B, L, D) target tokens with the target row of pos_embed."""
-        return self.x_embedder(x) + self.pos_embed[self.cfg.context_size]
+    def embed_target(self, x: torch.Tensor, concat: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, C, H, W) -> (B, L, D) target tokens with the target row of pos_embed, plus
+        `concat` (B, L, D) from `embed_concat` when the model conditions by concatenation."""
+        h = self.x_embedder(x) + self.pos_embed[self.cfg.context_size]
+        if self.cfg.concat_context:
+            if concat is None:
+                raise ValueError("this model conditions by concatenation: pass the last context frame")
+            h = h + concat
+        return h
+
+    def embed_concat(self, x_cond: torch.Tensor | None) -> torch.Tensor | None:
+        """x_cond (B, N, C, H, W) -> (B, L, D) embedding of the last context frame (None when the
+        model does not condition by concatenation). Step-invariant: compute once per sample."""
+        if not self.cfg.concat_context:
+            return None
+        if x_cond is None:
+            raise ValueError("this model conditions by concatenation: it needs the context frames, not only "
+                             "their tokens")
+        return self.concat_embedder(x_cond[:, -1])
 
     def embed_context(self, x_cond: torch.Tensor) -> torch.Tensor:
         """x_cond (B, N, C, H, W) -> (B, N*L, D): patch embedding + pos_embed rows 0..N-1 (oldest
@@ -416,7 +450,7 @@ class CDiT(nn.Module):
             t: (B,) diffusion step on the 1000-step scale.
             y: (B, 3) action (dx, dy normalised, dyaw radians), or None (action-free).
             x_cond: (B, N, C, H, W) context latents, oldest first (ignored if context_tokens given).
-            rel_t: (B,) goal offset in frames / 128.
+            rel_t: (B,) goal offset in frames / cfg.rel_t_scale (`drnwm.data.actions.model_inputs`).
             context_tokens: (B, N*L, D) from `embed_context`, to skip recomputing it.
             cross_mask: (B, L, N*L + 1) bool SDPA mask for the cross-attention (True = attend),
                 e.g. from `drnwm.masks.attention.cross_attention_mask`.
@@ -426,7 +460,7 @@ class CDiT(nn.Module):
         if context_tokens is None:
             context_tokens = self.embed_context(x_cond)
         c = self.condition(t, y, rel_t)
-        tokens = self.run_blocks(self.embed_target(x), c, context_tokens, cross_mask)
+        tokens = self.run_blocks(self.embed_target(x, self.embed_concat(x_cond)), c, context_tokens, cross_mask)
         return self.unpatchify(self.final_layer(tokens, c))
 
 
@@ -442,6 +476,8 @@ def cdit_param_count(cfg: CDiTConfig) -> int:
     third = h // 3
     n = C * p * p * h + h                                   # x_embedder
     n += (cfg.context_size + 1) * cfg.num_patches * h       # pos_embed
+    if cfg.concat_context:
+        n += C * p * p * h + h                              # concat_embedder
     n += 2 * emb(h) + 2 * emb(third) + emb(h - 2 * third)   # t, time, action embedders
     block = lin(h, 3 * h) + lin(h, h)                       # self-attention
     block += 3 * h * h + 3 * h + 2 * h + lin(h, h)          # cross-attention (+ bias_k/v)

@@ -26,13 +26,7 @@ import torch
 from drnwm.errors import CheckpointError, ConfigError
 from drnwm.rollout.api import GenerationRequest, WorldModel
 
-REL_T_SCALE = 128
-
-
-def _nwm_action(rel_pose: torch.Tensor, spacing: float) -> torch.Tensor:
-    from drnwm.data.actions import nwm_action
-
-    return nwm_action(rel_pose, spacing)
+from drnwm.data.actions import model_inputs
 
 
 class ModelWorldModel(WorldModel):
@@ -51,6 +45,7 @@ class ModelWorldModel(WorldModel):
         self.dtype = dtype
         self.notes: list[str] = []
         self.is_acdit = type(model).__name__ == "ACDiT"
+        self.rel_t_scale = float(getattr(getattr(model, "cfg", None), "rel_t_scale", 128.0))
         if fast or compile:  # opt-in fast path (drnwm.inference): bf16, step-invariant work cached
             from drnwm.inference import FastModel
 
@@ -79,12 +74,16 @@ class ModelWorldModel(WorldModel):
     def from_pretrained(cls, path: str | os.PathLike, sampler: str = "ddim", steps: int = 50,
                         device: str | torch.device = "cpu", *, spacing: float | None = None, camera=None,
                         tokenizer=None, image_size: int | None = None, max_batch: int | None = None,
-                        use_masks: bool | None = None, fast: bool = False, compile: bool = False) -> "ModelWorldModel":
+                        use_masks: bool | None = None, fast: bool = False, compile: bool = False,
+                        spacing_override: float | None = None) -> "ModelWorldModel":
         """A folder written by `drnwm.models.save_pretrained` (model.safetensors + config.json).
 
-        The tokenizer comes from config["tokenizer"] (default: pixel), the waypoint spacing from
-        `spacing`, else config["metric_waypoint_spacing"] / config["data"], else 0.25 (a note
-        says so); the image size from `image_size` or the config.
+        The tokenizer comes from config["tokenizer"] (default: pixel); the image size from
+        `image_size` or the config. Waypoint spacing (actions = metres / spacing): the one the model
+        was trained with (config "metric_waypoint_spacing"). `spacing` is the dataset's: when the
+        checkpoint has a spacing and the dataset's differs, that is a ConfigError (the actions would
+        reach the model at another scale than in training) unless `spacing_override` says which
+        spacing to use. Without a spacing in the checkpoint: `spacing`, else 0.25 (a note says so).
         """
         path = Path(path)
         if not path.is_dir():
@@ -102,11 +101,22 @@ class ModelWorldModel(WorldModel):
             if isinstance(tok_cfg, dict):
                 tok_cfg = {k: v for k, v in tok_cfg.items() if k in ("name", "path", "space_to_depth")}
             tokenizer = build_tokenizer(tok_cfg)
-        if spacing is None:
-            spacing = _find(config, "metric_waypoint_spacing")
-            if spacing is None:
-                spacing = 0.25
-                notes.append("waypoint spacing not in the checkpoint config: using 0.25 m")
+        trained = _find(config, "metric_waypoint_spacing")
+        if spacing_override is not None:
+            spacing = float(spacing_override)
+            notes.append(f"waypoint spacing overridden: {spacing:g} m (trained with {trained} m)")
+        elif trained is not None:
+            if spacing is not None and abs(float(spacing) - float(trained)) > 1e-6 * float(trained):
+                raise ConfigError(
+                    f"{path} was trained with metric_waypoint_spacing {float(trained):g} m, but the dataset's is "
+                    f"{float(spacing):g} m: its actions would reach the model at {float(trained) / float(spacing):.2f}x "
+                    "their training scale. Use a dataset made like the training data (`drnwm world generate` "
+                    "with the checkpoint README's settings), or override explicitly (--spacing-override / "
+                    "spacing_override=).")
+            spacing = float(trained)
+        elif spacing is None:
+            spacing = 0.25
+            notes.append("waypoint spacing not in the checkpoint config: using 0.25 m")
         if image_size is None:
             image_size = _find(config, "image_size")
             if isinstance(image_size, (list, tuple)):
@@ -114,7 +124,8 @@ class ModelWorldModel(WorldModel):
         if image_size is None:
             raise ConfigError(f"{path}: config.json has no image_size; pass image_size=")
         bound = getattr(tokenizer, "latent_bound", None)
-        smp = make_sampler(sampler, steps, clip_x0=bound)
+        prediction = (config.get("diffusion") or {}).get("prediction", "eps")
+        smp = make_sampler(sampler, steps, clip_x0=bound, prediction=prediction)
         if bound:
             notes.append(f"x0 estimate clipped to [-{bound:g}, {bound:g}] at every step (bounded {tokenizer.name} latents)")
         mask_cfg = _mask_config(config.get("masks"), notes)
@@ -172,9 +183,10 @@ class ModelWorldModel(WorldModel):
             B, N = ctx.shape[:2]
             lat_ctx = self._encode(ctx.flatten(0, 1))
             lat_ctx = lat_ctx.view(B, N, *lat_ctx.shape[1:])
-            y = torch.stack([_nwm_action(requests[i].rel_poses[j].double(), self.spacing) for i, j in items])
-            y = y.to(self.device, self.dtype)
-            rel_t = torch.stack([requests[i].rel_t[j] for i, j in items]).to(self.device, self.dtype) / REL_T_SCALE
+            y, rel_t = model_inputs(torch.stack([requests[i].rel_poses[j] for i, j in items]),
+                                    torch.stack([requests[i].rel_t[j] for i, j in items]), self.spacing,
+                                    self.rel_t_scale)
+            y, rel_t = y.to(self.device, self.dtype), rel_t.to(self.device, self.dtype)
             shape = lat_ctx.shape[2:]
             noise = torch.stack([self._noise(requests[i], shape, generator, j) for i, j in items])
             if self.is_acdit:
@@ -201,10 +213,11 @@ class ModelWorldModel(WorldModel):
         lat_ctx = lat_ctx.view(B, N, *lat_ctx.shape[1:])
         lat_fut = self._encode(torch.stack([r.future for r in reqs]))
         d = dict(device=self.device, dtype=self.dtype)
-        acts = torch.stack([_nwm_action(r.rel_poses.double(), self.spacing) for r in reqs]).to(**d)
-        acts_inv = torch.stack([_nwm_action(r.rel_poses_inv.double(), self.spacing) for r in reqs]).to(**d)
-        rel_t = torch.stack([r.rel_t for r in reqs]).to(**d) / REL_T_SCALE
-        rel_t_f = torch.stack([r.rel_t_future for r in reqs]).to(**d) / REL_T_SCALE
+        acts, rel_t = model_inputs(torch.stack([r.rel_poses for r in reqs]), torch.stack([r.rel_t for r in reqs]),
+                                   self.spacing, self.rel_t_scale)
+        acts_inv, rel_t_f = model_inputs(torch.stack([r.rel_poses_inv for r in reqs]),
+                                         torch.stack([r.rel_t_future for r in reqs]), self.spacing, self.rel_t_scale)
+        acts, rel_t, acts_inv, rel_t_f = (z.to(**d) for z in (acts, rel_t, acts_inv, rel_t_f))
         noise = torch.stack([self._noise(r, (K, *lat_ctx.shape[2:]), generator) for r in reqs])
         masks = self._masks(reqs) if self.use_masks else None
         mask_past, mask_fut = (masks if masks is not None else (None, None))

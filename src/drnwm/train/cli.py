@@ -56,3 +56,8 @@ def register(app: typer.Typer) -> None:
             h = result["history"]
             typer.echo(f"done: step {result['step']}, last loss {h[-1]:.4f} -> {result['out_dir']}" if h else
                        f"done: step {result['step']}")
+            d = result.get("diagnostics")
+            if d:
+                typer.echo(f"held-out x0-MSE at t in [500, 1000): true context {d['x0_mse_true']:.4f}, swapped context "
+                           f"{d['x0_mse_ctx_swap']:.4f} ({d['ctx_gap']:.2f}x), swapped action {d['x0_mse_act_swap']:.4f} "
+                           f"({d['act_gap']:.2f}x), copy-last {d['x0_mse_copy_last']:.4f}")

@@ -35,6 +35,7 @@ class DataConfig:
     image_size: int | None = None     # None = the dataset preset's / camera.json's size
     latent_cache: str | None = None   # folder written by `drnwm data encode`; None = encode on the fly
     num_workers: int = 0              # DataLoader workers (0 = in the training process)
+    diag_split: str = "test"          # split of the held-out samples for train.diag_every
 
 
 @dataclass
@@ -52,6 +53,12 @@ class ModelConfig:
     # acdit: start the new modules from the CDiT's (FA from the past cross-attention, the inverse
     # embedders from the forward ones) instead of from scratch (the paper's choice: False).
     init_new_from_pretrained: bool = False
+    # Deviation from CDiT (docs/models.md): add the last context frame's patch embedding to the
+    # noisy target tokens (conditioning by concatenation, as DIAMOND / GameNGen).
+    concat_context: bool = False
+    rel_t_scale: float = 128.0        # rel_t = offset in frames / rel_t_scale (NWM: 128)
+    action_scale: float = 1.0         # actions x this before their sinusoidal features (NWM: 1)
+    learn_sigma: bool | None = None   # None: True for eps prediction (NWM), False for x0 / v
 
 
 @dataclass
@@ -65,6 +72,8 @@ class TokenizerConfig:
 @dataclass
 class DiffusionConfig:
     num_timesteps: int = 1000
+    prediction: str = "eps"           # eps (NWM) | x0 | v  (drnwm.diffusion.gaussian)
+    loss_weighting: str = "none"      # x0 / v: none | min_snr
 
 
 @dataclass
@@ -92,6 +101,9 @@ class TrainConfig:
     preview_every: int = 0            # preview PNG every N steps; 0 = off
     device: str = "auto"              # auto | cpu | cuda
     bf16: bool = True                 # bf16 autocast (GPU only; ignored on CPU)
+    cpu_bf16: bool = False            # bf16 autocast on CPU too (matrix units; benchmarks/bench_train.py)
+    diag_every: int = 0               # conditioning diagnostics on held-out samples every N steps; 0 = off
+    diag_samples: int = 64            # held-out samples for the diagnostics (from data.diag_split)
     compile: bool = False             # torch.compile the model
     grad_checkpointing: bool = False
     threads: int = 0                  # torch intra-op threads; 0 = leave torch's default
@@ -115,6 +127,14 @@ class RecipeConfig:
     name: str = "cdit"                # cdit | acdit
     goals_per_sample: int = 4         # cdit: one-shot goals per sample (NWM)
     goal_range: int = 64              # cdit: goal offsets in [-goal_range, goal_range] frames
+    # cdit: "uniform" (NWM: every goal uniform in the range) or "mixed": each goal is a short
+    # offset in [1, short_goal_max] with prob. short_goal_share, a multiple of anchor_interval up
+    # to 4 intervals with prob. anchor_goal_share, else uniform in the range (what rollouts ask).
+    goal_offsets: str = "uniform"
+    short_goal_max: int = 4
+    short_goal_share: float = 0.4
+    anchor_goal_share: float = 0.35
+    end_margin: int | None = None     # cdit: frames needed after the current time (None = goal_range)
     init: str | None = None           # acdit: NWM .pth.tar, a from_pretrained dir, or our training ckpt
     init_which: str = "ema"           # which weights of the init checkpoint: ema | model
     chunk_size: int = 3               # K goal frames per chunk sample
@@ -309,6 +329,15 @@ def check_values(cfg: Config) -> None:
     _need(cfg.diffusion.num_timesteps >= 2, "diffusion.num_timesteps must be >= 2")
     _need(cfg.tokenizer.name in ("pixel", "sd-vae"), f"tokenizer.name must be pixel or sd-vae, got {cfg.tokenizer.name!r}")
     _need(cfg.tokenizer.space_to_depth >= 1, "tokenizer.space_to_depth must be >= 1")
+    _need(cfg.diffusion.prediction in ("eps", "x0", "v"),
+          f"diffusion.prediction must be eps, x0 or v, got {cfg.diffusion.prediction!r}")
+    _need(cfg.diffusion.loss_weighting in ("none", "min_snr"),
+          f"diffusion.loss_weighting must be none or min_snr, got {cfg.diffusion.loss_weighting!r}")
+    _need(r.goal_offsets in ("uniform", "mixed"), f"recipe.goal_offsets must be uniform or mixed, got {r.goal_offsets!r}")
+    _need(0 <= r.short_goal_share and 0 <= r.anchor_goal_share and r.short_goal_share + r.anchor_goal_share <= 1,
+          f"recipe.short_goal_share + anchor_goal_share must be shares summing to <= 1, got "
+          f"{r.short_goal_share}, {r.anchor_goal_share}")
+    _need(cfg.model.rel_t_scale > 0, f"model.rel_t_scale must be > 0, got {cfg.model.rel_t_scale}")
     _need(m.source in ("poses", "cache", "none"), f"masks.source must be poses, cache or none, got {m.source!r}")
     _need(m.variant in ("point", "line"), f"masks.variant must be point or line, got {m.variant!r}")
     _need(0.0 <= m.alpha < 1.0, f"masks.alpha must be in [0, 1), got {m.alpha}")

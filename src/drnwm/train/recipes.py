@@ -43,6 +43,7 @@ class Recipe:
     preview: Callable | None
     export_meta: dict = field(default_factory=dict)
     find_unused_parameters: bool = False
+    diagnostics: Callable | None = None   # diagnostics(model) -> dict of floats (held-out probes)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -91,9 +92,24 @@ def dataset_meta(cfg: Config, dataset, tokenizer) -> dict:
         "dataset": {"name": c.name, "image_size": int(c.image_size), "crop_aspect": c.crop_aspect,
                     "metric_waypoint_spacing": float(c.metric_waypoint_spacing), "fps": int(c.fps),
                     "context_size": int(cfg.data.context_size), "camera": cam.to_dict() if cam else None},
-        "diffusion": {"num_timesteps": cfg.diffusion.num_timesteps},
+        "diffusion": {"num_timesteps": cfg.diffusion.num_timesteps, "prediction": cfg.diffusion.prediction,
+                      "loss_weighting": cfg.diffusion.loss_weighting},
         "recipe": cfg.recipe.name,
+        "world": _world_settings(Path(cfg.data.root)),
     }
+
+
+def _world_settings(root: Path) -> dict | None:
+    """A synthetic world's seed and motion profile (world.json / camera.json), so that new
+    trajectories can be rendered in a model's training world (`drnwm world generate --world-seed`)."""
+    import json
+
+    try:
+        world = json.loads((root / "world.json").read_text())
+        camera = json.loads((root / "camera.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return {"world_seed": world.get("seed"), "motion_profile": camera.get("motion_profile", "classic")}
 
 
 def cdit_config_for(cfg: Config, tokenizer, image_size: int):
@@ -104,8 +120,19 @@ def cdit_config_for(cfg: Config, tokenizer, image_size: int):
         raise ConfigError(f"the tokenizer gives a non-square latent {C}x{h}x{w}")
     m = cfg.model
     over = {k: getattr(m, k) for k in ("depth", "hidden_size", "num_heads", "patch_size") if getattr(m, k) is not None}
+    learn_sigma = m.learn_sigma if m.learn_sigma is not None else cfg.diffusion.prediction == "eps"
+    if learn_sigma and cfg.diffusion.prediction != "eps":
+        raise ConfigError(f"model.learn_sigma needs diffusion.prediction=eps (got {cfg.diffusion.prediction!r})")
     return cdit_config(m.arch, input_size=h, in_channels=C, context_size=cfg.data.context_size,
-                       grad_checkpointing=cfg.train.grad_checkpointing, **over)
+                       grad_checkpointing=cfg.train.grad_checkpointing, concat_context=m.concat_context,
+                       rel_t_scale=m.rel_t_scale, action_scale=m.action_scale, learn_sigma=learn_sigma, **over)
+
+
+def build_diffusion(cfg: Config):
+    from drnwm.diffusion import GaussianDiffusion
+
+    d = cfg.diffusion
+    return GaussianDiffusion(num_timesteps=d.num_timesteps, prediction=d.prediction, loss_weighting=d.loss_weighting)
 
 
 class _Frozen:
@@ -139,15 +166,6 @@ def _noise_and_t(keys: torch.Tensor, x0: torch.Tensor, seed: int, num_timesteps:
     else:
         t = per_sample_randint(keys.cpu(), num_timesteps, seed, _SALT_T)
     return noise, t.to(x0.device)
-
-
-def _predict_x0(diffusion, x_t, t, eps):
-    """x0 = (x_t - sqrt(1 - abar_t) eps) / sqrt(abar_t) (for previews)."""
-    if hasattr(diffusion, "predict_x0_from_eps"):
-        return diffusion.predict_x0_from_eps(x_t, t, eps)
-    abar = torch.as_tensor(np.asarray(diffusion.alphas_cumprod), dtype=torch.float64)[t.cpu()].to(x_t.device)
-    abar = abar.float().view(-1, *([1] * (x_t.dim() - 1)))
-    return (x_t - (1 - abar).sqrt() * eps) / abar.sqrt()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -187,8 +205,8 @@ class CDiTStep(nn.Module):
         t = torch.full((B,), self.diffusion.num_timesteps // 4, device=x0.device, dtype=torch.long)
         noise = per_sample_randn(keys.cpu(), tuple(x0.shape[1:]), self.seed, 99).to(x0)
         x_t = self.diffusion.q_sample(x0, t, noise)
-        eps = model(x_t, t, batch["actions"][:, 0], ctx, batch["rel_t"][:, 0])[:, : x0.shape[1]]
-        pred = _predict_x0(self.diffusion, x_t, t, eps)
+        out = model(x_t, t, batch["actions"][:, 0], ctx, batch["rel_t"][:, 0])
+        pred = self.diffusion.predict_x0(out, x_t, t)
         tok = self._tok.obj
         return tok.decode(pred.float()), tok.decode(x0.float())
 
@@ -202,24 +220,40 @@ def open_data(cfg: Config, device):
     return tok, ds, open_latents(cfg, tok, ds)
 
 
-def build_cdit(cfg: Config, device) -> Recipe:
+def oneshot_samples(cfg: Config, ds, split: str, latents, seed: int):
+    """The cdit recipe's samples of `split` (training, and the held-out diagnostics)."""
     from drnwm.data.samples import OneShotSamples
-    from drnwm.diffusion import GaussianDiffusion
+
+    r = cfg.recipe
+    return OneShotSamples(ds, split=split, context_size=cfg.data.context_size, seed=seed, latents=latents,
+                          num_goals=r.goals_per_sample, max_offset=r.goal_range,
+                          end_margin=r.goal_range if r.end_margin is None else r.end_margin,
+                          goal_offsets=r.goal_offsets, short_goal_max=r.short_goal_max,
+                          short_goal_share=r.short_goal_share, anchor_interval=r.anchor_interval,
+                          anchor_goal_share=r.anchor_goal_share, rel_t_scale=cfg.model.rel_t_scale)
+
+
+def build_cdit(cfg: Config, device) -> Recipe:
     from drnwm.models.cdit import CDiT
 
     tok, ds, latents = open_data(cfg, device)
     r = cfg.recipe
-    samples = OneShotSamples(ds, split=cfg.data.split, context_size=cfg.data.context_size, seed=cfg.train.seed,
-                             latents=latents, num_goals=r.goals_per_sample, max_offset=r.goal_range,
-                             end_margin=r.goal_range)
+    samples = oneshot_samples(cfg, ds, cfg.data.split, latents, cfg.train.seed)
     _need_samples(samples, cfg)
     model = CDiT(cdit_config_for(cfg, tok, ds.image_size))
     if r.init is not None:
         model.load_state_dict(load_init_cdit(cfg, expect=model.cfg).state_dict())
-    diffusion = GaussianDiffusion(num_timesteps=cfg.diffusion.num_timesteps)
+    diffusion = build_diffusion(cfg)
     step = CDiTStep(model, diffusion, tok, cfg.train.seed, cfg.tokenizer.sample, latents is not None)
     meta = {**dataset_meta(cfg, ds, tok), "model": {"class": "CDiT", "config": model.cfg.to_dict()}}
-    return Recipe(model, step, samples, collate_dicts, step.preview, meta)
+    diag = None
+    if cfg.train.diag_every:
+        from drnwm.train.diagnostics import ConditioningProbe
+
+        held_out = oneshot_samples(cfg, ds, cfg.data.diag_split, None, seed=12345)
+        diag = ConditioningProbe(held_out, cfg.train.diag_samples, diffusion, lambda b: step.flatten(b)[1:3],
+                                 device=device)
+    return Recipe(model, step, samples, collate_dicts, step.preview, meta, diagnostics=diag)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -378,8 +412,8 @@ class ACDiTStep(nn.Module):
         t = torch.full((B,), self.diffusion.num_timesteps // 4, device=x0.device, dtype=torch.long)
         noise = per_sample_randn(keys.cpu(), tuple(x0.shape[1:]), self.seed, 99).to(x0)
         x_t = self.diffusion.q_sample(x0, t, noise)
-        eps = model(x_t, t, b["actions"], b["rel_t"], ctx, **kw)[:, :, : x0.shape[2]]
-        pred = _predict_x0(self.diffusion, x_t, t, eps)
+        out = model(x_t, t, b["actions"], b["rel_t"], ctx, **kw)
+        pred = self.diffusion.predict_x0(out, x_t, t)
         tok = self._tok.obj
         return tok.decode(pred[:, 0].float()), tok.decode(x0[:, 0].float())
 
@@ -419,12 +453,12 @@ def load_init_cdit(cfg: Config, expect=None):
 
 def build_acdit(cfg: Config, device) -> Recipe:
     from drnwm.data.samples import AnchorSamples, ChunkSamples
-    from drnwm.diffusion import GaussianDiffusion
     from drnwm.models.acdit import ACDiT
 
     tok, ds, latents = open_data(cfg, device)
     r, m = cfg.recipe, cfg.model
-    common = dict(split=cfg.data.split, context_size=cfg.data.context_size, seed=cfg.train.seed, latents=latents)
+    common = dict(split=cfg.data.split, context_size=cfg.data.context_size, seed=cfg.train.seed, latents=latents,
+                  rel_t_scale=m.rel_t_scale)
     anchors = AnchorSamples(ds, max_jump=r.max_jump, **common)
     chunks = ChunkSamples(ds, chunk_size=r.chunk_size, **common)
     _need_samples(anchors, cfg)
@@ -449,7 +483,7 @@ def build_acdit(cfg: Config, device) -> Recipe:
         chunks = MaskedChunks(chunks, mask_config_for(cfg, ds.image_size, mcfg.grid_size), cfg.masks.source,
                               cache=cache, smooth=(cfg.masks.alpha, cfg.masks.threshold))
     samples = MixtureSamples(anchors, chunks, r.chunk_fraction, cfg.train.seed)
-    diffusion = GaussianDiffusion(num_timesteps=cfg.diffusion.num_timesteps)
+    diffusion = build_diffusion(cfg)
     step = ACDiTStep(model, diffusion, tok, cfg.train.seed, cfg.tokenizer.sample, latents is not None,
                      m.use_future, use_mask)
     meta = {**dataset_meta(cfg, ds, tok), "model": {"class": "ACDiT", "config": model.ac_cfg.to_dict()},

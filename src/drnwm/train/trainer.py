@@ -190,8 +190,10 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe) 
                   find_unused_parameters=recipe.find_unused_parameters)
     if tc.compile:
         net = torch.compile(net)
-    bf16 = tc.bf16 and env.device.type == "cuda"
-    autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if bf16 else nullcontext
+    # bf16 autocast: on GPUs by default; on CPUs with bf16 matrix units when train.cpu_bf16
+    # (fp32 master weights either way; benchmarks/bench_train.py measures the speed-up).
+    bf16 = (tc.bf16 and env.device.type == "cuda") or (tc.cpu_bf16 and env.device.type == "cpu")
+    autocast = (lambda: torch.autocast(env.device.type, dtype=torch.bfloat16)) if bf16 else nullcontext
 
     samples = KeyedSamples(recipe.dataset)
     sampler = ResumableBatchSampler(len(samples), tc.batch_size, env.world_size, env.rank, tc.seed,
@@ -228,6 +230,7 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe) 
     from tqdm import tqdm
 
     bar = tqdm(total=tc.steps, initial=step, disable=not env.main, dynamic_ncols=True, desc=cfg.recipe.name)
+    last_diag = None
     t_last, n_last = time.perf_counter(), 0
     model.train()
     while step < tc.steps:
@@ -274,6 +277,16 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe) 
                     writer.add_scalar("train/grad_norm", float(grad_norm), step)
                     writer.add_scalar("train/samples_per_s", sps, step)
                 t_last, n_last = time.perf_counter(), 0
+            if tc.diag_every and recipe.diagnostics is not None and (step % tc.diag_every == 0 or step == tc.steps):
+                diag = recipe.diagnostics(ema)
+                _append_metrics(out_dir, {"step": step, **{f"diag/{k}": v for k, v in diag.items()}})
+                if writer is not None:
+                    for k, v in diag.items():
+                        writer.add_scalar(f"diag/{k}", v, step)
+                bar.write(f"step {step}: held-out x0-MSE (t in [500, 1000)) true {diag['x0_mse_true']:.4f}, "
+                          f"context swapped {diag['x0_mse_ctx_swap']:.4f} ({diag['ctx_gap']:.2f}x), action swapped "
+                          f"{diag['x0_mse_act_swap']:.4f} ({diag['act_gap']:.2f}x), copy-last {diag['x0_mse_copy_last']:.4f}")
+                last_diag = diag
             if tc.preview_every and step % tc.preview_every == 0 and recipe.preview is not None:
                 _write_preview(out_dir / "previews" / f"step_{step:07d}.png", recipe, ema, batch, autocast)
         if step % tc.ckpt_every == 0 or step == tc.steps:
@@ -283,7 +296,10 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe) 
         _write_replica_check(out_dir, env, model)
     if writer is not None:
         writer.close()
-    return {"step": step, "history": history, "out_dir": str(out_dir)}
+    result = {"step": step, "history": history, "out_dir": str(out_dir)}
+    if last_diag is not None:
+        result["diagnostics"] = last_diag
+    return result
 
 
 def _write_replica_check(out_dir: Path, env: Dist, model: torch.nn.Module) -> None:

@@ -17,13 +17,15 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="seed of the trajectories (and of the world unless --world-seed)"),
         test_fraction: float = typer.Option(0.2, "--test-fraction", help="share of trajectories in the test split"),
         world_seed: int = typer.Option(None, "--world-seed", help="seed of the scene (default: --seed)"),
+        profile: str = typer.Option("classic", "--profile",
+                                    help="motion profile: classic (stops, turns in place) or arcs (smooth driving)"),
         progress: bool = typer.Option(True, "--progress/--no-progress"),
     ) -> None:
         """Render a synthetic-world dataset: <traj>/{i}.jpg, traj_data.pkl, camera.json, world.json, splits."""
         from drnwm.world.dataset import generate_dataset
 
         s = generate_dataset(out, trajectories, frames, size, seed, test_fraction=test_fraction,
-                             world_seed=world_seed, progress=progress)
+                             world_seed=world_seed, progress=progress, profile=profile)
         typer.echo(f"wrote {s['out']}: {s['trajectories']} trajectories ({s['train']} train / {s['test']} test), "
                    f"{s['frames']} frames of {size}x{size}, {s['metres']:.1f} m driven, {s['seconds']:.1f} s")
 

@@ -31,6 +31,9 @@ JPEG_QUALITY = 95
 # Mean distance per frame of the sampler's motion while moving (0.121 m measured over 20 trajectories,
 # i.e. ~0.48 m/s; RECON uses 0.25 m): see docs/world.md for the command.
 METRIC_WAYPOINT_SPACING = 0.12
+# Per motion profile: mean distance per frame while moving (> 1 cm), measured over 64 trajectories of
+# 100 frames by `python scripts/measure_spacing.py --profile P` (docs/world.md).
+PROFILE_SPACING = {"classic": METRIC_WAYPOINT_SPACING, "arcs": 0.137}
 
 
 def _jpeg_bytes(rgb: np.ndarray) -> bytes:
@@ -60,7 +63,7 @@ def split_names(names: list[str], test_fraction: float, seed: int) -> tuple[list
 
 def generate_dataset(out: str | os.PathLike, trajectories: int, frames: int = 80, size: int = 64, seed: int = 0,
                      test_fraction: float = 0.2, world_seed: int | None = None, progress: bool = True,
-                     **world_params) -> dict:
+                     profile: str = "classic", **world_params) -> dict:
     """Render `trajectories` trajectories of `frames` frames at `size` x `size` into `out`.
 
     Returns a summary dict: out, trajectories, frames (total), metres (driven in total), seconds,
@@ -71,6 +74,8 @@ def generate_dataset(out: str | os.PathLike, trajectories: int, frames: int = 80
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not (out / "world.json").is_file():
         raise DataError(f"{out} exists, is not empty and is not a synthetic dataset; refusing to write into it")
+    if profile not in PROFILE_SPACING:
+        raise DataError(f"unknown motion profile {profile!r}; known: {sorted(PROFILE_SPACING)}")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     world_seed = seed if world_seed is None else int(world_seed)
@@ -81,7 +86,8 @@ def generate_dataset(out: str | os.PathLike, trajectories: int, frames: int = 80
         "dataset": "synthetic",
         "camera": camera.to_dict(),
         "fps": FPS,
-        "metric_waypoint_spacing": METRIC_WAYPOINT_SPACING,
+        "metric_waypoint_spacing": PROFILE_SPACING[profile],
+        "motion_profile": profile,
         "image_size": [size, size],
         "mounting": {"height": camera.mount_height, "forward": camera.mount_forward, "pitch": camera.pitch,
                      "frame": "robot: x forward, y left, z up; camera: OpenCV, pitched down by `pitch` rad"},
@@ -90,7 +96,7 @@ def generate_dataset(out: str | os.PathLike, trajectories: int, frames: int = 80
     metres = 0.0
     bar = tqdm(total=trajectories * frames, desc="rendering", unit="frame", disable=not progress)
     for i, name in enumerate(names):
-        poses = world.sample_trajectory(frames, np.random.default_rng([int(seed), 0x7A1, i]))
+        poses = world.sample_trajectory(frames, np.random.default_rng([int(seed), 0x7A1, i]), profile=profile)
         metres += float(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1).sum())
         tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=out))
         try:
@@ -117,7 +123,7 @@ def generate_dataset(out: str | os.PathLike, trajectories: int, frames: int = 80
         "out": str(out), "trajectories": trajectories, "frames": trajectories * frames,
         "frames_per_trajectory": frames, "metres": metres, "seconds": time.time() - t0,
         "train": len(train), "test": len(test), "image_size": [size, size], "world_seed": world_seed,
-        "duration_s_per_trajectory": (frames - 1) * DT,
+        "duration_s_per_trajectory": (frames - 1) * DT, "motion_profile": profile,
     }
 
 
