@@ -72,13 +72,35 @@ def test_frechet_distance_matches_closed_form_for_diagonal_gaussians():
     b = rng.normal(0.5, 1.0, (4000, 3)) * [2.0, 1.0, 0.5]
     ma, mb = a.mean(0), b.mean(0)
     va, vb = a.var(0, ddof=1), b.var(0, ddof=1)
-    ca, cb = np.cov(a, rowvar=False), np.cov(b, rowvar=False)
     # independent: the exact formula for (nearly) diagonal covariances, with the off-diagonals kept tiny
     want_diag = ((ma - mb) ** 2).sum() + (va + vb - 2 * np.sqrt(va * vb)).sum()
     got = P.frechet_distance(a, b)
     assert got == pytest.approx(want_diag, rel=0.02)
     assert P.frechet_distance(a, a) == pytest.approx(0.0, abs=1e-6)
-    assert np.allclose(ca, ca.T) and np.allclose(cb, cb.T)
+    # and the full formula on the sample (ddof 1) covariances with scipy's sqrtm: agrees to 5e-16
+    # relative (measured; N = 4000 > D = 3 takes the sqrtm branch), so 1e-9 catches e.g. ddof 0 (4e-4)
+    assert got == pytest.approx(_frechet_by_sqrtm(a, b), rel=1e-9)
+
+
+def _frechet_by_sqrtm(a, b):
+    import scipy.linalg
+
+    ca, cb = np.cov(a, rowvar=False), np.cov(b, rowvar=False)
+    covmean = scipy.linalg.sqrtm(ca @ cb)
+    return float(((a.mean(0) - b.mean(0)) ** 2).sum() + np.trace(ca) + np.trace(cb) - 2 * np.real(np.trace(covmean)))
+
+
+@pytest.mark.parametrize("n_a,n_b,d", [(20, 23, 64), (40, 43, 128), (12, 15, 300)])
+def test_frechet_nuclear_norm_branch_matches_sqrtm(n_a, n_b, d):
+    """N_a N_b <= D^2 (every FID with N <= 2048 on 2048-d features) takes the nuclear-norm branch;
+    it must equal the textbook formula with scipy's sqrtm. Measured relative gap 1.2e-8 to 2.3e-8
+    (sqrtm's own error on the singular product); bound 1e-6. Unequal N catches a mixed-up n_a / n_b."""
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(n_a, d)) @ rng.normal(size=(d, d)) * 0.3
+    b = rng.normal(0.2, 1.0, (n_b, d))
+    assert n_a * n_b <= d * d
+    assert P.frechet_distance(a, b) == pytest.approx(_frechet_by_sqrtm(a, b), rel=1e-6)
+    assert P.frechet_distance(b, a) == pytest.approx(_frechet_by_sqrtm(a, b), rel=1e-6)
 
 
 @pytest.fixture(scope="module")

@@ -29,11 +29,22 @@ def test_gain_sign_convention():
     assert gain(unavailable("x"), {"mean": 1.0}, True) is None
 
 
+def test_seed_spread_is_the_sample_std():
+    """± over seeds is the sample std (ddof 1): 1.0 for seeds 1, 2, 3 (population std: 0.816)."""
+    from drnwm.eval.report import fmt
+
+    m = aggregate([1.0, 2.0, 3.0], 4)
+    assert m["mean"] == pytest.approx(2.0) and m["std"] == pytest.approx(1.0)
+    one = aggregate([5.0, float("nan")], 4)  # one finite seed: no spread, and no "±" in a cell
+    assert one["mean"] == 5.0 and one["std"] != one["std"]
+    assert fmt(one, 2) == "5.00" and fmt(m, 2) == "2.00 ± 1.00"
+
+
 def test_horizon_table_layout_and_gain():
     t = horizon_table([_run("NWM", 1.0), _run("Ours", 0.5)], "rollout", "perceptual", ["lpips", "fid", "psnr"], "T1")
     assert t.header == ["Horizon", "Metric", "NWM", "Ours", "Gain (%)"]
     fid_1s = next(r for r in t.rows if r[0] == "1s" and r[1].startswith("FID"))
-    assert fid_1s[2] == "11.00 ± 1.00" and fid_1s[4] == "50.0"
+    assert fid_1s[2] == "11.00 ± 1.41" and fid_1s[4] == "50.0"  # seeds 10, 12: sample std sqrt(2)
     lp = next(r for r in t.rows if r[1].startswith("LPIPS"))
     assert lp[2] == "n/a" and any("LPIPS unavailable: no backbone" in n for n in t.notes)
     assert "1s,FID,11.0,5.5,50.0" in t.csv().replace("\r", "")
@@ -52,6 +63,8 @@ def test_report_files_and_compare_cli(tmp_path):
     assert {p.name for p in rep["plots"]} == {"rollout_fid.png", "rollout_psnr.png", "rollout_se.png", "rollout_ed.png"}
     html = rep["html"].read_text()
     assert "data:image/png;base64," in html and "Gain (%)" in html
+    assert "sample standard deviation (ddof = 1)" in html and "sample standard deviation (ddof = 1)" in \
+        rep["markdown"].read_text()
     res = CliRunner().invoke(build_app(), ["eval", "compare", str(tmp_path / "a"), str(tmp_path / "b"),
                                            "--out", str(tmp_path / "cmp"), "--names", "NWM,DR-NWM", "--table5"])
     assert res.exit_code == 0, res.output

@@ -2,6 +2,7 @@
 
 import math
 import os
+import re
 
 import pytest
 import torch
@@ -86,4 +87,9 @@ def test_cli_help_lists_commands():
 
     result = CliRunner().invoke(build_app(), ["--help"])
     assert result.exit_code == 0, result.output
-    assert "drnwm" in result.output.lower() or "Usage" in result.output
+    # Every command of the package is listed (a module in cli._REGISTRY that fails to import by its
+    # own name is skipped silently, so a renamed module would otherwise just vanish from --help).
+    panel = result.output[result.output.index("Commands"):]
+    listed = set(re.findall(r"^\W (\w[\w-]*)\s", panel, flags=re.M))
+    assert listed == {"version", "convert-nwm", "train", "rollout", "plan", "ablate", "demo", "world", "data",
+                      "masks", "eval"}, result.output

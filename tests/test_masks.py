@@ -97,7 +97,8 @@ def test_sift_ransac_intersection_error(world, frames):
     xg_true, _ = project_points(X, P[1], cam)
     err = (res.goal_points[res.valid][finite] - xg_true).norm(dim=-1)
     print(f"SIFT+RANSAC intersection error: median {err.median():.2f} px, n={len(err)}")
-    assert err.median() < 16  # within about one token (16 px); the measured value is in docs/masks.md
+    # measured: median 0.72 px (n = 24); bound 2 px (~3x margin; one token is 16 px)
+    assert err.median() < 2.0
 
 
 def test_poses_source_matches_exact_f(world, frames):
@@ -142,8 +143,11 @@ def test_degenerate_inputs(world, frames, case, source):
         # poses: F = 0 (no baseline); matches: RANSAC fits some F, but a homography explains its inliers
         assert t.gated
     if case == "identical":
-        # No baseline: whatever RANSAC returns, the result must be finite and never all-False.
-        assert t.gated or t.result.n_valid >= 0
+        # No baseline, so no epipolar geometry: poses give F = 0; matches give zero-disparity pairs that
+        # the identity homography explains (ratio 1.0 on every pair, measured). Either way: gated, open.
+        assert t.gated and t.reliability == 0.0 and t.M_past.all() and t.M_fut.all()
+        if source == "matches":
+            assert min(t.homography_ratio.values()) >= MaskConfig().max_homography_ratio
 
 
 def test_masks_from_correspondences_empty_and_zero_f():

@@ -12,7 +12,8 @@ Tables follow the paper's layouts:
 - Model vs copy-last (per run and protocol, when the run has reference rows): rows horizon x
   metric; columns model, copy-last, oracle, the paired difference model - copy-last with its
   bootstrap 95 % CI over cases, the per-case win rate of the model and model / copy-last.
-Cells are "mean ± std" over sampling seeds; a metric that could not run shows "n/a" and the
+Cells are "mean ± std" over sampling seeds (std = sample standard deviation, ddof 1; no "±" with
+fewer than two finite seeds); a metric that could not run shows "n/a" and the
 reason is listed under the table; "†" marks a flagged value (FID with fewer than 2048 samples).
 Gain (%) = (base - ours) / base * 100 for lower-is-better metrics and (ours - base) / base * 100
 for higher-is-better ones (positive = better). When the first and last runs were scored on the
@@ -84,9 +85,17 @@ def fmt(m, digits: int = 3) -> str:
     if not is_number(m):
         return "-"
     flag = " †" if m.get("warning") else ""
-    if m.get("std") is not None and len(m.get("per_seed", [])) > 1:
+    std = m.get("std")
+    if std is not None and math.isfinite(std) and len(m.get("per_seed", [])) > 1:
         return f"{m['mean']:.{digits}f} ± {m['std']:.{digits}f}{flag}"
     return f"{m['mean']:.{digits}f}{flag}"
+
+
+def _finite_or_zero(x) -> float:
+    return float(x) if x is not None and math.isfinite(x) else 0.0
+
+
+STD_NOTE = "Cells are mean ± the sample standard deviation (ddof = 1) over sampling seeds."
 
 
 def _digits(metric: str) -> int:
@@ -354,7 +363,7 @@ def component_ablation_table(variants: list[dict], se_horizon=None) -> Table:
 
 
 def plot_metric(runs: list[dict], protocol: str, section: str, metric: str, path: str | os.PathLike) -> bool:
-    """One metric against horizon, one line per run (error bars = std over seeds). False if no data."""
+    """One metric against horizon, one line per run (error bars = sample std over seeds). False if no data."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -367,7 +376,7 @@ def plot_metric(runs: list[dict], protocol: str, section: str, metric: str, path
         if not hs:
             continue
         ms = [_get(r, protocol, section, h, metric) for h in hs]
-        ax.errorbar([float(h) for h in hs], [m["mean"] for m in ms], yerr=[m.get("std") or 0.0 for m in ms],
+        ax.errorbar([float(h) for h in hs], [m["mean"] for m in ms], yerr=[_finite_or_zero(m.get("std")) for m in ms],
                     marker="o", capsize=3, label=r.get("name", ""))
         any_line = True
     if not any_line:
@@ -498,7 +507,7 @@ def build_report(runs: list[dict], out: str | os.PathLike, title: str = "drnwm e
         for n in r.get("notes", []) or []:
             md.append(f"  - {n}")
     md.append("")
-    md += ["## Tables", ""] + [t.markdown() for _, t in tables]
+    md += ["## Tables", "", STD_NOTE, ""] + [t.markdown() for _, t in tables]
     if plots:
         md += ["## Metrics vs horizon", ""] + [f"![{p.stem}](plots/{p.name})" for p in plots] + [""]
     if strips:
@@ -524,7 +533,7 @@ def build_report(runs: list[dict], out: str | os.PathLike, title: str = "drnwm e
                          if k in cfg)
         notes = "".join(f"<li>{html.escape(n)}</li>" for n in r.get("notes", []) or [])
         parts.append(f"<li><b>{html.escape(str(r.get('name')))}</b>: {html.escape(desc)}<ul>{notes}</ul></li>")
-    parts.append("</ul><h2>Tables</h2>" + "".join(t.html() for _, t in tables))
+    parts.append(f"</ul><h2>Tables</h2><p class='notes'>{html.escape(STD_NOTE)}</p>" + "".join(t.html() for _, t in tables))
     if plots:
         parts.append("<h2>Metrics vs horizon</h2>" + "".join(img(p) for p in plots))
     if strips:

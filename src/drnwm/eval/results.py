@@ -18,8 +18,8 @@ Schema `drnwm-eval/1` (plain JSON):
      "unavailable": {"lpips": "reason", ...},
      "notes": [...], "wall_s": seconds}
 
-M is {"mean", "std", "per_seed": [...], "n"} (std over sampling seeds, ddof 0; n = frames or
-cases per seed) or {"unavailable": reason}; FID's M carries a "warning" when N < 2048, KID's its
+M is {"mean", "std", "per_seed": [...], "n"} (std: the sample standard deviation over sampling
+seeds, ddof 1, NaN with fewer than two finite seeds; n = frames or cases per seed) or {"unavailable": reason}; FID's M carries a "warning" when N < 2048, KID's its
 "subset_std" / "subset_size". P is `drnwm.eval.stats.paired_difference(model, reference)`: {"diff"
 (model - reference, the metric's own sign), "ci_low", "ci_high" (paired bootstrap 95 % CI over
 cases), "win_rate" (share of cases where the model is better, ties 1/2), "wins", "ties", "losses",
@@ -55,12 +55,17 @@ METRICS = {
 
 
 def aggregate(per_seed: list[float], n: int) -> dict:
-    """Mean and spread over seeds of one metric (NaN seeds are dropped)."""
+    """Mean and spread over seeds of one metric (NaN seeds are dropped).
+
+    "std" is the SAMPLE standard deviation (ddof = 1): with 3 seeds the population std (ddof 0)
+    is sqrt(2/3) = 0.82 of it, i.e. 18 % smaller. It is NaN with fewer than two finite seeds.
+    """
     vals = [float(v) for v in per_seed]
     finite = [v for v in vals if math.isfinite(v)]
     if not finite:
         return {"mean": math.nan, "std": math.nan, "per_seed": vals, "n": int(n)}
-    return {"mean": float(np.mean(finite)), "std": float(np.std(finite)), "per_seed": vals, "n": int(n)}
+    std = float(np.std(finite, ddof=1)) if len(finite) > 1 else math.nan
+    return {"mean": float(np.mean(finite)), "std": std, "per_seed": vals, "n": int(n)}
 
 
 def unavailable(reason: str) -> dict:
