@@ -858,3 +858,374 @@ def test_invalid_masks_build_options_exit_2(mask_root, tmp_path, monkeypatch, ca
                       *opt)
     assert code == 2 and opt[0] in err and "Traceback" not in err, err
     assert not (tmp_path / "mc").exists()
+
+
+# ---- issue 17, the remaining defects: each test is the reproduction
+def _main_out(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
+    """`drnwm ARGS` in-process: (exit code, stdout, stderr)."""
+    import sys
+
+    from drnwm.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["drnwm", *args])
+    with pytest.raises(SystemExit) as e:
+        main()
+    got = capsys.readouterr()
+    return e.value.code, got.out, got.err
+
+
+def _tiny_cdit_state():
+    from drnwm.models.cdit import CDiT, CDiTConfig
+
+    cfg = CDiTConfig(input_size=8, in_channels=4, patch_size=2, hidden_size=64, depth=1, num_heads=1, context_size=1)
+    return CDiT(cfg).state_dict()
+
+
+def _nwm_file(path: Path, ema) -> Path:
+    import argparse
+
+    torch.save({"ema": ema, "model": ema, "args": argparse.Namespace(model="tiny"), "epoch": 0}, path)
+    return path
+
+
+def test_convert_nwm_refuses_nan_weights(tmp_path, monkeypatch, capsys):
+    state = _tiny_cdit_state()
+    state["blocks.0.mlp.fc1.weight"][0, 0] = float("nan")  # was: written to model.safetensors, exit 0
+    ckpt = _nwm_file(tmp_path / "nan.pth.tar", state)
+    code, _, err = _main_out(monkeypatch, capsys, "convert-nwm", str(ckpt), str(tmp_path / "out"))
+    assert code == 2 and "non-finite" in err and "blocks.0.mlp.fc1.weight" in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+    ok = _nwm_file(tmp_path / "ok.pth.tar", _tiny_cdit_state())  # finite weights still convert
+    code, out, _ = _main_out(monkeypatch, capsys, "convert-nwm", str(ok), str(tmp_path / "out"))
+    assert code == 0 and (tmp_path / "out" / "model.safetensors").is_file()
+
+
+def _no_build(monkeypatch):
+    import drnwm.models.checkpoint as ck
+
+    def refuse(*a, **k):
+        raise AssertionError("the model was built before its size was checked")
+
+    monkeypatch.setattr(ck, "CDiT", refuse)
+    monkeypatch.setattr(ck, "ACDiT", refuse)
+
+
+@pytest.mark.timeout(30)
+def test_nwm_checkpoint_whose_keys_imply_a_huge_model_is_refused_unbuilt(tmp_path, monkeypatch):
+    from drnwm.models.checkpoint import load_nwm_checkpoint
+
+    state = _tiny_cdit_state()
+    state["blocks.999999.norm1.weight"] = torch.zeros(1)  # depth 10**6 from one tiny tensor
+    path = _nwm_file(tmp_path / "huge.pth.tar", state)
+    _no_build(monkeypatch)
+    with pytest.raises(CheckpointError, match=r"huge.pth.tar.*parameters.*limit.*DRNWM_MAX_PARAMS"):
+        load_nwm_checkpoint(path)
+
+
+@pytest.mark.timeout(30)
+def test_config_json_describing_a_huge_model_is_refused_unbuilt(saved_model, tmp_path, monkeypatch):
+    from drnwm.models.checkpoint import from_pretrained
+
+    src, _ = saved_model
+    d = tmp_path / "m"
+    shutil.copytree(src, d)
+    cfg = json.loads((d / "config.json").read_text())
+    cfg["model"]["depth"] = 10**6  # was: allocated until killed
+    (d / "config.json").write_text(json.dumps(cfg))
+    with monkeypatch.context() as m:
+        _no_build(m)
+        with pytest.raises(CheckpointError, match=r"config\.json.*parameters.*DRNWM_MAX_PARAMS"):
+            from_pretrained(d)
+    # the limit is an override: a lower one refuses the small model, max_params= raises it again
+    monkeypatch.setenv("DRNWM_MAX_PARAMS", "1000")
+    with pytest.raises(CheckpointError, match="limit is 1e"):
+        from_pretrained(src)
+    assert from_pretrained(src, max_params=10**8)[0] is not None
+
+
+def test_nwm_checkpoint_whose_ema_is_a_list_is_a_clear_error(tmp_path, monkeypatch, capsys):
+    from drnwm.models.checkpoint import load_nwm_checkpoint
+
+    path = _nwm_file(tmp_path / "list.pth.tar", [torch.zeros(1)])
+    with pytest.raises(CheckpointError, match=r"'ema' entry is a list"):
+        load_nwm_checkpoint(path)
+    torch.save({"ema": {"pos_embed": "not a tensor"}}, path)
+    with pytest.raises(CheckpointError, match="non-tensor"):
+        load_nwm_checkpoint(path)
+    code, _, err = _main_out(monkeypatch, capsys, "convert-nwm", str(path), str(tmp_path / "o"))
+    assert code == 2 and "Traceback" not in err
+
+
+def test_refused_checkpoint_global_is_named_without_torchs_advice(tmp_path):
+    from drnwm.models.checkpoint import read_nwm_file
+
+    class Evil:
+        def __reduce__(self):
+            import os
+
+            return (os.system, ("true",))
+
+    path = tmp_path / "evil.pth.tar"
+    torch.save({"ema": {}, "args": Evil()}, path)
+    torch.save({"ema": {}, "args": _Disallowed()}, tmp_path / "cls.pth.tar")
+    for p, name in ((path, "system"), (tmp_path / "cls.pth.tar", "_Disallowed")):
+        with pytest.raises(CheckpointError) as e:
+            read_nwm_file(p)
+        msg = str(e.value)
+        assert "references the global" in msg and name in msg, msg
+        assert "weights_only" not in msg  # torch's "re-run with weights_only=False" must never reach users
+
+
+def _memo_set_bomb(k: int, n: int = 10**7) -> bytes:
+    """[set(r), set(r), ...] with r = range(n) memoised once: each repetition costs 6 bytes."""
+    return (b"\x80\x02c__builtin__\nset\nq\x00c__builtin__\nxrange\n(J" + n.to_bytes(4, "little") + b"tRq\x01"
+            + b"]q\x02(" + b"h\x00h\x01\x85R" * k + b"e.")
+
+
+@pytest.mark.timeout(20)
+@pytest.mark.parametrize("k", [1, 4])
+def test_memo_shared_set_bomb_is_refused_quickly(ds_root, k):
+    import resource
+    import time
+
+    raw = _memo_set_bomb(k)  # k = 4: 81 bytes -> 2.5 GB before the budget
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    with pytest.raises(UnsafePickleError, match="set/dict elements"):
+        safe_pickle.loads(raw)
+    assert time.perf_counter() - t0 < 1.0
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0 < 100 * 1024  # kB: nothing was built
+    _write_pkl(ds_root, None, raw)
+    assert any(p.kind == "unsafe_pickle" for p in check_dataset(ds_root, context=1, horizon=1))
+
+
+@pytest.mark.timeout(20)
+def test_memo_shared_array_buffer_is_refused_within_the_budget():
+    """One 1 MB buffer memoised once, rebuilt into ~74 arrays: 74 MB from a 1 MB file (any number of
+    repetitions costs 50 bytes each)."""
+    from drnwm.data.safe_pickle import MIN_BUILT_BYTES
+
+    state_bytes = bytes(2**20)
+    n = MIN_BUILT_BYTES // len(state_bytes) + 10
+    recon = (b"cnumpy.core.multiarray\n_reconstruct\nq\x00cnumpy\nndarray\nq\x01"
+             b"cnumpy\ndtype\nq\x02")
+    one_array = (b"h\x00(h\x01K\x00\x85C\x01bt" + b"R"  # _reconstruct(ndarray, (0,), b'b')
+                 + b"(K\x01J" + (2**20).to_bytes(4, "little") + b"\x85h\x02(X\x02\x00\x00\x00u1K\x00K\x01tR"
+                 + b"(K\x03X\x01\x00\x00\x00|NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00tbK\x00h\x03tb")
+    raw = (b"\x80\x02" + recon + b"B" + len(state_bytes).to_bytes(4, "little") + state_bytes + b"q\x03"
+           + b"]q\x04(" + one_array * n + b"e.")
+    assert len(raw) < 2 * 2**20
+    few = raw.replace(one_array * n, one_array * 2)  # the same construction, twice: loads as two arrays
+    got = safe_pickle.loads(few)
+    assert len(got) == 2 and all(type(a) is np.ndarray and a.shape == (2**20,) and not a.any() for a in got)
+    with pytest.raises(UnsafePickleError, match="bytes of arrays"):
+        safe_pickle.loads(raw)
+    ok = pickle.dumps({"position": np.zeros((5, 2)), "yaw": np.zeros(5)}, protocol=2)
+    assert safe_pickle.loads(ok)["position"].shape == (5, 2)  # ordinary arrays are within budget
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("number", [100_000, 100_000_000_000])
+def test_a_huge_frame_number_is_summarised_not_listed_frame_by_frame(ds_root, number):
+    shutil.copy(_jpeg(ds_root, 0), ds_root / "traj_0" / f"{number}.jpg")
+    (ds_root / "traj_0" / "traj_data.pkl").unlink()  # without poses the frame count comes from the names
+    problems = check_dataset(ds_root, context=1, horizon=1)
+    missing = [p for p in problems if p.kind == "missing_frame"]
+    assert 1 <= len(missing) <= 25, len(missing)  # was: one Problem per missing frame (10**11 of them)
+    assert any(str(number - T) in p.message for p in missing)  # the summary counts them all
+
+
+@pytest.mark.timeout(20)
+def test_a_fifo_named_like_a_frame_or_pose_file_does_not_hang(ds_root):
+    import os
+
+    frame = _jpeg(ds_root, 5)
+    frame.unlink()
+    os.mkfifo(frame)  # was: data check blocked forever opening it
+    problems = [p for p in check_dataset(ds_root, context=1, horizon=1) if p.frame == 5]
+    assert problems and problems[0].kind == "unreadable_frame" and "FIFO" in problems[0].message
+    with pytest.raises(DataError, match="frame 5.*FIFO"):
+        GNMDataset(ds_root).frame("traj_0", 5)
+    pkl = ds_root / "traj_0" / "traj_data.pkl"
+    pkl.unlink()
+    os.mkfifo(pkl)
+    with pytest.raises(DataError, match="not a regular file"):
+        safe_pickle.load(pkl)
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG that claims width x height 8-bit RGB pixels (IHDR only): PIL refuses it at open()."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(b"")) + chunk(b"IEND", b""))
+
+
+def test_decompression_bomb_frame_is_a_clear_error(ds_root):
+    _jpeg(ds_root, 4).write_bytes(_png_header(100_000, 100_000))  # 10**10 pixels claimed
+    with pytest.raises(DataError, match="frame 4.*too large"):  # was: a bare DecompressionBombError
+        GNMDataset(ds_root).frame("traj_0", 4)
+    problems = [p for p in check_dataset(ds_root, context=1, horizon=1) if p.frame == 4]
+    assert problems and problems[0].kind == "undecodable_frame"
+
+
+def test_a_pose_too_large_for_a_float_is_a_clear_error(ds_root):
+    pos, yaw = _good_poses()
+    rows = pos.tolist()
+    rows[2][0] = 10**400  # an int pickle can hold; float(10**400) overflows
+    _write_pkl(ds_root, {"position": rows, "yaw": yaw})
+    with pytest.raises(DataError, match="too large"):
+        GNMDataset(ds_root).poses("traj_0")
+    assert any(p.kind == "malformed_pose_file" for p in check_dataset(ds_root, context=1, horizon=1))
+
+
+def test_check_and_loader_agree_on_zero_padded_frame_names(ds_root):
+    shutil.copy(_jpeg(ds_root, 5), ds_root / "traj_0" / "05.jpg")  # beside 5.jpg
+    with pytest.raises(DataError, match="05.jpg.*ambiguous"):
+        GNMDataset(ds_root).num_frames("traj_0")
+    kinds = [(p.kind, p.frame) for p in check_dataset(ds_root, context=1, horizon=1)]
+    assert ("ambiguous_frame_name", 5) in kinds  # was: check clean, loader counting T + 1 frames
+    _jpeg(ds_root, 5).unlink()  # 05.jpg alone: the reader would look for 5.jpg
+    with pytest.raises(DataError, match="05.jpg"):
+        GNMDataset(ds_root).num_frames("traj_0")
+    assert ("ambiguous_frame_name", 5) in [(p.kind, p.frame) for p in check_dataset(ds_root, context=1, horizon=1)]
+
+
+def test_non_integral_index_times_are_refused_not_truncated(tmp_path):
+    from drnwm.data.splits import load_index
+
+    path = tmp_path / "rollout.pkl"
+    path.write_bytes(pickle.dumps([("traj_0", np.float32(10.9), -3, 8)], protocol=4))
+    with pytest.raises(DataError, match="10.9.*whole frame"):  # was: read as time 10
+        load_index(path)
+    path.write_bytes(pickle.dumps([("traj_0", np.float64(11.0), np.int64(-3), 8.0)], protocol=4))
+    assert load_index(path) == [("traj_0", 11, -3, 8)]  # whole numbers of any type are fine
+    assert all(type(v) is int for v in load_index(path)[0][1:])
+
+
+@pytest.mark.parametrize("name", ["../other/traj_0", "../../other/traj", "/etc", "a/../../x", "traj_0/../../other"])
+def test_trajectory_names_cannot_leave_the_dataset_root(tmp_path, name):
+    from drnwm.data.splits import load_index
+
+    root = tmp_path / "ds"
+    make_tiny_dataset(root, n_traj=1, length=T, size=(16, 16))
+    make_tiny_dataset(tmp_path / "other", n_traj=1, length=T, size=(16, 16))  # readable, but outside
+    ds = GNMDataset(root)
+    with pytest.raises(DataError, match="outside the dataset root"):
+        ds.poses(name)
+    with pytest.raises(DataError, match="outside the dataset root"):
+        ds.frame(name, 0)
+    index = tmp_path / "rollout.pkl"
+    index.write_bytes(pickle.dumps([(name, 3, -3, 4)], protocol=4))
+    with pytest.raises(DataError, match="outside the dataset root"):
+        load_index(index)
+    split = root / "splits" / "evil" / "traj_names.txt"
+    split.parent.mkdir(parents=True)
+    split.write_text(f"traj_0\n{name}\n")
+    with pytest.raises(DataError, match="outside the dataset root"):
+        ds.trajectories("evil")
+
+
+@pytest.mark.parametrize("split", ["../x", "../../other/splits/test", "/tmp", "a/b"])
+def test_split_names_cannot_leave_the_splits_folder(tmp_path, split):
+    from drnwm.rollout.cases import index_rows
+
+    root = tmp_path / "ds"
+    make_tiny_dataset(root, n_traj=1, length=20, size=(16, 16), splits={"test": ["traj_0"]})
+    outside = tmp_path / "x"
+    outside.mkdir()
+    (outside / "traj_names.txt").write_text("traj_0\n")  # was: `--split ../x` read this
+    ds = GNMDataset(root)
+    with pytest.raises(DataError, match="invalid split name"):
+        ds.trajectories(split)
+    with pytest.raises(DataError, match="invalid split name"):
+        index_rows(ds, horizon=4, split=split)
+
+
+def test_refused_pickle_global_with_ansi_escapes_is_printed_escaped():
+    raw = b"c\x1b[2J\x1b[31mevil\nsystem\n(S'x'\ntR."
+    with pytest.raises(UnsafePickleError) as e:
+        safe_pickle.loads(raw)
+    assert "\x1b" not in str(e.value) and "\\x1b[31mevil" in str(e.value)
+
+
+def test_data_check_prints_markup_in_paths_literally(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("COLUMNS", "400")
+    root = tmp_path / "ds[/green]"  # was: rich MarkupError, a bare traceback
+    make_tiny_dataset(root, n_traj=1, length=T, size=(16, 16))
+    code, out, err = _main_out(monkeypatch, capsys, "data", "check", str(root), "--context", "1", "--horizon", "1")
+    assert code == 0 and "ds[/green]" in out and "Traceback" not in err
+    fake = root / "[red]FAKE[blink]"
+    shutil.copytree(root / "traj_0", fake)
+    (fake / "3.jpg").unlink()
+    code, out, _ = _main_out(monkeypatch, capsys, "data", "check", str(root), "--context", "1", "--horizon", "1")
+    assert code == 1 and "[red]FAKE[blink]" in out  # was: shown as "FAKE"
+
+
+def test_cli_errors_escape_control_characters(monkeypatch, capsys):
+    import drnwm.cli as cli
+
+    def app():
+        def run():
+            raise DataError("trajectory 'x\x1b[2J\x1b[31mFAKE': missing")
+        return run
+
+    monkeypatch.setattr(cli, "build_app", app)
+    code, _, err = _main_out(monkeypatch, capsys)
+    assert code == 2 and "\x1b[2J" not in err and "\\x1b[2J\\x1b[31mFAKE" in err
+
+
+def test_regenerating_a_synthetic_dataset_with_fewer_trajectories(tmp_path):
+    world = pytest.importorskip("drnwm.world")
+    root = tmp_path / "synth"
+    world.generate_dataset(root, trajectories=3, frames=6, size=8, seed=0, progress=False)
+    (root / ".traj_0001.k1ll3d.tmp").mkdir()  # what a killed generate leaves
+    (root / ".traj_0001.k1ll3d.tmp" / "0.jpg").write_bytes(b"partial")
+    (root / "notes.txt").write_text("mine")
+    world.generate_dataset(root, trajectories=1, frames=6, size=8, seed=1, progress=False)
+    assert sorted(p.name for p in root.iterdir() if p.name.startswith(("traj_", ".traj_"))) == ["traj_0000"]
+    assert GNMDataset(root).trajectories() == ["traj_0000"]  # was: traj_0001, traj_0002 kept from the old run
+    assert (root / "notes.txt").read_text() == "mine"  # nothing that is not a generated trajectory is removed
+
+
+def test_fid_inception_loads_only_the_shipped_file_unless_trusted(tmp_path, monkeypatch):
+    from drnwm.errors import ConfigError
+    from drnwm.eval import perceptual as P
+
+    other = tmp_path / "other.pt"
+    torch.jit.save(torch.jit.script(torch.nn.Identity()), str(other))
+    with pytest.raises(ConfigError, match="TorchScript is code.*DRNWM_TRUST_FID_INCEPTION"):
+        P.InceptionFeatures(other)  # was: torch.jit.load on any path
+    monkeypatch.setenv(P.FID_INCEPTION_ENV, str(other))
+    with pytest.raises(ConfigError, match="not loaded"):
+        P.try_build(P.InceptionFeatures)  # a refusal is not "unavailable": it is reported
+    assert P.InceptionFeatures(other, trusted=True).path == other
+    monkeypatch.delenv(P.FID_INCEPTION_ENV)
+    shipped = P.default_inception_path()
+    if shipped is not None and shipped.is_file():
+        P.check_trusted_torchscript(shipped)  # the wheel's file passes its hash check
+
+
+def test_read_only_output_is_a_one_line_error(tmp_path, monkeypatch, capsys):
+    import tempfile
+
+    def denied(*a, **k):
+        raise PermissionError(13, "Permission denied", k.get("dir"))
+
+    ok = _nwm_file(tmp_path / "ok.pth.tar", _tiny_cdit_state())
+    monkeypatch.setattr(tempfile, "mkstemp", denied)  # what a read-only folder does (root ignores chmod)
+    code, _, err = _main_out(monkeypatch, capsys, "convert-nwm", str(ok), str(tmp_path / "out"))
+    assert code == 2 and "Permission denied" in err and "Traceback" not in err
+    monkeypatch.undo()
+
+    def mkdir_denied(self, *a, **k):
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "mkdir", mkdir_denied)
+    code, _, err = _main_out(monkeypatch, capsys, "world", "generate", "--out", str(tmp_path / "ro" / "synth"),
+                             "--trajectories", "1", "--frames", "4", "--size", "8")
+    assert code == 2 and "Permission denied" in err and "ro" in err

@@ -6,6 +6,7 @@ any other import error is raised (a broken module must not silently vanish from 
 
 from __future__ import annotations
 
+import errno
 import importlib
 import sys
 
@@ -67,11 +68,23 @@ def build_app() -> typer.Typer:
     return app
 
 
+# OSErrors that are the user's environment, not a bug: shown as one line like a DrnwmError.
+_USER_OS_ERRNOS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT}
+
+
 def main() -> None:
+    from drnwm.utils.text import printable
+
     try:
         build_app()()
     except DrnwmError as e:
-        typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
+        typer.secho(f"error: {printable(e)}", fg=typer.colors.RED, err=True)
+        sys.exit(2)
+    except OSError as e:
+        if e.errno not in _USER_OS_ERRNOS:
+            raise
+        where = f"{e.filename}: " if e.filename else ""  # e.g. a read-only output folder
+        typer.secho(f"error: {printable(where)}{printable(e.strerror or e)}", fg=typer.colors.RED, err=True)
         sys.exit(2)
 
 

@@ -29,3 +29,7 @@ class MissingWeightsError(DrnwmError):
 class TrainingError(DrnwmError):
     """Training cannot go on: a non-finite loss, gradient norm or weight (the message names the step
     and the batch's trajectories). No checkpoint with non-finite weights is ever written."""
+
+
+class OutputError(DrnwmError, OSError):
+    """An output file or folder cannot be written (read-only folder, disk full, a file in the way)."""

@@ -12,7 +12,8 @@ from PIL import Image
 from tqdm import tqdm
 
 from drnwm.data import safe_pickle
-from drnwm.data.gnm import POSE_FILE, frame_mode_problem, parse_traj_data, to_rgb
+from drnwm.data.gnm import (POSE_FILE, NotRegularFileError, frame_mode_problem, noncanonical_frame_names,
+                             open_regular, parse_traj_data, to_rgb)
 from drnwm.data.splits import read_traj_names
 from drnwm.errors import ConfigError, DataError, UnsafePickleError
 
@@ -23,8 +24,9 @@ KINDS = (
     "missing_pose_file", "unsafe_pickle", "malformed_pose_file", "bad_pose_shape", "nonfinite_pose",
     "missing_frame", "unreadable_frame", "undecodable_frame", "length_mismatch", "too_short",
     "missing_split_traj", "bad_split_file", "bad_camera_json", "empty_dataset", "unsupported_frame_mode",
-    "absurd_pose_step", "nonfinite_action",
+    "absurd_pose_step", "nonfinite_action", "ambiguous_frame_name",
 )
+MAX_LISTED = 20  # problems of one kind listed per trajectory; the rest are summarised in one more
 
 
 @dataclass(frozen=True)
@@ -44,13 +46,31 @@ class Problem:
 def _check_frames(tdir: Path, traj: str, n_poses: int | None, decode: bool) -> list[Problem]:
     out: list[Problem] = []
     try:
-        present = {int(m.group(1)) for name in os.listdir(tdir) if (m := _FRAME_RE.match(name))}
+        names = [name for name in os.listdir(tdir) if _FRAME_RE.match(name)]
     except OSError as e:
         return [Problem("unreadable_frame", traj, None, f"cannot list folder: {e}")]
+    odd = noncanonical_frame_names(names)
+    canonical = {int(n[:-4]) for n in names if n not in set(odd)}
+    for name in odd[:MAX_LISTED]:  # the reader opens f"{i}.jpg": 05.jpg is ignored or a duplicate of 5.jpg
+        i = int(name[:-4])
+        also = f" beside {i}.jpg" if i in canonical else f" (frame {i} is read from {i}.jpg)"
+        out.append(Problem("ambiguous_frame_name", traj, i, f"{tdir / name}: not named <i>.jpg{also}; the dataset "
+                           "reader refuses this trajectory until it is renamed or removed"))
+    if len(odd) > MAX_LISTED:
+        out.append(Problem("ambiguous_frame_name", traj, None, f"... and {len(odd) - MAX_LISTED} more such files"))
+    present = canonical
     n = n_poses if n_poses is not None else (max(present) + 1 if present else 0)
-    for i in range(n):
+    n_missing = n - sum(1 for i in present if i < n)
+    listed = 0
+    for i in range(n):  # stops after MAX_LISTED: a frame named 100000000000.jpg must not list 10**11 problems
+        if listed >= MAX_LISTED:
+            break
         if i not in present:
             out.append(Problem("missing_frame", traj, i, f"{tdir / f'{i}.jpg'} does not exist"))
+            listed += 1
+    if n_missing > listed:
+        out.append(Problem("missing_frame", traj, None, f"... and {n_missing - listed} more missing frame(s) "
+                           f"({n_missing} of frames 0..{n - 1}; the highest frame present is {max(present) if present else 'none'})"))
     extra = sorted(i for i in present if i >= n)
     if n_poses is not None and (len(present) != n_poses or extra):
         out.append(Problem("length_mismatch", traj, None, f"{len(present)} frames but {n_poses} poses"
@@ -58,7 +78,7 @@ def _check_frames(tdir: Path, traj: str, n_poses: int | None, decode: bool) -> l
     for i in sorted(present):
         path = tdir / f"{i}.jpg"
         try:
-            with Image.open(path) as im:
+            with open_regular(path) as f, Image.open(f) as im:
                 if decode:
                     im.load()
                     to_rgb(im, str(path))  # the reader's conversion: a refused mode is a problem here too
@@ -66,8 +86,12 @@ def _check_frames(tdir: Path, traj: str, n_poses: int | None, decode: bool) -> l
                     if (why := frame_mode_problem(im.mode)) is not None:
                         raise DataError(f"{path}: {why}")
                     im.verify()
+        except NotRegularFileError as e:  # a FIFO named 5.jpg: refused without reading (it would block)
+            out.append(Problem("unreadable_frame", traj, i, str(e)))
         except DataError as e:
             out.append(Problem("unsupported_frame_mode", traj, i, str(e)))
+        except Image.DecompressionBombError as e:
+            out.append(Problem("undecodable_frame", traj, i, f"{path}: too large to decode ({e})"))
         except PermissionError as e:
             out.append(Problem("unreadable_frame", traj, i, f"{path}: {e}"))
         except (OSError, SyntaxError, ValueError) as e:

@@ -25,17 +25,20 @@ def register(app: typer.Typer) -> None:
         from rich.table import Table
 
         from drnwm.data.check import check_dataset
+        from drnwm.utils.text import rich_literal
 
         problems = check_dataset(root, context, horizon, splits_dir, decode=decode, progress=True, max_step=max_step)
         console = Console()
         if not problems:
-            console.print(f"[green]{root}: no problems found[/green]", soft_wrap=True)
+            console.print(f"[green]{rich_literal(root)}: no problems found[/green]", soft_wrap=True)
             raise typer.Exit(0)
-        table = Table(title=f"{len(problems)} problem(s) in {root}")
+        # paths, trajectory names and messages are the user's text: shown literally (no markup, no escapes)
+        table = Table(title=f"{len(problems)} problem(s) in {rich_literal(root)}")
         for col in ("kind", "trajectory", "frame", "detail"):
             table.add_column(col, overflow="fold")
         for p in problems:
-            table.add_row(p.kind, p.traj or "-", "-" if p.frame is None else str(p.frame), p.message)
+            table.add_row(p.kind, rich_literal(p.traj or "-"), "-" if p.frame is None else str(p.frame),
+                          rich_literal(p.message))
         console.print(table)
         raise typer.Exit(1)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import re
+import stat
 from dataclasses import replace
 from pathlib import Path
 from typing import Sequence
@@ -19,12 +20,40 @@ from PIL import Image
 
 from drnwm.data import safe_pickle
 from drnwm.data.config import DatasetConfig
-from drnwm.data.splits import read_traj_names
+from drnwm.data.splits import check_split_name, check_traj_name, read_traj_names
 from drnwm.errors import DataError
 from drnwm.geometry.camera import Camera
 
-_FRAME_RE = re.compile(r"^(\d+)\.jpg$")
+_FRAME_RE = re.compile(r"^(\d+)\.jpg$")  # any digit name (fingerprints, check); frames are read as f"{i}.jpg"
 POSE_FILE = "traj_data.pkl"
+
+
+class NotRegularFileError(DataError):
+    """A frame / pose path that is a FIFO, device, socket or folder: never opened for reading
+    (a FIFO would block forever)."""
+
+
+def open_regular(path: str | os.PathLike):
+    """Open `path` for binary reading only if it is a regular file (FIFOs are opened non-blocking
+    and refused, so nothing hangs); NotRegularFileError otherwise. OSError as open() raises it."""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            what = ("a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else
+                    "a socket" if stat.S_ISSOCK(mode) else "a device")
+            raise NotRegularFileError(f"{path}: is {what}, not a regular file; it was not read")
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def noncanonical_frame_names(names) -> list[str]:
+    """Digit-named .jpg files that are not how frame i is named (f"{i}.jpg"): `05.jpg`. The reader
+    opens `5.jpg` for frame 5, so such a file is either ignored or shadows / duplicates a frame."""
+    return sorted(n for n in names if (m := _FRAME_RE.match(n)) and n != f"{int(m.group(1))}.jpg")
 
 
 def crop_box(width: int, height: int, aspect: float | None) -> tuple[int, int, int, int]:
@@ -118,7 +147,7 @@ def _pose_array(value: object, name: str, source: str) -> np.ndarray:
                 raise DataError(f"{source}: {name!r} holds dicts, not numbers")
         try:
             arr = np.asarray(value)
-        except (TypeError, ValueError) as e:
+        except (TypeError, ValueError, OverflowError) as e:
             raise DataError(f"{source}: {name!r} is not a numeric array ({e})") from e
     elif isinstance(value, (int, float, np.number)) and not isinstance(value, bool):
         arr = np.asarray(value)
@@ -128,7 +157,10 @@ def _pose_array(value: object, name: str, source: str) -> np.ndarray:
         flat = arr.reshape(-1)
         if not all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) for v in flat):
             raise DataError(f"{source}: {name!r} is an object array holding non-numbers")
-        arr = arr.astype(np.float64)
+        try:
+            arr = arr.astype(np.float64)
+        except (OverflowError, TypeError, ValueError) as e:  # 10**400: an int too large for a float
+            raise DataError(f"{source}: {name!r} holds a number too large for a float64 ({e})") from None
     if arr.dtype.kind not in "iuf":
         raise DataError(f"{source}: {name!r} has dtype {arr.dtype}, expected real numbers (float or int)")
     return arr.astype(np.float64, copy=False)
@@ -161,11 +193,18 @@ def parse_traj_data(data: object, source: str) -> np.ndarray:
 
 
 def count_frames(traj_dir: Path) -> int:
-    """Number of `<i>.jpg` files in a trajectory folder."""
+    """Number of `<i>.jpg` files in a trajectory folder. A digit-named file that is not `<i>.jpg`
+    (`05.jpg`, beside or instead of `5.jpg`) is a DataError: which frame it is would be ambiguous."""
     try:
-        return sum(1 for name in os.listdir(traj_dir) if _FRAME_RE.match(name))
+        names = [name for name in os.listdir(traj_dir) if _FRAME_RE.match(name)]
     except OSError as e:
         raise DataError(f"{traj_dir}: cannot list trajectory folder ({e.strerror or e})") from e
+    odd = noncanonical_frame_names(names)
+    if odd:
+        raise DataError(f"{traj_dir}: frame file(s) {', '.join(odd[:5])}{' ...' if len(odd) > 5 else ''} are not named "
+                        "<i>.jpg without leading zeros (frame 5 is 5.jpg); rename or remove them, the frame they "
+                        "stand for is ambiguous")
+    return len(names)
 
 
 class GNMDataset:
@@ -211,6 +250,7 @@ class GNMDataset:
         return sorted(found)
 
     def split_file(self, split: str) -> Path:
+        check_split_name(split)
         candidates = [d / split / "traj_names.txt" for d in self.split_dirs()]
         for path in candidates:
             if path.is_file():
@@ -229,7 +269,7 @@ class GNMDataset:
         )
 
     def traj_dir(self, traj: str) -> Path:
-        path = self.root / traj
+        path = self.root / check_traj_name(traj)
         if not path.is_dir():
             raise DataError(f"trajectory {traj!r}: folder {path} does not exist")
         return path
@@ -257,7 +297,7 @@ class GNMDataset:
 
     # ---- frames
     def frame_path(self, traj: str, i: int) -> Path:
-        return self.root / traj / f"{int(i)}.jpg"
+        return self.root / check_traj_name(traj) / f"{int(i)}.jpg"
 
     def frame(self, traj: str, i: int) -> torch.Tensor:
         """float32 (3, H, W) in [-1, 1] after the dataset transform."""
@@ -265,11 +305,15 @@ class GNMDataset:
         if int(i) < 0:
             raise DataError(f"trajectory {traj!r}: frame index {i} is negative")
         try:
-            with Image.open(path) as im:
+            with open_regular(path) as f, Image.open(f) as im:
                 im.load()
                 img = to_rgb(im, f"trajectory {traj!r}: frame {i} ({path})")
         except FileNotFoundError as e:
             raise DataError(f"trajectory {traj!r}: missing frame {i} ({path})") from e
+        except NotRegularFileError as e:
+            raise DataError(f"trajectory {traj!r}: frame {i}: {e}") from None
+        except Image.DecompressionBombError as e:
+            raise DataError(f"trajectory {traj!r}: frame {i} ({path}) is too large to decode ({e})") from None
         except (OSError, SyntaxError, ValueError) as e:  # PIL raises these for corrupt/truncated files
             raise DataError(f"trajectory {traj!r}: cannot decode frame {i} ({path}: {e})") from e
         return transform_image(img, self.config.crop_aspect, self.config.image_size)

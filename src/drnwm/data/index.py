@@ -65,10 +65,12 @@ def trajectory_lengths(dataset: str | os.PathLike | Mapping[str, int], split: st
     if split is None:
         names = list_trajectories(root)
     else:
-        split_file = root / "splits" / split / "traj_names.txt"
+        from drnwm.data.splits import check_split_name, read_traj_names
+
+        split_file = root / "splits" / check_split_name(split) / "traj_names.txt"
         if not split_file.is_file():
             raise DataError(f"{split_file}: missing; run `drnwm data split {root}` first")
-        names = [n.strip() for n in split_file.read_text().splitlines() if n.strip()]
+        names = read_traj_names(split_file)  # names confined to the root
     lengths = {}
     for name in names:
         data = safe_pickle.load(root / name / "traj_data.pkl")  # safe: restricted unpickler

@@ -8,9 +8,11 @@ Anything else raises `UnsafePickleError` naming the global and the file, before 
 from __future__ import annotations
 
 import _compat_pickle
+import contextvars
 import io
 import os
 import pickle
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +22,50 @@ from drnwm.errors import DataError, UnsafePickleError
 
 MAX_PICKLE_BYTES = 512 * 2**20  # traj_data.pkl / index files are kB to MB; refuse before reading more
 MAX_RANGE = 10**7  # range() is allowed, but set(range(10**11)) must not be built while unpickling
+# Budgets for one load, over everything the allowed callables build: a memo reference costs 2 bytes
+# of file, so `set(<memoised range(10**7)>)` repeated k times would otherwise build k sets from a
+# few dozen bytes (67 bytes -> 2.5 GB). Elements: set / frozenset / OrderedDict entries; bytes:
+# numpy array data, bytearray and _codecs.encode results, at most BUILT_BYTES_PER_INPUT_BYTE times
+# the pickle's size (an object array of memoised numbers costs ~2 file bytes per 8-byte slot) plus
+# MIN_BUILT_BYTES.
+MAX_BUILT_ELEMENTS = 2 * 10**6
+BUILT_BYTES_PER_INPUT_BYTE = 8
+MIN_BUILT_BYTES = 64 * 2**20
+
+from drnwm.utils.text import printable  # noqa: E402
+
+
+class _Budget:
+    def __init__(self, input_bytes: int):
+        self.elements = 0
+        self.bytes = 0
+        self.max_bytes = MIN_BUILT_BYTES + BUILT_BYTES_PER_INPUT_BYTE * input_bytes
+
+    def charge(self, elements: int = 0, nbytes: int = 0, what: str = "") -> None:
+        self.elements += elements
+        self.bytes += nbytes
+        if self.elements > MAX_BUILT_ELEMENTS:
+            raise UnsafePickleError(f"the pickle builds more than {MAX_BUILT_ELEMENTS} set/dict elements ({what}; "
+                                    "a few bytes can name a shared object many times); refused before building them")
+        if self.bytes > self.max_bytes:
+            raise UnsafePickleError(f"the pickle builds more than {self.max_bytes} bytes of arrays / byte strings "
+                                    f"({what}; shared references repeated); refused before building them")
+
+
+_BUDGET: contextvars.ContextVar[_Budget | None] = contextvars.ContextVar("drnwm_pickle_budget", default=None)
+
+
+def _charge(elements: int = 0, nbytes: int = 0, what: str = "") -> None:
+    budget = _BUDGET.get()
+    if budget is not None:
+        budget.charge(elements, nbytes, what)
+
+
+def _sized(obj, what: str) -> int:
+    try:
+        return len(obj)
+    except TypeError:
+        raise UnsafePickleError(f"{what} of a {type(obj).__name__} in pickle (only sized containers)") from None
 
 # (module, name) pairs that may be resolved. Listed explicitly, no wildcards.
 _NUMPY_GLOBALS = [
@@ -59,6 +105,7 @@ class _CheckedArray(np.ndarray):
         have = len(data) if dtype.hasobject else len(memoryview(data).cast("B")) // max(dtype.itemsize, 1)
         if n < 0 or have != n:
             raise UnsafePickleError(f"numpy array in pickle claims shape {tuple(shape)} but holds {have} elements")
+        _charge(nbytes=n * max(dtype.itemsize, 1), what=f"numpy array {tuple(shape)}")
         super().__setstate__(state)
 
 
@@ -81,7 +128,25 @@ def _safe_reconstruct(subtype, shape, dtype):
 def _safe_bytearray(*args):
     if args and not isinstance(args[0], (bytes, bytearray, str)):
         raise UnsafePickleError(f"bytearray({type(args[0]).__name__}) in pickle (only bytearray(bytes) is allowed)")
+    _charge(nbytes=len(args[0]) if args else 0, what="bytearray")
     return bytearray(*args)
+
+
+def _safe_set(*args):
+    _charge(elements=_sized(args[0], "set") if args else 0, what="set")
+    return set(*args)
+
+
+def _safe_frozenset(*args):
+    _charge(elements=_sized(args[0], "frozenset") if args else 0, what="frozenset")
+    return frozenset(*args)
+
+
+def _safe_ordered_dict(*args, **kwargs):
+    import collections
+
+    _charge(elements=(_sized(args[0], "OrderedDict") if args else 0) + len(kwargs), what="OrderedDict")
+    return collections.OrderedDict(*args, **kwargs)
 
 
 def _safe_range(*args):
@@ -96,6 +161,7 @@ def _safe_encode(obj, encoding="utf-8", errors="strict"):
 
     if not isinstance(obj, str) or encoding.lower().replace("-", "_") not in ("latin1", "latin_1", "utf_8", "utf8", "ascii"):
         raise UnsafePickleError(f"_codecs.encode with {type(obj).__name__} / {encoding!r} in pickle")
+    _charge(nbytes=len(obj), what="_codecs.encode")
     return _codecs.encode(obj, encoding, errors)
 
 
@@ -104,6 +170,9 @@ _SUBSTITUTES = {
     ("numpy", "ndarray"): _NDARRAY,
     ("builtins", "bytearray"): _safe_bytearray,
     ("builtins", "range"): _safe_range,
+    ("builtins", "set"): _safe_set,
+    ("builtins", "frozenset"): _safe_frozenset,
+    ("collections", "OrderedDict"): _safe_ordered_dict,
     ("_codecs", "encode"): _safe_encode,
     **{(f"{core}.multiarray", "_reconstruct"): _safe_reconstruct for core in ("numpy.core", "numpy._core")},
 }
@@ -148,7 +217,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
                 return _SUBSTITUTES[(module, name)]
             return super().find_class(module, name)
         raise UnsafePickleError(
-            f"{self._source}: refusing to unpickle global '{module}.{name}' "
+            f"{self._source}: refusing to unpickle global {printable(repr(f'{module}.{name}'))} "
             "(only plain containers, numbers, strings and numpy arrays are allowed)"
         )
 
@@ -160,6 +229,7 @@ def loads(data: bytes, source: str = "<bytes>") -> Any:
     """Unpickle `data` with the restricted unpickler. Raises UnsafePickleError / DataError."""
     if len(data) > MAX_PICKLE_BYTES:
         raise DataError(f"{source}: {len(data)} bytes is larger than any pickle drnwm reads ({MAX_PICKLE_BYTES})")
+    token = _BUDGET.set(_Budget(len(data)))
     try:
         return _plain(_RestrictedUnpickler(io.BytesIO(data), source).load(), {})
     except UnsafePickleError as e:
@@ -168,8 +238,12 @@ def loads(data: bytes, source: str = "<bytes>") -> Any:
         raise UnsafePickleError(f"{source}: {e}") from None
     except RecursionError:
         raise DataError(f"{source}: cannot unpickle (nested too deeply)") from None
+    except MemoryError:
+        raise DataError(f"{source}: cannot unpickle (out of memory)") from None
     except Exception as e:  # truncated / corrupt pickles raise many different types
-        raise DataError(f"{source}: cannot unpickle ({type(e).__name__}: {e})") from e
+        raise DataError(f"{source}: cannot unpickle ({type(e).__name__}: {printable(e)})") from e
+    finally:
+        _BUDGET.reset(token)
 
 
 def load(path_or_bytes: str | os.PathLike | bytes) -> Any:
@@ -177,11 +251,17 @@ def load(path_or_bytes: str | os.PathLike | bytes) -> Any:
     if isinstance(path_or_bytes, (bytes, bytearray, memoryview)):
         return loads(bytes(path_or_bytes))
     path = Path(path_or_bytes)
-    try:
-        if path.stat().st_size > MAX_PICKLE_BYTES:
-            raise DataError(f"{path}: {path.stat().st_size} bytes is larger than any pickle drnwm reads "
-                            f"({MAX_PICKLE_BYTES})")
-        data = path.read_bytes()
+    try:  # opened non-blocking and checked to be a regular file: a FIFO must not hang the reader
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+        with os.fdopen(fd, "rb") as f:
+            st = os.fstat(f.fileno())
+            if not stat.S_ISREG(st.st_mode):
+                raise DataError(f"{path}: not a regular file (a FIFO, device or folder); it was not read")
+            if st.st_size > MAX_PICKLE_BYTES:
+                raise DataError(f"{path}: {st.st_size} bytes is larger than any pickle drnwm reads "
+                                f"({MAX_PICKLE_BYTES})")
+            os.set_blocking(f.fileno(), True)
+            data = f.read(MAX_PICKLE_BYTES + 1)
     except OSError as e:
         raise DataError(f"{path}: cannot read ({e.strerror or e})") from e
     return loads(data, source=str(path))

@@ -2,11 +2,32 @@
 
 from __future__ import annotations
 
+import numbers
 import os
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 from drnwm.data import safe_pickle
 from drnwm.errors import DataError
+
+
+def check_traj_name(name: str, source: str = "trajectory name") -> str:
+    """`name` if it is a relative path inside the dataset root (no '..', not absolute, no NUL or
+    backslash); DataError otherwise, so an index row or split file cannot read outside the root."""
+    if not isinstance(name, str) or not name or "\x00" in name or "\\" in name:
+        raise DataError(f"{source}: invalid trajectory name {name!r}")
+    parts = PurePosixPath(name).parts
+    if name.startswith("/") or os.path.isabs(name) or any(p in ("..", ".") for p in parts) or not parts:
+        raise DataError(f"{source}: trajectory name {name!r} points outside the dataset root "
+                        "(names are folders inside it: no '..', no absolute paths)")
+    return name
+
+
+def check_split_name(split: str) -> str:
+    """`split` if it is one plain folder name (not '..', no '/'); DataError otherwise."""
+    if (not isinstance(split, str) or not split or split in (".", "..") or "/" in split or "\\" in split
+            or "\x00" in split or os.path.isabs(split)):
+        raise DataError(f"invalid split name {split!r}: a split is one folder name under splits/ (no '/', no '..')")
+    return split
 
 
 def read_traj_names(path: str | os.PathLike) -> list[str]:
@@ -16,7 +37,21 @@ def read_traj_names(path: str | os.PathLike) -> list[str]:
         text = path.read_text()
     except OSError as e:
         raise DataError(f"{path}: cannot read split file ({e.strerror or e})") from e
-    return [line.strip() for line in text.splitlines() if line.strip()]
+    return [check_traj_name(line.strip(), str(path)) for line in text.splitlines() if line.strip()]
+
+
+def _frame_number(v, what: str) -> int:
+    """An index time / offset as an int: ints and numpy ints as they are; a float (numpy or not)
+    only when it is a whole number (int(10.9) would silently evaluate frame 10)."""
+    if isinstance(v, (bool, str, bytes)) or not isinstance(v, numbers.Real):
+        raise TypeError(f"{what} {v!r} is not a number")
+    if isinstance(v, numbers.Integral):
+        return int(v)
+    f = float(v)
+    if not f.is_integer():
+        raise ValueError(f"{what} {v!r} is not a whole frame number (it would be truncated to {int(f)})"
+                         if f == f and abs(f) != float("inf") else f"{what} {v!r} is not finite")
+    return int(f)
 
 
 def load_index(path: str | os.PathLike) -> list[tuple[str, int, int, int]]:
@@ -29,11 +64,12 @@ def load_index(path: str | os.PathLike) -> list[tuple[str, int, int, int]]:
     for i, row in enumerate(data):
         try:
             traj, t, lo, hi = row
-            if not isinstance(traj, str) or any(isinstance(v, (bool, float, str, bytes)) for v in (t, lo, hi)):
+            if not isinstance(traj, str):
                 raise TypeError("want (str, int, int, int)")
-            out.append((traj, int(t), int(lo), int(hi)))
+            nums = [_frame_number(v, w) for v, w in ((t, "time"), (lo, "min_offset"), (hi, "max_offset"))]
         except (TypeError, ValueError) as e:
-            raise DataError(f"{path}: entry {i} is not (traj, time, min_offset, max_offset): {row!r}") from e
+            raise DataError(f"{path}: entry {i} is not (traj, time, min_offset, max_offset): {row!r} ({e})") from None
+        out.append((check_traj_name(traj, f"{path}: entry {i}"), *nums))
     return out
 
 

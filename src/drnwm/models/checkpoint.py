@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import re
 from pathlib import Path
 
@@ -21,9 +22,58 @@ from drnwm.errors import CheckpointError
 from drnwm.models.acdit import ACDiT, ACDiTConfig
 from drnwm.models.cdit import CDIT_CONFIGS, CDiT, CDiTConfig, cdit_config
 from drnwm.utils.io import atomic_save_safetensors, atomic_write_json
+from drnwm.utils.text import printable
 
 FORMAT_VERSION = 1
 _SAFE_GLOBALS = [argparse.Namespace]
+# Largest model built from a file's description (config.json or an NWM checkpoint's shapes) before
+# any memory is allocated: CDiT-XL/2 has ~1e9 parameters. DRNWM_MAX_PARAMS or max_params= raise it.
+MAX_PARAMS = 4 * 10**9
+
+
+def _max_params(override: int | None) -> int:
+    if override is not None:
+        return int(override)
+    env = os.environ.get("DRNWM_MAX_PARAMS")
+    if env:
+        try:
+            return int(float(env))
+        except ValueError:
+            raise CheckpointError(f"DRNWM_MAX_PARAMS must be a number, got {env!r}") from None
+    return MAX_PARAMS
+
+
+def check_model_size(cfg: CDiTConfig | ACDiTConfig, source: str, max_params: int | None = None) -> int:
+    """Refuse (CheckpointError) a model whose analytic parameter count exceeds the limit, before it
+    is built; returns the count (for an ACDiTConfig: its CDiT part, a lower bound)."""
+    from drnwm.models.cdit import cdit_param_count
+
+    cdit = cfg.cdit if isinstance(cfg, ACDiTConfig) else cfg
+    try:
+        n = cdit_param_count(cdit)
+    except Exception as e:
+        raise CheckpointError(f"{source}: invalid model description ({type(e).__name__}: {e})") from None
+    limit = _max_params(max_params)
+    if not 0 < n <= limit:
+        raise CheckpointError(
+            f"{source} describes a model of {'at least ' if isinstance(cfg, ACDiTConfig) else ''}{n:.3g} parameters "
+            f"(hidden {cdit.hidden_size}, depth {cdit.depth}, input {cdit.input_size}); the limit is {limit:.3g} "
+            "(set DRNWM_MAX_PARAMS to allow a larger model); nothing was allocated")
+    return n
+
+
+def _global_refused(text: str) -> str | None:
+    """The global torch's weights-only unpickler refused, from its message (several wordings)."""
+    found = re.search(r"GLOBAL (\S+)", text)
+    return found.group(1).rstrip(".,:") if found else None
+
+
+def _torch_reason(text: str) -> str:
+    """torch's load error without its advice to retry with weights_only=False (never do that)."""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    lines = [ln for ln in lines if not ln.startswith(("Weights only load failed", "Check the documentation"))
+             and "weights_only" not in ln]
+    return lines[0] if lines else "not a torch checkpoint"
 
 
 def read_nwm_file(path: str | Path) -> dict:
@@ -36,12 +86,20 @@ def read_nwm_file(path: str | Path) -> dict:
             obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # UnpicklingError for a disallowed global, RuntimeError for a bad zip
         text = str(e)
-        found = re.search(r"Unsupported global: GLOBAL (\S+)", text)
-        if found:
-            raise CheckpointError(f"refused checkpoint {path}: it references the global {found.group(1)}, which is "
-                                  "not allowed (only tensors, containers and argparse.Namespace are loaded; "
+        refused = _global_refused(text)
+        if refused is None:
+            try:  # torch's wording changes between versions: ask it which globals it does not allow
+                with torch.serialization.safe_globals(_SAFE_GLOBALS):
+                    unsafe = torch.serialization.get_unsafe_globals_in_checkpoint(path)
+                refused = ", ".join(unsafe) or None
+            except Exception:
+                refused = None
+        if refused:
+            raise CheckpointError(f"refused checkpoint {path}: it references the global {printable(refused)}, which "
+                                  "is not allowed (only tensors, containers and argparse.Namespace are loaded; "
                                   "it was not unpickled)") from None
-        raise CheckpointError(f"unreadable checkpoint {path}: {text.splitlines()[0] if text else type(e).__name__}") from None
+        raise CheckpointError(f"unreadable checkpoint {path}: "
+                              f"{printable(_torch_reason(text)) if text else type(e).__name__}") from None
     if not isinstance(obj, dict):
         raise CheckpointError(f"{path}: expected a dict checkpoint, got {type(obj).__name__}")
     return obj
@@ -68,9 +126,18 @@ def infer_cdit_config(state: dict, args: argparse.Namespace | None = None) -> CD
         final = state["final_layer.linear.weight"]
         fc1 = state["blocks.0.mlp.fc1.weight"]
     except KeyError as e:
-        raise CheckpointError(f"not a CDiT state dict: key {e} is missing") from None
+        raise CheckpointError(f"not a CDiT state dict: key {printable(e)} is missing") from None
+    if pos.dim() != 3 or proj.dim() != 4 or final.dim() != 2 or fc1.dim() != 2:
+        raise CheckpointError(f"not a CDiT state dict: pos_embed {tuple(pos.shape)}, x_embedder.proj.weight "
+                              f"{tuple(proj.shape)}, final_layer.linear.weight {tuple(final.shape)}, "
+                              f"blocks.0.mlp.fc1.weight {tuple(fc1.shape)} have the wrong number of dimensions")
     hidden, p, in_ch = pos.shape[-1], proj.shape[-1], proj.shape[1]
-    depth = 1 + max(int(k.split(".")[1]) for k in state if k.startswith("blocks."))
+    try:
+        depth = 1 + max(int(k.split(".")[1]) for k in state if k.startswith("blocks."))
+    except ValueError:
+        raise CheckpointError("not a CDiT state dict: a 'blocks.N.' key has no block number") from None
+    if hidden < 1 or p < 1 or in_ch < 1:
+        raise CheckpointError(f"not a CDiT state dict: hidden {hidden}, patch {p}, channels {in_ch}")
     grid = math.isqrt(pos.shape[1])
     out_ch = final.shape[0] // (p * p)
     fields = dict(input_size=grid * p, in_channels=in_ch, patch_size=p, hidden_size=hidden, depth=depth,
@@ -100,20 +167,45 @@ def load_state_strict(model: nn.Module, state: dict, source: str = "checkpoint")
     model.load_state_dict(state, strict=True)
 
 
-def load_nwm_checkpoint(path: str | Path, which: str = "ema", arch: str | CDiTConfig | None = None) -> CDiT:
-    """An NWM `.pth.tar` -> CDiT in eval mode. `which` = "ema" (inference) or "model"."""
+def _nonfinite_keys(state: dict) -> list[str]:
+    return sorted(k for k, v in state.items()
+                  if isinstance(v, torch.Tensor) and v.is_floating_point() and not bool(torch.isfinite(v).all()))
+
+
+def _refuse_nonfinite(state: dict, source: str) -> None:
+    bad = _nonfinite_keys(state)
+    if bad:
+        raise CheckpointError(f"{source}: non-finite (NaN/inf) values in {printable(', '.join(bad[:8]))}"
+                              f"{f' ... (+{len(bad) - 8} more)' if len(bad) > 8 else ''}; refusing these weights")
+
+
+def load_nwm_checkpoint(path: str | Path, which: str = "ema", arch: str | CDiTConfig | None = None,
+                        max_params: int | None = None) -> CDiT:
+    """An NWM `.pth.tar` -> CDiT in eval mode. `which` = "ema" (inference) or "model".
+    Refused (CheckpointError): an entry that is not a dict of tensors, non-finite weights, and a
+    model larger than `max_params` (default MAX_PARAMS / DRNWM_MAX_PARAMS), before it is built."""
     if which not in ("ema", "model"):
         raise CheckpointError(f"which must be 'ema' or 'model', got {which!r}")
     ckpt = read_nwm_file(path)
     if which not in ckpt:
-        raise CheckpointError(f"{path} has no {which!r} entry (keys: {sorted(ckpt)})")
-    state = strip_prefix(ckpt[which])
+        raise CheckpointError(f"{path} has no {which!r} entry (keys: {printable(sorted(map(str, ckpt)))})")
+    entry = ckpt[which]
+    if not isinstance(entry, dict):
+        raise CheckpointError(f"{path}: the {which!r} entry is a {type(entry).__name__}, expected a state dict "
+                              "(parameter name -> tensor)")
+    not_tensors = sorted(str(k) for k, v in entry.items() if not isinstance(k, str) or not isinstance(v, torch.Tensor))
+    if not_tensors:
+        raise CheckpointError(f"{path}: the {which!r} entry holds non-tensor values or non-string keys "
+                              f"({printable(', '.join(not_tensors[:8]))})")
+    state = strip_prefix(entry)
     if arch is None:
         cfg = infer_cdit_config(state, ckpt.get("args"))
     elif isinstance(arch, str):
         cfg = cdit_config(arch)
     else:
         cfg = arch
+    check_model_size(cfg, f"{path} [{which}]", max_params)
+    _refuse_nonfinite(state, f"{path} [{which}]")
     model = CDiT(cfg)
     load_state_strict(model, state, f"{path} [{which}]")
     return model.eval()
@@ -128,6 +220,7 @@ def save_pretrained(model: CDiT, directory: str | Path, extra_config: dict | Non
         arch, model_cfg = "CDiT", model.cfg.to_dict()
     else:
         raise CheckpointError(f"save_pretrained takes a CDiT or ACDiT, got {type(model).__name__}")
+    _refuse_nonfinite(model.state_dict(), f"save_pretrained({directory})")
     extra = dict(extra_config or {})
     clash = {"format_version", "arch", "model"} & set(extra)
     if clash:
@@ -138,8 +231,10 @@ def save_pretrained(model: CDiT, directory: str | Path, extra_config: dict | Non
     return directory
 
 
-def from_pretrained(directory: str | Path, device: str | torch.device = "cpu") -> tuple[CDiT, dict]:
-    """(model in eval mode, the config dict) from a save_pretrained folder."""
+def from_pretrained(directory: str | Path, device: str | torch.device = "cpu",
+                    max_params: int | None = None) -> tuple[CDiT, dict]:
+    """(model in eval mode, the config dict) from a save_pretrained folder. A config.json describing
+    a model larger than `max_params` (default MAX_PARAMS / DRNWM_MAX_PARAMS) is refused unbuilt."""
     from safetensors.torch import load_file
 
     directory = Path(directory)
@@ -160,6 +255,7 @@ def from_pretrained(directory: str | Path, device: str | torch.device = "cpu") -
         raise CheckpointError(f"{cfg_path}: unknown arch {arch!r} (expected CDiT or ACDiT)")
     try:
         model_cfg = (CDiTConfig if arch == "CDiT" else ACDiTConfig).from_dict(config["model"])
+        check_model_size(model_cfg, str(cfg_path), max_params)
         model = CDiT(model_cfg) if arch == "CDiT" else ACDiT(model_cfg)
     except CheckpointError:
         raise
@@ -169,9 +265,6 @@ def from_pretrained(directory: str | Path, device: str | torch.device = "cpu") -
         state = load_file(str(w_path))
     except Exception as e:
         raise CheckpointError(f"{w_path} is not a readable safetensors file: {e}") from None
-    nonfinite = sorted(k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all()))
-    if nonfinite:
-        raise CheckpointError(f"{w_path}: non-finite (NaN/inf) values in {', '.join(nonfinite[:8])}"
-                              f"{' ...' if len(nonfinite) > 8 else ''}")
+    _refuse_nonfinite(state, str(w_path))
     load_state_strict(model, state, str(w_path))
     return model.to(device).eval(), config

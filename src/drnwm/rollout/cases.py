@@ -22,6 +22,9 @@ from drnwm.rollout.api import RolloutCase
 def index_rows(dataset, horizon: int, num_context: int = 4, split: str = "test", index: str = "rollout",
                max_cases: int | None = None) -> list[tuple[str, int]]:
     """(traj, time) of usable cases, in the order of the index (or of the fallback windows)."""
+    from drnwm.data.splits import check_split_name
+
+    check_split_name(split)  # `--split ../x` must not read outside the dataset's splits
     candidates = [dataset.root / "splits" / split / f"{index}.pkl"]
     if getattr(dataset, "splits_dir", None) is not None:
         candidates.insert(0, Path(dataset.splits_dir) / split / f"{index}.pkl")

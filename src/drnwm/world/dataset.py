@@ -12,6 +12,7 @@ import io
 
 import os
 import pickle
+import re
 import shutil
 import tempfile
 import time
@@ -46,6 +47,21 @@ def traj_name(i: int) -> str:
     return f"traj_{i:04d}"
 
 
+_TRAJ_RE = re.compile(r"^traj_\d{4,}$")
+_TMP_RE = re.compile(r"^\.traj_\d{4,}\..+\.tmp$")  # tempfile.mkdtemp(prefix=".traj_NNNN.", suffix=".tmp")
+
+
+def _remove_leftovers(out: Path, keep: set[str]) -> list[str]:
+    """In a synthetic dataset being regenerated: remove the `.traj_*.tmp` folders a killed run left
+    and the generated trajectories (traj_NNNN) that the new run does not write. Returns their names."""
+    removed = []
+    for p in sorted(out.iterdir()):
+        if p.is_dir() and not p.is_symlink() and (_TMP_RE.match(p.name) or (_TRAJ_RE.match(p.name) and p.name not in keep)):
+            shutil.rmtree(p)
+            removed.append(p.name)
+    return removed
+
+
 def split_names(names: list[str], test_fraction: float, seed: int) -> tuple[list[str], list[str]]:
     """Deterministic train/test split: round(n * test_fraction) test trajectories (>= 1 when
     test_fraction > 0 and n >= 2), chosen by a seeded shuffle; both lists sorted."""
@@ -77,6 +93,8 @@ def generate_dataset(out: str | os.PathLike, trajectories: int, frames: int = 80
     if profile not in PROFILE_SPACING:
         raise DataError(f"unknown motion profile {profile!r}; known: {sorted(PROFILE_SPACING)}")
     out.mkdir(parents=True, exist_ok=True)
+    names = [traj_name(i) for i in range(trajectories)]
+    _remove_leftovers(out, set(names))  # a run with fewer trajectories must not keep the old ones
     t0 = time.time()
     world_seed = seed if world_seed is None else int(world_seed)
     world = World.from_seed(world_seed, **world_params)
@@ -92,7 +110,6 @@ def generate_dataset(out: str | os.PathLike, trajectories: int, frames: int = 80
         "mounting": {"height": camera.mount_height, "forward": camera.mount_forward, "pitch": camera.pitch,
                      "frame": "robot: x forward, y left, z up; camera: OpenCV, pitched down by `pitch` rad"},
     })
-    names = [traj_name(i) for i in range(trajectories)]
     metres = 0.0
     bar = tqdm(total=trajectories * frames, desc="rendering", unit="frame", disable=not progress)
     for i, name in enumerate(names):
