@@ -1001,12 +1001,10 @@ def test_memo_shared_set_bomb_is_refused_quickly(ds_root, k):
 
 @pytest.mark.timeout(20)
 def test_memo_shared_array_buffer_is_refused_within_the_budget():
-    """One 1 MB buffer memoised once, rebuilt into ~74 arrays: 74 MB from a 1 MB file (any number of
-    repetitions costs 50 bytes each)."""
-    from drnwm.data.safe_pickle import MIN_BUILT_BYTES
-
+    """One 1 MB buffer memoised once, rebuilt into 80 arrays: 80 MB from a 1 MB file (any number of
+    repetitions costs 50 bytes each; the budget for a 1 MB pickle is 64 MB + 8 x 1 MB)."""
     state_bytes = bytes(2**20)
-    n = MIN_BUILT_BYTES // len(state_bytes) + 10
+    n = 80
     recon = (b"cnumpy.core.multiarray\n_reconstruct\nq\x00cnumpy\nndarray\nq\x01"
              b"cnumpy\ndtype\nq\x02")
     one_array = (b"h\x00(h\x01K\x00\x85C\x01bt" + b"R"  # _reconstruct(ndarray, (0,), b'b')
