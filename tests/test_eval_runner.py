@@ -63,7 +63,10 @@ def test_oracle_beats_drifting_oracle(world_dir, metrics, tmp_path):
             assert g["perceptual"][h]["fid"]["mean"] < b["perceptual"][h]["fid"]["mean"]
             assert "unavailable" in g["perceptual"][h]["dreamsim"]
         ge, be = g["geometric"]["1"]["gt_reproj"]["mean"], b["geometric"]["1"]["gt_reproj"]["mean"]
-        assert ge < 1.5 and (math.isnan(be) or be > 3 * ge)
+        print(f"{proto}: GT-RE 1s oracle {ge:.3f} px, drifting oracle {be:.3f} px; PSNR 1s "
+              f"{g['perceptual']['1']['psnr']['mean']:.2f} vs {b['perceptual']['1']['psnr']['mean']:.2f} dB")
+        # measured: oracle 1.168 px, drifting oracle 9.459 px (8.1x); a NaN (no matches) fails
+        assert math.isfinite(ge) and math.isfinite(be) and ge < 1.5 and be > 3 * ge
     assert good["unavailable"]["lpips_note"].startswith("LPIPS computed with a RANDOM")
     assert (tmp_path / "good" / "strips.npz").is_file()
 
@@ -104,8 +107,10 @@ def test_planning_protocol_with_the_oracle(world_dir, tmp_path):
                               cases=1, protocols=["planning"], mode="ar", progress=False), MetricSet(fid=False))
     p = res["protocols"]["planning"]
     assert p["cost"] == "pixel_mse (LPIPS unavailable)" and "unavailable" in p["lpips"]
-    for k in ("ate", "fde", "rpe"):
-        assert p[k]["n"] == 1 and 0 <= p[k]["mean"] < 5.0
+    print("planning (oracle, 1 case): " + ", ".join(f"{k.upper()} {p[k]['mean']:.3f} m" for k in ("ate", "fde", "rpe")))
+    # measured ATE 0.356 / FDE 0.193 / RPE 0.105 m (the robot covers at most 4.8 m); bounds ~2x that
+    for k, bound in (("ate", 0.7), ("fde", 0.4), ("rpe", 0.2)):
+        assert p[k]["n"] == 1 and 0 <= p[k]["mean"] < bound, (k, p[k])
 
 
 def test_copy_last_baseline_is_worse_than_the_oracle(world_dir, tmp_path):

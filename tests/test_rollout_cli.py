@@ -63,9 +63,20 @@ def test_plan_cli_oracle(dataset, tmp_path):
           "--iterations", "1", "--out", str(out)])
     summary = json.loads((out / "summary.json").read_text())
     assert {"ate_m", "fde_m", "rpe_m", "ate_wp"} <= set(summary["planned"])
+    plan, rand = summary["planned"], summary["random"]
+    print(f"plan (oracle, CEM, 1 iteration): ATE {plan['ate_m']:.3f} FDE {plan['fde_m']:.3f} RPE {plan['rpe_m']:.3f} m; "
+          f"random ATE {rand['ate_m']:.3f} FDE {rand['fde_m']:.3f} RPE {rand['rpe_m']:.3f} m")
+    # measured: planned ATE 0.839 / FDE 0.958 / RPE 0.118 m, random 1.035 / 2.413 / 0.203 m (FDE 0.40x random)
+    assert plan["fde_m"] < 1.5 and plan["fde_m"] < 0.6 * rand["fde_m"]
+    assert plan["ate_m"] < 1.3 and plan["ate_m"] < rand["ate_m"] and plan["rpe_m"] < rand["rpe_m"]
     assert (out / "trajectories.png").is_file() and (out / "case_0000.json").is_file()
     _run(["plan", "--oracle", "--data", str(dataset), "--cases", "0", "--planner", "rank", "--cost", "pixel",
           "--out", str(tmp_path / "rank")])
+    ranked = json.loads((tmp_path / "rank" / "summary.json").read_text())
+    print(f"plan (oracle, rank): ATE {ranked['planned']['ate_m']:.3f} FDE {ranked['planned']['fde_m']:.3f} m; "
+          f"random FDE {ranked['random']['fde_m']:.3f} m")
+    # measured: ATE 0.789 / FDE 1.371 m (0.57x random)
+    assert ranked["planned"]["fde_m"] < 2.0 and ranked["planned"]["fde_m"] < 0.8 * ranked["random"]["fde_m"]
 
 
 def _index_dataset(tmp_path, rows):
