@@ -68,6 +68,8 @@ def test_cem_with_the_oracle_reaches_the_goal(world_setup):
         rands.append(trajectory_metrics(random_plan(case, prior, 0.25, cfg, seed=1), case.future_poses, 0.25))
     plan_fde = np.mean([p["fde_m"] for p in plans])
     rand_fde = np.mean([r["fde_m"] for r in rands])
+    print("CEM + oracle, planned FDE per case (t0 = 3, 12, 20): " + " / ".join(f"{p['fde_m']:.2f}" for p in plans)
+          + f" m (mean {plan_fde:.2f} m); random prior mean {rand_fde:.2f} m")  # quoted in docs/rollout.md
     assert plan_fde < 0.5 * rand_fde
     assert plan_fde < 0.5  # metres, after 4 s of driving
 
