@@ -288,3 +288,31 @@ def test_a_trained_concat_model_uses_its_context_on_held_out_windows():
     out = probe(model)
     print(f"\nheld-out context-swap gap {out['ctx_gap']:.2f}x, action-swap gap {out['act_gap']:.2f}x")
     assert out["ctx_gap"] > 1.2
+
+
+def test_base_config_trains_logs_the_probe_and_exports_a_model_that_rolls_out(tmp_path):
+    """configs/synthetic-base-cdit.yaml's recipe (x0, concat, mixed goals, scales) end to end at micro
+    size: the held-out probe is logged for the EMA and the raw weights, export keeps the prediction
+    and the scales, and ModelWorldModel samples it with the x0 sampler."""
+    from test_train_common import REPO, tiny_dataset, tiny_overrides
+
+    from drnwm.train import export_checkpoint, load_config, train
+
+    data = tiny_dataset(tmp_path / "ds")
+    cfg = load_config(REPO / "configs" / "synthetic-base-cdit.yaml", tiny_overrides(data, tmp_path / "run", **{
+        "train.steps": 4, "train.ckpt_every": 4, "train.diag_every": 2, "train.diag_samples": 4,
+        "recipe.goal_range": 8, "recipe.end_margin": 8}))
+    assert cfg.model.concat_context and cfg.diffusion.prediction == "x0"
+    result = train(cfg)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    diag = [r for r in rows if "diag/ctx_gap" in r]
+    assert [r["step"] for r in diag] == [2, 4] and all("diag_raw/ctx_gap" in r for r in diag)
+    assert set(result["diagnostics"]) >= {"x0_mse_true", "x0_mse_ctx_swap", "x0_mse_act_swap", "ctx_gap", "act_gap"}
+    out = export_checkpoint(tmp_path / "run" / "checkpoint.pt", tmp_path / "export", dtype="fp32")
+    wm = ModelWorldModel.from_pretrained(out, steps=2, spacing=0.25)
+    assert wm.sampler.prediction == "x0" and wm.rel_t_scale == 1.0
+    assert wm.model.cfg.concat_context and wm.model.cfg.action_scale == 100.0
+    case = load_case(GNMDataset(data), "traj_0", 5, horizon=2)
+    frames = {j: case.context[j + 3] for j in range(-3, 1)}
+    (pred,) = wm.generate([make_request(case, frames, RequestSpec(targets=(1, 2), context=(-3, -2, -1, 0)))])
+    assert pred.shape == (2, 3, 16, 16) and torch.isfinite(pred).all()

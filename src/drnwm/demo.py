@@ -2,11 +2,13 @@
 
 1. Render a small held-out split of the synthetic world the shipped checkpoints were trained on
    (same world seed, new trajectories).
-2. Load the shipped tiny checkpoints (src/drnwm/assets/checkpoints/): the NWM baseline
-   (`synthetic-tiny-cdit-equal-compute`, a CDiT with the cdit recipe, autoregressive rollout) and
-   DR-NWM (`synthetic-tiny-acdit`, the same CDiT fine-tuned with the acdit recipe, anchor-guided
-   rollout). Without them (or with --random-weights) random-weight tiny models stand in, so the
-   pipeline still runs end to end; the report then says so in its title.
+2. Load the shipped checkpoints (src/drnwm/assets/checkpoints/): the base world model
+   `synthetic-base-cdit` (a CDiT with the cdit recipe) rolled out autoregressively (NWM's way),
+   and DR-NWM's anchor-guided rollout: with an AC-DiT fine-tuned from it when one is shipped
+   (`synthetic-base-acdit`), else with the same CDiT (the paper's Table 5 setting: AR vs anchor
+   inference, same model; the report says which). Without a shipped base model (or with
+   --random-weights) random-weight tiny models stand in, so the pipeline still runs end to end; the
+   report then says so in its title.
 3. Evaluate every metric that runs offline (PSNR, SSIM, FID, ED, SE, GT reprojection error;
    LPIPS / DreamSim / MEt3R only with local weights) over sampling seeds.
 4. Write report.md + a self-contained report.html (tables, metric-vs-horizon plots, strips).
@@ -23,8 +25,8 @@ import typer
 from drnwm.errors import ConfigError
 
 CHECKPOINTS = Path(__file__).resolve().parent / "assets" / "checkpoints"
-BASELINE = "synthetic-tiny-cdit-equal-compute"
-OURS = "synthetic-tiny-acdit"
+BASELINE = "synthetic-base-cdit"
+OURS = "synthetic-base-acdit"  # used when shipped; else the base CDiT runs the anchor-guided schedule
 
 
 def _checkpoint_world(ckpt: Path) -> dict:
@@ -78,7 +80,10 @@ def run_demo(out: str | Path, *, cases: int = 4, seeds=(0, 1), steps: int = 8, h
     t0 = time.perf_counter()
     out = Path(out)
     base, ours = CHECKPOINTS / BASELINE, CHECKPOINTS / OURS
-    trained = base.is_dir() and ours.is_dir() and not random_weights
+    trained = base.is_dir() and not random_weights
+    has_acdit = trained and ours.is_dir()
+    if trained and not has_acdit:
+        ours = base
     profile = "classic"
     if trained:
         settings = _checkpoint_world(ours)
@@ -89,6 +94,7 @@ def run_demo(out: str | Path, *, cases: int = 4, seeds=(0, 1), steps: int = 8, h
     else:
         size = image_size or 64
         base, ours = make_random_checkpoints(out / "checkpoints", size)
+        has_acdit = True
     max_h = max(horizons)
     frames = max(frames, int(round(max_h * 4)) + 5)
     data = out / "data"
@@ -103,14 +109,17 @@ def run_demo(out: str | Path, *, cases: int = 4, seeds=(0, 1), steps: int = 8, h
         run_eval(EvalConfig(checkpoint=str(base), out=str(out / "runs" / "nwm-ar"), mode="ar",
                             name="NWM (CDiT, AR)", **common), metrics),
         run_eval(EvalConfig(checkpoint=str(ours), out=str(out / "runs" / "drnwm-anchor"), mode="anchor",
-                            name="DR-NWM (AC-DiT, anchor)", **common), metrics),
+                            name="DR-NWM (AC-DiT, anchor)" if has_acdit else "anchor-guided (same CDiT)",
+                            **common), metrics),
     ]
     extra = []
     if ablation:
         same = run_eval(EvalConfig(checkpoint=str(ours), out=str(out / "runs" / "acdit-ar"), mode="ar",
                                    name="AC-DiT, AR", **common), metrics)
         extra.append(inference_ablation_table([same, runs[1]]))
-    kind = "shipped tiny checkpoints" if trained else "RANDOM-WEIGHT tiny models (no trained checkpoints found)"
+    kind = ("shipped checkpoints" + ("" if has_acdit else " (no AC-DiT shipped yet: the anchor-guided row runs the "
+                                      "same base CDiT, one-shot anchors then chunk frames without a future anchor)"))
+    kind = kind if trained else "RANDOM-WEIGHT tiny models (no trained checkpoints found)"
     intro = (f"Synthetic world (world seed {world_seed}), held-out trajectories, {size}x{size} px; "
              f"{kind}; {len(seeds)} sampling seeds, "
              f"{runs[0]['protocols']['rollout']['n_cases']} cases, DDIM {steps} steps. "

@@ -11,7 +11,8 @@ from drnwm.errors import ConfigError
 
 
 def build_world_model(checkpoint: Optional[Path], oracle: bool, data: Path, *, sampler: str = "ddim", steps: int = 50,
-                      device: str = "cpu", dataset=None, fast: bool = False, compile: bool = False):
+                      device: str = "cpu", dataset=None, fast: bool = False, compile: bool = False,
+                      spacing_override: float | None = None):
     """The world model a command asked for: exactly one of --checkpoint / --oracle (fast / compile:
     the bf16 inference path of drnwm.inference, for a checkpoint)."""
     if bool(checkpoint) == bool(oracle):
@@ -27,7 +28,7 @@ def build_world_model(checkpoint: Optional[Path], oracle: bool, data: Path, *, s
         spacing=dataset.config.metric_waypoint_spacing if dataset is not None else None,
         camera=dataset.camera if dataset is not None else None,
         image_size=dataset.image_size if dataset is not None else None,
-        fast=fast, compile=compile,
+        fast=fast, compile=compile, spacing_override=spacing_override,
     )
 
 
@@ -48,6 +49,10 @@ def register(app: typer.Typer) -> None:
         chunk_context: str = typer.Option("rolling", "--chunk-context", help="rolling | anchors"),
         step: int = typer.Option(1, "--step", help="ar: frames per step (1 = 4 fps, 4 = NWM's 1 fps eval)"),
         interval: int = typer.Option(4, "--interval", help="anchor: frames between anchors"),
+        spacing_override: Optional[float] = typer.Option(
+            None, "--spacing-override",
+            help="waypoint spacing (m) for the model's actions when the dataset's differs from the one the "
+                 "checkpoint was trained with (otherwise that is an error)"),
         sampler: str = typer.Option("ddim", "--sampler", help="ddim | ddpm"),
         steps: int = typer.Option(50, "--steps", help="sampler steps"),
         seed: int = typer.Option(0, "--seed"),
@@ -67,7 +72,7 @@ def register(app: typer.Typer) -> None:
         ds = GNMDataset(data)
         n_frames = parse_horizon(horizon, ds.config.fps)
         wm = build_world_model(checkpoint, oracle, data, sampler=sampler, steps=steps, device=device, dataset=ds,
-                               fast=fast, compile=compile)
+                               fast=fast, compile=compile, spacing_override=spacing_override)
         (c,) = load_cases(ds, n_frames, [case], num_context=ds.config.context_size, split=split)
         sched = build_schedule(mode, n_frames, ds.config.context_size, step=step, interval=interval,
                                chunk_context=chunk_context)

@@ -111,8 +111,8 @@ class ModelWorldModel(WorldModel):
                     f"{path} was trained with metric_waypoint_spacing {float(trained):g} m, but the dataset's is "
                     f"{float(spacing):g} m: its actions would reach the model at {float(trained) / float(spacing):.2f}x "
                     "their training scale. Use a dataset made like the training data (`drnwm world generate` "
-                    "with the checkpoint README's settings), or override explicitly (--spacing-override / "
-                    "spacing_override=).")
+                    "with the checkpoint README's settings), or override explicitly (`drnwm rollout --spacing-override`, "
+                    "ModelWorldModel.from_pretrained(spacing_override=)).")
             spacing = float(trained)
         elif spacing is None:
             spacing = 0.25

@@ -278,14 +278,19 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe) 
                     writer.add_scalar("train/samples_per_s", sps, step)
                 t_last, n_last = time.perf_counter(), 0
             if tc.diag_every and recipe.diagnostics is not None and (step % tc.diag_every == 0 or step == tc.steps):
-                diag = recipe.diagnostics(ema)
-                _append_metrics(out_dir, {"step": step, **{f"diag/{k}": v for k, v in diag.items()}})
+                # the EMA (what is exported) and the raw weights (the EMA lags by ~1 / (1 - decay)
+                # steps, so early on only the raw weights show what is being learnt)
+                diag, raw = recipe.diagnostics(ema), recipe.diagnostics(model)
+                _append_metrics(out_dir, {"step": step, **{f"diag/{k}": v for k, v in diag.items()},
+                                          **{f"diag_raw/{k}": v for k, v in raw.items()}})
                 if writer is not None:
                     for k, v in diag.items():
                         writer.add_scalar(f"diag/{k}", v, step)
+                        writer.add_scalar(f"diag_raw/{k}", raw[k], step)
                 bar.write(f"step {step}: held-out x0-MSE (t in [500, 1000)) true {diag['x0_mse_true']:.4f}, "
                           f"context swapped {diag['x0_mse_ctx_swap']:.4f} ({diag['ctx_gap']:.2f}x), action swapped "
-                          f"{diag['x0_mse_act_swap']:.4f} ({diag['act_gap']:.2f}x), copy-last {diag['x0_mse_copy_last']:.4f}")
+                          f"{diag['x0_mse_act_swap']:.4f} ({diag['act_gap']:.2f}x), copy-last {diag['x0_mse_copy_last']:.4f} "
+                          f"(EMA; raw weights: gaps {raw['ctx_gap']:.2f}x / {raw['act_gap']:.2f}x)")
                 last_diag = diag
             if tc.preview_every and step % tc.preview_every == 0 and recipe.preview is not None:
                 _write_preview(out_dir / "previews" / f"step_{step:07d}.png", recipe, ema, batch, autocast)
