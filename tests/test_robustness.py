@@ -1227,3 +1227,88 @@ def test_read_only_output_is_a_one_line_error(tmp_path, monkeypatch, capsys):
     code, _, err = _main_out(monkeypatch, capsys, "world", "generate", "--out", str(tmp_path / "ro" / "synth"),
                              "--trajectories", "1", "--frames", "4", "--size", "8")
     assert code == 2 and "Permission denied" in err and "ro" in err
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """A 2-step tiny training run: (config factory, its checkpoint bytes)."""
+    from drnwm.train import train
+
+    base = tmp_path_factory.mktemp("resume")
+    root = base / "train_ds"
+    make_tiny_dataset(root, n_traj=2, length=20, size=(16, 16), splits={"train": ["traj_0", "traj_1"]})
+    train(_train_cfg(root, base / "run"))
+    return root, (base / "run" / "checkpoint.pt").read_bytes()
+
+
+@pytest.mark.parametrize("case", ["truncated", "not_a_dict", "no_optim", "ema_list", "step_str", "history_none",
+                                  "rng_garbage", "sched_list", "model_values", pytest.param(
+                                      "optim_garbage", marks=pytest.mark.xfail(strict=True, reason=(
+                                          "left: an optimizer state of the wrong group sizes is only seen by "
+                                          "opt.load_state_dict in train/trainer.py (ValueError), issue 17")))])
+def test_broken_checkpoint_on_resume_is_a_clear_error(trained_run, tmp_path, case):
+    from drnwm.train import train
+    from drnwm.train.checkpoint import FORMAT_VERSION
+
+    root, raw = trained_run
+    run = tmp_path / "run"
+    run.mkdir()
+    ckpt = run / "checkpoint.pt"
+    if case == "truncated":
+        ckpt.write_bytes(raw[: len(raw) // 2])
+    else:
+        ck = torch.load(io.BytesIO(raw), weights_only=True)
+        if case == "not_a_dict":
+            ck = [FORMAT_VERSION]
+        elif case == "no_optim":
+            del ck["optim"]
+        elif case == "ema_list":
+            ck["ema"] = list(ck["ema"].values())
+        elif case == "step_str":
+            ck["step"] = "one"
+        elif case == "history_none":
+            ck["history"] = None
+        elif case == "rng_garbage":
+            ck["rng"] = [{"torch": torch.zeros(3), "numpy": 1, "python": None}]
+        elif case == "optim_garbage":
+            ck["optim"] = {"state": {}, "param_groups": [{"params": [0]}]}
+        elif case == "sched_list":
+            ck["sched"] = [1, 2]
+        else:
+            ck["model"] = {k: 1.0 for k in ck["model"]}
+        torch.save(ck, ckpt)
+    before = ckpt.read_bytes()
+    cfg = _train_cfg(root, run, **{"train.steps": 3})
+    with pytest.raises(CheckpointError, match="checkpoint.pt"):
+        train(cfg, resume=True)
+    assert ckpt.read_bytes() == before  # the broken checkpoint is kept as it was
+
+
+@pytest.mark.parametrize("args, match", [(["--horizon", "0"], "at least one frame"),
+                                         (["--horizon", "-3"], "at least one frame"),
+                                         (["--horizon", "0s"], "at least one frame"),
+                                         (["--horizon", "8", "--mode", "ar", "--step", "100"], "longer than the horizon")])
+def test_rollout_options_that_generate_nothing_exit_2(tmp_path, monkeypatch, capsys, args, match):
+    world = pytest.importorskip("drnwm.world")
+    root = tmp_path / "synth"
+    world.generate_dataset(root, trajectories=2, frames=24, size=8, seed=0, test_fraction=0.5, progress=False)
+    code, _, err = _main_out(monkeypatch, capsys, "rollout", "--oracle", "--data", str(root),
+                             "--out", str(tmp_path / "out"), *args)
+    assert code == 2 and match in err and "Traceback" not in err  # was: IndexError / RuntimeError tracebacks
+    assert not (tmp_path / "out").exists()
+
+
+def test_checkpoint_and_dataset_image_size_mismatch_exits_2(tmp_path, monkeypatch, capsys):
+    world = pytest.importorskip("drnwm.world")
+    ckpt = Path(__file__).parents[1] / "src" / "drnwm" / "assets" / "checkpoints" / "synthetic-tiny-cdit"  # 64 px
+    if not (ckpt / "model.safetensors").is_file():
+        pytest.skip("shipped checkpoint not present")
+    for size, want in ((8, 2), (64, 0)):
+        root = tmp_path / f"synth{size}"
+        world.generate_dataset(root, trajectories=2, frames=24, size=size, seed=0, test_fraction=0.5, progress=False)
+        code, _, err = _main_out(monkeypatch, capsys, "rollout", "--checkpoint", str(ckpt), "--data", str(root),
+                                 "--out", str(tmp_path / f"out{size}"), "--horizon", "2", "--steps", "1",
+                                 "--mode", "ar", "--spacing-override", "0.25")
+        assert code == want, err
+        if want:  # was: RuntimeError (tensor sizes) from inside the model
+            assert "latents" in err and "image size" in err and "Traceback" not in err

@@ -75,6 +75,29 @@ def _split(requests: list, max_batch: int | None) -> list[list]:
     return pieces
 
 
+def check_frame_size(world_model, frames: torch.Tensor) -> None:
+    """ConfigError when frames of this size cannot go through the world model: the tokenizer's
+    latent of an (H, W) frame must be the model's input (a checkpoint trained at 64 px given 8 px
+    frames would fail deep inside the model with a shape error). World models without a
+    tokenizer + model config (the oracle) are not checked."""
+    tok = getattr(world_model, "tokenizer", None)
+    cfg = getattr(getattr(world_model, "model", None), "cfg", None)
+    if tok is None or cfg is None or not hasattr(tok, "latent_shape") or not hasattr(cfg, "input_size"):
+        return
+    h, w = int(frames.shape[-2]), int(frames.shape[-1])
+    try:
+        got = tuple(int(v) for v in tok.latent_shape((h, w)))
+    except (NotImplementedError, ValueError, TypeError):
+        return
+    want = (int(cfg.in_channels), int(cfg.input_size), int(cfg.input_size))
+    if got != want:
+        raise ConfigError(
+            f"the checkpoint's model takes {want[0]} x {want[1]} x {want[2]} latents, but the dataset's {h} x {w} "
+            f"frames give {got[0]} x {got[1]} x {got[2]} through its {getattr(tok, 'name', 'tokenizer')} tokenizer: the "
+            "checkpoint was trained at another image size (see its config.json dataset.image_size); use frames "
+            "of that size")
+
+
 def rollout_batch(world_model: WorldModel, cases: Sequence[RolloutCase], schedule: Schedule, *, seed: int = 0,
                   progress: bool = False, generator: torch.Generator | None = None) -> list[RolloutResult]:
     """Run `schedule` for every case; the same call across cases is one world-model call."""
@@ -85,6 +108,7 @@ def rollout_batch(world_model: WorldModel, cases: Sequence[RolloutCase], schedul
             raise ConfigError(f"case {c.case_id} has {c.num_context} context frames, schedule needs {schedule.num_context}")
         if c.horizon < schedule.horizon:
             raise ConfigError(f"case {c.case_id} commands {c.horizon} frames, schedule needs {schedule.horizon}")
+    check_frame_size(world_model, cases[0].context)
     stores: list[dict[int, torch.Tensor]] = []
     for c in cases:
         n = c.num_context

@@ -21,6 +21,7 @@ and everything inside one call can be batched.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -115,6 +116,9 @@ def ar_schedule(horizon: int, num_context: int = 4, step: int = 1) -> Schedule:
     """
     if horizon < 1 or step < 1 or num_context < 1:
         raise ConfigError("horizon, step and num_context must be >= 1")
+    if step > horizon:
+        raise ConfigError(f"--step {step} is longer than the horizon of {horizon} frame(s): the AR rollout would "
+                          "generate no frame; use a step <= the horizon")
     frames = list(range(-num_context + 1, 1))
     calls = []
     for target in range(step, horizon + 1, step):
@@ -173,16 +177,21 @@ def anchor_schedule(horizon: int, num_context: int = 4, interval: int = 4,
 
 
 def parse_horizon(text: str | int, fps: int = 4) -> int:
-    """'16s' -> 64 frames, '8' or 8 -> 8 frames, '2.5s' -> 10."""
+    """'16s' -> 64 frames, '8' or 8 -> 8 frames, '2.5s' -> 10. A horizon below one frame is a ConfigError."""
     if isinstance(text, int):
-        return text
-    t = str(text).strip().lower()
-    try:
-        if t.endswith("s"):
-            frames = float(t[:-1]) * fps
-            if abs(frames - round(frames)) > 1e-9:
-                raise ConfigError(f"horizon {text!r} is not a whole number of frames at {fps} fps")
-            return int(round(frames))
-        return int(t)
-    except ValueError as e:
-        raise ConfigError(f"cannot read horizon {text!r}: use frames (64) or seconds (16s)") from e
+        frames = text
+    else:
+        t = str(text).strip().lower()
+        try:
+            if t.endswith("s"):
+                f = float(t[:-1]) * fps
+                if not math.isfinite(f) or abs(f - round(f)) > 1e-9:
+                    raise ConfigError(f"horizon {text!r} is not a whole number of frames at {fps} fps")
+                frames = int(round(f))
+            else:
+                frames = int(t)
+        except ValueError as e:
+            raise ConfigError(f"cannot read horizon {text!r}: use frames (64) or seconds (16s)") from e
+    if frames < 1:
+        raise ConfigError(f"--horizon must be at least one frame, got {text!r} ({frames} frames)")
+    return frames

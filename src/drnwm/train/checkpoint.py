@@ -42,13 +42,59 @@ def capture_rng() -> dict:
 
 
 def restore_rng(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    n = state["numpy"]
-    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
-    p = state["python"]
-    random.setstate((p["version"], tuple(int(v) for v in p["internal"].tolist()), p["gauss"]))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state(state["cuda"])
+    """Restore capture_rng's states; a malformed state is a CheckpointError (nothing half-restored
+    matters: training stops)."""
+    try:
+        torch.set_rng_state(state["torch"])
+        n = state["numpy"]
+        np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
+        p = state["python"]
+        random.setstate((p["version"], tuple(int(v) for v in p["internal"].tolist()), p["gauss"]))
+        if "cuda" in state and torch.cuda.is_available():
+            torch.cuda.set_rng_state(state["cuda"])
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError) as e:
+        raise CheckpointError(f"the checkpoint's random-number states are malformed ({type(e).__name__}: {e})") from None
+
+
+def _check_layout(path: Path, ck: dict) -> None:
+    """The fields `--resume` reads, with their types (a CheckpointError naming the first bad one,
+    instead of a KeyError / TypeError deep inside training)."""
+    def bad(field: str, why: str):
+        return CheckpointError(f"{path} is a broken training checkpoint: {field} {why}")
+
+    def is_int(v):
+        return isinstance(v, int) and not isinstance(v, bool)
+
+    for key in ("model", "ema", "optim", "sched", "step", "history", "world_size", "rng"):
+        if key not in ck:
+            raise bad(repr(key), "is missing")
+    for key in ("model", "ema"):
+        v = ck[key]
+        if not isinstance(v, dict):
+            raise bad(repr(key), f"is a {type(v).__name__}, not a state dict")
+        odd = [str(k) for k, t in v.items() if not isinstance(k, str) or not isinstance(t, torch.Tensor)]
+        if odd:
+            raise bad(repr(key), f"holds non-tensor entries ({', '.join(odd[:5])})")
+    optim = ck["optim"]
+    if (not isinstance(optim, dict) or not isinstance(optim.get("state"), dict)
+            or not isinstance(optim.get("param_groups"), list)
+            or not all(isinstance(g, dict) and isinstance(g.get("params"), list) for g in optim["param_groups"])):
+        raise bad("'optim'", "is not an optimizer state dict (state, param_groups)")
+    sched = ck["sched"]
+    if not isinstance(sched, dict) or not is_int(sched.get("last_epoch")):
+        raise bad("'sched'", "is not a learning-rate scheduler state dict")
+    if not is_int(ck["step"]) or ck["step"] < 0:
+        raise bad("'step'", f"is {ck['step']!r}, not a step number")
+    if not is_int(ck["world_size"]) or ck["world_size"] < 1:
+        raise bad("'world_size'", f"is {ck['world_size']!r}")
+    hist = ck["history"]
+    if not isinstance(hist, list) or not all(isinstance(h, (int, float)) and not isinstance(h, bool) for h in hist):
+        raise bad("'history'", "is not a list of numbers")
+    rng = ck["rng"]
+    if (not isinstance(rng, list) or not rng or not all(isinstance(r, dict) for r in rng)
+            or not all(isinstance(r.get("torch"), torch.Tensor) and r["torch"].dtype == torch.uint8
+                       and isinstance(r.get("numpy"), dict) and isinstance(r.get("python"), dict) for r in rng)):
+        raise bad("'rng'", "is not a list of per-rank random-number states")
 
 
 def nonfinite_tensors(state_dict: dict) -> list[str]:
@@ -71,6 +117,7 @@ def load_checkpoint(path: str | Path) -> dict:
         raise CheckpointError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}") from None
     if not isinstance(ckpt, dict) or ckpt.get("version") != FORMAT_VERSION or "model" not in ckpt:
         raise CheckpointError(f"{path} is not a drnwm training checkpoint (format {FORMAT_VERSION})")
+    _check_layout(path, ckpt)
     return ckpt
 
 
