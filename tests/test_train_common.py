@@ -41,3 +41,47 @@ def tiny_overrides(data: Path, out: Path, **extra) -> list[str]:
 def cli(*args: str, env_extra: dict | None = None, **kw) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1", **(env_extra or {})}
     return subprocess.run([PY, "-m", "drnwm.cli", *args], cwd=REPO, env=env, capture_output=True, text=True, **kw)
+
+
+def nwm_like_init(path: Path, adaln_noise: float = 0.2, seed: int = 0) -> Path:
+    """A CDiT-micro (8 x 8 x 12 latents) in NWM's checkpoint layout whose adaLN weights are NOT zero.
+
+    DiT-style adaLN-zero initialisation makes every block the identity, so masks (or anything the
+    attention sees) cannot change the output of an untrained model; with non-zero adaLN weights they can.
+    """
+    import argparse
+
+    import torch
+
+    from drnwm.models import CDiT, cdit_config
+
+    g = torch.Generator().manual_seed(seed)
+    sd = CDiT(cdit_config("CDiT-micro", input_size=8, in_channels=12)).state_dict()
+    sd = {k: v + adaln_noise * torch.randn(v.shape, generator=g) if "adaLN" in k else v for k, v in sd.items()}
+    torch.save({"model": sd, "ema": sd, "opt": {}, "epoch": 0, "train_steps": 0,
+                "args": argparse.Namespace(model="CDiT-micro")}, path)
+    return path
+
+
+def restrict_mask_cache(cache: Path, out: Path) -> Path:
+    """A copy of a mask cache with every triplet ungated (reliability 1) and identity masks (each
+    goal token sees only the same-position token of the last context frame / the anchor)."""
+    import shutil
+
+    import numpy as np
+    import torch
+    from safetensors import safe_open
+    from safetensors.numpy import load_file, save_file
+
+    from drnwm.masks.cache import pack
+
+    shutil.copytree(cache, out)
+    for f in sorted(Path(out).glob("*.safetensors")):
+        with safe_open(str(f), "np") as h:
+            meta = h.metadata()
+        d = load_file(str(f))
+        n, L = len(d["index"]), int(meta["L"])
+        eye = pack(torch.eye(L, dtype=torch.bool).expand(n, L, L))
+        d.update(M_past=eye, M_fut=eye, gated=np.zeros(n, np.uint8), reliability=np.ones(n, np.float32))
+        save_file(d, str(f), metadata=meta)
+    return Path(out)

@@ -9,7 +9,7 @@ import json
 
 import pytest
 import torch
-from test_train_common import REPO, tiny_dataset, tiny_overrides
+from test_train_common import REPO, nwm_like_init, restrict_mask_cache, tiny_dataset, tiny_overrides
 
 from drnwm.train import export_checkpoint, load_config, train
 from drnwm.train.checkpoint import load_checkpoint
@@ -65,6 +65,17 @@ def test_paper_config_runs_one_step_with_a_tiny_stand_in(name, data, tmp_path):
     assert cfg.recipe.name == "acdit" and cfg.model.use_mask and cfg.recipe.chunk_size == 3
     out = train(cfg)
     assert out["step"] == 1 and torch.isfinite(torch.tensor(out["history"])).all()
+    # measured 1.0287 for all four (the tiny overrides replace what differs); an untrained
+    # eps-prediction loss is the noise variance, ~1. Bound: 0.8-1.3.
+    assert 0.8 < out["history"][0] < 1.3, out["history"]
+    # it took a step: weights inherited from the NWM checkpoint changed (from adaLN-zero init only the
+    # final layer gets a gradient on step 1; measured: the gates stay exactly 0)
+    model = load_checkpoint(tmp_path / "run" / "checkpoint.pt")["model"]
+    moved = [k for k, v in cdit.state_dict().items() if k in model and not torch.equal(model[k], v)]
+    assert moved, "no weight changed"
+    # NB: at 16 px SIFT finds too few past-future matches and every triplet is gated (the mask
+    # cache of this dataset: 297 / 297 gated), so these masks are all open; the masked path is
+    # exercised with restrictive masks in test_acdit_with_a_mask_cache.
 
 
 def test_latent_cache_matches_on_the_fly_encoding(data, tmp_path):
@@ -79,16 +90,35 @@ def test_latent_cache_matches_on_the_fly_encoding(data, tmp_path):
     assert a["history"] == pytest.approx(b["history"], rel=1e-5)
 
 
-def test_acdit_with_a_mask_cache(data, base_ckpt, tmp_path):
+def test_acdit_with_a_mask_cache(data, tmp_path):
     from drnwm.masks.cache import build_cache
     from drnwm.masks.epipolar import MaskConfig
 
     cache = build_cache(data, tmp_path / "masks", source="poses", cfg=MaskConfig(image_size=(16, 16), grid=(4, 4)),
                         workers=1, progress=False)
-    cfg = load_config(ACDIT_CFG, tiny_overrides(data, tmp_path / "run", **{
-        "recipe.init": base_ckpt, "masks.source": "cache", "masks.cache": cache, "train.steps": 1,
-        "recipe.chunk_fraction": 1.0}))
-    assert train(cfg)["step"] == 1
+    restricted = restrict_mask_cache(cache, tmp_path / "restricted")
+    init = nwm_like_init(tmp_path / "init.pth.tar")  # non-zero adaLN: attention masks can change the output
+
+    def run(name, **masks):
+        cfg = load_config(ACDIT_CFG, tiny_overrides(data, tmp_path / name, **{
+            "recipe.init": init, "train.steps": 2, "train.ckpt_every": 2, "recipe.chunk_fraction": 1.0, **masks}))
+        out = train(cfg)
+        assert out["step"] == 2 and torch.isfinite(torch.tensor(out["history"])).all()
+        return out["history"], load_checkpoint(tmp_path / name / "checkpoint.pt")["model"]
+
+    opened, m_open = run("open", **{"masks.source": "cache", "masks.cache": cache})  # 16 px: every triplet gated
+    none, m_none = run("none", **{"masks.source": "none"})
+    narrow, m_narrow = run("narrow", **{"masks.source": "cache", "masks.cache": restricted})
+    gate = "blocks.0.gate_fut"
+    rel = float((m_narrow[gate] - m_open[gate]).norm() / m_open[gate].norm())
+    print(f"losses: open-mask cache {opened}, no masks {none}, identity masks {narrow}; "
+          f"{gate} relative change identity vs open {rel:.3g}")
+    # all-True masks are exactly no masks: same losses, same weights
+    assert opened == none and all(torch.equal(m_open[k], m_none[k]) for k in m_open)
+    # identity masks reach the attention. Measured: the second loss moves by 5.6e-6 (1.0137113 vs
+    # 1.0137169; the first is unchanged: CDiT's zero-initialised layers hide the masks until one
+    # update), and the future-anchor gate of block 0 by a relative 21 %. Bounds: 1e-6 and 5 %.
+    assert abs(narrow[1] - opened[1]) > 1e-6 and rel > 0.05 and 0.8 < narrow[1] < 1.3
 
 
 def test_export_writes_loadable_ema_weights(data, base_ckpt, tmp_path):
