@@ -1312,3 +1312,47 @@ def test_checkpoint_and_dataset_image_size_mismatch_exits_2(tmp_path, monkeypatc
         assert code == want, err
         if want:  # was: RuntimeError (tensor sizes) from inside the model
             assert "latents" in err and "image size" in err and "Traceback" not in err
+
+
+# ---- found in this pass beyond the list
+def test_deeply_nested_json_is_a_clear_error(ds_root, saved_model, tmp_path):
+    from drnwm.models.checkpoint import from_pretrained
+
+    deep = "[" * 100_000 + "]" * 100_000  # was: a bare RecursionError from json
+    (ds_root / "camera.json").write_text(deep)
+    with pytest.raises(DataError, match=r"camera\.json.*nested too deeply"):
+        GNMDataset(ds_root)
+    assert any(p.kind == "bad_camera_json" for p in check_dataset(ds_root, context=1, horizon=1))
+    d = tmp_path / "m"
+    shutil.copytree(saved_model[0], d)
+    (d / "config.json").write_text(deep)
+    with pytest.raises(CheckpointError, match=r"config\.json.*nested too deeply"):
+        from_pretrained(d)
+
+
+def test_config_json_with_a_nonpositive_size_is_refused(saved_model, tmp_path):
+    from drnwm.models.checkpoint import from_pretrained
+
+    d = tmp_path / "m"
+    shutil.copytree(saved_model[0], d)
+    cfg = json.loads((d / "config.json").read_text())
+    cfg["model"]["depth"] = -5
+    (d / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="invalid model description.*depth -5"):
+        from_pretrained(d)
+
+
+def test_special_files_named_like_dataset_files_are_not_read(ds_root):
+    import os
+
+    frame = _jpeg(ds_root, 2)
+    frame.unlink()
+    frame.symlink_to("/dev/zero")  # endless bytes through a symlink
+    with pytest.raises(DataError, match="not a regular file"):
+        GNMDataset(ds_root).frame("traj_0", 2)
+    pkl = ds_root / "traj_0" / "traj_data.pkl"
+    pkl.unlink()
+    os.mkfifo(pkl)
+    problems = {p.kind: p.message for p in check_dataset(ds_root, context=1, horizon=1)}
+    assert "not a regular file" in problems.get("malformed_pose_file", "")  # not "does not exist"
+    assert "not a regular file" in problems.get("unreadable_frame", "")

@@ -144,7 +144,10 @@ def check_trajectory(root: Path, traj: str, min_length: int, decode: bool = True
     n_poses = None
     pkl = tdir / POSE_FILE
     if not pkl.is_file():
-        out.append(Problem("missing_pose_file", traj, None, f"{pkl} does not exist"))
+        if os.path.lexists(pkl):  # a FIFO / device / folder named traj_data.pkl: not read (a FIFO would block)
+            out.append(Problem("malformed_pose_file", traj, None, f"{pkl} is not a regular file; it was not read"))
+        else:
+            out.append(Problem("missing_pose_file", traj, None, f"{pkl} does not exist"))
     else:
         try:
             poses = parse_traj_data(safe_pickle.load(pkl), str(pkl))  # safe: restricted unpickler

@@ -11,6 +11,8 @@ from pathlib import Path
 from drnwm.errors import ConfigError, DataError
 from drnwm.geometry.camera import Camera
 
+MAX_JSON_BYTES = 16 * 2**20  # camera.json is < 1 kB; refuse before reading a huge one
+
 
 @dataclass(frozen=True)
 class DatasetConfig:
@@ -45,6 +47,8 @@ class DatasetConfig:
         cam_file = root / "camera.json"
         if cam_file.is_file():
             try:
+                if cam_file.stat().st_size > MAX_JSON_BYTES:
+                    raise ValueError(f"{cam_file.stat().st_size} bytes, more than any camera.json ({MAX_JSON_BYTES})")
                 meta = json.loads(cam_file.read_text())
                 if not isinstance(meta, dict):
                     raise TypeError(f"top level is a {type(meta).__name__}, expected an object")
@@ -63,8 +67,10 @@ class DatasetConfig:
                     fps=int(meta.get("fps", 4)),
                 )
                 cfg.validate()
-            except (ValueError, KeyError, TypeError, ConfigError, OSError) as e:
+            except (ValueError, KeyError, TypeError, ConfigError, OSError, OverflowError) as e:
                 raise DataError(f"{cam_file}: malformed ({type(e).__name__}: {e})") from e
+            except RecursionError:  # [[[[...]]]] nested 10**5 deep
+                raise DataError(f"{cam_file}: malformed (nested too deeply)") from None
             return cfg.with_image_size(image_size)
         name = root.name.lower()
         for key in _REAL:

@@ -54,7 +54,11 @@ def check_model_size(cfg: CDiTConfig | ACDiTConfig, source: str, max_params: int
     except Exception as e:
         raise CheckpointError(f"{source}: invalid model description ({type(e).__name__}: {e})") from None
     limit = _max_params(max_params)
-    if not 0 < n <= limit:
+    if n <= 0 or min(cdit.depth, cdit.hidden_size, cdit.input_size, cdit.patch_size, cdit.in_channels) < 1:
+        raise CheckpointError(f"{source}: invalid model description (hidden {cdit.hidden_size}, depth {cdit.depth}, "
+                              f"input {cdit.input_size}, patch {cdit.patch_size}, channels {cdit.in_channels}: "
+                              "each must be >= 1)")
+    if n > limit:
         raise CheckpointError(
             f"{source} describes a model of {'at least ' if isinstance(cfg, ACDiTConfig) else ''}{n:.3g} parameters "
             f"(hidden {cdit.hidden_size}, depth {cdit.depth}, input {cdit.input_size}); the limit is {limit:.3g} "
@@ -244,9 +248,13 @@ def from_pretrained(directory: str | Path, device: str | torch.device = "cpu",
             raise CheckpointError(f"{p} not found: expected a folder written by save_pretrained "
                                   "(or convert an NWM checkpoint with `drnwm convert-nwm`)")
     try:
+        if cfg_path.stat().st_size > 16 * 2**20:
+            raise CheckpointError(f"{cfg_path}: {cfg_path.stat().st_size} bytes, more than any config.json (16 MiB)")
         config = json.loads(cfg_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{cfg_path} is not valid JSON: {e}") from None
+    except RecursionError:  # [[[[...]]]] nested 10**5 deep
+        raise CheckpointError(f"{cfg_path} is not valid JSON: nested too deeply") from None
     if not isinstance(config, dict) or not isinstance(config.get("model"), dict):
         raise CheckpointError(f"{cfg_path}: expected an object with 'arch' and a 'model' object "
                               "(as written by save_pretrained)")
