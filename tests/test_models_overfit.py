@@ -107,7 +107,8 @@ def test_tiny_acdit_overfits(world_frames):
     gates = float(torch.stack([b.gate_fut.detach().abs().mean() for b in model.blocks]).mean())
     print(f"\nAC-DiT-micro loss {before:.3f} -> {after:.4f} ({before / after:.0f}x); |gate_fut| {gates:.3f}, "
           f"gamma_cond {float(model.gamma_cond.detach()):.3f}")
-    assert after < before / 10 and gates > 0
+    # measured: loss 1.017 -> 0.0492 (21x), |gate_fut| 0.027 from 0 at init; bounds 10x and 0.01 (~2.7x margin)
+    assert after < before / 10 and gates > 0.01
     model.eval()
     out = make_sampler("ddim", 50).sample(fn(torch.arange(N_SAMPLES)),
                                           torch.randn(N_SAMPLES, K, 3, S, S, generator=torch.Generator().manual_seed(1)))
