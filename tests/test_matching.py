@@ -118,3 +118,9 @@ def test_sift_upscale_finds_more_correct_matches_on_small_images():
     assert SiftMatcher(upscale=4).spec()["upscale"] == 4 and "upscale" not in SiftMatcher().spec()
     with pytest.raises(ValueError):
         SiftMatcher(upscale=0.5)
+    report = []  # quoted in docs/masks.md ("Small images")
+    for s in (1, 2, 4):
+        ka, kb, _ = SiftMatcher(upscale=s).match(a, b)
+        med = epipolar_distance(F, ka.double(), kb.double()).median() if len(ka) else float("nan")
+        report.append(f"{s}x: {len(ka)} matches, median epipolar distance {float(med):.2f} px")
+    print("64 px pair: " + "; ".join(report))
