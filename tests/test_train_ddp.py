@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_train_common import REPO, tiny_dataset, tiny_overrides
+from test_train_common import REPO, nwm_like_init, restrict_mask_cache, tiny_dataset, tiny_overrides
 
 from drnwm.train.checkpoint import load_checkpoint
 
@@ -37,13 +37,20 @@ def _torchrun(args: list[str]) -> subprocess.CompletedProcess:
 
 
 def test_ddp_two_ranks_match_one_process(tmp_path):
-    """AC-DiT recipe (anchor + chunk mixture, unused-parameter handling, masks from poses)."""
+    """AC-DiT recipe (anchor + chunk mixture, unused-parameter handling, restrictive epipolar masks)."""
+    from drnwm.masks.cache import build_cache
+    from drnwm.masks.epipolar import MaskConfig
     from drnwm.train import load_config, train
 
     data = tiny_dataset(tmp_path / "ds")
     extra = {"train.steps": 3, "train.ckpt_every": 3, "train.batch_size": 4}
-    train(load_config(CFG, tiny_overrides(data, tmp_path / "base", **{**extra, "train.steps": 1})))
-    extra.update({"recipe.name": "acdit", "recipe.init": tmp_path / "base" / "checkpoint.pt", "masks.source": "poses"})
+    # At 16 px every triplet is gated (all-open masks), so the masks come from a cache rewritten to
+    # identity masks, and the init has non-zero adaLN weights so that they change the result
+    # (test_train_recipes.test_acdit_with_a_mask_cache shows both).
+    cache = build_cache(data, tmp_path / "masks", source="poses", cfg=MaskConfig(image_size=(16, 16), grid=(4, 4)),
+                        workers=1, progress=False)
+    extra.update({"recipe.name": "acdit", "recipe.init": nwm_like_init(tmp_path / "init.pth.tar"),
+                  "masks.source": "cache", "masks.cache": restrict_mask_cache(cache, tmp_path / "restricted")})
     r = _torchrun(tiny_overrides(data, tmp_path / "ddp", **extra))
     assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
     replicas = json.loads((tmp_path / "ddp" / "ddp_replicas.json").read_text())
@@ -56,4 +63,6 @@ def test_ddp_two_ranks_match_one_process(tmp_path):
     for k in b["model"]:
         torch.testing.assert_close(a["model"][k], b["model"][k], rtol=1e-4, atol=1e-5, msg=k)
     # it trained: the new, zero-initialised gates of AC-DiT moved away from zero
-    assert b["model"]["blocks.0.gate_fut"].abs().sum() > 0 and b["model"]["blocks.0.gate_chunk"].abs().sum() > 0
+    g_fut, g_chunk = (float(b["model"][f"blocks.0.{k}"].abs().mean()) for k in ("gate_fut", "gate_chunk"))
+    print(f"after 3 steps: mean |gate_fut| {g_fut:.3g}, |gate_chunk| {g_chunk:.3g}")
+    assert g_fut > 2e-4 and g_chunk > 2e-4  # measured 9.7e-4 / 8.1e-4 after 3 steps at lr 1e-3 (~4x margin)
