@@ -1242,10 +1242,7 @@ def trained_run(tmp_path_factory):
 
 
 @pytest.mark.parametrize("case", ["truncated", "not_a_dict", "no_optim", "ema_list", "step_str", "history_none",
-                                  "rng_garbage", "sched_list", "model_values", pytest.param(
-                                      "optim_garbage", marks=pytest.mark.xfail(strict=True, reason=(
-                                          "left: an optimizer state of the wrong group sizes is only seen by "
-                                          "opt.load_state_dict in train/trainer.py (ValueError), issue 17")))])
+                                  "rng_garbage", "sched_list", "model_values", "optim_garbage"])
 def test_broken_checkpoint_on_resume_is_a_clear_error(trained_run, tmp_path, case):
     from drnwm.train import train
     from drnwm.train.checkpoint import FORMAT_VERSION
@@ -1356,3 +1353,20 @@ def test_special_files_named_like_dataset_files_are_not_read(ds_root):
     problems = {p.kind: p.message for p in check_dataset(ds_root, context=1, horizon=1)}
     assert "not a regular file" in problems.get("malformed_pose_file", "")  # not "does not exist"
     assert "not a regular file" in problems.get("unreadable_frame", "")
+
+
+def test_atomic_writes_respect_the_umask(tmp_path):
+    """Checkpoints, caches and reports get 0666 & ~umask like a plain open() (mkstemp alone gives 0600)."""
+    import os
+    import stat
+
+    from drnwm.utils.io import atomic_write_text
+
+    old = os.umask(0o027)
+    try:
+        atomic_write_text(tmp_path / "a.json", "{}")
+        plain = tmp_path / "b.json"
+        plain.write_text("{}")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == stat.S_IMODE(plain.stat().st_mode) == 0o640

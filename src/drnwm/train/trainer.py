@@ -168,8 +168,12 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe) 
             ema.load_state_dict(ck["ema"])
         except RuntimeError as e:
             raise CheckpointError(f"{ckpt_path} does not match the configured model: {e}") from None
-        opt.load_state_dict(ck["optim"])
-        sched.load_state_dict(ck["sched"])
+        try:
+            opt.load_state_dict(ck["optim"])
+            sched.load_state_dict(ck["sched"])
+        except (ValueError, KeyError, TypeError, IndexError) as e:
+            raise CheckpointError(f"{ckpt_path}: its optimiser / scheduler state does not fit the configured "
+                                  f"model's parameter groups ({type(e).__name__}: {e})") from None
         step, history = int(ck["step"]), list(ck["history"])
         if ck["world_size"] == env.world_size:
             ckpt_io.restore_rng(ck["rng"][env.rank])
