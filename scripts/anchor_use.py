@@ -1,10 +1,12 @@
-"""Does a trained AC-DiT use its future anchor? Held-out eps-MSE on test-split chunk samples.
+"""Does a trained AC-DiT use its future anchor? Held-out MSE on test-split chunk samples.
 
     .venv/bin/python scripts/anchor_use.py --data DIR --acdit CKPT_DIR --cdit CKPT_DIR [--cdit CKPT_DIR ...]
 
 Every model sees the same x_t, t and noise: the AC-DiT with anchor + masks, the same AC-DiT without
 the anchor (future=None), and each CDiT predicting every goal one-shot from the context. Equal
-numbers for the first two mean the anchor branch is not used (yet).
+numbers for the first two mean the anchor branch is not used (yet). The MSE is of what the models
+predict (eps for NWM-style models, x0 for x0-prediction ones, from the checkpoint's config), and the
+samples are built with the model's rel_t_scale (the input contract, drnwm.data.actions.model_inputs).
 """
 
 from __future__ import annotations
@@ -36,11 +38,15 @@ def main() -> None:
     size = acfg.get("dataset", {}).get("image_size", 64)
     ds = GNMDataset(args.data, image_size=size)
     grid = acdit.cfg.input_size // acdit.cfg.patch_size  # acdit.cfg: the CDiT config; ac_cfg: AC-DiT's
-    chunks = MaskedChunks(ChunkSamples(ds, split="test", chunk_size=acdit.ac_cfg.chunk_size, seed=123),
+    chunks = MaskedChunks(ChunkSamples(ds, split="test", chunk_size=acdit.ac_cfg.chunk_size, seed=123,
+                                       rel_t_scale=acdit.cfg.rel_t_scale),
                           MaskConfig(image_size=(size, size), grid=(grid, grid)), "poses")
     tok = build_tokenizer(acfg["tokenizer"])
     cdits = {path: from_pretrained(path)[0].float().eval() for path in args.cdit}
-    diffusion = GaussianDiffusion()
+    for path, m in cdits.items():
+        if m.cfg.rel_t_scale != acdit.cfg.rel_t_scale or m.cfg.action_scale != acdit.cfg.action_scale:
+            raise SystemExit(f"{path}: its rel_t / action scales differ from the AC-DiT's; compare models of one recipe")
+    diffusion = GaussianDiffusion(prediction=(acfg.get("diffusion") or {}).get("prediction", "eps"))
     g = torch.Generator().manual_seed(args.seed)
     idx = torch.randperm(len(chunks), generator=g)[: args.samples].tolist()
     print("gamma_cond", round(float(acdit.gamma_cond), 5),
@@ -70,7 +76,7 @@ def main() -> None:
                 res[path].append(mse.view(B, K).mean(1))
     res = {name: torch.cat(v) for name, v in res.items()}
     for name, v in res.items():
-        print(f"{name:60s} eps-MSE {v.mean():.4f} +- {v.std() / len(v) ** 0.5:.4f} (n={len(v)})")
+        print(f"{name:60s} {diffusion.prediction}-MSE {v.mean():.4f} +- {v.std() / len(v) ** 0.5:.4f} (n={len(v)})")
     # Paired over the same samples, x_t and noise: the part of the error the anchor removes.
     d = res["acdit (no future anchor)"] - res["acdit (anchor + masks)"]
     print(f"{'paired: no-anchor minus anchor':60s} {d.mean():.4f} +- {d.std() / len(d) ** 0.5:.4f} "

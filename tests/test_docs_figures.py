@@ -5,8 +5,7 @@ dB, %, x). The command (a benchmark, a script under scripts/, a test, or a `drnw
 named within the 15 lines above the table or the 4 lines below it. A table of definitions that
 merely mentions numbers is marked with `<!-- not measurements -->` on the line before it.
 
-docs/results.md and docs/training.md are skipped FOR NOW: they are being rewritten (issue 18 leaves
-their figures to that rewrite); remove them from SKIP when it lands.
+Every docs page is checked (results.md and training.md were rewritten for the base world model).
 """
 
 from __future__ import annotations
@@ -17,7 +16,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SKIP = {"results.md", "training.md"}
+SKIP: set[str] = set()
 COMMAND = re.compile(r"benchmarks/(run|bench_\w+)\.py|scripts/\w+|pytest|tests/test_\w+\.py|`drnwm |\bdrnwm \w+")
 FIGURE = re.compile(r"\d\.\d|\d\s*(ms|s|px|dB|%|x)\b")
 OPT_OUT = "<!-- not measurements -->"

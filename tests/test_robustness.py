@@ -1297,7 +1297,7 @@ def test_rollout_options_that_generate_nothing_exit_2(tmp_path, monkeypatch, cap
 
 def test_checkpoint_and_dataset_image_size_mismatch_exits_2(tmp_path, monkeypatch, capsys):
     world = pytest.importorskip("drnwm.world")
-    ckpt = Path(__file__).parents[1] / "src" / "drnwm" / "assets" / "checkpoints" / "synthetic-tiny-cdit"  # 64 px
+    ckpt = Path(__file__).parents[1] / "src" / "drnwm" / "assets" / "checkpoints" / "synthetic-base-cdit"  # 64 px
     if not (ckpt / "model.safetensors").is_file():
         pytest.skip("shipped checkpoint not present")
     for size, want in ((8, 2), (64, 0)):
@@ -1305,7 +1305,7 @@ def test_checkpoint_and_dataset_image_size_mismatch_exits_2(tmp_path, monkeypatc
         world.generate_dataset(root, trajectories=2, frames=24, size=size, seed=0, test_fraction=0.5, progress=False)
         code, _, err = _main_out(monkeypatch, capsys, "rollout", "--checkpoint", str(ckpt), "--data", str(root),
                                  "--out", str(tmp_path / f"out{size}"), "--horizon", "2", "--steps", "1",
-                                 "--mode", "ar", "--spacing-override", "0.25")
+                                 "--mode", "ar", "--spacing-override", "0.137")
         assert code == want, err
         if want:  # was: RuntimeError (tensor sizes) from inside the model
             assert "latents" in err and "image size" in err and "Traceback" not in err

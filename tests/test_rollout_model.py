@@ -1,5 +1,5 @@
 """Model-backed rollouts with random-weight tiny CDiT / AC-DiT saved by save_pretrained (or the
-shipped synthetic-tiny checkpoints when present): both modes run to 16 s, outputs are written,
+shipped synthetic-base-cdit checkpoint): both modes run to 16 s, outputs are written,
 and per-request seeding makes results independent of batching."""
 
 from pathlib import Path
@@ -66,7 +66,7 @@ def test_batching_does_not_change_results(tmp_path):
     assert not torch.allclose(other_seed.frames, alone[0].frames)
 
 
-@pytest.mark.parametrize("name", ["synthetic-tiny-cdit", "synthetic-tiny-acdit"])
+@pytest.mark.parametrize("name", ["synthetic-base-cdit"])
 def test_shipped_checkpoints_roll_out(name):
     path = SHIPPED / name
     if not (path / "model.safetensors").is_file():

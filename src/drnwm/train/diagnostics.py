@@ -22,16 +22,6 @@ from drnwm.train.sampler import per_sample_randint, per_sample_randn
 _SALT_PROBE = 777
 
 
-def _collate(items: list[dict]) -> dict:
-    from torch.utils.data import default_collate
-
-    out = {}
-    for k in items[0]:
-        vals = [it[k] for it in items]
-        out[k] = vals if isinstance(vals[0], str) else default_collate(vals)
-    return out
-
-
 class ConditioningProbe:
     """probe(model) -> {"x0_mse_true", "x0_mse_ctx_swap", "x0_mse_act_swap", "x0_mse_copy_last",
     "ctx_gap", "act_gap"} (gaps = swapped / true MSE), all on the same held-out samples and noise."""
@@ -46,7 +36,9 @@ class ConditioningProbe:
             it = samples[int(i)]
             it["sample_key"] = torch.tensor(int(k), dtype=torch.int64)
             items.append(it)
-        self.batch = _collate(items)
+        from drnwm.train.recipes import collate_dicts
+
+        self.batch = collate_dicts(items)
         self.diffusion, self.to_latents, self.device = diffusion, to_latents, torch.device(device)
         self.t_range, self.seed, self.n = t_range, seed, n
 
