@@ -2,11 +2,14 @@
 
     .venv/bin/python scripts/anchor_use.py --data DIR --acdit CKPT_DIR --cdit CKPT_DIR [--cdit CKPT_DIR ...]
 
-Every model sees the same x_t, t and noise: the AC-DiT with anchor + masks, the same AC-DiT without
-the anchor (future=None), and each CDiT predicting every goal one-shot from the context. Equal
-numbers for the first two mean the anchor branch is not used (yet). The MSE is of what the models
-predict (eps for NWM-style models, x0 for x0-prediction ones, from the checkpoint's config), and the
-samples are built with the model's rel_t_scale (the input contract, drnwm.data.actions.model_inputs).
+Every model sees the same x_t, t and noise: the AC-DiT with its anchor + masks, with another
+sample's anchor, without the anchor (future=None), and each CDiT predicting every goal one-shot from
+the context; plus two model-free references, copying the last context frame and the linear blend
+from it to the anchor. Reported: x0-MSE at t in [500, 1000) per chunk position, and paired
+differences against the anchored AC-DiT with 95% bootstrap CIs over the chunks. Equal numbers with
+the true, swapped and no anchor mean the anchor branch is not used (yet). The x0 estimate follows
+the checkpoint's prediction target (eps or x0), and the samples are built with the model's
+rel_t_scale (the input contract, drnwm.data.actions.model_inputs).
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ def main() -> None:
     ap.add_argument("--cdit", action="append", default=[])
     ap.add_argument("--samples", type=int, default=48)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--t-range", type=int, nargs=2, default=(500, 1000), metavar=("LO", "HI"),
+                    help="diffusion steps drawn in [LO, HI) (default: the high-noise half, where the layout is decided)")
     args = ap.parse_args()
 
     acdit, acfg = from_pretrained(args.acdit)
@@ -52,35 +57,55 @@ def main() -> None:
     print("gamma_cond", round(float(acdit.gamma_cond), 5),
           "mean |gate_fut| per block", [round(float(b.gate_fut.abs().mean()), 5) for b in acdit.blocks],
           "mean |gate_chunk| per block", [round(float(b.gate_chunk.abs().mean()), 5) for b in acdit.blocks])
-    res: dict[str, list] = {"acdit (anchor + masks)": [], "acdit (no future anchor)": [], **{p: [] for p in cdits}}
+    lo, hi = args.t_range
+    names = ["acdit (anchor + masks)", "acdit (swapped anchor)", "acdit (no future anchor)", *cdits,
+             "copy last context frame", "linear blend last frame -> anchor"]
+    res: dict[str, list] = {n: [] for n in names}
     enc = lambda x: tok.encode(x.flatten(0, 1)).unflatten(0, x.shape[:2])  # noqa: E731
     with torch.no_grad():
         for s in range(0, len(idx), 8):
             b = collate_dicts([chunks[i] for i in idx[s:s + 8]])
             B = len(b["traj"])
             ctx, x0, fut = enc(b["context"]), enc(b["targets"]), tok.encode(b["future"])
-            t = torch.randint(0, diffusion.num_timesteps, (B,), generator=g)
-            noise = torch.randn(x0.shape, generator=g)
-            with_anchor = lambda xt, tt: acdit(xt, tt, b["actions"], b["rel_t"], ctx, future=fut,  # noqa: E731
-                                               actions_inv=b["actions_inv"], rel_t_future=b["rel_t_future"],
-                                               mask_past=b["mask_past"], mask_future=b["mask_future"])
-            res["acdit (anchor + masks)"].append(diffusion.training_losses(with_anchor, x0, t, noise)["mse"])
-            no_anchor = lambda xt, tt: acdit(xt, tt, b["actions"], b["rel_t"], ctx)  # noqa: E731
-            res["acdit (no future anchor)"].append(diffusion.training_losses(no_anchor, x0, t, noise)["mse"])
             K = x0.shape[1]
+            t = torch.randint(lo, hi, (B,), generator=g)
+            noise = torch.randn(x0.shape, generator=g)
+            x_t = diffusion.q_sample(x0, t, noise)
+
+            def err(out, xt=x_t, tt=t):  # per sample and chunk position: MSE of the x0 estimate (B, K)
+                return ((diffusion.predict_x0(out.float(), xt, tt) - x0) ** 2).flatten(2).mean(2)
+
+            def ac(future, **kw):
+                return acdit(x_t, t, b["actions"], b["rel_t"], ctx, future=future, **kw)
+
+            full = dict(actions_inv=b["actions_inv"], rel_t_future=b["rel_t_future"],
+                        mask_past=b["mask_past"], mask_future=b["mask_future"])
+            res["acdit (anchor + masks)"].append(err(ac(fut, **full)))
+            res["acdit (swapped anchor)"].append(err(ac(torch.roll(fut, 1, 0), **full)))  # another sample's
+            res["acdit (no future anchor)"].append(err(ac(None)))
             for path, m in cdits.items():
-                one_shot = lambda xt, tt, m=m: m(xt, tt, b["actions"].flatten(0, 1), ctx.repeat_interleave(K, 0),  # noqa: E731
-                                                 b["rel_t"].flatten(0, 1))
-                mse = diffusion.training_losses(one_shot, x0.flatten(0, 1), t.repeat_interleave(K),
-                                                noise.flatten(0, 1))["mse"]
-                res[path].append(mse.view(B, K).mean(1))
-    res = {name: torch.cat(v) for name, v in res.items()}
+                flat_t = t.repeat_interleave(K)
+                out = m(x_t.flatten(0, 1), flat_t, b["actions"].flatten(0, 1), ctx.repeat_interleave(K, 0),
+                        b["rel_t"].flatten(0, 1))
+                x0_hat = diffusion.predict_x0(out.float(), x_t.flatten(0, 1), flat_t).unflatten(0, (B, K))
+                res[path].append(((x0_hat - x0) ** 2).flatten(2).mean(2))
+            last = ctx[:, -1:].expand_as(x0)
+            w = (torch.arange(1, K + 1, dtype=x0.dtype) / (K + 1)).view(1, K, 1, 1, 1)
+            res["copy last context frame"].append(((last - x0) ** 2).flatten(2).mean(2))
+            res["linear blend last frame -> anchor"].append((((1 - w) * last + w * fut[:, None] - x0) ** 2).flatten(2).mean(2))
+    res = {name: torch.cat(v) for name, v in res.items()}  # (n, K)
+    print(f"x0-MSE at t in [{lo}, {hi}) on {len(idx)} held-out chunks, per chunk position 1..K and overall:")
     for name, v in res.items():
-        print(f"{name:60s} {diffusion.prediction}-MSE {v.mean():.4f} +- {v.std() / len(v) ** 0.5:.4f} (n={len(v)})")
-    # Paired over the same samples, x_t and noise: the part of the error the anchor removes.
-    d = res["acdit (no future anchor)"] - res["acdit (anchor + masks)"]
-    print(f"{'paired: no-anchor minus anchor':60s} {d.mean():.4f} +- {d.std() / len(d) ** 0.5:.4f} "
-          f"({(d.mean() / res['acdit (no future anchor)'].mean()):.1%} of the no-anchor error)")
+        per = " ".join(f"{x:.4f}" for x in v.mean(0).tolist())
+        print(f"{name:60s} {v.mean():.4f}  (positions: {per})")
+    from drnwm.eval.stats import paired_difference
+
+    ref = res["acdit (anchor + masks)"].numpy()
+    for other in ("acdit (no future anchor)", "acdit (swapped anchor)", "linear blend last frame -> anchor"):
+        pd = paired_difference(res[other].numpy().mean(1), ref.mean(1), lower_is_better=True)
+        print(f"paired: {other} minus anchor: {pd['diff']:+.4f} [{pd['ci_low']:+.4f}, {pd['ci_high']:+.4f}] "
+              f"({pd['diff'] / max(pd['a_mean'], 1e-12):+.1%} of its error; anchor better in "
+              f"{1 - pd['win_rate']:.0%} of chunks)")
     return res
 
 

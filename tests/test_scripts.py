@@ -28,4 +28,4 @@ def test_anchor_use_script_runs(tmp_path, monkeypatch, capsys):
                                       "--cdit", str(tmp_path / "cdit"), "--samples", "4"])
     runpy.run_path(str(ROOT / "scripts" / "anchor_use.py"), run_name="__main__")
     out = capsys.readouterr().out
-    assert "acdit (no future anchor)" in out and "paired: no-anchor minus anchor" in out
+    assert "acdit (swapped anchor)" in out and "paired: acdit (no future anchor) minus anchor" in out
