@@ -426,11 +426,16 @@ def _absurd_poses(root: Path, names: list[str], length: int) -> None:
         (root / name / "traj_data.pkl").write_bytes(pickle.dumps({"position": pos, "yaw": np.zeros(length)}))
 
 
+def _two_trajectory_root(tmp_path: Path, name: str, length: int) -> Path:
+    """A tiny 16 px dataset of traj_0, traj_1 (both in the train split)."""
+    root = tmp_path / name
+    make_tiny_dataset(root, n_traj=2, length=length, size=(16, 16), splits={"train": ["traj_0", "traj_1"]})
+    return root
+
+
 @pytest.fixture()
 def train_root(tmp_path):
-    root = tmp_path / "train_ds"
-    make_tiny_dataset(root, n_traj=2, length=20, size=(16, 16), splits={"train": ["traj_0", "traj_1"]})
-    return root
+    return _two_trajectory_root(tmp_path, "train_ds", 20)
 
 
 def test_absurd_poses_stop_training_with_a_clear_error(train_root, tmp_path):
@@ -773,9 +778,7 @@ def _mask_cache(root: Path, out: Path, chunk: int = 3):
 
 @pytest.fixture()
 def mask_root(tmp_path):
-    root = tmp_path / "mask_ds"
-    make_tiny_dataset(root, n_traj=2, length=10, size=(16, 16), splits={"train": ["traj_0", "traj_1"]})
-    return root
+    return _two_trajectory_root(tmp_path, "mask_ds", 10)
 
 
 def test_mask_cache_chunk_change_rebuilds(mask_root, tmp_path):

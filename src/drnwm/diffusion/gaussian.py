@@ -145,7 +145,7 @@ class GaussianDiffusion:
         max_log = self._extract(torch.log(self.betas), t, x_t)
         frac = (v + 1) / 2
         log_variance = frac * max_log + (1 - frac) * min_log
-        pred_xstart = self._extract(self.sqrt_recip_alphas_cumprod, t, x_t) * x_t - self._extract(self.sqrt_recipm1_alphas_cumprod, t, x_t) * eps
+        pred_xstart = self.predict_x0_from_eps(x_t, t, eps)
         mean, _ = self.q_posterior(pred_xstart, x_t, t)
         return {"mean": mean, "log_variance": log_variance, "pred_xstart": pred_xstart, "eps": eps}
 
@@ -157,9 +157,10 @@ class GaussianDiffusion:
             return out
         if self.prediction == "v":
             return self._extract(self.sqrt_alphas_cumprod, t, x_t) * x_t - self._extract(self.sqrt_one_minus_alphas_cumprod, t, x_t) * out
-        return self._extract(self.sqrt_recip_alphas_cumprod, t, x_t) * x_t - self._extract(self.sqrt_recipm1_alphas_cumprod, t, x_t) * out
+        return self.predict_x0_from_eps(x_t, t, out)
 
     def predict_x0_from_eps(self, x_t, t, eps):
+        """x0 = (x_t - sqrt(1 - acp) eps) / sqrt(acp), in the schedule's exact float64 coefficients."""
         return self._extract(self.sqrt_recip_alphas_cumprod, t, x_t) * x_t - self._extract(self.sqrt_recipm1_alphas_cumprod, t, x_t) * eps
 
     def _direct_losses(self, out, x0, x_t, t, noise) -> dict[str, torch.Tensor]:

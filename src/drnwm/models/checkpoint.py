@@ -73,7 +73,7 @@ def _global_refused(text: str) -> str | None:
 
 
 def _torch_reason(text: str) -> str:
-    """torch's load error without its advice to retry with weights_only=False (never do that)."""
+    """torch's load error without its advice to retry with the unrestricted unpickler (never do that)."""
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
     lines = [ln for ln in lines if not ln.startswith(("Weights only load failed", "Check the documentation"))
              and "weights_only" not in ln]
