@@ -63,8 +63,8 @@ class ModelConfig:
 
 @dataclass
 class TokenizerConfig:
-    name: str = "pixel"               # pixel | sd-vae
-    path: str | None = None           # sd-vae: local diffusers folder
+    name: str = "pixel"               # pixel | sd-vae | autoencoder
+    path: str | None = None           # sd-vae / autoencoder: local diffusers AutoencoderKL folder
     space_to_depth: int = 1           # pixel: fold s x s pixels into channels
     sample: bool = True               # encode with latent_dist.sample() (NWM) rather than the mean
 
@@ -141,6 +141,7 @@ class RecipeConfig:
     chunk_fraction: float = 0.5       # share of chunk samples in the mixture (rest: anchor samples)
     max_jump: int = 64                # anchor samples: the target k in [1, max_jump] frames ahead
     anchor_interval: int = 4          # chunk samples: the future anchor sits K + 1 frames ahead
+    fa_init: str = "scratch"          # acdit: future cross-attention from scratch (the paper) | past (a copy of PA)
 
 
 @dataclass
@@ -327,7 +328,9 @@ def check_values(cfg: Config) -> None:
     _need(t.threads >= 0, f"train.threads must be >= 0, got {t.threads}")
     _need(bool(t.out_dir), "train.out_dir must not be empty")
     _need(cfg.diffusion.num_timesteps >= 2, "diffusion.num_timesteps must be >= 2")
-    _need(cfg.tokenizer.name in ("pixel", "sd-vae"), f"tokenizer.name must be pixel or sd-vae, got {cfg.tokenizer.name!r}")
+    _need(cfg.tokenizer.name in ("pixel", "sd-vae", "autoencoder"),
+          f"tokenizer.name must be pixel, sd-vae or autoencoder, got {cfg.tokenizer.name!r}")
+    _need(cfg.recipe.fa_init in ("scratch", "past"), f"recipe.fa_init must be scratch or past, got {cfg.recipe.fa_init!r}")
     _need(cfg.tokenizer.space_to_depth >= 1, "tokenizer.space_to_depth must be >= 1")
     _need(cfg.diffusion.prediction in ("eps", "x0", "v"),
           f"diffusion.prediction must be eps, x0 or v, got {cfg.diffusion.prediction!r}")
@@ -364,6 +367,10 @@ def validate_paths(cfg: Config) -> None:
         _need(cfg.tokenizer.path is not None and Path(cfg.tokenizer.path).is_dir(),
               f"tokenizer.path {cfg.tokenizer.path} is not a folder: download stabilityai/sd-vae-ft-ema "
               "(diffusers format) on a machine with network access and set tokenizer.path=DIR")
+    if cfg.tokenizer.name == "autoencoder":
+        _need(cfg.tokenizer.path is not None and (Path(cfg.tokenizer.path) / "config.json").is_file(),
+              f"tokenizer.path {cfg.tokenizer.path} holds no autoencoder (config.json): train one with "
+              "`drnwm tokenizer train --data DIR --out FOLDER` and set tokenizer.path=FOLDER")
     if cfg.recipe.name == "acdit":
         _need(cfg.recipe.init is not None,
               "recipe.init is not set: AC-DiT fine-tunes a CDiT (an NWM .pth.tar, a from_pretrained folder "
