@@ -9,7 +9,7 @@ ED / SE per pair live in `drnwm.eval.geometric` (geometry module); the synthetic
 ground-truth reprojection error in `drnwm.eval.drift`.
 """
 
-from drnwm.eval.perceptual import (DreamSimMetric, InceptionFeatures, LPIPSMetric, Unavailable, feature_distance,
+from drnwm.metrics.perceptual import (DreamSimMetric, InceptionFeatures, LPIPSMetric, Unavailable, feature_distance,
                                    frechet_distance, kernel_inception_distance, map_distance, psnr, ssim, try_build)
 from drnwm.eval.stats import paired_difference, win_rate
 

@@ -1,8 +1,8 @@
 """Goal costs: `cost(pred (B, 3, H, W), goal (B|1, 3, H, W)) -> (B,)`, lower is better.
 
-- `lpips`: the paper's and NWM's cost (AlexNet LPIPS), through `drnwm.eval.perceptual.LPIPSMetric`
+- `lpips`: the paper's and NWM's cost (AlexNet LPIPS), through `drnwm.metrics.perceptual.LPIPSMetric`
   with the backbone from a local file (MissingWeightsError otherwise).
-- `dreamsim`: optional, `drnwm.eval.perceptual.DreamSimMetric` (package + local weights).
+- `dreamsim`: optional, `drnwm.metrics.perceptual.DreamSimMetric` (package + local weights).
 - `pixel`: mean squared error in [-1, 1] pixels (no weights; for offline runs and tests).
 - `latent`: MSE between tokenizer latents (no weights beyond the tokenizer).
 """
@@ -45,12 +45,12 @@ def make_cost(name: str, *, lpips_backbone: str | None = None, dreamsim_dir: str
             tokenizer = build_tokenizer({"name": "pixel", "space_to_depth": 1})
         return LatentMSE(tokenizer)
     if name == "lpips":
-        from drnwm.eval.perceptual import LPIPSMetric
+        from drnwm.metrics.perceptual import LPIPSMetric
 
         metric = LPIPSMetric(lpips_backbone, device=device)
         return lambda p, g: metric(p, g.expand_as(p))
     if name == "dreamsim":
-        from drnwm.eval.perceptual import DreamSimMetric
+        from drnwm.metrics.perceptual import DreamSimMetric
 
         kwargs = {"weights_dir": dreamsim_dir} if dreamsim_dir else {}
         metric = DreamSimMetric(**kwargs, device=device)
