@@ -27,7 +27,7 @@ def _run(args):
 @pytest.mark.parametrize("mode", ["ar", "anchor"])
 def test_rollout_cli_oracle_writes_everything(dataset, tmp_path, mode):
     out = tmp_path / "out"
-    _run(["rollout", "--oracle", "--data", str(dataset), "--case", "0", "--horizon", "16s", "--mode", mode,
+    _run(["rollout", "--checkpoint", "oracle", "--data", str(dataset), "--case", "0", "--horizon", "16s", "--mode", mode,
           "--out", str(out), "--schedule-out", str(tmp_path / "s.json")])
     assert len(list((out / "frames").glob("*.png"))) == 64
     assert (out / "rollout.gif").stat().st_size > 0 and (out / "strip.png").stat().st_size > 0
@@ -59,7 +59,7 @@ def test_rollout_cli_needs_one_world_model(dataset, tmp_path):
 
 def test_plan_cli_oracle(dataset, tmp_path):
     out = tmp_path / "plan"
-    _run(["plan", "--oracle", "--data", str(dataset), "--cases", "0", "--planner", "cem", "--cost", "pixel",
+    _run(["plan", "--checkpoint", "oracle", "--data", str(dataset), "--case", "0", "--planner", "cem", "--cost", "pixel",
           "--iterations", "1", "--out", str(out)])
     summary = json.loads((out / "summary.json").read_text())
     assert {"ate_m", "fde_m", "rpe_m", "ate_wp"} <= set(summary["planned"])
@@ -70,7 +70,7 @@ def test_plan_cli_oracle(dataset, tmp_path):
     assert plan["fde_m"] < 1.5 and plan["fde_m"] < 0.6 * rand["fde_m"]
     assert plan["ate_m"] < 1.3 and plan["ate_m"] < rand["ate_m"] and plan["rpe_m"] < rand["rpe_m"]
     assert (out / "trajectories.png").is_file() and (out / "case_0000.json").is_file()
-    _run(["plan", "--oracle", "--data", str(dataset), "--cases", "0", "--planner", "rank", "--cost", "pixel",
+    _run(["plan", "--checkpoint", "oracle", "--data", str(dataset), "--case", "0", "--planner", "rank", "--cost", "pixel",
           "--out", str(tmp_path / "rank")])
     ranked = json.loads((tmp_path / "rank" / "summary.json").read_text())
     print(f"plan (oracle, rank): ATE {ranked['planned']['ate_m']:.3f} FDE {ranked['planned']['fde_m']:.3f} m; "

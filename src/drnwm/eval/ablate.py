@@ -2,7 +2,7 @@
 (AC-DiT components: future anchor / epipolar mask / chunk attention, at several anchor intervals).
 
 At this scale the components are switched off at INFERENCE on one trained AC-DiT (its config
-flags; `drnwm.eval.runner.apply_switches`); the paper's variants may have been trained separately.
+flags; `drnwm.rollout.factory.load_world_model(use_future=, use_mask=, use_chunk_attn=)`); the paper's variants may have been trained separately.
 Table 6 reads the Sampson error at the first horizon (1 s) for each interval Int. = frames between
 anchors (I - 1 with anchor interval I frames: Int. 3 / 2 / 1 = I 4 / 3 / 2) and averages LPIPS /
 FID over every horizon at the default interval, as the paper's numbers do (its Int. = 3 row equals
@@ -23,11 +23,13 @@ VARIANTS = [(False, False, False), (True, True, False), (False, True, True), (Tr
 def run_ablation(checkpoint: str, data: str, out: str | Path, *, tables=("5", "6"), cases: int | None = None,
                  seeds=(0, 1, 2), steps: int = 50, sampler: str = "ddim", horizons=(1, 2, 4, 8, 16),
                  intervals=(4, 3, 2), default_interval: int = 4, lpips_backbone: str | None = None,
-                 metrics: MetricSet | None = None, device: str = "cpu", progress: bool = True) -> dict:
+                 metrics: MetricSet | None = None, device: str = "cpu", progress: bool = True,
+                 vae_path: str | None = None) -> dict:
     out = Path(out)
     metrics = metrics or MetricSet(lpips_backbone, device=device)
     common = dict(checkpoint=str(checkpoint), data=str(data), cases=cases, seeds=list(seeds), steps=steps,
-                  sampler=sampler, protocols=["rollout"], device=device, progress=progress, n_strips=2)
+                  sampler=sampler, protocols=["rollout"], device=device, progress=progress, n_strips=2,
+                  vae_path=vae_path)
     extra: list[Table] = []
     runs5 = []
     if "5" in tables:

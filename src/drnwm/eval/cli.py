@@ -8,7 +8,7 @@ from typing import List, Optional
 import typer
 
 from drnwm.errors import ConfigError
-from drnwm.rollout.cli import COMPILE_HELP, FAST_HELP
+from drnwm.rollout import factory as F
 
 
 def parse_list(text: str, kind=float) -> list:
@@ -29,18 +29,18 @@ def register(app: typer.Typer) -> None:
     @app.callback(invoke_without_command=True)
     def eval_cmd(
         ctx: typer.Context,
-        checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="checkpoint folder (model.safetensors + config.json), 'oracle' or 'copy-last'"),
+        checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=F.CHECKPOINT_HELP),
         data: Optional[Path] = typer.Option(None, "--data", help="dataset folder (GNM layout)"),
         protocol: str = typer.Option("rollout", "--protocol", help="time | rollout | planning | all (comma-separated ok)"),
-        mode: str = typer.Option("ar", "--mode", help="ar (NWM autoregressive) | anchor (DR-NWM anchor-guided)"),
+        mode: str = typer.Option(F.DEFAULT_MODE, "--mode", help=F.MODE_HELP),
         out: Optional[Path] = typer.Option(None, "--out", help="output folder (results.json, tables, plots, report)"),
-        cases: Optional[int] = typer.Option(None, "--cases", help="use the first N cases of the index"),
+        cases: Optional[int] = typer.Option(None, "--cases", help=F.CASES_HELP),
         seeds: str = typer.Option("0,1,2", "--seeds", help="sampling seeds, e.g. 0,1,2"),
-        steps: int = typer.Option(50, "--steps", help="sampler steps"),
-        sampler: str = typer.Option("ddim", "--sampler", help="ddim | ddpm"),
+        steps: int = typer.Option(50, "--steps", help=F.STEPS_HELP),
+        sampler: str = typer.Option("ddim", "--sampler", help=F.SAMPLER_HELP),
         horizons: str = typer.Option("1,2,4,8,16", "--horizons", help="horizons in seconds"),
         interval: int = typer.Option(4, "--interval", help="anchor interval in frames (anchor mode)"),
-        chunk_context: str = typer.Option("rolling", "--chunk-context", help="rolling (paper) | anchors"),
+        chunk_context: str = typer.Option("rolling", "--chunk-context", help=F.CHUNK_CONTEXT_HELP),
         name: Optional[str] = typer.Option(None, "--name", help="method name in tables"),
         lpips_backbone: Optional[str] = typer.Option(None, "--lpips-backbone", help="AlexNet weights file (else $DRNWM_LPIPS_BACKBONE)"),
         dreamsim_dir: Optional[str] = typer.Option(None, "--dreamsim-dir", help="DreamSim weights folder (else $DRNWM_DREAMSIM_DIR)"),
@@ -51,9 +51,10 @@ def register(app: typer.Typer) -> None:
                                             "model's tokenizer, with paired 95% CIs and win rates vs copy-last"),
         flow: bool = typer.Option(True, "--flow/--no-flow", help="flow EPE vs the exact flow (synthetic world)"),
         bootstrap: int = typer.Option(2000, "--bootstrap", help="paired bootstrap resamples"),
-        device: str = typer.Option("cpu", "--device"),
-        fast: bool = typer.Option(False, "--fast", help=FAST_HELP),
-        compile: bool = typer.Option(False, "--compile", help=COMPILE_HELP),
+        vae_path: Optional[Path] = typer.Option(None, "--vae-path", help=F.VAE_HELP),
+        device: str = typer.Option("cpu", "--device", help=F.DEVICE_HELP),
+        fast: bool = typer.Option(False, "--fast", help=F.FAST_HELP),
+        compile: bool = typer.Option(False, "--compile", help=F.COMPILE_HELP),
     ) -> None:
         """Evaluate a world model on NWM's protocols; write results.json and a report."""
         if ctx.invoked_subcommand is not None:
@@ -68,7 +69,7 @@ def register(app: typer.Typer) -> None:
                          horizons=parse_list(horizons), interval=interval, chunk_context=chunk_context, name=name,
                          lpips_backbone=lpips_backbone, dreamsim_dir=dreamsim_dir, fid=fid, geometric=geometric,
                          baselines=baselines, flow=flow, bootstrap=bootstrap, device=device, fast=fast,
-                         compile=compile)
+                         compile=compile, vae_path=None if vae_path is None else str(vae_path))
         res = run_eval(cfg)
         rep = build_report([res], out / "report", title=f"drnwm eval: {res['name']}")
         typer.echo(f"results: {out / 'results.json'}\nreport:  {rep['html']}")
@@ -78,7 +79,7 @@ def register(app: typer.Typer) -> None:
         runs: List[Path] = typer.Argument(..., help="run folders (or results.json files); the first is the baseline"),
         out: Path = typer.Option(..., "--out", help="report folder"),
         names: Optional[str] = typer.Option(None, "--names", help="comma-separated names overriding the runs'"),
-        title: str = typer.Option("drnwm comparison", "--title"),
+        title: str = typer.Option("drnwm comparison", "--title", help="report title"),
         table5: bool = typer.Option(False, "--table5", help="also lay the runs out as Table 5 (AR vs anchor, same model)"),
     ) -> None:
         """Side-by-side tables (Gain (%) = last run vs the first; paired 95% CI and win rate when both were

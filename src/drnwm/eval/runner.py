@@ -32,11 +32,13 @@ from tqdm.auto import tqdm
 
 from drnwm.errors import ConfigError, DataError
 from drnwm.eval import drift
-from drnwm.eval.perceptual import (FID_MIN_SAMPLES, PSNR_CAP_DB, DreamSimMetric, InceptionFeatures, LPIPSMetric,
+from drnwm.metrics.perceptual import (FID_MIN_SAMPLES, PSNR_CAP_DB, DreamSimMetric, InceptionFeatures, LPIPSMetric,
                                    Unavailable, feature_distance, frechet_distance, kernel_inception_distance,
                                    map_distance, psnr, ssim, try_build)
 from drnwm.eval.results import METRICS, SCHEMA, aggregate, save_results, unavailable
 from drnwm.eval.stats import N_RESAMPLES, paired_difference
+from drnwm.rollout.factory import DEFAULT_MODE, CopyLastWorldModel  # noqa: F401 - CopyLastWorldModel: old imports
+from drnwm.rollout.factory import load_world_model as load_any
 
 PROTOCOL_INDEX = {"rollout": "rollout", "time": "time", "planning": "navigation_eval"}
 
@@ -47,7 +49,7 @@ class EvalConfig:
     data: str
     out: str
     protocols: list[str] = field(default_factory=lambda: ["rollout"])
-    mode: str = "ar"
+    mode: str = DEFAULT_MODE
     cases: int | None = None
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     steps: int = 50
@@ -69,6 +71,7 @@ class EvalConfig:
     max_batch: int | None = None
     fast: bool = False     # bf16 fast inference path (drnwm.inference)
     compile: bool = False  # fast path + torch.compile
+    vae_path: str | None = None  # local SD-VAE folder for an sd-vae checkpoint (overrides its config's path)
     # AC-DiT component switches at inference (Table 6); None = as trained.
     use_future: bool | None = None
     use_mask: bool | None = None
@@ -167,69 +170,13 @@ def ensure_index(root: Path, protocol: str, n: int | None, seed: int = 0) -> Pat
     return path
 
 
-class CopyLastWorldModel:
-    """Trivial baseline: every predicted frame is the last conditioning frame (no motion at all).
-    A learned model that scores worse than this has not learned to predict yet."""
-
-    supports_future = False
-    max_batch = None
-
-    def __init__(self, image_size):
-        self.image_size = tuple(image_size)
-        self.notes = ["copy-last: every prediction = the last conditioning frame"]
-
-    def generate(self, requests, generator=None):
-        return [r.context[-1:].expand(r.num_targets, *r.context.shape[1:]).clone() for r in requests]
-
-
-def load_world_model(cfg: EvalConfig, dataset, camera):
-    """The world model named by cfg.checkpoint ('oracle', 'copy-last' or a checkpoint folder)."""
-    if cfg.checkpoint == "copy-last":
-        return CopyLastWorldModel((dataset.image_size, dataset.image_size))
-    if cfg.checkpoint == "oracle":
-        from drnwm.rollout.oracle import OracleWorldModel
-
-        return OracleWorldModel.from_dir(dataset.root, dataset.image_size)
-    from drnwm.rollout.model import ModelWorldModel
-
-    path = Path(cfg.checkpoint)
-    wm = ModelWorldModel.from_pretrained(path, sampler=cfg.sampler, steps=cfg.steps, device=cfg.device,
-                                         spacing=dataset.config.metric_waypoint_spacing, camera=camera,
-                                         image_size=dataset.image_size, max_batch=cfg.max_batch,
-                                         use_masks=cfg.use_mask, fast=cfg.fast, compile=cfg.compile)
-    apply_switches(wm, cfg)
-    return wm
-
-
-def apply_switches(wm, cfg: EvalConfig) -> None:
-    """Inference-time component switches of an AC-DiT (Table 6 ablation), applied to the model's
-    (frozen) ACDiTConfig and to the world model's own flags."""
-    import dataclasses
-
-    if not getattr(wm, "is_acdit", False):
-        if any(v is not None for v in (cfg.use_future, cfg.use_chunk_attn)):
-            wm.notes.append("component switches ignored: the model is a CDiT")
-        return
-    ac = wm.model.ac_cfg
-    ac = dataclasses.replace(
-        ac, use_future=ac.use_future if cfg.use_future is None else (ac.use_future and cfg.use_future),
-        use_mask=ac.use_mask if cfg.use_mask is None else (ac.use_mask and cfg.use_mask),
-        use_chunk_attn=ac.use_chunk_attn if cfg.use_chunk_attn is None else (ac.use_chunk_attn and cfg.use_chunk_attn))
-    wm.model.ac_cfg = ac
-    wm.supports_future = bool(ac.use_future)
-    # The world model reads its mask flag from the model's config at construction; set it from the
-    # AC-DiT config here so "as trained" really uses the masks when a camera is known.
-    masks_ok = wm.camera is not None
-    try:
-        from drnwm.masks import build_triplet_masks  # noqa: F401
-    except ImportError:
-        masks_ok = False
-    wm.use_masks = bool(ac.use_mask and ac.use_future and masks_ok)
-    for flag, label in ((ac.use_future, "future anchor"), (ac.use_mask, "epipolar masks"),
-                        (ac.use_chunk_attn, "chunk attention")):
-        if not flag:
-            wm.notes.append(f"ablation: {label} off")
-    wm.notes.append(f"AC-DiT at inference: future={ac.use_future}, masks={wm.use_masks}, chunk={ac.use_chunk_attn}")
+def load_world_model(cfg: EvalConfig, dataset, camera=None):
+    """The world model named by cfg.checkpoint ('oracle', 'copy-last' or a checkpoint folder), with
+    cfg's AC-DiT switches: `drnwm.rollout.factory.load_world_model` (the one factory).
+    `camera` is the dataset's (kept for old callers)."""
+    return load_any(cfg.checkpoint, dataset, sampler=cfg.sampler, steps=cfg.steps, device=cfg.device,
+                    max_batch=cfg.max_batch, fast=cfg.fast, compile=cfg.compile, vae_path=cfg.vae_path,
+                    use_future=cfg.use_future, use_mask=cfg.use_mask, use_chunk_attn=cfg.use_chunk_attn)
 
 
 def _to_u8(x: torch.Tensor) -> np.ndarray:
@@ -323,7 +270,8 @@ def _score_predictions(preds_per_seed: list[dict], cases, h_frames, h_secs, metr
 
                     matcher = SiftMatcher()
                 eds, ses, res = [], [], []
-                for c, p in zip(cases, pred):
+                for c, p in tqdm(list(zip(cases, pred)), desc=f"{tag} {hs:g} s: geometric metrics", unit="case",
+                                 disable=not cfg.progress, leave=False):
                     mt = drift.match_upscaled(matcher, c.context[-1], p)
                     e = drift.epipolar_errors(c.context[-1], p, c.pose_at(0), c.pose_at(hf), camera, matches=mt)
                     eds.append(e["ed"])
@@ -457,7 +405,12 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
     camera = dataset.camera
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    metrics = metrics or MetricSet(cfg.lpips_backbone, cfg.lpips_random, cfg.dreamsim_dir, cfg.fid, cfg.device)
+    say = tqdm.write if cfg.progress else (lambda _msg: None)
+    if metrics is None:
+        say("loading the metrics (LPIPS, DreamSim, FID Inception where available) ...")
+        metrics = MetricSet(cfg.lpips_backbone, cfg.lpips_random, cfg.dreamsim_dir, cfg.fid, cfg.device)
+    if world_model is None:
+        say(f"loading the world model {cfg.checkpoint} ...")
     wm = world_model or load_world_model(cfg, dataset, camera)
     gtg = _GroundTruthGeometry(root, camera)
     h_secs = [float(h) for h in cfg.horizons]
@@ -490,6 +443,7 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
         for seed in tqdm(cfg.seeds, desc=f"{name}: {protocol}", disable=not cfg.progress, unit="seed"):
             torch.manual_seed(seed)
             per_seed.append(rollout_batch(wm, cases, sched, seed=seed, generator=torch.Generator().manual_seed(seed)))
+        say(f"{protocol}: scoring {len(cases)} cases x {len(cfg.seeds)} seeds at {len(h_frames)} horizons ...")
         scored = _score_predictions(_predictions(per_seed, h_frames), cases, h_frames, h_secs, metrics, gtg, camera,
                                     cfg, protocol)
         section = {"perceptual": scored["perceptual"], "geometric": scored["geometric"], "n_cases": len(cases),
@@ -532,16 +486,16 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
 
 def _run_planning(cfg: EvalConfig, dataset, wm, metrics: MetricSet) -> dict:
     """CEM planning (drnwm.planning, the paper's preset: 32 samples, 4 s) towards each
-    navigation_eval case's goal image; ATE / FDE / RPE in metres against the recorded path, and
-    LPIPS between the plan's predicted final frame and the goal. Cost: LPIPS when its backbone is
-    available, else pixel MSE (noted)."""
+    navigation_eval case's goal image, through `drnwm.planning.evaluate` (the loop `drnwm plan`
+    runs); ATE / FDE / RPE in metres against the recorded path, and LPIPS between the plan's
+    predicted final frame and the goal. Cost: LPIPS when its backbone is available, else pixel
+    MSE (noted)."""
     import dataclasses
 
-    from drnwm.planning.cem import PRESETS, cem_plan, get_prior
+    from drnwm.planning.cem import PRESETS, get_prior
     from drnwm.planning.costs import pixel_mse
-    from drnwm.planning.metrics import trajectory_metrics
+    from drnwm.planning.evaluate import evaluate_planning
     from drnwm.rollout.cases import load_cases
-    from drnwm.rollout.rollout import rollout_batch
 
     ensure_index(dataset.root, "planning", cfg.cases)
     base = dataclasses.replace(PRESETS["paper"], rollout=cfg.mode)
@@ -550,33 +504,23 @@ def _run_planning(cfg: EvalConfig, dataset, wm, metrics: MetricSet) -> dict:
     if cfg.cases is not None:
         cases = cases[:cfg.cases]
     lp = metrics.lpips
-    cost = (lambda p, g: lp(p, g.expand_as(p))) if not isinstance(lp, Unavailable) else pixel_mse
+    has_lpips = not isinstance(lp, Unavailable)
+    cost = (lambda p, g: lp(p, g.expand_as(p))) if has_lpips else pixel_mse
     prior = get_prior(dataset.config.name, dataset)
     per_seed = {"ate": [], "fde": [], "rpe": [], "lpips": []}
-    for seed in tqdm(cfg.seeds, desc="planning", disable=not cfg.progress, unit="seed"):
-        pc = dataclasses.replace(base, seed=seed)
-        rows = []
-        for case in cases:
-            goal = case.gt_frames[-1]
-            plan = cem_plan(wm, case, goal, cost, prior, spacing, pc)
-            tm = trajectory_metrics(plan.poses, case.future_poses, spacing)
-            row = {"ate": tm["ate_m"], "fde": tm["fde_m"], "rpe": tm.get("rpe_m", math.nan)}
-            if not isinstance(lp, Unavailable):
-                from dataclasses import replace
-
-                from drnwm.planning.cem import candidate_schedule
-
-                sched = candidate_schedule(pc.rollout, pc.horizon, case.num_context)
-                res = rollout_batch(wm, [replace(case, future_poses=plan.poses, gt_frames=None)], sched, seed=seed)[0]
-                row["lpips"] = float(lp(res.frame(pc.horizon)[None], goal[None])[0])
-            rows.append(row)
-        for k in per_seed:
-            vals = [r[k] for r in rows if k in r]
+    for seed in cfg.seeds:
+        rows = evaluate_planning(wm, cases, cost, prior, spacing, dataclasses.replace(base, seed=seed),
+                                 final_cost=lp if has_lpips else None, progress=cfg.progress,
+                                 desc=f"planning (seed {seed})")
+        values = {"ate": [r["planned"]["ate_m"] for r in rows], "fde": [r["planned"]["fde_m"] for r in rows],
+                  "rpe": [r["planned"].get("rpe_m", math.nan) for r in rows],
+                  "lpips": [r["final_cost"] for r in rows if "final_cost" in r]}
+        for k, vals in values.items():
             if vals:
                 per_seed[k].append(float(np.nanmean(vals)))
     out = {k: aggregate(v, len(cases)) for k, v in per_seed.items() if v}
     if "lpips" not in out:
         out["lpips"] = unavailable(metrics.unavailable().get("lpips", "not computed"))
-    out["cost"] = "lpips" if not isinstance(lp, Unavailable) else "pixel_mse (LPIPS unavailable)"
+    out["cost"] = "lpips" if has_lpips else "pixel_mse (LPIPS unavailable)"
     out["units"] = "metres"
     return out

@@ -2,26 +2,53 @@
 
 from __future__ import annotations
 
+import io
 import json
+import sys
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
 from drnwm.errors import ConfigError
-from drnwm.rollout.cli import COMPILE_HELP, FAST_HELP
+from drnwm.rollout import factory as F
+
+DEFAULT_CASES = 5  # cases planned when neither --case nor --cases is given
 
 
-def _parse_cases(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if "-" in part:
-            a, b = part.split("-")
-            out += list(range(int(a), int(b) + 1))
-        elif part:
-            out.append(int(part))
-    return out
+def select_cases(case: list[int] | None, cases: str | None) -> list[int] | int | None:
+    """The cases a command names: `--case N` (repeatable) = those case numbers; `--cases N` = how
+    many (the first N). The old `--cases 0-4` / `--cases 0,3,7` list of case numbers still works,
+    with a deprecation note. -> a list of case numbers, a count, or None (the default count)."""
+    if case and cases is not None:
+        raise ConfigError("give --case N (case numbers) or --cases N (how many), not both")
+    if case:
+        return list(case)
+    if cases is None:
+        return None
+    text = cases.strip()
+    if "-" in text or "," in text:
+        out: list[int] = []
+        try:
+            for part in text.split(","):
+                part = part.strip()
+                if "-" in part:
+                    a, b = part.split("-")
+                    out += list(range(int(a), int(b) + 1))
+                elif part:
+                    out.append(int(part))
+        except ValueError:
+            raise ConfigError(f"--cases {cases!r}: expected how many cases (a number)") from None
+        print(f"note: --cases {text} (a list of case numbers) is deprecated: --cases is how many cases; "
+              f"name case numbers with --case N (repeatable)", file=sys.stderr)
+        return out
+    try:
+        n = int(text)
+    except ValueError:
+        raise ConfigError(f"--cases {cases!r}: expected how many cases (a number)") from None
+    if n < 1:
+        raise ConfigError(f"--cases is how many cases (>= 1), got {n}; for case number {n} use --case {n}")
+    return n
 
 
 def plot_plans(path: Path, rows: list[dict]) -> None:
@@ -31,7 +58,6 @@ def plot_plans(path: Path, rows: list[dict]) -> None:
     import matplotlib.pyplot as plt
 
     from drnwm.utils.io import atomic_write_bytes
-    import io
 
     n = len(rows)
     fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.2), squeeze=False)
@@ -55,9 +81,11 @@ def register(app: typer.Typer) -> None:
     def plan_cmd(
         data: Path = typer.Option(..., "--data", help="dataset folder (GNM layout)"),
         out: Path = typer.Option(..., "--out", help="output folder"),
-        checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="save_pretrained folder"),
-        oracle: bool = typer.Option(False, "--oracle", help="render ground truth (synthetic world)"),
-        cases: str = typer.Option("0-4", "--cases", help="case numbers: '0-4' or '0,3,7'"),
+        checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=F.CHECKPOINT_HELP),
+        oracle: bool = typer.Option(False, "--oracle", help=F.ORACLE_HELP, hidden=True),
+        case: Optional[List[int]] = typer.Option(None, "--case", help=F.CASE_HELP + " (navigation index); repeatable"),
+        cases: Optional[str] = typer.Option(None, "--cases", help="how many cases: the first N of the navigation "
+                                            f"index (default {DEFAULT_CASES})"),
         planner: str = typer.Option("cem", "--planner", help="cem | rank"),
         preset: str = typer.Option("paper", "--preset", help="paper (32 samples, 4 s) | nwm (120, top-5, 2 s)"),
         iterations: Optional[int] = typer.Option(None, "--iterations", help="CEM iterations (default preset's)"),
@@ -65,74 +93,58 @@ def register(app: typer.Typer) -> None:
         lpips_backbone: Optional[str] = typer.Option(None, "--lpips-backbone", help="AlexNet backbone file"),
         candidates: Optional[Path] = typer.Option(None, "--candidates",
                                                   help="rank: JSON {case: [[[x, y, yaw], ...], ...]} in the start frame"),
-        rollout_mode: str = typer.Option("final", "--rollout", help="final | ar | anchor (how candidates roll out)"),
-        sampler: str = typer.Option("ddim", "--sampler"),
-        steps: int = typer.Option(50, "--steps"),
-        seed: int = typer.Option(0, "--seed"),
-        device: str = typer.Option("cpu", "--device"),
-        split: str = typer.Option("test", "--split"),
-        fast: bool = typer.Option(False, "--fast", help=FAST_HELP),
-        compile: bool = typer.Option(False, "--compile", help=COMPILE_HELP),
+        mode: str = typer.Option(F.DEFAULT_MODE, "--mode", help="how candidates roll out before scoring: " + F.MODE_HELP
+                                 + " | final (one jump to the last frame: fastest)"),
+        rollout_mode: Optional[str] = typer.Option(None, "--rollout", hidden=True, help="deprecated spelling of --mode"),
+        vae_path: Optional[Path] = typer.Option(None, "--vae-path", help=F.VAE_HELP),
+        sampler: str = typer.Option("ddim", "--sampler", help=F.SAMPLER_HELP),
+        steps: int = typer.Option(50, "--steps", help=F.STEPS_HELP),
+        seed: int = typer.Option(0, "--seed", help="planning seed (CEM samples, noise, the random baseline)"),
+        device: str = typer.Option("cpu", "--device", help=F.DEVICE_HELP),
+        split: str = typer.Option("test", "--split", help=F.SPLIT_HELP),
+        fast: bool = typer.Option(False, "--fast", help=F.FAST_HELP),
+        compile: bool = typer.Option(False, "--compile", help=F.COMPILE_HELP),
     ) -> None:
         """Plan towards each case's goal image (the true frame at the horizon) and score the plans."""
         import dataclasses
 
-        import torch
-
         from drnwm.data.gnm import GNMDataset
-        from drnwm.geometry.se2 import se2_compose
-        from drnwm.planning.cem import PRESETS, cem_plan, get_prior, random_plan, rank_trajectories
+        from drnwm.planning.cem import PRESETS, get_prior
         from drnwm.planning.costs import make_cost
-        from drnwm.planning.metrics import trajectory_metrics
+        from drnwm.planning.evaluate import PLANNERS, evaluate_planning, summarize
         from drnwm.rollout.cases import load_cases
-        from drnwm.rollout.cli import build_world_model
         from drnwm.utils.io import atomic_write_json
 
-        if planner not in ("cem", "rank"):
+        spec = F.world_model_spec(checkpoint, oracle)
+        if rollout_mode is not None:
+            print("note: --rollout is deprecated; use --mode", file=sys.stderr)
+            mode = rollout_mode
+        F.check_mode(mode, extra=("final",))
+        if planner not in PLANNERS:
             raise ConfigError("--planner must be cem or rank")
         if preset not in PRESETS:
             raise ConfigError(f"--preset must be one of {sorted(PRESETS)}")
-        cfg = dataclasses.replace(PRESETS[preset], seed=seed, rollout=rollout_mode)
+        chosen = select_cases(case, cases)
+        cfg = dataclasses.replace(PRESETS[preset], seed=seed, rollout=mode)
         if iterations:
             cfg = dataclasses.replace(cfg, iterations=iterations)
         ds = GNMDataset(data)
         spacing = ds.config.metric_waypoint_spacing
-        wm = build_world_model(checkpoint, oracle, data, sampler=sampler, steps=steps, device=device, dataset=ds,
-                               fast=fast, compile=compile)
+        wm = F.load_world_model(spec, ds, sampler=sampler, steps=steps, device=device, fast=fast, compile=compile,
+                                vae_path=vae_path)
         cost_fn = make_cost(cost, lpips_backbone=lpips_backbone, tokenizer=getattr(wm, "tokenizer", None), device=device)
         prior = get_prior(ds.config.name, ds)
         props = json.loads(candidates.read_text()) if candidates else {}
-        rows = []
+        selected = load_cases(ds, cfg.horizon, chosen if isinstance(chosen, list) else None, ds.config.context_size,
+                              split, index="navigation_eval",
+                              limit=None if isinstance(chosen, list) else (chosen or DEFAULT_CASES))
         out.mkdir(parents=True, exist_ok=True)
-        for case in load_cases(ds, cfg.horizon, _parse_cases(cases), ds.config.context_size, split,
-                               index="navigation_eval"):
-            goal = case.gt_frames[-1]
-            if planner == "cem":
-                res = cem_plan(wm, case, goal, cost_fn, prior, spacing, cfg, progress=True)
-            else:
-                start = case.context_poses[-1]
-                if str(case.case_id) in props:
-                    rel = torch.tensor(props[str(case.case_id)], dtype=torch.float64)
-                    cand = se2_compose(start.expand_as(rel), rel)
-                else:  # no proposals given: samples from the prior stand in for NoMaD's
-                    cand = torch.stack([random_plan(case, prior, spacing, cfg, seed=seed * 1000 + s)
-                                        for s in range(cfg.num_samples)])
-                res = rank_trajectories(wm, case, cand, goal, cost_fn, rollout_mode, seed)
-            rnd = random_plan(case, prior, spacing, cfg, seed=seed + 12345 + case.case_id)
-            row = {"case": case.case_id, "traj": case.traj, "time": case.time, "cost": res.cost,
-                   "planned": trajectory_metrics(res.poses, case.future_poses, spacing),
-                   "random": trajectory_metrics(rnd, case.future_poses, spacing),
-                   "history": res.history,
-                   "trajectories": {"true": [case.context_poses[-1].tolist()] + case.future_poses.tolist(),
-                                    "planned": [case.context_poses[-1].tolist()] + res.poses.tolist(),
-                                    "random": [case.context_poses[-1].tolist()] + rnd.tolist()}}
-            atomic_write_json(out / f"case_{case.case_id:04d}.json", row)
-            rows.append(row)
-        keys = rows[0]["planned"].keys()
+        rows = evaluate_planning(wm, selected, cost_fn, prior, spacing, cfg, planner=planner, proposals=props,
+                                 progress=True, desc=f"plan ({planner})",
+                                 on_row=lambda r: atomic_write_json(out / f"case_{r['case']:04d}.json", r))
+        means = summarize(rows)
         summary = {"planner": planner, "preset": dataclasses.asdict(cfg), "cost": cost, "prior": dataclasses.asdict(prior),
-                   "cases": len(rows), "notes": list(wm.notes),
-                   "planned": {k: sum(r["planned"][k] for r in rows) / len(rows) for k in keys},
-                   "random": {k: sum(r["random"][k] for r in rows) / len(rows) for k in keys}}
+                   "cases": len(rows), "notes": list(wm.notes), **means}
         atomic_write_json(out / "summary.json", summary)
         plot_plans(out / "trajectories.png", rows[:8])
         typer.echo(f"planned: ATE {summary['planned']['ate_m']:.3f} m, FDE {summary['planned']['fde_m']:.3f} m | "

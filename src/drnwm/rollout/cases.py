@@ -76,12 +76,12 @@ def load_case(dataset, traj: str, t: int, horizon: int, num_context: int = 4, ca
 
 
 def load_cases(dataset, horizon: int, case_ids: list[int] | None = None, num_context: int = 4, split: str = "test",
-               index: str = "rollout", with_gt: bool = True) -> list[RolloutCase]:
-    """Cases by position in the usable index (case_ids None = all of them)."""
+               index: str = "rollout", with_gt: bool = True, limit: int | None = None) -> list[RolloutCase]:
+    """Cases by position in the usable index (case_ids None = all of them, or the first `limit`)."""
     rows = index_rows(dataset, horizon, num_context, split, index)
     if not rows:
         raise DataError(f"{dataset.root}: no {split} case can hold a horizon of {horizon} frames")
-    ids = list(range(len(rows))) if case_ids is None else case_ids
+    ids = list(range(len(rows) if limit is None else min(limit, len(rows)))) if case_ids is None else case_ids
     for i in ids:
         if not 0 <= i < len(rows):
             raise DataError(f"case {i} out of range: {len(rows)} usable {split} cases for horizon {horizon}")

@@ -1,4 +1,4 @@
-"""`drnwm rollout`: one rollout case from a dataset, with a checkpoint or the oracle."""
+"""`drnwm rollout`: one rollout case from a dataset, with a checkpoint, the oracle or copy-last."""
 
 from __future__ import annotations
 
@@ -7,33 +7,7 @@ from typing import Optional
 
 import typer
 
-from drnwm.errors import ConfigError
-
-
-def build_world_model(checkpoint: Optional[Path], oracle: bool, data: Path, *, sampler: str = "ddim", steps: int = 50,
-                      device: str = "cpu", dataset=None, fast: bool = False, compile: bool = False,
-                      spacing_override: float | None = None):
-    """The world model a command asked for: exactly one of --checkpoint / --oracle (fast / compile:
-    the bf16 inference path of drnwm.inference, for a checkpoint)."""
-    if bool(checkpoint) == bool(oracle):
-        raise ConfigError("give exactly one of --checkpoint CKPT or --oracle")
-    if oracle:
-        from drnwm.rollout.oracle import OracleWorldModel
-
-        return OracleWorldModel.from_dir(data, image_size=dataset.image_size if dataset is not None else None)
-    from drnwm.rollout.model import ModelWorldModel
-
-    return ModelWorldModel.from_pretrained(
-        checkpoint, sampler=sampler, steps=steps, device=device,
-        spacing=dataset.config.metric_waypoint_spacing if dataset is not None else None,
-        camera=dataset.camera if dataset is not None else None,
-        image_size=dataset.image_size if dataset is not None else None,
-        fast=fast, compile=compile, spacing_override=spacing_override,
-    )
-
-
-FAST_HELP = "bf16 fast inference path (drnwm.inference; 2-3x faster CDiT-S/2 steps on CPUs with bf16 units)"
-COMPILE_HELP = "fast path + torch.compile (first call compiles for ~20-60 s; pays off on long runs)"
+from drnwm.rollout import factory as F
 
 
 def register(app: typer.Typer) -> None:
@@ -41,38 +15,38 @@ def register(app: typer.Typer) -> None:
     def rollout_cmd(
         data: Path = typer.Option(..., "--data", help="dataset folder (GNM layout)"),
         out: Path = typer.Option(..., "--out", help="output folder"),
-        checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="save_pretrained folder"),
-        oracle: bool = typer.Option(False, "--oracle", help="render ground truth (synthetic world)"),
-        case: int = typer.Option(0, "--case", help="case number in the test rollout index"),
+        checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=F.CHECKPOINT_HELP),
+        oracle: bool = typer.Option(False, "--oracle", help=F.ORACLE_HELP, hidden=True),
+        case: int = typer.Option(0, "--case", help=F.CASE_HELP + " (the rollout index)"),
         horizon: str = typer.Option("16s", "--horizon", help="frames (64) or seconds (16s)"),
-        mode: str = typer.Option("anchor", "--mode", help="ar | anchor"),
-        chunk_context: str = typer.Option("rolling", "--chunk-context", help="rolling | anchors"),
+        mode: str = typer.Option(F.DEFAULT_MODE, "--mode", help=F.MODE_HELP),
+        chunk_context: str = typer.Option("rolling", "--chunk-context", help=F.CHUNK_CONTEXT_HELP),
         step: int = typer.Option(1, "--step", help="ar: frames per step (1 = 4 fps, 4 = NWM's 1 fps eval)"),
         interval: int = typer.Option(4, "--interval", help="anchor: frames between anchors"),
-        spacing_override: Optional[float] = typer.Option(
-            None, "--spacing-override",
-            help="waypoint spacing (m) for the model's actions when the dataset's differs from the one the "
-                 "checkpoint was trained with (otherwise that is an error)"),
-        sampler: str = typer.Option("ddim", "--sampler", help="ddim | ddpm"),
-        steps: int = typer.Option(50, "--steps", help="sampler steps"),
-        seed: int = typer.Option(0, "--seed"),
-        device: str = typer.Option("cpu", "--device"),
-        split: str = typer.Option("test", "--split"),
+        spacing_override: Optional[float] = typer.Option(None, "--spacing-override", help=F.SPACING_HELP),
+        vae_path: Optional[Path] = typer.Option(None, "--vae-path", help=F.VAE_HELP),
+        sampler: str = typer.Option("ddim", "--sampler", help=F.SAMPLER_HELP),
+        steps: int = typer.Option(50, "--steps", help=F.STEPS_HELP),
+        seed: int = typer.Option(0, "--seed", help=F.SEED_HELP),
+        device: str = typer.Option("cpu", "--device", help=F.DEVICE_HELP),
+        split: str = typer.Option("test", "--split", help=F.SPLIT_HELP),
         schedule_out: Optional[Path] = typer.Option(None, "--schedule-out", help="also write the schedule here"),
-        fast: bool = typer.Option(False, "--fast", help=FAST_HELP),
-        compile: bool = typer.Option(False, "--compile", help=COMPILE_HELP),
+        fast: bool = typer.Option(False, "--fast", help=F.FAST_HELP),
+        compile: bool = typer.Option(False, "--compile", help=F.COMPILE_HELP),
     ) -> None:
-        """Roll a world model out on one case; writes frames, a GIF, a strip PNG and the schedule."""
+        """Roll a world model out on one case; writes frames, a GIF, a labelled strip PNG and the schedule."""
         from drnwm.data.gnm import GNMDataset
         from drnwm.rollout.cases import load_cases
         from drnwm.rollout.outputs import write_rollout
         from drnwm.rollout.rollout import build_schedule, rollout_batch
         from drnwm.rollout.schedule import parse_horizon
 
+        spec = F.world_model_spec(checkpoint, oracle)
+        F.check_mode(mode)
         ds = GNMDataset(data)
         n_frames = parse_horizon(horizon, ds.config.fps)
-        wm = build_world_model(checkpoint, oracle, data, sampler=sampler, steps=steps, device=device, dataset=ds,
-                               fast=fast, compile=compile, spacing_override=spacing_override)
+        wm = F.load_world_model(spec, ds, sampler=sampler, steps=steps, device=device, fast=fast, compile=compile,
+                                spacing_override=spacing_override, vae_path=vae_path)
         (c,) = load_cases(ds, n_frames, [case], num_context=ds.config.context_size, split=split)
         sched = build_schedule(mode, n_frames, ds.config.context_size, step=step, interval=interval,
                                chunk_context=chunk_context)

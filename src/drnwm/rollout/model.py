@@ -15,6 +15,7 @@ sampler (DDIM, eta 0) a rollout gives the same frames however its requests are b
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import os
 from collections import defaultdict
@@ -23,17 +24,20 @@ from typing import Sequence
 
 import torch
 
-from drnwm.errors import CheckpointError, ConfigError
-from drnwm.rollout.api import GenerationRequest, WorldModel
-
 from drnwm.data.actions import model_inputs
+from drnwm.errors import CheckpointError, ConfigError
+from drnwm.models.acdit import ACDiT
+from drnwm.rollout.api import GenerationRequest, WorldModel
 
 
 class ModelWorldModel(WorldModel):
     def __init__(self, model: torch.nn.Module, tokenizer, sampler, *, spacing: float, image_size: tuple[int, int],
                  camera=None, device: str | torch.device = "cpu", max_batch: int | None = None,
                  use_masks: bool | None = None, matcher=None, dtype: torch.dtype = torch.float32,
-                 fast: bool = False, compile: bool = False, mask_config=None):
+                 fast: bool = False, compile: bool = False, mask_config=None, use_future: bool | None = None,
+                 use_chunk_attn: bool | None = None):
+        """use_future / use_masks / use_chunk_attn: the AC-DiT component switches at inference (the
+        paper's Table 6): None = as trained; a switch only turns a trained component off."""
         self.model = model.to(device).eval()
         self.tokenizer = tokenizer
         self.sampler = sampler
@@ -44,17 +48,25 @@ class ModelWorldModel(WorldModel):
         self.max_batch = max_batch
         self.dtype = dtype
         self.notes: list[str] = []
-        self.is_acdit = type(model).__name__ == "ACDiT"
+        self.is_acdit = isinstance(model, ACDiT)
         self.rel_t_scale = float(getattr(getattr(model, "cfg", None), "rel_t_scale", 128.0))
         if fast or compile:  # opt-in fast path (drnwm.inference): bf16, step-invariant work cached
             from drnwm.inference import FastModel
 
             self.model = FastModel(self.model, compile=compile)
             self.notes.append("fast inference path: bf16" + (" + torch.compile" if compile else ""))
-        cfg = getattr(model, "ac_cfg", None)
-        self.supports_future = bool(self.is_acdit and getattr(cfg, "use_future", True))
-        model_masks = bool(self.is_acdit and getattr(cfg, "use_mask", False))
-        self.use_masks = model_masks if use_masks is None else (use_masks and model_masks)
+        switched = any(v is not None for v in (use_future, use_masks, use_chunk_attn))
+        if self.is_acdit:
+            ac = self.model.ac_cfg  # FastModel keeps its own copy: switch the one that runs
+            ac = dataclasses.replace(
+                ac, use_future=ac.use_future and (use_future is not False),
+                use_mask=ac.use_mask and (use_masks is not False),
+                use_chunk_attn=ac.use_chunk_attn and (use_chunk_attn is not False))
+            self.model.ac_cfg = ac
+        elif switched and any(v is not None for v in (use_future, use_chunk_attn)):
+            self.notes.append("component switches ignored: the model is a CDiT")
+        self.supports_future = bool(self.is_acdit and self.model.ac_cfg.use_future)
+        self.use_masks = bool(self.supports_future and self.model.ac_cfg.use_mask)
         self.matcher = matcher
         self.mask_config = mask_config  # a drnwm.masks.MaskConfig (the training run's), or None = defaults
         if not self.is_acdit:
@@ -68,6 +80,14 @@ class ModelWorldModel(WorldModel):
             except ImportError:
                 self.use_masks = False
                 self.notes.append("no epipolar masks at inference: drnwm.masks.build_triplet_masks is unavailable")
+        if self.is_acdit:
+            ac = self.model.ac_cfg
+            for flag, label in ((ac.use_future, "future anchor"), (ac.use_mask, "epipolar masks"),
+                                (ac.use_chunk_attn, "chunk attention")):
+                if not flag:
+                    self.notes.append(f"ablation: {label} off")
+            self.notes.append(f"AC-DiT at inference: future={ac.use_future}, masks={self.use_masks}, "
+                              f"chunk={ac.use_chunk_attn}")
 
     # ------------------------------------------------------------------------------------------
     @classmethod
@@ -75,7 +95,9 @@ class ModelWorldModel(WorldModel):
                         device: str | torch.device = "cpu", *, spacing: float | None = None, camera=None,
                         tokenizer=None, image_size: int | None = None, max_batch: int | None = None,
                         use_masks: bool | None = None, fast: bool = False, compile: bool = False,
-                        spacing_override: float | None = None) -> "ModelWorldModel":
+                        spacing_override: float | None = None, vae_path: str | os.PathLike | None = None,
+                        use_future: bool | None = None, use_mask: bool | None = None,
+                        use_chunk_attn: bool | None = None, check_camera: bool = True) -> "ModelWorldModel":
         """A folder written by `drnwm.models.save_pretrained` (model.safetensors + config.json).
 
         The tokenizer comes from config["tokenizer"] (default: pixel); the image size from
@@ -84,6 +106,14 @@ class ModelWorldModel(WorldModel):
         checkpoint has a spacing and the dataset's differs, that is a ConfigError (the actions would
         reach the model at another scale than in training) unless `spacing_override` says which
         spacing to use. Without a spacing in the checkpoint: `spacing`, else 0.25 (a note says so).
+
+        Checked against the dataset (`image_size`, `camera`: the dataset's), each mismatch a
+        ConfigError naming both values: the image size the model was trained at, the tokenizer's
+        latent (channels x size) against the model's input, and the camera recorded in config.json
+        (`check_camera=False` skips the last). `vae_path`: a local SD-VAE / autoencoder folder that
+        replaces the tokenizer path recorded in config.json (or names the SD-VAE of a converted NWM
+        checkpoint that records none). use_future / use_mask (or use_masks) / use_chunk_attn: the
+        AC-DiT switches (`__init__`).
         """
         path = Path(path)
         if not path.is_dir():
@@ -94,6 +124,8 @@ class ModelWorldModel(WorldModel):
         model, config = from_pretrained(path)
         config = config or {}
         notes = []
+        if tokenizer is None and vae_path is not None:
+            tokenizer = _vae_tokenizer(path, config, vae_path)
         if tokenizer is None:
             from drnwm.tokenizers import build_tokenizer
 
@@ -122,7 +154,15 @@ class ModelWorldModel(WorldModel):
             if isinstance(image_size, (list, tuple)):
                 image_size = image_size[0]
         if image_size is None:
-            raise ConfigError(f"{path}: config.json has no image_size; pass image_size=")
+            raise ConfigError(f"{path}: config.json has no image_size; pass image_size= (or convert with "
+                              "`drnwm convert-nwm --image-size N`)")
+        check_fit(path, config, model, tokenizer, int(image_size), camera if check_camera else None)
+        recorded = (config.get("dataset") or {}).get("camera") if isinstance(config.get("dataset"), dict) else None
+        if camera is None and isinstance(recorded, dict):  # no dataset given: the training camera
+            from drnwm.geometry.camera import Camera
+
+            camera = Camera.from_dict(recorded)
+            notes.append("camera: the one recorded in config.json (the training data's)")
         bound = getattr(tokenizer, "latent_bound", None)
         prediction = (config.get("diffusion") or {}).get("prediction", "eps")
         smp = make_sampler(sampler, steps, clip_x0=bound, prediction=prediction)
@@ -130,8 +170,9 @@ class ModelWorldModel(WorldModel):
             notes.append(f"x0 estimate clipped to [-{bound:g}, {bound:g}] at every step (bounded {tokenizer.name} latents)")
         mask_cfg = _mask_config(config.get("masks"), notes)
         wm = cls(model, tokenizer, smp, spacing=float(spacing), image_size=(int(image_size), int(image_size)),
-                 camera=camera, device=device, max_batch=max_batch, use_masks=use_masks, fast=fast, compile=compile,
-                 mask_config=mask_cfg)
+                 camera=camera, device=device, max_batch=max_batch,
+                 use_masks=use_mask if use_masks is None else use_masks, fast=fast, compile=compile,
+                 mask_config=mask_cfg, use_future=use_future, use_chunk_attn=use_chunk_attn)
         wm.notes = notes + wm.notes
         wm.notes.append(f"sampler {sampler}, {steps} steps")
         return wm
@@ -242,6 +283,60 @@ class ModelWorldModel(WorldModel):
                 self.notes.append(str(e))
             self.use_masks = False
             return None
+
+
+def _vae_tokenizer(path: Path, config: dict, vae_path):
+    """The checkpoint's VAE tokenizer loaded from `vae_path` (its recorded settings kept), or an
+    SD-VAE when config.json names no tokenizer (a converted NWM checkpoint)."""
+    from drnwm.tokenizers import build_tokenizer
+
+    tok_cfg = config.get("tokenizer") if isinstance(config.get("tokenizer"), dict) else {"name": "sd-vae"}
+    if tok_cfg.get("name") == "pixel":
+        raise ConfigError(f"{path} uses the pixel tokenizer (config.json tokenizer.name = pixel): --vae-path "
+                          f"{vae_path} does not apply to it")
+    return build_tokenizer({**{k: v for k, v in tok_cfg.items() if k not in ("scale",)}, "path": str(vae_path)})
+
+
+def _trained_image_size(config: dict):
+    for section in (config.get("dataset"), config):
+        if isinstance(section, dict) and section.get("image_size") is not None:
+            v = section["image_size"]
+            return int(v[0] if isinstance(v, (list, tuple)) else v)
+    return None
+
+
+def check_fit(path, config: dict, model, tokenizer, image_size: int, camera=None) -> None:
+    """ConfigError (naming both values) when frames of `image_size` px or `camera` do not fit the
+    checkpoint: its training image size, its model's latent input vs the tokenizer's latent of such
+    a frame, and the camera it was trained with (config.json dataset.camera)."""
+    trained = _trained_image_size(config)
+    if trained is not None and trained != int(image_size):
+        raise ConfigError(f"{path} was trained on {trained} x {trained} frames, but the frames given are "
+                          f"{image_size} x {image_size}: use a dataset made at {trained} px")
+    cdit_cfg = getattr(model, "cfg", None)
+    if cdit_cfg is not None and hasattr(tokenizer, "latent_shape"):
+        try:
+            got = tuple(int(v) for v in tokenizer.latent_shape((int(image_size), int(image_size))))
+        except (NotImplementedError, ValueError, TypeError):
+            got = None
+        want = (int(cdit_cfg.in_channels), int(cdit_cfg.input_size), int(cdit_cfg.input_size))
+        if got is not None and got != want:
+            hint = (" (config.json names no tokenizer: give the SD-VAE folder with --vae-path)"
+                    if not isinstance(config.get("tokenizer"), dict) else "")
+            raise ConfigError(f"{path}: its model takes {want[0]}-channel {want[1]} x {want[2]} latents, but "
+                              f"{image_size} x {image_size} frames through the {getattr(tokenizer, 'name', 'tokenizer')} "
+                              f"tokenizer give {got[0]}-channel {got[1]} x {got[2]} latents{hint}")
+    recorded = (config.get("dataset") or {}).get("camera") if isinstance(config.get("dataset"), dict) else None
+    if camera is not None and isinstance(recorded, dict):
+        ours = camera.to_dict() if hasattr(camera, "to_dict") else dict(camera)
+        diff = [k for k in ("width", "height", "fx", "fy", "cx", "cy", "mount_height", "mount_forward", "pitch")
+                if k in recorded and k in ours
+                and abs(float(recorded[k]) - float(ours[k])) > 1e-4 * max(1.0, abs(float(recorded[k])))]
+        if diff:
+            show = lambda d: ", ".join(f"{k} {float(d[k]):.4g}" for k in diff)  # noqa: E731
+            raise ConfigError(f"{path} was trained with another camera: checkpoint {show(recorded)}; dataset "
+                              f"{show(ours)}. Use a dataset made with the checkpoint's camera "
+                              "(ModelWorldModel.from_pretrained(check_camera=False) to run it anyway)")
 
 
 def _mask_config(section, notes: list):

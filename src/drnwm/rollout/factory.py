@@ -1,0 +1,127 @@
+"""The one world-model factory: every command (`rollout`, `plan`, `eval`, `ablate`, the Python
+API `drnwm.load`) names its world model the same way and gets it from `load_world_model`.
+
+    spec = a checkpoint folder (model.safetensors + config.json, `drnwm.models.save_pretrained`),
+           "oracle"    (the synthetic world rendered at the commanded pose: the upper bound), or
+           "copy-last" (every prediction is the last conditioning frame: the no-motion baseline).
+
+The AC-DiT component switches of the paper's Table 6 (future anchor / epipolar masks / chunk
+attention) are arguments here and are applied by `ModelWorldModel` itself. The CLI's shared option
+texts live here too, so that every command explains the same option with the same words.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from typing import Sequence
+
+import torch
+
+from drnwm.errors import ConfigError
+from drnwm.rollout.api import GenerationRequest, WorldModel
+
+ORACLE, COPY_LAST = "oracle", "copy-last"
+SPECIAL = (ORACLE, COPY_LAST)
+
+# One default rollout mode for every command. `ar` is NWM's protocol (a sliding window of the
+# most recent frames, one jump per step): every checkpoint supports it (a CDiT, a converted NWM
+# model, an AC-DiT), and its numbers are comparable with NWM's. `anchor` (DR-NWM's anchor-guided
+# rollout) is opt-in: it needs an AC-DiT to use its future anchors.
+DEFAULT_MODE = "ar"
+MODES = ("ar", "anchor")
+
+CHECKPOINT_HELP = ("world model: a checkpoint folder (model.safetensors + config.json), 'oracle' (renders the "
+                   "true frame at the commanded pose; synthetic-world datasets) or 'copy-last' (repeats the last "
+                   "observed frame: the no-motion baseline)")
+ORACLE_HELP = "deprecated spelling of --checkpoint oracle"
+MODE_HELP = ("ar (NWM's autoregressive rollout; the default everywhere because every checkpoint supports it and "
+             "its numbers compare with NWM's) | anchor (DR-NWM's anchor-guided rollout; needs an AC-DiT to use "
+             "the anchors)")
+CHUNK_CONTEXT_HELP = ("anchor mode: rolling (the paper: a chunk's past context is the frames ending at the previous "
+                      "anchor; one call per chunk) | anchors (observations + earlier anchors; all chunks in one call)")
+FAST_HELP = "bf16 fast inference path (drnwm.inference; 2-3x faster CDiT-S/2 steps on CPUs with bf16 units)"
+COMPILE_HELP = "fast path + torch.compile (first call compiles for ~20-60 s; pays off on long runs)"
+VAE_HELP = ("local SD-VAE folder (diffusers AutoencoderKL: config.json + weights) for a checkpoint whose "
+            "tokenizer is sd-vae; overrides the path recorded in its config.json")
+SPACING_HELP = ("waypoint spacing (m) for the model's actions when the dataset's differs from the one the "
+                "checkpoint was trained with (otherwise that is an error)")
+SAMPLER_HELP = "ddim (deterministic, eta 0) | ddpm (ancestral, NWM's evaluation sampler)"
+STEPS_HELP = "sampler steps (NWM evaluates with 250 DDPM steps)"
+SEED_HELP = "sampling seed (noise per request is derived from it, the case and the targets)"
+DEVICE_HELP = "torch device for the model: cpu, cuda, cuda:1, ..."
+SPLIT_HELP = "dataset split whose test index / trajectories are used (splits/<split>/)"
+CASE_HELP = "case number: its position in the split's index (0 = the first case)"
+CASES_HELP = "how many cases: the first N of the index (default: all)"
+
+
+def world_model_spec(checkpoint: str | os.PathLike | None, oracle: bool = False) -> str:
+    """The world model a command names, from `--checkpoint` (and the deprecated `--oracle` flag)."""
+    if oracle:
+        if checkpoint and str(checkpoint) != ORACLE:
+            raise ConfigError(f"give either --checkpoint {checkpoint} or --oracle, not both "
+                              "(--oracle is the deprecated spelling of --checkpoint oracle)")
+        print("note: --oracle is deprecated; use --checkpoint oracle", file=sys.stderr)
+        return ORACLE
+    if not checkpoint:
+        raise ConfigError("give the world model: --checkpoint CKPT_DIR, --checkpoint oracle or --checkpoint copy-last")
+    return str(checkpoint)
+
+
+def check_mode(mode: str, extra: Sequence[str] = ()) -> str:
+    if mode not in (*MODES, *extra):
+        raise ConfigError(f"--mode must be {' or '.join((*MODES, *extra))}, got {mode!r}")
+    return mode
+
+
+class CopyLastWorldModel(WorldModel):
+    """Trivial baseline: every predicted frame is the last conditioning frame (no motion at all).
+    A learned model that scores worse than this has not learned to predict yet."""
+
+    supports_future = False
+    max_batch = None
+
+    def __init__(self, image_size=None):
+        self.image_size = tuple(image_size) if image_size is not None else None
+        self.notes = ["copy-last: every prediction = the last conditioning frame"]
+
+    def generate(self, requests: Sequence[GenerationRequest], generator=None) -> list[torch.Tensor]:
+        return [r.context[-1:].expand(r.num_targets, *r.context.shape[1:]).clone() for r in requests]
+
+
+def load_world_model(spec: str | os.PathLike, dataset=None, *, sampler: str = "ddim", steps: int = 50,
+                     device: str | torch.device = "cpu", fast: bool = False, compile: bool = False,
+                     spacing_override: float | None = None, vae_path: str | os.PathLike | None = None,
+                     max_batch: int | None = None, use_future: bool | None = None, use_mask: bool | None = None,
+                     use_chunk_attn: bool | None = None) -> WorldModel:
+    """The world model named by `spec` (module docstring), checked against `dataset` (a
+    `drnwm.data.gnm.GNMDataset`, or None): its image size, camera and waypoint spacing.
+
+    use_future / use_mask / use_chunk_attn: AC-DiT switches at inference (None = as trained; a
+    switch can only turn a trained component off). A world model without them notes that they
+    were ignored.
+    """
+    spec = str(spec)
+    switches = (use_future, use_mask, use_chunk_attn)
+    if spec == COPY_LAST:
+        wm: WorldModel = CopyLastWorldModel(
+            (dataset.image_size, dataset.image_size) if dataset is not None else None)
+    elif spec == ORACLE:
+        from drnwm.rollout.oracle import OracleWorldModel
+
+        if dataset is None:
+            raise ConfigError("the oracle renders a synthetic-world dataset: give its folder (data=)")
+        wm = OracleWorldModel.from_dir(dataset.root, dataset.image_size)
+    else:
+        from drnwm.rollout.model import ModelWorldModel
+
+        return ModelWorldModel.from_pretrained(
+            spec, sampler=sampler, steps=steps, device=device,
+            spacing=dataset.config.metric_waypoint_spacing if dataset is not None else None,
+            camera=dataset.camera if dataset is not None else None,
+            image_size=dataset.image_size if dataset is not None else None,
+            max_batch=max_batch, fast=fast, compile=compile, spacing_override=spacing_override,
+            vae_path=vae_path, use_future=use_future, use_mask=use_mask, use_chunk_attn=use_chunk_attn)
+    if any(v is not None for v in switches):
+        wm.notes.append(f"component switches ignored: {spec} is not an AC-DiT")
+    return wm
