@@ -19,7 +19,7 @@ def register(app: typer.Typer) -> None:
         matcher: str = typer.Option("sift", "--matcher", help="sift | loftr"),
         loftr_weights: Optional[Path] = typer.Option(None, "--loftr-weights", help="local LoFTR state dict"),
         variant: str = typer.Option("point", "--variant", help="point | line"),
-        split: str = typer.Option("train", "--split"),
+        split: str = typer.Option("train", "--split", help="dataset split whose triplets are cached"),
         sift_upscale: float = typer.Option(1.0, "--sift-upscale",
                                            help="SIFT on images enlarged this much (small images: e.g. 4 for 64 px)"),
     ) -> None:
@@ -38,14 +38,14 @@ def register(app: typer.Typer) -> None:
 
     @app.command("show")
     def show(
-        data: Path = typer.Option(..., "--data"),
-        traj: str = typer.Option(..., "--traj"),
-        past: int = typer.Option(..., "--past"),
-        goal: int = typer.Option(..., "--goal"),
-        future: int = typer.Option(..., "--future"),
+        data: Path = typer.Option(..., "--data", help="dataset folder (GNM layout)"),
+        traj: str = typer.Option(..., "--traj", help="trajectory name (a folder of the dataset)"),
+        past: int = typer.Option(..., "--past", help="frame index of the past frame"),
+        goal: int = typer.Option(..., "--goal", help="frame index of the goal (the generated frame)"),
+        future: int = typer.Option(..., "--future", help="frame index of the future anchor"),
         out: Path = typer.Option(..., "--out", help="PNG path"),
-        source: str = typer.Option("matches", "--source"),
-        variant: str = typer.Option("point", "--variant"),
+        source: str = typer.Option("matches", "--source", help="matches (the paper) | poses"),
+        variant: str = typer.Option("point", "--variant", help="point | line"),
         sift_upscale: float = typer.Option(1.0, "--sift-upscale", help="SIFT on images enlarged this much"),
     ) -> None:
         """Draw a triplet: matches, both epipolar lines, their intersection, and the mask."""

@@ -19,7 +19,7 @@ def register(app: typer.Typer) -> None:
         world_seed: int = typer.Option(None, "--world-seed", help="seed of the scene (default: --seed)"),
         profile: str = typer.Option("classic", "--profile",
                                     help="motion profile: classic (stops, turns in place) or arcs (smooth driving)"),
-        progress: bool = typer.Option(True, "--progress/--no-progress"),
+        progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
     ) -> None:
         """Render a synthetic-world dataset: <traj>/{i}.jpg, traj_data.pkl, camera.json, world.json, splits."""
         from drnwm.world.dataset import generate_dataset
