@@ -17,8 +17,10 @@ from drnwm.errors import DrnwmError
 # (group name or None for top-level commands, module exposing `register(app: typer.Typer)`)
 _REGISTRY: list[tuple[str | None, str, str]] = [
     ("world", "drnwm.world.cli", "Synthetic 3-D world: generate datasets with exact geometry."),
-    ("data", "drnwm.data.cli", "Datasets in the GNM format: check, encode latents."),
+    ("data", "drnwm.data.cli", "Datasets in the GNM format: check, encode latents, split, make-index, import raw "
+                               "recordings."),
     ("data", "drnwm.data.ingest.cli", ""),
+    ("tokenizer", "drnwm.tokenizers.cli", "Tokenizers: train the small autoencoder of a dataset."),
     ("masks", "drnwm.masks.cli", "Bidirectional epipolar masks: build the cache, draw a triplet."),
     ("eval", "drnwm.eval.cli", "Evaluation per horizon and paper-style reports."),
     (None, "drnwm.models.cli", ""),
@@ -30,7 +32,32 @@ _REGISTRY: list[tuple[str | None, str, str]] = [
 ]
 
 
+def _hide_flag_types() -> None:
+    """typer prints `<bool>` beside every on/off flag in --help; a flag takes no value, so show
+    none (patched once, on typer's option class, for every command)."""
+    from typer.core import TyperOption
+
+    if getattr(TyperOption.display_type_rich, "_drnwm", False):
+        return
+    original = TyperOption.display_type_rich
+
+    def display_type_rich(self, ctx):
+        return None if self.is_flag else original(self, ctx)
+
+    display_type_rich._drnwm = True
+    TyperOption.display_type_rich = display_type_rich
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from drnwm import __version__
+
+        typer.echo(__version__)
+        raise typer.Exit()
+
+
 def build_app() -> typer.Typer:
+    _hide_flag_types()
     app = typer.Typer(
         name="drnwm",
         help="Drift-Resistant Navigation World Model: data, training, rollouts, planning, evaluation.",
@@ -40,7 +67,10 @@ def build_app() -> typer.Typer:
     )
 
     @app.callback()
-    def _root() -> None:
+    def _root(
+        version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                     help="print the drnwm version and exit"),
+    ) -> None:
         """Drift-Resistant Navigation World Model: data, training, rollouts, planning, evaluation."""
 
     @app.command()

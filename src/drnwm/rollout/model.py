@@ -132,6 +132,9 @@ class ModelWorldModel(WorldModel):
             tok_cfg = _find(config, "tokenizer") or {"name": "pixel"}
             if isinstance(tok_cfg, dict):
                 tok_cfg = {k: v for k, v in tok_cfg.items() if k in ("name", "path", "space_to_depth")}
+                # an exported folder carries its autoencoder as a relative "tokenizer" subfolder
+                if tok_cfg.get("path") and not Path(tok_cfg["path"]).is_absolute() and (path / tok_cfg["path"]).is_dir():
+                    tok_cfg["path"] = str(path / tok_cfg["path"])
             tokenizer = build_tokenizer(tok_cfg)
         trained = _find(config, "metric_waypoint_spacing")
         if spacing_override is not None:

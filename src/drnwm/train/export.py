@@ -2,6 +2,8 @@
 
     OUT_DIR/model.safetensors   EMA weights in fp16 / bf16 / fp32
     OUT_DIR/config.json         {arch, model, tokenizer, dataset, diffusion, recipe, masks?, training}
+    OUT_DIR/tokenizer/          a copy of the autoencoder tokenizer's folder (tokenizer.name autoencoder),
+                                so the folder is self-contained; config.json's tokenizer.path is "tokenizer"
 
 `drnwm.models.from_pretrained(OUT_DIR)` loads it (it casts nothing: call `.float()` for fp32 math).
 """
@@ -58,4 +60,20 @@ def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path, dtype: str = "
     extra = {**meta, "training": {"step": int(ck["step"]), "weights": which, "dtype": dtype,
                                   "final_loss": float(ck["history"][-1]) if ck["history"] else None,
                                   "config": ck["config"]}}
+    tok = meta.get("tokenizer") or {}
+    if tok.get("name") == "autoencoder":
+        extra["tokenizer"] = {**tok, "path": copy_tokenizer_folder(tok.get("path"), Path(out_dir) / "tokenizer", ckpt_path)}
     return save_pretrained(model, out_dir, extra_config=extra)
+
+
+def copy_tokenizer_folder(src: str | None, dst: Path, ckpt_path) -> str:
+    """Copy an autoencoder tokenizer's files into `dst` atomically; returns the relative path."""
+    from drnwm.utils.io import atomic_write_bytes
+
+    if not src or not (Path(src) / "config.json").is_file():
+        raise CheckpointError(f"{ckpt_path} was trained with the autoencoder tokenizer in {src}, which is gone: "
+                              "the exported folder would not be usable (restore it, or retrain)")
+    for f in sorted(Path(src).iterdir()):
+        if f.is_file() and f.name != "train_state.pt":
+            atomic_write_bytes(dst / f.name, f.read_bytes())
+    return dst.name
