@@ -45,8 +45,9 @@ def register(app: typer.Typer) -> None:
     @app.command("encode")
     def encode(
         root: Path = typer.Argument(..., help="Dataset folder in the GNM format."),
-        tokenizer: str = typer.Option("pixel", help="pixel | sd-vae"),
-        vae_path: Optional[Path] = typer.Option(None, help="Local folder of the SD-VAE (sd-vae-ft-ema)."),
+        tokenizer: str = typer.Option("pixel", help="pixel | sd-vae | autoencoder"),
+        vae_path: Optional[Path] = typer.Option(None, help="Local folder of the SD-VAE (sd-vae-ft-ema), or of "
+                                                "the autoencoder (`drnwm tokenizer train`)."),
         space_to_depth: int = typer.Option(1, help="Pixel tokenizer: space-to-depth factor."),
         out: Optional[Path] = typer.Option(None, help="Cache folder (default DIR/.drnwm-cache/latents-<key>)."),
         shard_size: int = typer.Option(64, help="Trajectories per shard."),
@@ -72,8 +73,12 @@ def register(app: typer.Typer) -> None:
             if vae_path is None:
                 raise ConfigError("--tokenizer sd-vae needs --vae-path LOCAL_DIR (a diffusers AutoencoderKL folder)")
             cfg = {"name": "sd-vae", "path": str(vae_path)}
+        elif tokenizer == "autoencoder":
+            if vae_path is None:
+                raise ConfigError("--tokenizer autoencoder needs --vae-path DIR (a folder written by `drnwm tokenizer train`)")
+            cfg = {"name": "autoencoder", "path": str(vae_path)}
         else:
-            raise ConfigError(f"unknown tokenizer {tokenizer!r}; choose pixel or sd-vae")
+            raise ConfigError(f"unknown tokenizer {tokenizer!r}; choose pixel, sd-vae or autoencoder")
         tok = build_tokenizer(cfg)
         if hasattr(tok, "to"):
             tok = tok.to(device) or tok

@@ -141,7 +141,6 @@ class RecipeConfig:
     chunk_fraction: float = 0.5       # share of chunk samples in the mixture (rest: anchor samples)
     max_jump: int = 64                # anchor samples: the target k in [1, max_jump] frames ahead
     anchor_interval: int = 4          # chunk samples: the future anchor sits K + 1 frames ahead
-    fa_init: str = "scratch"          # acdit: future cross-attention from scratch (the paper) | past (a copy of PA)
 
 
 @dataclass
@@ -330,7 +329,6 @@ def check_values(cfg: Config) -> None:
     _need(cfg.diffusion.num_timesteps >= 2, "diffusion.num_timesteps must be >= 2")
     _need(cfg.tokenizer.name in ("pixel", "sd-vae", "autoencoder"),
           f"tokenizer.name must be pixel, sd-vae or autoencoder, got {cfg.tokenizer.name!r}")
-    _need(cfg.recipe.fa_init in ("scratch", "past"), f"recipe.fa_init must be scratch or past, got {cfg.recipe.fa_init!r}")
     _need(cfg.tokenizer.space_to_depth >= 1, "tokenizer.space_to_depth must be >= 1")
     _need(cfg.diffusion.prediction in ("eps", "x0", "v"),
           f"diffusion.prediction must be eps, x0 or v, got {cfg.diffusion.prediction!r}")
