@@ -10,7 +10,7 @@ SD's 0.18215 does for SD-VAE.
 
 For speed on a CPU the AutoencoderKL works on 2 x 2 space-to-depth frames (12 x 32 x 32 at 64 px,
 `space_to_depth` in tokenizer.json): full-resolution convolutions made diffusers' 64 px
-AutoencoderKL 4.5x slower to train here (benchmarks/bench_autoencoder.py).
+AutoencoderKL several times slower to train here (`benchmarks/run.py autoencoder`).
 """
 
 from __future__ import annotations
