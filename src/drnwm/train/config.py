@@ -120,6 +120,8 @@ class MaskSection:
     n_min: int = 16
     n_sat: int = 64
     tau_rel: float = 0.1
+    matcher: str = "sift"             # sift | klt: correspondences for the poses source (docs/masks.md)
+    match_upscale: float = 1.0        # the matcher works on frames enlarged this much (64 px: klt at 4)
 
 
 @dataclass
@@ -345,6 +347,8 @@ def check_values(cfg: Config) -> None:
     _need(0.0 < m.threshold < 1.0, f"masks.threshold must be in (0, 1), got {m.threshold}")
     _need(0 <= m.n_min < m.n_sat, f"masks need 0 <= n_min < n_sat, got {m.n_min}, {m.n_sat}")
     _need(0.0 <= m.tau_rel <= 1.0, f"masks.tau_rel must be in [0, 1], got {m.tau_rel}")
+    _need(m.matcher in ("sift", "klt"), f"masks.matcher must be sift or klt, got {m.matcher!r}")
+    _need(1.0 <= m.match_upscale <= 16.0, f"masks.match_upscale must be in [1, 16], got {m.match_upscale}")
     for k in ("depth", "hidden_size", "num_heads", "patch_size"):
         v = getattr(cfg.model, k)
         _need(v is None or v >= 1, f"model.{k} must be >= 1, got {v}")
