@@ -133,3 +133,58 @@ def is_training_checkpoint(path: str | Path) -> bool:
 def strip_prefix(state_dict: dict, prefix: str = "_orig_mod.") -> dict:
     """Remove torch.compile's / DDP's key prefix."""
     return {k[len(prefix):] if k.startswith(prefix) else k: v for k, v in state_dict.items()}
+
+
+NUMBERED_DIR = "checkpoints"
+LATEST_NAME = "latest"
+
+
+def numbered_name(step: int) -> str:
+    return f"step_{int(step):07d}.pt"
+
+
+def save_numbered(out_dir: str | Path, step: int, keep_last: int, state: dict) -> Path:
+    """Write `out_dir/checkpoints/step_NNNNNNN.pt`, point `checkpoints/latest` (a text file holding
+    its name) and `out_dir/checkpoint.pt` (a hard link, or a copy where links are not supported) at
+    it, then remove numbered checkpoints beyond the newest `keep_last` (0 = keep all). Each file
+    is replaced atomically, so `checkpoint.pt` is always a complete checkpoint."""
+    import contextlib
+    import os
+    import shutil
+
+    from drnwm.utils.io import atomic_write_text
+
+    out_dir = Path(out_dir)
+    folder = out_dir / NUMBERED_DIR
+    path = folder / numbered_name(step)
+    save_checkpoint(path, state)
+    main = out_dir / CHECKPOINT_NAME
+    tmp = out_dir / f".{CHECKPOINT_NAME}.link.tmp"
+    with contextlib.suppress(FileNotFoundError):
+        tmp.unlink()
+    try:
+        os.link(path, tmp)
+    except OSError:  # no hard links here (some network / FUSE file systems): a copy
+        shutil.copyfile(path, tmp)
+    os.replace(tmp, main)
+    atomic_write_text(folder / LATEST_NAME, path.name + "\n")
+    if keep_last and keep_last > 0:
+        numbered = sorted(p for p in folder.glob("step_*.pt") if p.name[5:-3].isdigit())
+        for old in numbered[:-keep_last]:
+            with contextlib.suppress(FileNotFoundError):
+                old.unlink()
+    return path
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path:
+    """The newest checkpoint of a run folder: `checkpoint.pt` (always the newest), else the one
+    `checkpoints/latest` names. CheckpointError when the folder holds none."""
+    run_dir = Path(run_dir)
+    if (run_dir / CHECKPOINT_NAME).is_file():
+        return run_dir / CHECKPOINT_NAME
+    pointer = run_dir / NUMBERED_DIR / LATEST_NAME
+    if pointer.is_file():
+        name = pointer.read_text().strip()
+        if "/" not in name and (run_dir / NUMBERED_DIR / name).is_file():
+            return run_dir / NUMBERED_DIR / name
+    raise CheckpointError(f"{run_dir} holds no training checkpoint ({CHECKPOINT_NAME} or {NUMBERED_DIR}/{LATEST_NAME})")

@@ -115,8 +115,55 @@ def update_ema(ema: torch.nn.Module, model: torch.nn.Module, decay: float) -> No
 # ---------------------------------------------------------------------------------------------
 # the loop
 
-def train(cfg: Config, resume: bool = False) -> dict:
-    """Train (or resume) per `cfg`; returns {"step", "history" (per-step mean loss), "out_dir"}."""
+# Settings that may change when a run is resumed: they steer the run, not what it learns. Any
+# other difference between the checkpoint's config and the resumed one is refused unless the
+# caller allows it (`drnwm train --resume --allow-changes`), and then recorded in runs.jsonl.
+RESUMABLE_CHANGES = frozenset({
+    "train.steps", "train.ckpt_every", "train.log_every", "train.preview_every", "train.diag_every",
+    "train.diag_samples", "train.device", "train.threads", "train.tensorboard", "train.compile",
+    "data.num_workers", "train.out_dir",
+})
+KEEP_LAST = 3  # numbered checkpoints kept by default (0 = all)
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _same(a, b) -> bool:
+    if a == b:
+        return True
+    if isinstance(a, str) and isinstance(b, str) and ("/" in a or "/" in b):  # the same path spelt twice
+        return os.path.realpath(a) == os.path.realpath(b)
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        return float(a) == float(b)
+    return False
+
+
+def config_changes(old: dict, new: dict) -> dict[str, tuple]:
+    """{key: (checkpoint's value, new value)} for the hyperparameters that differ (keys only one
+    side has are ignored: a field added to the code after the run started)."""
+    fo, fn = _flat(old or {}), _flat(new)
+    return {k: (fo[k], fn[k]) for k in sorted(set(fo) & set(fn))
+            if k not in RESUMABLE_CHANGES and not _same(fo[k], fn[k])}
+
+
+def train(cfg: Config, resume: bool = False, *, allow_changes: bool = False, keep_last: int = KEEP_LAST) -> dict:
+    """Train (or resume) per `cfg`; returns {"step", "history" (per-step mean loss), "out_dir"}.
+
+    Checkpoints: `out_dir/checkpoints/step_NNNNNNN.pt` every train.ckpt_every steps (the last
+    `keep_last` kept; 0 = all), `checkpoints/latest` names the newest, and `out_dir/checkpoint.pt`
+    is the newest (a hard link; what `--resume` reads). `resume` with a hyperparameter that differs
+    from the checkpoint's is a ConfigError unless `allow_changes`. `out_dir/config.json` is the
+    config the run started with (never rewritten); every start and resume appends its header and
+    any accepted changes to `out_dir/runs.jsonl`."""
     from drnwm.train.recipes import build_recipe  # heavy imports only when training
 
     validate_paths(cfg)
@@ -135,12 +182,13 @@ def train(cfg: Config, resume: bool = False) -> dict:
         if micro * env.world_size * tc.grad_accum != tc.batch_size:
             raise ConfigError(f"train.batch_size {tc.batch_size} is not divisible by world_size ({env.world_size}) "
                               f"* grad_accum ({tc.grad_accum})")
-        return _train(cfg, env, resume, ckpt_path, build_recipe)
+        return _train(cfg, env, resume, ckpt_path, build_recipe, allow_changes, keep_last)
     finally:
         env.close()
 
 
-def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe) -> dict:
+def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, allow_changes: bool = False,
+           keep_last: int = KEEP_LAST) -> dict:
     tc, oc = cfg.train, cfg.optim
     out_dir = ckpt_path.parent
     seed_all(tc.seed)  # identical model init on every rank
@@ -161,8 +209,15 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe) 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / warm) if warm else 1.0)
 
     step, history = 0, []
+    changes: dict = {}
     if resume:
         ck = ckpt_io.load_checkpoint(ckpt_path)
+        changes = config_changes(ck.get("config") or {}, cfg.to_dict())
+        if changes and not allow_changes:
+            listed = "; ".join(f"{k}: {a!r} in the run, {b!r} now" for k, (a, b) in changes.items())
+            raise ConfigError(f"--resume of {ckpt_path.parent} with changed hyperparameters ({listed}); resume with "
+                              "the run's own settings, or pass --allow-changes to continue with the new ones "
+                              "(recorded in runs.jsonl)")
         try:
             model.load_state_dict(ck["model"])
             ema.load_state_dict(ck["ema"])
@@ -209,7 +264,11 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe) 
     writer = None
     if env.main:
         out_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out_dir / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
+        if not (out_dir / "config.json").is_file():  # the record of what ran: written once, never rewritten
+            atomic_write_text(out_dir / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
+        header = run_header(cfg, env, model, len(samples), step, resume)
+        print(format_header(header), flush=True)
+        _append_jsonl(out_dir / "runs.jsonl", {**header, "changes": {k: list(v) for k, v in changes.items()}})
         if tc.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
@@ -223,7 +282,7 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe) 
                                 f"no checkpoint written (the last one in {out_dir} is kept)")
         rng = env.gather(ckpt_io.capture_rng())
         if env.main:
-            ckpt_io.save_checkpoint(ckpt_path, {
+            ckpt_io.save_numbered(out_dir, step, keep_last, {
                 "step": step, "world_size": env.world_size, "config": cfg.to_dict(),
                 "model": model.state_dict(), "ema": ema.state_dict(), "optim": opt.state_dict(),
                 "sched": sched.state_dict(), "rng": rng, "history": history,
@@ -343,8 +402,32 @@ def _rewrite_metrics(out_dir: Path, history: list[float]) -> None:
 
 
 def _append_metrics(out_dir: Path, row: dict) -> None:
-    with open(out_dir / "metrics.jsonl", "a") as f:
+    _append_jsonl(out_dir / "metrics.jsonl", row)
+
+
+def _append_jsonl(path: Path, row: dict) -> None:
+    with open(path, "a") as f:
         f.write(json.dumps(row) + "\n")
+
+
+def run_header(cfg: Config, env: Dist, model: torch.nn.Module, n_samples: int, step: int, resume: bool) -> dict:
+    """What this start of the run is: device, threads, parameters, data, batch, steps."""
+    n_params = sum(p.numel() for p in model.parameters())
+    n_train = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    tc = cfg.train
+    return {"event": "resume" if resume else "start", "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "step": step, "steps": tc.steps, "recipe": cfg.recipe.name, "model": type(model).__name__,
+            "arch": cfg.model.arch, "parameters": n_params, "trainable": n_train,
+            "dataset": str(cfg.data.root), "samples": n_samples, "device": str(env.device),
+            "threads": torch.get_num_threads(), "world_size": env.world_size, "batch_size": tc.batch_size,
+            "grad_accum": tc.grad_accum, "torch": torch.__version__}
+
+
+def format_header(h: dict) -> str:
+    return (f"{h['event']} at step {h['step']} of {h['steps']}: {h['recipe']} {h['arch']} ({h['model']}, "
+            f"{h['parameters'] / 1e6:.2f}M parameters, {h['trainable'] / 1e6:.2f}M trainable) on {h['samples']} "
+            f"samples of {h['dataset']}; device {h['device']}, {h['threads']} threads, world size {h['world_size']}, "
+            f"batch {h['batch_size']} (grad_accum {h['grad_accum']}), torch {h['torch']}")
 
 
 @torch.no_grad()
