@@ -31,8 +31,10 @@ class _Recorder(torch.nn.Module):
         self.cfg, self.calls = cfg, []
         self.w = torch.nn.Parameter(torch.zeros(()))
         if acdit:
-            self.__class__ = type("ACDiT", (_Recorder,), {})
-            self.ac_cfg = type("C", (), {"use_future": True, "use_mask": False})()
+            from drnwm.models.acdit import ACDiT, ACDiTConfig
+
+            self.__class__ = type("ACDiTRecorder", (_Recorder, ACDiT), {})  # isinstance(self, ACDiT)
+            self.ac_cfg = ACDiTConfig(cdit=cfg, use_mask=False)
 
     def forward(self, x, t, *args, **kw):
         self.calls.append((args, kw))
