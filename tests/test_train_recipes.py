@@ -191,3 +191,26 @@ def test_init_new_from_pretrained_reaches_the_model(data, base_ckpt, tmp_path):
         state = load_checkpoint(run / "checkpoint.pt")["model"]
         same = torch.allclose(state["blocks.0.fttn.in_proj_weight"], state["blocks.0.cttn.in_proj_weight"], atol=1e-8)
         assert same == flag
+
+
+def test_acdit_run_logs_the_anchor_probe(data, base_ckpt, tmp_path):
+    """diag_every on an AC-DiT run: the anchor probe (true / swapped / no anchor, blend, gates, FA
+    entropy) is logged and in the summary; an open FA gate makes the swapped anchor matter."""
+    cfg = load_config(ACDIT_CFG, tiny_overrides(data, tmp_path / "run", **{
+        "train.steps": 2, "train.ckpt_every": 2, "train.diag_every": 2, "train.diag_samples": 4,
+        "data.diag_split": "train", "recipe.init": base_ckpt}))
+    diag = train(cfg)["diagnostics"]
+    for k in ("x0_mse_anchor", "x0_mse_anchor_swap", "x0_mse_no_anchor", "x0_mse_blend", "gate_fut", "fa_entropy"):
+        assert k in diag and diag[k] == diag[k], k  # present and not NaN
+    assert 0.0 < diag["fa_entropy"] <= 1.0 + 1e-6
+    # with the gates at ~0 the anchor barely matters yet; opening them must make it matter far more
+    from drnwm.train.recipes import build_recipe
+
+    recipe = build_recipe(cfg)
+    with torch.no_grad():
+        for blk in recipe.model.blocks:
+            blk.gate_fut.fill_(1.0)
+            blk.fttn.out_proj.weight.normal_(0, 0.5)  # a fresh out projection may start at zero
+    opened = recipe.diagnostics(recipe.model)
+    assert opened["gate_fut"] == pytest.approx(1.0)
+    assert abs(opened["anchor_gap"] - 1.0) > max(10 * abs(diag["anchor_gap"] - 1.0), 1e-5)

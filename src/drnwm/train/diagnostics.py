@@ -70,3 +70,109 @@ class ConditioningProbe:
         out["ctx_gap"] = out["x0_mse_ctx_swap"] / max(out["x0_mse_true"], 1e-12)
         out["act_gap"] = out["x0_mse_act_swap"] / max(out["x0_mse_true"], 1e-12)
         return out
+
+
+class AnchorProbe:
+    """probe(acdit) -> does the AC-DiT use its future anchor (issue 14)?
+
+    On fixed held-out chunk samples, at t in [500, 1000) with the same noise: the x0-MSE over the
+    chunk with the true anchor ("anchor"), another sample's anchor ("anchor_swap") and none
+    ("no_anchor"); the model-free references copy-last and the linear blend from the last context
+    frame to the anchor; anchor_gap = anchor_swap / anchor. Also the mean |gate| of FA and TA over
+    the blocks, gamma_cond, and FA's attention entropy as a fraction of uniform (1.0 = FA attends
+    to every anchor token alike, i.e. carries no spatial information)."""
+
+    def __init__(self, samples, n: int, diffusion, chunk_inputs, device="cpu", t_range=(500, 1000), seed: int = 0):
+        if len(samples) < 2:
+            raise ValueError("the anchor probe needs at least 2 held-out chunk samples (check data.diag_split)")
+        n = min(int(n), len(samples))
+        idx = np.linspace(0, len(samples) - 1, n).round().astype(int)
+        items = []
+        for k, i in enumerate(idx):
+            it = samples[int(i)]
+            it["sample_key"] = torch.tensor(int(k), dtype=torch.int64)
+            items.append(it)
+        from drnwm.train.recipes import collate_dicts
+
+        self.batch = collate_dicts(items)
+        self.diffusion, self.chunk_inputs, self.device = diffusion, chunk_inputs, torch.device(device)
+        self.t_range, self.seed, self.n = t_range, seed, n
+
+    @torch.no_grad()
+    def __call__(self, model) -> dict[str, float]:
+        was_training = model.training
+        model.eval()
+        b = {k: (v.to(self.device) if isinstance(v, torch.Tensor) else v) for k, v in self.batch.items()}
+        keys, ctx, x0, kw = self.chunk_inputs(b)          # x0 (B, K, C, h, w)
+        x0 = x0.float()
+        lo, hi = self.t_range
+        kcpu = keys.cpu()
+        t = (lo + per_sample_randint(kcpu, hi - lo, self.seed, _SALT_PROBE)).to(self.device)
+        noise = per_sample_randn(kcpu, tuple(x0.shape[1:]), self.seed, _SALT_PROBE + 1).to(x0)
+        x_t = self.diffusion.q_sample(x0, t, noise)
+
+        def mse(**extra):
+            out = model(x_t, t, b["actions"], b["rel_t"], ctx, **extra)
+            return ((self.diffusion.predict_x0(out.float(), x_t, t) - x0) ** 2).flatten(1).mean(1)
+
+        entropies, hooks = [], []
+
+        def fa_hook(mod, args, kwargs_):
+            q, kv = args[0], args[1]
+            D, H = q.shape[-1], mod.num_heads
+            w_q, w_k, _ = mod.in_proj_weight.split(D)
+            b_q, b_k, _ = mod.in_proj_bias.split(D)
+            qh = torch.nn.functional.linear(q, w_q, b_q).unflatten(-1, (H, D // H)).transpose(1, 2)
+            kh = torch.nn.functional.linear(kv, w_k, b_k)
+            if mod.bias_k is not None:
+                kh = torch.cat([kh, mod.bias_k.to(kh.dtype).expand(kh.shape[0], 1, D)], 1)
+            kh = kh.unflatten(-1, (H, D // H)).transpose(1, 2)
+            logits = qh @ kh.transpose(-1, -2) / (D // H) ** 0.5          # (B, H, Lq, Lk)
+            mask = args[2] if len(args) > 2 else kwargs_.get("attn_mask")
+            if mask is not None:
+                logits = logits.masked_fill(~mask[:, None], float("-inf"))
+            p = logits.softmax(-1)
+            ent = -(p * p.clamp_min(1e-12).log()).sum(-1) / np.log(kh.shape[2])
+            entropies.append(ent.mean().item())
+
+        for blk in getattr(model, "blocks", []):
+            if hasattr(blk, "fttn"):
+                hooks.append(blk.fttn.register_forward_pre_hook(fa_hook, with_kwargs=True))
+        try:
+            true = mse(**kw)
+        finally:
+            for h in hooks:
+                h.remove()
+        swapped = dict(kw, future=torch.roll(kw["future"], 1, 0))
+        swap = mse(**swapped)
+        none = mse(**{k: v for k, v in kw.items() if k not in ("future", "actions_inv", "rel_t_future", "mask_future")})
+        last = ctx[:, -1:].float().expand_as(x0)
+        K = x0.shape[1]
+        w = (torch.arange(1, K + 1, dtype=x0.dtype, device=x0.device) / (K + 1)).view(1, K, 1, 1, 1)
+        blend = ((1 - w) * last + w * kw["future"].float()[:, None] - x0) ** 2
+        if was_training:
+            model.train()
+        blocks = [blk for blk in getattr(model, "blocks", []) if hasattr(blk, "gate_fut")]
+        out = {"x0_mse_anchor": true.mean().item(), "x0_mse_anchor_swap": swap.mean().item(),
+               "x0_mse_no_anchor": none.mean().item(), "x0_mse_blend": blend.flatten(1).mean().item(),
+               "x0_mse_copy_last": ((last - x0) ** 2).flatten(1).mean().item(),
+               "gate_fut": float(np.mean([blk.gate_fut.abs().mean().item() for blk in blocks])) if blocks else 0.0,
+               "gate_chunk": float(np.mean([blk.gate_chunk.abs().mean().item() for blk in blocks])) if blocks else 0.0,
+               "gamma_cond": float(getattr(model, "gamma_cond", torch.zeros(())).item()),
+               "fa_entropy": float(np.mean(entropies)) if entropies else float("nan")}
+        out["anchor_gap"] = out["x0_mse_anchor_swap"] / max(out["x0_mse_anchor"], 1e-12)
+        return out
+
+
+def describe(diag: dict, raw: dict) -> str:
+    """One line of the run log for a probe's result (EMA) and the raw weights'."""
+    if "anchor_gap" in diag:
+        return (f"held-out chunk x0-MSE (t in [500, 1000)) anchor {diag['x0_mse_anchor']:.4f}, swapped "
+                f"{diag['x0_mse_anchor_swap']:.4f} ({diag['anchor_gap']:.3f}x), none {diag['x0_mse_no_anchor']:.4f}, "
+                f"blend {diag['x0_mse_blend']:.4f}, copy-last {diag['x0_mse_copy_last']:.4f}; |gate_fut| "
+                f"{diag['gate_fut']:.2e}, FA entropy {diag['fa_entropy']:.3f} of uniform (EMA; raw weights: "
+                f"{raw['anchor_gap']:.3f}x, |gate_fut| {raw['gate_fut']:.2e})")
+    return (f"held-out x0-MSE (t in [500, 1000)) true {diag['x0_mse_true']:.4f}, "
+            f"context swapped {diag['x0_mse_ctx_swap']:.4f} ({diag['ctx_gap']:.2f}x), action swapped "
+            f"{diag['x0_mse_act_swap']:.4f} ({diag['act_gap']:.2f}x), copy-last {diag['x0_mse_copy_last']:.4f} "
+            f"(EMA; raw weights: gaps {raw['ctx_gap']:.2f}x / {raw['act_gap']:.2f}x)")

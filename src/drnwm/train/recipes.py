@@ -488,7 +488,17 @@ def build_acdit(cfg: Config, device) -> Recipe:
                      m.use_future, use_mask)
     meta = {**dataset_meta(cfg, ds, tok), "model": {"class": "ACDiT", "config": model.ac_cfg.to_dict()},
             "masks": {"source": cfg.masks.source, **(mask_config_for(cfg, ds.image_size, mcfg.grid_size).to_dict())}}
-    return Recipe(model, step, samples, collate_mixture, step.preview, meta, find_unused_parameters=True)
+    diag = None
+    if cfg.train.diag_every and m.use_future:
+        from drnwm.train.diagnostics import AnchorProbe
+
+        held_out = ChunkSamples(ds, chunk_size=r.chunk_size, **{**common, "split": cfg.data.diag_split, "seed": 12345})
+        if use_mask and cfg.masks.source == "poses":
+            held_out = MaskedChunks(held_out, mask_config_for(cfg, ds.image_size, mcfg.grid_size), "poses",
+                                    smooth=(cfg.masks.alpha, cfg.masks.threshold))
+        diag = AnchorProbe(held_out, cfg.train.diag_samples, diffusion, step._chunk_inputs, device=device)
+    return Recipe(model, step, samples, collate_mixture, step.preview, meta, find_unused_parameters=True,
+                  diagnostics=diag)
 
 
 def mask_config_for(cfg: Config, image_size: int, grid: int):

@@ -350,10 +350,9 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, 
                     for k, v in diag.items():
                         writer.add_scalar(f"diag/{k}", v, step)
                         writer.add_scalar(f"diag_raw/{k}", raw[k], step)
-                bar.write(f"step {step}: held-out x0-MSE (t in [500, 1000)) true {diag['x0_mse_true']:.4f}, "
-                          f"context swapped {diag['x0_mse_ctx_swap']:.4f} ({diag['ctx_gap']:.2f}x), action swapped "
-                          f"{diag['x0_mse_act_swap']:.4f} ({diag['act_gap']:.2f}x), copy-last {diag['x0_mse_copy_last']:.4f} "
-                          f"(EMA; raw weights: gaps {raw['ctx_gap']:.2f}x / {raw['act_gap']:.2f}x)")
+                from drnwm.train.diagnostics import describe
+
+                bar.write(f"step {step}: {describe(diag, raw)}")
                 last_diag = diag
             if tc.preview_every and step % tc.preview_every == 0 and recipe.preview is not None:
                 _write_preview(out_dir / "previews" / f"step_{step:07d}.png", recipe, ema, batch, autocast)
