@@ -1,29 +1,116 @@
-"""`drnwm convert-nwm IN.pth.tar OUT_DIR`: an NWM checkpoint -> model.safetensors + config.json."""
+"""`drnwm convert-nwm IN.pth.tar OUT_DIR`: an NWM checkpoint -> model.safetensors + config.json +
+README.md; `drnwm convert-nwm --to-nwm MODEL_DIR OUT.pth.tar`: a drnwm CDiT -> NWM's checkpoint
+layout (nwm-reference: a torch.save dict {model, ema, opt, args, epoch, train_steps}, NWM's key
+names and shapes), so NWM's own scripts load it."""
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 from typing import Optional
 
+import torch
 import typer
+
+from drnwm.errors import ConfigError
+
+
+def _vae_latent_check(vae_path: Path, cfg, image_size: int | None) -> int:
+    """Load the SD-VAE folder; its latent of an image_size frame must be the model's input.
+    -> the image size (inferred from the VAE's downsampling when not given)."""
+    from drnwm.tokenizers import build_tokenizer
+
+    tok = build_tokenizer({"name": "sd-vae", "path": str(vae_path)})
+    if image_size is None:
+        image_size = int(cfg.input_size) * int(tok._factor)
+    got = tuple(int(v) for v in tok.latent_shape((image_size, image_size)))
+    want = (int(cfg.in_channels), int(cfg.input_size), int(cfg.input_size))
+    if got != want:
+        raise ConfigError(f"the NWM model takes {want[0]}-channel {want[1]} x {want[2]} latents, but {image_size} px "
+                          f"frames through the VAE in {vae_path} give {got[0]}-channel {got[1]} x {got[2]}")
+    return image_size
+
+
+# NWM-compatible CDiT settings (nwm-reference.md): anything else cannot be loaded by NWM's code.
+NWM_SETTINGS = {"concat_context": False, "rel_t_scale": 128.0, "action_scale": 1.0, "learn_sigma": True}
+
+
+def export_nwm_checkpoint(model_dir: str | Path, out_path: str | Path) -> Path:
+    """A save_pretrained CDiT folder -> NWM's `.pth.tar` layout. The folder's weights are written as
+    both `model` and `ema` (fp32), `opt` is a fresh AdamW state (lr 8e-5, no weight decay: NWM's),
+    `args` an argparse.Namespace naming the size preset. An AC-DiT, or a CDiT with settings NWM's
+    model does not have (concatenated context, other rel_t / action scales, no learned sigma), is
+    a ConfigError naming them."""
+    from drnwm.models import ACDiT, CDIT_CONFIGS, from_pretrained
+    from drnwm.utils.io import atomic_torch_save
+
+    model, config = from_pretrained(model_dir)
+    if isinstance(model, ACDiT):
+        raise ConfigError(f"{model_dir} holds an AC-DiT; NWM's checkpoint layout holds a CDiT only")
+    cfg = model.cfg
+    odd = [f"{k} = {getattr(cfg, k)!r} (NWM: {v!r})" for k, v in NWM_SETTINGS.items() if getattr(cfg, k) != v]
+    if odd:
+        raise ConfigError(f"{model_dir}: NWM's CDiT cannot hold this model: {'; '.join(odd)}")
+    model = model.float()
+    preset = next((name for name, c in CDIT_CONFIGS.items()
+                   if (c.hidden_size, c.depth, c.num_heads, c.patch_size) ==
+                   (cfg.hidden_size, cfg.depth, cfg.num_heads, cfg.patch_size)), None)
+    size = (config.get("dataset") or {}).get("image_size") if isinstance(config.get("dataset"), dict) else None
+    size = size or config.get("image_size")
+    state = {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()}
+    opt = torch.optim.AdamW(model.parameters(), lr=8e-5, weight_decay=0)
+    steps = int((config.get("training") or {}).get("step") or 0)
+    args = argparse.Namespace(model=preset or f"CDiT-custom (hidden {cfg.hidden_size}, depth {cfg.depth})",
+                              image_size=size, context_size=cfg.context_size, learn_sigma=cfg.learn_sigma,
+                              exported_by="drnwm convert-nwm --to-nwm", source=str(model_dir))
+    ckpt = {"model": state, "ema": {k: v.clone() for k, v in state.items()}, "opt": opt.state_dict(), "args": args,
+            "epoch": 0, "train_steps": steps}
+    atomic_torch_save(out_path, ckpt)
+    return Path(out_path)
 
 
 def register(app: typer.Typer) -> None:
     @app.command("convert-nwm")
     def convert_nwm(
-        checkpoint: Path = typer.Argument(..., help="NWM checkpoint, e.g. cdit_xl_100000.pth.tar"),
-        out_dir: Path = typer.Argument(..., help="output folder (model.safetensors + config.json)"),
+        checkpoint: Path = typer.Argument(..., help="NWM checkpoint, e.g. cdit_xl_100000.pth.tar (with --to-nwm: "
+                                                    "the drnwm model folder)"),
+        out_dir: Path = typer.Argument(..., help="output folder (model.safetensors + config.json + README.md); with "
+                                                 "--to-nwm: the .pth.tar to write"),
         which: str = typer.Option("ema", help="'ema' (inference weights) or 'model'"),
         arch: Optional[str] = typer.Option(None, help="size preset (CDiT-XL/2, ...); default: inferred"),
         max_params: Optional[float] = typer.Option(None, help="refuse a model with more parameters than this "
                                                    "(default 4e9 or $DRNWM_MAX_PARAMS), checked before building it"),
+        vae_path: Optional[Path] = typer.Option(None, "--vae-path",
+                                                help="local SD-VAE folder (sd-vae-ft-ema, diffusers layout): recorded "
+                                                     "as the tokenizer, checked against the model's latents"),
+        image_size: Optional[int] = typer.Option(None, "--image-size",
+                                                 help="frame size the model was trained at (NWM: 224); default with "
+                                                      "--vae-path: latent size x the VAE's downsampling"),
+        to_nwm: bool = typer.Option(False, "--to-nwm", help="the other way: a drnwm CDiT folder -> NWM's .pth.tar"),
     ) -> None:
-        """Convert an NWM checkpoint (read safely, weights only) to drnwm's model folder; non-finite weights are refused."""
+        """Convert an NWM checkpoint (read safely, weights only) to drnwm's model folder, or back with --to-nwm."""
         from drnwm.models.cdit import count_parameters
         from drnwm.models.checkpoint import load_nwm_checkpoint, save_pretrained
+        from drnwm.utils.model_card import write_model_card
 
+        if to_nwm:
+            out = export_nwm_checkpoint(checkpoint, out_dir)
+            typer.echo(f"wrote {out} (NWM layout: model, ema, opt, args, epoch, train_steps)")
+            return
         model = load_nwm_checkpoint(checkpoint, which=which, arch=arch,
                                     max_params=None if max_params is None else int(max_params))
-        save_pretrained(model, out_dir, extra_config={"source": {"nwm_checkpoint": str(checkpoint), "which": which}})
+        extra: dict = {"source": {"nwm_checkpoint": str(checkpoint), "which": which}}
+        if vae_path is not None:
+            image_size = _vae_latent_check(vae_path, model.cfg, image_size)
+            extra["tokenizer"] = {"name": "sd-vae", "path": str(vae_path)}
+        if image_size is not None:
+            extra["image_size"] = int(image_size)
+            extra["dataset"] = {"image_size": int(image_size), "context_size": int(model.cfg.context_size)}
+        save_pretrained(model, out_dir, extra_config=extra)
+        import json
+
+        write_model_card(out_dir, json.loads((Path(out_dir) / "config.json").read_text()), count_parameters(model),
+                         title=f"NWM CDiT converted from {Path(checkpoint).name}")
         typer.echo(f"wrote {out_dir} ({count_parameters(model) / 1e6:.1f}M parameters, "
-                   f"hidden {model.cfg.hidden_size}, depth {model.cfg.depth})")
+                   f"hidden {model.cfg.hidden_size}, depth {model.cfg.depth}"
+                   + (f", {image_size} px, tokenizer sd-vae" if vae_path is not None else "") + ")")
