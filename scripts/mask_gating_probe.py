@@ -1,22 +1,71 @@
-"""How many SIFT past-future matches small frames give, and how many triplets pass the mask gate.
+"""How many triplets of a small-image synthetic world pass the epipolar-mask gate, per matching setting.
 
-    python scripts/mask_gating_probe.py [--size 64 --trajectories 3 --frames 40 --seed 0 --upscale 1]
+    python scripts/mask_gating_probe.py [--size 64 --trajectories 3 --frames 40 --seed 0 --profile classic]
+        [--matcher sift --upscale 1] [--geometry-scale 1] [--oracle] [--data DIR --max-trajectories N] [--json OUT]
 
-Renders a synthetic world (drnwm.world) into a temporary folder, then for every training triplet
-(p = last context frame c, goals c+1..c+3, future anchor f = c+4; `drnwm.masks.cache.triplets`)
-counts SIFT p-f matches (`SiftMatcher(upscale=s)`: detection on the image enlarged s times) and
-builds the masks with both sources at the paper's thresholds (n_min 16, n_sat 64, tau 0.1) on a
-16 x 16 token grid. Prints the match-count quantiles and, per source, the share of triplets with
-r > 0 and the share not gated. docs/masks.md ("Small images") quotes its output.
+Renders a synthetic world (drnwm.world) into a temporary folder (or reads --data, a generated
+dataset, taking the first --max-trajectories of each split), then for every chunk of every
+trajectory (p = last context frame c, goals c+1..c+3, future anchor f = c+4: the triplets of
+`drnwm.masks.cache.triplets`, i.e. of training with masks.source poses / cache) builds the masks
+at the paper's thresholds (n_min 16, n_sat 64, tau_rel 0.1) on a 16 x 16 token grid, with
+
+- source "poses" through `drnwm.masks.chunk.chunk_masks` (the training and inference builder);
+- source "matches" (the paper's training path: RANSAC F on p-g, p-f, f-g);
+- with --oracle also "oracle geometry": exact p-f correspondences from the world's depth, with
+  F from the poses (privileged 3-D information: an upper bound, never a paper-like row).
+
+Matching: --matcher (sift | klt) on the frames enlarged --upscale times (`matcher_for`), or, with
+--geometry-scale S, on the same views rendered at S x the resolution (`drnwm.world.geometry`).
+Prints, per split and source: triplets, share not gated, share with a restricting mask (not gated
+and at least one valid intersection, so some row is not all True), the median p-f match count and
+the median valid intersections of the ungated triplets. docs/masks.md quotes its output.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
+
+
+def oracle_masks(world, camera, poses, c, goals, f, cfg):
+    """Exact correspondences p <-> f from the world's depth (visible in both), masks from pose F."""
+    import torch
+
+    from drnwm.geometry.camera import backproject, project_points
+    from drnwm.geometry.epipolar import fundamental_from_se2, fundamental_is_degenerate
+    from drnwm.masks import full_masks, masks_from_correspondences, reliability
+    from drnwm.masks.chunk import smooth_chunk
+
+    H, W = camera.height, camera.width
+    _, depth_p = world.render(poses[c].numpy(), camera, supersample=1)
+    _, depth_f = world.render(poses[f].numpy(), camera, supersample=1)
+    v, u = np.mgrid[0:H:2, 0:W:2]
+    d = depth_p[v, u]
+    keep = np.isfinite(d)
+    xp = torch.tensor(np.stack([u[keep], v[keep]], -1), dtype=torch.float64)
+    X = backproject(xp, torch.tensor(d[keep], dtype=torch.float64), poses[c], camera)
+    xf, zf = project_points(X, poses[f], camera)
+    inside = (zf > 0) & (xf[:, 0] >= -0.5) & (xf[:, 0] <= W - 0.5) & (xf[:, 1] >= -0.5) & (xf[:, 1] <= H - 0.5)
+    ui = xf[:, 0].round().clamp(0, W - 1).long().numpy()
+    vi = xf[:, 1].round().clamp(0, H - 1).long().numpy()
+    seen = torch.from_numpy(np.abs(depth_f[vi, ui] - zf.numpy()) <= 0.03 * zf.numpy())
+    ok = inside & seen
+    xp, xf = xp[ok], xf[ok]
+    F_pf = fundamental_from_se2(poses[c], poses[f], camera)
+    past, fut, rel = [], [], []
+    for g in goals:
+        F_pg, F_fg = fundamental_from_se2(poses[c], poses[g], camera), fundamental_from_se2(poses[f], poses[g], camera)
+        F_ok = not any(fundamental_is_degenerate(F) for F in (F_pg, F_fg, F_pf))
+        r = reliability(len(xp), F_ok, cfg.n_min, cfg.n_sat)
+        res = masks_from_correspondences(xp, xf, F_pg, F_fg, cfg.image_size, cfg.grid, cfg.variant, cfg.min_angle_deg)
+        mp, mf = (res.M_past, res.M_fut) if r >= cfg.tau_rel else full_masks(cfg.num_tokens)
+        past.append(mp), fut.append(mf), rel.append(r)
+    return smooth_chunk(past, fut, rel, cfg), len(xp)
 
 
 def main() -> None:
@@ -25,42 +74,100 @@ def main() -> None:
     ap.add_argument("--trajectories", type=int, default=3)
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--upscale", type=int, default=1)
+    ap.add_argument("--profile", default="classic")
+    ap.add_argument("--test-fraction", type=float, default=0.0)
+    ap.add_argument("--matcher", default="sift", help="sift | klt (drnwm.masks.chunk.matcher_for)")
+    ap.add_argument("--upscale", type=float, default=1.0, help="the matcher works on the frames enlarged this much")
+    ap.add_argument("--geometry-scale", type=int, default=1, help="SIFT on the views rendered at this multiple")
+    ap.add_argument("--sources", default="poses,matches")
+    ap.add_argument("--oracle", action="store_true", help="also the oracle-geometry upper bound (exact depth)")
+    ap.add_argument("--data", default=None, help="an existing synthetic dataset instead of rendering one")
+    ap.add_argument("--max-trajectories", type=int, default=None, help="with --data: per split, the first N")
+    ap.add_argument("--grid", type=int, default=16)
+    ap.add_argument("--json", default=None, help="write the numbers here")
     a = ap.parse_args()
+
+    import torch
 
     from drnwm.data.gnm import GNMDataset
     from drnwm.masks import MaskConfig, build_triplet_masks
-    from drnwm.masks.cache import triplets
-    from drnwm.matching import SiftMatcher
-    from drnwm.world import generate_dataset
+    from drnwm.masks.chunk import chunk_masks, matcher_for, smooth_chunk
+    from drnwm.world import World, generate_dataset
+    from drnwm.world.geometry import GeometryFrames
 
+    torch.set_num_threads(1)
+    t0 = time.time()
     with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp) / "data"
-        generate_dataset(root, trajectories=a.trajectories, frames=a.frames, size=a.size, seed=a.seed,
-                         test_fraction=0.0, progress=False)
-        ds = GNMDataset(root, image_size=a.size)
-        cfg = MaskConfig(image_size=(a.size, a.size), grid=(16, 16))
-        matcher = SiftMatcher(upscale=a.upscale)
-        n_matches, gated, positive = [], {"matches": 0, "poses": 0}, {"matches": 0, "poses": 0}
-        n_trip = 0
-        for traj in ds.trajectories():
-            poses = ds.poses(traj)
-            for p, g, f in triplets(ds.num_frames(traj), 3):
-                ip, ig, i_f = ds.frame(traj, p), ds.frame(traj, g), ds.frame(traj, f)
-                pf = matcher.match(ip, i_f)[:2]
-                n_matches.append(len(pf[0]))
-                for source in gated:
-                    t = build_triplet_masks(ip, ig, i_f, source=source, matcher=matcher, camera=ds.camera,
-                                            pose_p=poses[p], pose_g=poses[g], pose_f=poses[f], cfg=cfg, pf_matches=pf)
-                    gated[source] += int(t.gated)
-                    positive[source] += int(t.reliability > 0)
-                n_trip += 1
-    q = np.percentile(n_matches, [10, 50, 90])
-    print(f"{a.trajectories} x {a.frames} frames at {a.size} px, SIFT upscale {a.upscale}, {n_trip} triplets")
-    print(f"SIFT p-f matches: median {q[1]:.0f} (p10 {q[0]:.0f}, p90 {q[2]:.0f}), max {max(n_matches)}")
-    for source, n in gated.items():
-        print(f"{source}: r > 0 {100 * positive[source] / n_trip:.0f} %, not gated {100 * (n_trip - n) / n_trip:.0f} % "
-              f"({n_trip - n} / {n_trip})")
+        if a.data is None:
+            root = Path(tmp) / "data"
+            generate_dataset(root, trajectories=a.trajectories, frames=a.frames, size=a.size, seed=a.seed,
+                             test_fraction=a.test_fraction, progress=False, profile=a.profile)
+        else:
+            root = Path(a.data)
+        ds = GNMDataset(root, image_size=None)
+        size = ds.image_size
+        geo = GeometryFrames(root, a.geometry_scale) if a.geometry_scale > 1 else None
+        gsize = size * a.geometry_scale
+        cam = geo.camera if geo is not None else ds.camera
+        cfg = MaskConfig(image_size=(gsize, gsize), grid=(a.grid, a.grid))
+        matcher = matcher_for(MaskConfig(matcher=a.matcher, match_upscale=a.upscale))
+        world = World.load(root) if a.oracle else None
+        sources = [s for s in a.sources.split(",") if s] + (["oracle"] if a.oracle else [])
+        splits = [s for s in ("train", "test") if s in ds.splits()] or [None]
+        out = {"settings": {k: v for k, v in vars(a).items() if k != "json"}, "size": size, "splits": {}}
+        for split in splits:
+            trajs = ds.trajectories(split)[: a.max_trajectories] if a.max_trajectories else ds.trajectories(split)
+            if not trajs:
+                continue
+            stats = {s: {"n": 0, "open": 0, "restrict": 0, "valid": []} for s in sources}
+            n_matches = []
+            for traj in trajs:
+                poses = ds.poses(traj)
+
+                def img(i):
+                    return geo.frame(poses[i]) if geo is not None else ds.frame(traj, i)
+
+                for c in range(3, ds.num_frames(traj) - 4):
+                    goals, f = [c + 1, c + 2, c + 3], c + 4
+                    pf = matcher.match(img(c), img(f))[:2]
+                    n_matches.append(len(pf[0]))
+                    for source in sources:
+                        if source == "poses":
+                            cm = chunk_masks(img(c), img(f), cam, poses[c], poses[goals], poses[f], cfg, matcher)
+                        elif source == "matches":
+                            tms = [build_triplet_masks(img(c), img(g), img(f), source="matches", matcher=matcher,
+                                                       cfg=cfg, pf_matches=pf) for g in goals]
+                            cm = smooth_chunk([t.M_past for t in tms], [t.M_fut for t in tms],
+                                              [t.reliability for t in tms], cfg, [t.gated for t in tms])
+                        else:
+                            cm, _ = oracle_masks(world, ds.camera, poses, c, goals, f,
+                                                 MaskConfig(image_size=(size, size), grid=(a.grid, a.grid)))
+                        st = stats[source]
+                        for k in range(len(goals)):
+                            st["n"] += 1
+                            if not bool(cm.gated[k]):
+                                st["open"] += 1
+                                restricted = bool((~cm.mask_past[k]).any())
+                                st["restrict"] += int(restricted)
+                                st["valid"].append(int((~cm.mask_past[k]).any(1).sum()))
+            q = np.percentile(n_matches, [10, 50, 90]) if n_matches else [0, 0, 0]
+            name = split or "all"
+            print(f"[{name}] {len(trajs)} trajectories at {size} px, {a.matcher} upscale {a.upscale:g}, geometry scale "
+                  f"{a.geometry_scale}: p-f matches median {q[1]:.0f} (p10 {q[0]:.0f}, p90 {q[2]:.0f})")
+            res = {"trajectories": len(trajs), "pf_matches_p10_p50_p90": [float(v) for v in q], "sources": {}}
+            for source, st in stats.items():
+                n = max(st["n"], 1)
+                rows = float(np.median(st["valid"])) if st["valid"] else 0.0
+                label = "oracle geometry (exact depth, upper bound)" if source == "oracle" else source
+                print(f"  {label}: {st['n']} triplets, not gated {100 * st['open'] / n:.1f} %, restricting "
+                      f"{100 * st['restrict'] / n:.1f} %, median restricted source rows (ungated) {rows:.0f}")
+                res["sources"][source] = {"triplets": st["n"], "ungated": st["open"] / n,
+                                          "restricting": st["restrict"] / n, "median_restricted_rows": rows}
+            out["splits"][name] = res
+    out["seconds"] = time.time() - t0
+    print(f"{out['seconds']:.0f} s")
+    if a.json:
+        Path(a.json).write_text(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

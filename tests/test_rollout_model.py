@@ -85,7 +85,7 @@ def test_inference_masks_use_the_checkpoints_mask_settings(tmp_path, monkeypatch
     inference (only image size and grid come from the model); a bad section falls back with a note."""
     from types import SimpleNamespace
 
-    import drnwm.masks as masks_pkg
+    import drnwm.masks.chunk as masks_pkg
     from drnwm.rollout.inference_masks import chunk_masks_from_poses
 
     path = _save(tmp_path, "acdit")
@@ -101,7 +101,8 @@ def test_inference_masks_use_the_checkpoints_mask_settings(tmp_path, monkeypatch
 
     def fake_build(*a, cfg=None, **k):
         seen.append(cfg)
-        return SimpleNamespace(M_past=torch.ones(16, 16, dtype=torch.bool), M_fut=torch.ones(16, 16, dtype=torch.bool))
+        return SimpleNamespace(M_past=torch.ones(16, 16, dtype=torch.bool), M_fut=torch.ones(16, 16, dtype=torch.bool),
+                               reliability=0.0, gated=True)
 
     monkeypatch.setattr(masks_pkg, "build_triplet_masks", fake_build)
     matcher = SimpleNamespace(match=lambda a, b: (torch.zeros(0, 2), torch.zeros(0, 2), torch.zeros(0)))

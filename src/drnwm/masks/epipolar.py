@@ -29,6 +29,10 @@ from drnwm.geometry.epipolar import (
 )
 
 
+MASK_MATCHERS = ("sift", "klt")
+_KEY_OPTIONAL = ("matcher", "match_upscale")
+
+
 @dataclass(frozen=True)
 class MaskConfig:
     """The paper's defaults (appendix "Hyperparameters"); min_angle_deg is ours (the paper only says
@@ -54,6 +58,12 @@ class MaskConfig:
     # measured ratios in docs/masks.md (pure rotations 0.95-1.00; real baselines mostly <= 0.93).
     max_homography_ratio: float | None = 0.94
     seed: int = 0
+    # Ours: the matcher the mask builders (`drnwm.masks.chunk`) use for the correspondences, and the
+    # factor its images are enlarged by. "sift" at 1 x is the default; at 64 px it finds too few
+    # matches and every triplet is gated off, "klt" at 4 x is the measured small-image setting
+    # (docs/masks.md, "Small images"). A mask cache records its own matcher spec instead.
+    matcher: str = "sift"
+    match_upscale: float = 1.0
 
     def __post_init__(self):
         if self.variant not in ("point", "line"):
@@ -64,6 +74,11 @@ class MaskConfig:
             raise ConfigError(f"MaskConfig.max_homography_ratio must be in (0, 1] or None, got {self.max_homography_ratio}")
         if not 0 <= self.alpha < 1:
             raise ConfigError(f"MaskConfig.alpha must be in [0, 1), got {self.alpha}")
+        if self.matcher not in MASK_MATCHERS:
+            raise ConfigError(f"MaskConfig.matcher must be one of {', '.join(MASK_MATCHERS)}, got {self.matcher!r}")
+        if isinstance(self.match_upscale, bool) or not isinstance(self.match_upscale, (int, float)) \
+                or not 1 <= self.match_upscale <= 16:
+            raise ConfigError(f"MaskConfig.match_upscale must be a number in [1, 16], got {self.match_upscale!r}")
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         object.__setattr__(self, "grid", tuple(int(v) for v in self.grid))
 
@@ -83,7 +98,11 @@ class MaskConfig:
 
     def key(self, **extra) -> str:
         """Short hash of these settings plus anything else that produced a mask (source, matcher)."""
-        blob = json.dumps({"cfg": self.to_dict(), **extra}, sort_keys=True, default=str)
+        cfg = self.to_dict()
+        for name in _KEY_OPTIONAL:  # fields added later: absent at their default, so old keys stay valid
+            if cfg[name] == type(self).__dataclass_fields__[name].default:
+                del cfg[name]
+        blob = json.dumps({"cfg": cfg, **extra}, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

@@ -65,26 +65,3 @@ class Matcher:
 
     __call__ = match
 
-
-def build_matcher(spec: dict | str) -> Matcher:
-    """{"name": "sift", ...kwargs} or {"name": "loftr", "weights_path": ...} -> Matcher.
-
-    Default filters: dark-border rejection for both; LoFTR also keeps confidence >= its threshold.
-    """
-    from drnwm.matching.filters import BorderFilter
-    from drnwm.matching.loftr import LoFTRMatcher
-    from drnwm.matching.sift import SiftMatcher
-
-    spec = {"name": spec} if isinstance(spec, str) else dict(spec)
-    name = spec.pop("name")
-    sky = spec.pop("sky_filter", False)
-    filters: list = [BorderFilter()]
-    if sky:
-        from drnwm.matching.filters import SkyFilter
-
-        filters.append(SkyFilter())
-    if name == "sift":
-        return SiftMatcher(filters=filters, **spec)
-    if name == "loftr":
-        return LoFTRMatcher(filters=filters, **spec)
-    raise ValueError(f"unknown matcher {name!r} (sift, loftr)")

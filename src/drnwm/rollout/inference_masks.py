@@ -1,12 +1,12 @@
 """Bidirectional epipolar masks at inference (design.md, source "poses").
 
 For a chunk request: p = the last past-context frame, f = the generated future anchor, g = each
-target. F_{p->g}, F_{f->g} come from the commanded world poses and the camera; correspondences
-x_p <-> x_f from matching p with the generated anchor (once per chunk, shared by its K goals).
-The K masks of a chunk are then smoothed in time (alpha 0.6, threshold 0.5), as in training. The
-settings (variant, gating thresholds, smoothing) are the checkpoint's training settings when the world
-model has them (`ModelWorldModel.mask_config`), else MaskConfig's defaults; image size and token grid
-are always the model's.
+target. `drnwm.masks.chunk.chunk_masks` builds them, the same function training uses: F_{p->g},
+F_{f->g} from the commanded world poses and the camera; correspondences x_p <-> x_f from matching p
+with the generated anchor (once per chunk, shared by its K goals); the K masks smoothed in time.
+The settings (variant, gating thresholds, smoothing, matcher) are the checkpoint's training settings
+when the world model has them (`ModelWorldModel.mask_config`), else MaskConfig's defaults; image
+size and token grid are always the model's.
 """
 
 from __future__ import annotations
@@ -18,7 +18,8 @@ import torch
 
 def chunk_masks_from_poses(world_model, reqs) -> tuple[torch.Tensor, torch.Tensor]:
     """-> (mask_past, mask_future), each (B, K, L, L) bool, rows = source tokens, cols = goal."""
-    from drnwm.masks import MaskConfig, build_triplet_masks, smooth_chunk_masks
+    from drnwm.masks import MaskConfig
+    from drnwm.masks.chunk import chunk_masks, matcher_for
 
     model = world_model.model
     grid = model.cfg.input_size // model.cfg.patch_size
@@ -26,24 +27,57 @@ def chunk_masks_from_poses(world_model, reqs) -> tuple[torch.Tensor, torch.Tenso
     base = getattr(world_model, "mask_config", None) or MaskConfig()
     cfg = dataclasses.replace(base, image_size=(H, W), grid=(grid, grid))
     if world_model.matcher is None:
-        from drnwm.matching import SiftMatcher
-
-        world_model.matcher = SiftMatcher()
-    matcher = world_model.matcher
+        world_model.matcher = matcher_for(cfg)
+    stats = gate_stats(world_model)
     past, fut = [], []
     for r in reqs:
         if r.context_poses is None or r.target_poses is None or r.future_pose is None:
             raise NotImplementedError("no epipolar masks at inference: requests carry no world poses")
-        img_p, img_f = r.context[-1], r.future
-        pf = matcher.match(img_p, img_f)[:2]
-        mp, mf = [], []
-        for k in range(r.num_targets):
-            tm = build_triplet_masks(img_p, None, img_f, source="poses", matcher=matcher, camera=world_model.camera,
-                                     pose_p=r.context_poses[-1], pose_g=r.target_poses[k], pose_f=r.future_pose,
-                                     cfg=cfg, pf_matches=pf)
-            mp.append(tm.M_past)
-            mf.append(tm.M_fut)
-        past.append(smooth_chunk_masks(torch.stack(mp), cfg.alpha, cfg.tau_temp))
-        fut.append(smooth_chunk_masks(torch.stack(mf), cfg.alpha, cfg.tau_temp))
+        cm = chunk_masks(r.context[-1], r.future, world_model.camera, r.context_poses[-1], r.target_poses,
+                         r.future_pose, cfg, world_model.matcher)
+        past.append(cm.mask_past)
+        fut.append(cm.mask_future)
+        stats.add(cm)
+    _update_note(world_model, stats)
     dev = world_model.device
     return torch.stack(past).to(dev), torch.stack(fut).to(dev)
+
+
+def gate_stats(world_model):
+    """The world model's running `drnwm.masks.chunk.GateStats` (created on first use)."""
+    from drnwm.masks.chunk import GateStats
+
+    stats = getattr(world_model, "mask_stats", None)
+    if stats is None:
+        stats = GateStats()
+        world_model.mask_stats = stats
+    return stats
+
+
+def _update_note(world_model, stats) -> None:
+    """Keep one "masks requested, gated off in N%" line in world_model.notes, updated in place."""
+    notes = getattr(world_model, "notes", None)
+    if notes is None:
+        return
+    notes[:] = [n for n in notes if not n.startswith("masks requested")] + [stats.note()]
+
+
+def reset_gate_stats(world_model) -> None:
+    """Start counting afresh (a new evaluation run on the same world model)."""
+    from drnwm.masks.chunk import GateStats
+
+    if getattr(world_model, "mask_stats", None) is not None:
+        world_model.mask_stats = GateStats()
+    notes = getattr(world_model, "notes", None)
+    if notes is not None:
+        notes[:] = [n for n in notes if not n.startswith("masks requested")]
+
+
+def mask_gating(world_model) -> dict | None:
+    """The run's gated share for results.json / reports: None when the world model does not use
+    masks; else `GateStats.to_dict()` (requested, triplets, gated, gated_share, restricting, warn, note)."""
+    from drnwm.masks.chunk import GateStats
+
+    if not getattr(world_model, "use_masks", False) and getattr(world_model, "mask_stats", None) is None:
+        return None
+    return (getattr(world_model, "mask_stats", None) or GateStats()).to_dict()

@@ -262,9 +262,10 @@ def build_cdit(cfg: Config, device) -> Recipe:
 class MaskedChunks(Dataset):
     """ChunkSamples + `mask_past`, `mask_future` (K, L, L) bool (+ `mask_reliability` (K,)).
 
-    source "poses": F from the SE(2) poses and the dataset camera, x_p <-> x_f from SIFT on the
-    past frame and the future anchor (shared by the chunk's goals), then temporal smoothing.
-    source "cache": read from a MaskCache (built by `drnwm masks build`).
+    source "poses": `drnwm.masks.chunk.chunk_masks`, the builder inference uses too: F from the SE(2)
+    poses and the dataset camera, x_p <-> x_f from the mask config's matcher (masks.matcher at
+    masks.match_upscale) on the past frame and the future anchor, then temporal smoothing.
+    source "cache": read from a MaskCache (built by `drnwm masks build`), smoothed the same way.
     """
 
     def __init__(self, chunks, mask_cfg, source: str, cache=None, smooth=(0.6, 0.5)):
@@ -280,34 +281,31 @@ class MaskedChunks(Dataset):
         self.chunks.set_epoch(epoch)
 
     def __getitem__(self, index: int) -> dict:
-        from drnwm.masks.epipolar import build_triplet_masks, smooth_chunk_masks
+        from dataclasses import replace
+
+        from drnwm.masks.chunk import chunk_masks, matcher_for, smooth_chunk
 
         item = self.chunks[index]
         traj, c = item["traj"], int(item["context_idx"][-1])
         goals, fut = item["target_idx"].tolist(), int(item["future_idx"])
-        past_list, fut_list, rel = [], [], []
+        alpha, thr = self.smooth
+        cfg = self.mask_cfg if (self.mask_cfg.alpha, self.mask_cfg.tau_temp) == (alpha, thr) else \
+            replace(self.mask_cfg, alpha=alpha, tau_temp=thr)
         if self.source == "cache":
+            past_list, fut_list, rel = [], [], []
             for g in goals:
                 mp, mf, r = self.cache.get(traj, c, g)
                 past_list.append(mp), fut_list.append(mf), rel.append(r)
+            cm = smooth_chunk(past_list, fut_list, rel, replace(cfg, tau_rel=self.cache.mask_config.tau_rel))
         else:
             if self._matcher is None:
-                from drnwm.matching import SiftMatcher
-
-                self._matcher = SiftMatcher()
+                self._matcher = matcher_for(self.mask_cfg)
             ds = self.chunks.dataset
-            img_p, img_f = ds.frame(traj, c), ds.frame(traj, fut)
-            pf = self._matcher.match(img_p, img_f)[:2]
             poses = ds.poses(traj)
-            for g in goals:
-                tm = build_triplet_masks(img_p, None, img_f, source="poses", matcher=self._matcher, camera=ds.camera,
-                                         pose_p=poses[c], pose_g=poses[g], pose_f=poses[fut], cfg=self.mask_cfg,
-                                         pf_matches=pf)
-                past_list.append(tm.M_past), fut_list.append(tm.M_fut), rel.append(tm.reliability)
-        alpha, thr = self.smooth
-        item["mask_past"] = smooth_chunk_masks(torch.stack(past_list), alpha, thr)
-        item["mask_future"] = smooth_chunk_masks(torch.stack(fut_list), alpha, thr)
-        item["mask_reliability"] = torch.tensor(rel, dtype=torch.float32)
+            cm = chunk_masks(ds.frame(traj, c), ds.frame(traj, fut), ds.camera, poses[c], poses[goals], poses[fut],
+                             cfg, self._matcher)
+        item["mask_past"], item["mask_future"] = cm.mask_past, cm.mask_future
+        item["mask_reliability"] = cm.reliability
         return item
 
 
@@ -507,7 +505,7 @@ def mask_config_for(cfg: Config, image_size: int, grid: int):
     mk = cfg.masks
     return MaskConfig(image_size=(image_size, image_size), grid=(grid, grid), n_min=mk.n_min, n_sat=mk.n_sat,
                       tau_rel=mk.tau_rel, alpha=mk.alpha, tau_temp=mk.threshold, variant=mk.variant,
-                      seed=cfg.train.seed)
+                      seed=cfg.train.seed, matcher=mk.matcher, match_upscale=float(mk.match_upscale))
 
 
 def open_mask_cache(cfg: Config):

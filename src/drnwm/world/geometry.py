@@ -1,0 +1,56 @@
+"""High-resolution copies of a synthetic-world dataset's frames, for geometry only.
+
+The model sees the dataset's frames (e.g. 64 px); the epipolar masks need feature matches, and SIFT
+finds a median of 6-7 past-future matches at 64 px (docs/masks.md). A real robot's camera records
+more pixels than a world model is trained on, so matching on a higher-resolution copy of the same
+view is the paper-like setting (NWM resizes its datasets' frames to 224 px; the masks are computed
+from frames, never from depth). `GeometryFrames` renders the view of a dataset pose at `scale` x
+the dataset's resolution from DIR/world.json + DIR/camera.json. Nothing 3-D leaves this class: only
+RGB images and the camera of those images (the same camera, resized).
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+
+import numpy as np
+import torch
+
+from drnwm.errors import ConfigError, DataError
+from drnwm.world.scene import World
+
+
+class GeometryFrames:
+    """`frame(pose) -> uint8 (s H, s W, 3)`: the dataset camera's view of `pose`, rendered at `scale` x.
+
+    root: a synthetic-world dataset (world.json, camera.json); scale: integer >= 1; supersample:
+    rays per pixel side (1 is enough at scale >= 2); the last `cache_size` views are kept (a chunk's
+    goals share p and f). `camera` is the camera of the returned images.
+    """
+
+    def __init__(self, root: str | os.PathLike, scale: int, supersample: int = 1, cache_size: int = 16):
+        if isinstance(scale, bool) or int(scale) != scale or scale < 1:
+            raise ConfigError(f"geometry scale must be an integer >= 1, got {scale!r}")
+        self.world = World.load(root)
+        base = getattr(self.world, "camera", None)
+        if base is None:
+            raise DataError(f"{root}: no camera.json, cannot render geometry frames")
+        self.scale, self.supersample, self.cache_size = int(scale), int(supersample), int(cache_size)
+        self.base_camera = base
+        self.camera = base.resized(base.width * self.scale, base.height * self.scale)
+        self._cache: OrderedDict = OrderedDict()
+
+    def frame(self, pose) -> np.ndarray:
+        """pose (3,) world (x, y, yaw) -> uint8 (H, W, 3) at the geometry resolution."""
+        p = np.asarray(pose.detach().cpu() if isinstance(pose, torch.Tensor) else pose, np.float64).reshape(3)
+        key = p.tobytes()
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        rgb, _ = self.world.render(p, self.camera, supersample=self.supersample)
+        if self.cache_size > 0:
+            self._cache[key] = rgb
+            while len(self._cache) > self.cache_size:
+                self._cache.popitem(last=False)
+        return rgb
