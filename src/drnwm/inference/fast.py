@@ -1,6 +1,12 @@
 """The fast inference path for CDiT / AC-DiT: bf16 weights and activations, step-invariant work
 done once per sample, prepared attention masks, optional torch.compile.
 
+The models own the math: `model.prepare(*cond)` computes everything invariant across denoising
+steps and `model.step(x, t, prepared)` one step (`forward` is the two in a row). `FastModel` only
+casts (a bf16 copy, inputs and prepared tensors in the compute dtype, masks made additive), caches
+`prepare`'s result while the conditioning tensors are the same, and compiles `model.core` (the
+blocks and the final layer).
+
 `FastModel(model)` is a drop-in callable with the wrapped model's `forward` signature (CDiT:
 `(x, t, y, x_cond, rel_t, context_tokens=None, cross_mask=None)`; AC-DiT: `(x, t, actions, rel_t,
 context, future=None, actions_inv=None, rel_t_future=None, mask_past=None, mask_future=None, ...)`).
@@ -25,6 +31,7 @@ chunk (c carries each frame's action and rel_t), so they are computed per step a
 from __future__ import annotations
 
 import copy
+import inspect
 import logging
 import warnings
 
@@ -32,7 +39,7 @@ import torch
 import torch.nn as nn
 
 from drnwm.inference.kernels import install_fast_kernels, split_bias_mask
-from drnwm.masks.attention import cross_attention_mask, ensure_nonempty_rows
+from drnwm.masks.attention import ensure_nonempty_rows
 
 log = logging.getLogger(__name__)
 
@@ -68,9 +75,14 @@ def _signature(z):
     """What identifies a conditioning tensor across calls: its memory, layout and in-place version.
     A fresh view of the same data (e.g. `y[:, None]` built in every model_fn call) matches; the
     cache keeps a reference to the tensor, so its memory cannot be reused by another one meanwhile."""
-    if z is None:
-        return None
+    if not isinstance(z, torch.Tensor):
+        return z  # None, or a plain value such as the chunk length
     return (z.data_ptr(), tuple(z.shape), z.stride(), z.dtype, z.device, z._version)
+
+
+_COMPUTE_DTYPE_INPUTS = ("x_cond", "context", "future", "context_tokens", "future_tokens")  # cast to dtype
+_PREPARED_TOKENS = ("ctx", "fut")
+_PREPARED_MASKS = ("cross_mask", "fut_mask")
 
 
 class FastModel:
@@ -96,102 +108,81 @@ class FastModel:
         self.compiled_kernels = fast_kernels and (compile if compiled_kernels is None else compiled_kernels)
         if fast_kernels:
             install_fast_kernels(self.model, compiled=self.compiled_kernels)
-        self.cfg = model.cfg
-        self.ac_cfg = getattr(model, "ac_cfg", None)
         self.dtype = dtype
         self.device = next(self.model.parameters()).device
+        self._forward_signature = inspect.signature(self.model.forward)
+        self._prepare_signature = inspect.signature(self.model.prepare)
         self._cache_key: tuple | None = None
         self._cache: dict | None = None
-        m = self.model
-        if self.is_acdit and skip_zero_gates:
-            self.use_fa = [bool(b.gate_fut.ne(0).any()) for b in m.blocks]
-            self.use_ta = [bool(b.gate_chunk.ne(0).any()) for b in m.blocks]
-            self.use_inverse_cond = bool(m.gamma_cond.ne(0))
-        else:
-            n = len(m.blocks)
-            self.use_fa, self.use_ta, self.use_inverse_cond = [True] * n, [True] * n, True
-        self._core = self._core_eager
+        n = len(self.model.blocks)
+        self.branches = self.model.active_branches() if self.is_acdit and skip_zero_gates else None
+        b = self.branches or dict(fa=[True] * n, ta=[True] * n, inverse=True)
+        self.use_fa, self.use_ta, self.use_inverse_cond = b["fa"], b["ta"], b["inverse"]
+        self._core = self.model.core
         self.compiled = False
         if compile:
             self._try_compile()
 
+    @property
+    def cfg(self):
+        return self.model.cfg
+
+    @property
+    def ac_cfg(self):
+        """The wrapped copy's AC-DiT config (None for a CDiT); assigning it switches the copy's
+        ablation flags (`drnwm.eval` does), which the next `prepare` reads."""
+        return getattr(self.model, "ac_cfg", None)
+
+    @ac_cfg.setter
+    def ac_cfg(self, value) -> None:
+        self.model.ac_cfg = value
+        self.clear_cache()
+
     # -- compile with fallback -----------------------------------------------------------------
     def _try_compile(self) -> None:
         try:
-            self._core = torch.compile(self._core_eager, dynamic=False)
+            self._core = torch.compile(self.model.core, dynamic=False)
             self.compiled = True
         except Exception as e:  # torch.compile missing / unsupported platform
             warnings.warn(f"torch.compile unavailable ({e}); using eager")
-            self._core = self._core_eager
+            self._core = self.model.core
 
-    def _run_core(self, *args):
+    def _run_core(self, h, c, prepared):
         if not self.compiled:
-            return self._core_eager(*args)
+            return self.model.core(h, c, prepared)
         try:
             # Freezing (weights as constants: oneDNN pre-packing, bias fused into the matmul) is
             # read when a graph is compiled, i.e. inside a call; `options=` does not reach it.
             with torch._inductor.config.patch(freezing=True):
-                return self._core(*args)
+                return self._core(h, c, prepared)
         except Exception as e:
             warnings.warn(f"torch.compile failed ({type(e).__name__}: {e}); falling back to eager")
-            self._core, self.compiled = self._core_eager, False
-            return self._core_eager(*args)
+            self._core, self.compiled = self.model.core, False
+            return self.model.core(h, c, prepared)
 
-    def _core_eager(self, h, c, ctx, cross_mask, fut, fut_mask, K: int):
-        """Blocks + final layer. h (B*K, L, D), c (B*K, D) in the compute dtype -> (B*K, 2C, H, W)."""
-        m = self.model
+    # -- step-invariant preparation: the model's, cast ------------------------------------------
+    @torch.no_grad()
+    def prepare(self, *args, **kwargs) -> dict:
+        """`model.prepare` on the cast copy (its arguments; AC-DiT: K= the chunk length), with the
+        image-like inputs cast to the compute dtype, and its tokens and masks in the form the
+        blocks take (masks additive in the compute dtype, `_prepare_mask`)."""
+        bound = self._prepare_signature.bind(*args, **kwargs)
+        for name in _COMPUTE_DTYPE_INPUTS:
+            v = bound.arguments.get(name)
+            if v is not None:
+                bound.arguments[name] = v.to(self.dtype)
         if self.is_acdit:
-            chunk = self.ac_cfg.use_chunk_attn
-            for i, block in enumerate(m.blocks):
-                h = block(h, c, ctx, cross_mask, fut if self.use_fa[i] else None, fut_mask, K,
-                          chunk and self.use_ta[i])
-        else:
-            for block in m.blocks:
-                h = block(h, c, ctx, cross_mask)
-        return m.unpatchify(m.final_layer(h, c))
-
-    # -- step-invariant preparation ------------------------------------------------------------
-    def prepare_cdit(self, y, x_cond, rel_t, context_tokens=None, cross_mask=None) -> dict:
-        m, dt = self.model, self.dtype
-        with torch.no_grad():
-            if context_tokens is None:
-                context_tokens = m.embed_context(x_cond.to(dt))
-            cat = m.embed_concat(None if x_cond is None else x_cond.to(dt))
-            return dict(ctx=context_tokens.to(dt), time=m.time_embedder(rel_t.float()), concat=cat,
-                        act=None if y is None else m.y_embedder(y.float()),
-                        cross_mask=None if cross_mask is None else self._prepare_mask(
-                            additive_mask(cross_mask, dt) if cross_mask.dtype == torch.bool else cross_mask.to(dt)))
-
-    def prepare_acdit(self, K, actions, rel_t, context, future=None, actions_inv=None, rel_t_future=None,
-                      mask_past=None, mask_future=None, context_tokens=None, future_tokens=None) -> dict:
-        m, dt, cfg = self.model, self.dtype, self.ac_cfg
-        use_future = cfg.use_future and (future is not None or future_tokens is not None)
-        if K > cfg.chunk_size and cfg.use_chunk_attn:
-            raise ValueError(f"chunk of {K} frames exceeds chunk_size {cfg.chunk_size}")
-        rep = lambda z: z.repeat_interleave(K, dim=0)  # noqa: E731
-        with torch.no_grad():
-            if context_tokens is None:
-                context_tokens = m.embed_context(context.to(dt))
-            cat = m.embed_concat(None if context is None else context.to(dt))
-            out = dict(ctx=rep(context_tokens.to(dt)), time=m.time_embedder(rel_t.flatten(0, 1).float()),
-                       concat=None if cat is None else rep(cat),
-                       act=None if actions is None else m.y_embedder(actions.flatten(0, 1).float()),
-                       inverse=None, fut=None, fut_mask=None, cross_mask=None, use_future=use_future)
-            if use_future:
-                if actions_inv is None or rel_t_future is None:
-                    raise ValueError("a future anchor needs actions_inv (B, K, 3) and rel_t_future (B, K)")
-                if self.use_inverse_cond:
-                    out["inverse"] = m.gamma_cond * (m.inv_y_embedder(actions_inv.flatten(0, 1).float())
-                                                     + m.future_time_embedder(rel_t_future.flatten(0, 1).float()))
-                fut = future_tokens if future_tokens is not None else m.embed_future(future.to(dt))
-                out["fut"] = rep(fut.to(dt))
-            if cfg.use_mask and mask_past is not None:
-                out["cross_mask"] = self._prepare_mask(additive_mask(cross_attention_mask(
-                    mask_past.flatten(0, 1), n_context=self.cfg.context_size, geometry_frame=-1, n_extra_keys=1), dt))
-            if cfg.use_mask and use_future and mask_future is not None:
-                out["fut_mask"] = self._prepare_mask(additive_mask(cross_attention_mask(
-                    mask_future.flatten(0, 1), n_context=1, geometry_frame=0, n_extra_keys=1), dt))
-        return out
+            bound.arguments.setdefault("branches", self.branches)
+        prepared = self.model.prepare(*bound.args, **bound.kwargs)
+        for name in _PREPARED_TOKENS:
+            if prepared.get(name) is not None:
+                prepared[name] = prepared[name].to(self.dtype)
+        for name in _PREPARED_MASKS:
+            m = prepared.get(name)
+            if m is not None:
+                prepared[name] = self._prepare_mask(additive_mask(m, self.dtype) if m.dtype == torch.bool
+                                                    else m.to(self.dtype))
+        return prepared
 
     def _prepare_mask(self, mask: torch.Tensor) -> torch.Tensor | dict:
         """An additive (B, 1, Lq, Lk + 1) mask -> the form the installed attention takes."""
@@ -209,48 +200,17 @@ class FastModel:
 
     # -- one denoising step ----------------------------------------------------------------------
     @torch.no_grad()
+    def step(self, x: torch.Tensor, t: torch.Tensor, prepared: dict) -> torch.Tensor:
+        """`model.step` on the cast copy with x in the compute dtype and the (compiled) core; fp32 out."""
+        return self.model.step(x.to(self.dtype), t, prepared, dtype=self.dtype, core=self._run_core).float()
+
+    @torch.no_grad()
     def __call__(self, x: torch.Tensor, t: torch.Tensor, *args, **kwargs) -> torch.Tensor:
-        return self.forward_acdit(x, t, *args, **kwargs) if self.is_acdit else self.forward_cdit(x, t, *args, **kwargs)
-
-    @torch.no_grad()
-    def forward_cdit(self, x, t, y, x_cond, rel_t, context_tokens=None, cross_mask=None) -> torch.Tensor:
-        """Same arguments and result as CDiT.forward; x (B, C, H, W) -> (B, 2C, H, W) fp32."""
-        st = self._cached((y, x_cond, rel_t, context_tokens, cross_mask),
-                          lambda: self.prepare_cdit(y, x_cond, rel_t, context_tokens, cross_mask))
-        return self.step_cdit(x, t, st)
-
-    def step_cdit(self, x, t, st: dict) -> torch.Tensor:
-        m = self.model
-        c = m.t_embedder(t) + st["time"]        # same summation order as CDiT.condition
-        if st["act"] is not None:
-            c = c + st["act"]
-        h = m.embed_target(x.to(self.dtype), st["concat"])
-        return self._run_core(h, c.to(self.dtype), st["ctx"], st["cross_mask"], None, None, 1).float()
-
-    @torch.no_grad()
-    def forward_acdit(self, x, t, actions, rel_t, context, future=None, actions_inv=None, rel_t_future=None,
-                      mask_past=None, mask_future=None, context_tokens=None, future_tokens=None) -> torch.Tensor:
-        """Same arguments and result as ACDiT.forward; x (B, K, C, H, W) -> (B, K, 2C, H, W) fp32."""
-        K = x.shape[1]
-        key = (actions, rel_t, context, future, actions_inv, rel_t_future, mask_past, mask_future,
-               context_tokens, future_tokens, torch.tensor(K))
-        st = self._cached(key[:-1], lambda: self.prepare_acdit(
-            K, actions, rel_t, context, future, actions_inv, rel_t_future, mask_past, mask_future,
-            context_tokens, future_tokens))
-        if st["ctx"].shape[0] != x.shape[0] * K:  # same tensors, other chunk size: rebuild
-            self.clear_cache()
-            return self.forward_acdit(x, t, actions, rel_t, context, future, actions_inv, rel_t_future,
-                                      mask_past, mask_future, context_tokens, future_tokens)
-        return self.step_acdit(x, t, st)
-
-    def step_acdit(self, x, t, st: dict) -> torch.Tensor:
-        m = self.model
-        B, K = x.shape[:2]
-        c = m.t_embedder(t.repeat_interleave(K, dim=0)) + st["time"]  # ACDiT.condition's order
-        if st["act"] is not None:
-            c = c + st["act"]
-        if st["use_future"] and self.use_inverse_cond:
-            c = c + st["inverse"]
-        h = m.embed_target(x.flatten(0, 1).to(self.dtype), st["concat"])
-        out = self._run_core(h, c.to(self.dtype), st["ctx"], st["cross_mask"], st["fut"], st["fut_mask"], K)
-        return out.float().unflatten(0, (B, K))
+        """Same arguments and result as the model's forward (fp32 in / out), e.g. CDiT: x (B, C, H, W)
+        -> (B, 2C, H, W); AC-DiT: x (B, K, C, H, W) -> (B, K, 2C, H, W)."""
+        cond = self._forward_signature.bind(x, t, *args, **kwargs).arguments
+        del cond["x"], cond["t"]
+        extra = {"K": x.shape[1]} if self.is_acdit else {}
+        key = (*cond.values(), *extra.values())
+        prepared = self._cached(key, lambda: self.prepare(**cond, **extra))
+        return self.step(x, t, prepared)

@@ -173,6 +173,85 @@ class ACDiT(CDiT):
         """future (B, C, H, W) -> (B, L, D) LayerNorm'd anchor tokens (step-independent)."""
         return _layer_norm(self.x_embedder(future) + self.future_pos_embed)
 
+    def active_branches(self) -> dict:
+        """Which zero-initialised branches contribute: {"fa": [per block: gate_fut != 0], "ta": [per
+        block: gate_chunk != 0], "inverse": gamma_cond != 0}. A branch whose gate is exactly zero
+        adds exactly 0, so inference may skip it (`prepare(branches=)`); training must not (the
+        gate gets its gradient through the branch)."""
+        return dict(fa=[bool(b.gate_fut.ne(0).any()) for b in self.blocks],
+                    ta=[bool(b.gate_chunk.ne(0).any()) for b in self.blocks],
+                    inverse=bool(self.gamma_cond.ne(0)))
+
+    # -- one denoising step: prepare (once per conditioning) + step (per diffusion step) --------
+    def prepare(self, actions: torch.Tensor | None, rel_t: torch.Tensor, context: torch.Tensor | None,
+                future: torch.Tensor | None = None, actions_inv: torch.Tensor | None = None,
+                rel_t_future: torch.Tensor | None = None, mask_past: torch.Tensor | None = None,
+                mask_future: torch.Tensor | None = None, context_tokens: torch.Tensor | None = None,
+                future_tokens: torch.Tensor | None = None, *, K: int | None = None,
+                branches: dict | None = None) -> dict:
+        """Everything of `forward` that does not depend on (x_t, t), for `step`; forward's arguments
+        (K: the chunk length, default rel_t.shape[1]; branches: `active_branches()` to skip the
+        zero-gated ones, None = all run).
+
+        Returns a dict with, per frame of the chunk (B*K rows): ctx (B*K, N*L, D) context tokens;
+        time, act (B*K, D) embeddings of rel_t and the actions (act None without actions); inverse
+        (B*K, D) = gamma_cond * (inv_y_embedder(actions_inv) + future_time_embedder(rel_t_future))
+        or None; fut (B*K, L, D) anchor tokens or None; concat (B*K, L, D) or None; cross_mask
+        (B*K, L, N*L + 1) and fut_mask (B*K, L, L + 1) bool or None; K; fa, ta (per block: run FA /
+        TA). forward(x, t, *cond) == step(x, t, prepare(*cond)).
+        """
+        cfg = self.ac_cfg
+        K = rel_t.shape[1] if K is None else K
+        use_future = cfg.use_future and (future is not None or future_tokens is not None)
+        if K > cfg.chunk_size and cfg.use_chunk_attn:
+            raise ValueError(f"chunk of {K} frames exceeds chunk_size {cfg.chunk_size}")
+        rep = lambda z: None if z is None else z.repeat_interleave(K, dim=0)  # noqa: E731  (B, ...) -> (B*K, ...)
+        branches = branches or dict(fa=[True] * len(self.blocks), ta=[True] * len(self.blocks), inverse=True)
+
+        if context_tokens is None:
+            context_tokens = self.embed_context(context)
+        out = dict(K=K, ctx=rep(context_tokens), time=self.time_embedder(rel_t.flatten(0, 1)),
+                   act=None if actions is None else self.y_embedder(actions.flatten(0, 1)),
+                   concat=rep(self.embed_concat(context)), inverse=None, fut=None, cross_mask=None,
+                   fut_mask=None, fa=[use_future and f for f in branches["fa"]],
+                   ta=[cfg.use_chunk_attn and a for a in branches["ta"]])
+        if use_future:
+            if actions_inv is None or rel_t_future is None:
+                raise ValueError("a future anchor needs actions_inv (B, K, 3) and rel_t_future (B, K)")
+            if branches["inverse"]:
+                out["inverse"] = self.gamma_cond * (self.inv_y_embedder(actions_inv.flatten(0, 1))
+                                                    + self.future_time_embedder(rel_t_future.flatten(0, 1)))
+            out["fut"] = rep(future_tokens if future_tokens is not None else self.embed_future(future))
+        if cfg.use_mask and mask_past is not None:
+            out["cross_mask"] = cross_attention_mask(mask_past.flatten(0, 1), n_context=self.cfg.context_size,
+                                                     geometry_frame=-1, n_extra_keys=1)
+        if cfg.use_mask and use_future and mask_future is not None:
+            out["fut_mask"] = cross_attention_mask(mask_future.flatten(0, 1), n_context=1, geometry_frame=0,
+                                                   n_extra_keys=1)
+        return out
+
+    def step(self, x: torch.Tensor, t: torch.Tensor, prepared: dict, dtype: torch.dtype | None = None,
+             core=None) -> torch.Tensor:
+        """One denoising step: x (B, K, C, H, W), t (B,), prepared from `prepare` -> (B, K, 2C, H, W)
+        (dtype, core: as CDiT.step)."""
+        B, K = x.shape[:2]
+        c = self.step_condition(t.repeat_interleave(K, dim=0), prepared)
+        h = self.embed_target(x.flatten(0, 1), prepared["concat"])
+        out = (core or self.core)(h, c if dtype is None else c.to(dtype), prepared)
+        return out.unflatten(0, (B, K))
+
+    def core(self, h: torch.Tensor, c: torch.Tensor, prepared: dict) -> torch.Tensor:
+        """Blocks, final layer, unpatchify: h (B*K, L, D), c (B*K, D) -> (B*K, 2C, H, W)."""
+        p = prepared
+        for i, block in enumerate(self.blocks):
+            args = (h, c, p["ctx"], p["cross_mask"], p["fut"] if p["fa"][i] else None, p["fut_mask"], p["K"],
+                    p["ta"][i])
+            if self.cfg.grad_checkpointing and self.training and torch.is_grad_enabled():
+                h = checkpoint(block, *args, use_reentrant=False)
+            else:
+                h = block(*args)
+        return self.unpatchify(self.final_layer(h, c))
+
     def forward(self, x: torch.Tensor, t: torch.Tensor, actions: torch.Tensor | None, rel_t: torch.Tensor,
                 context: torch.Tensor | None, future: torch.Tensor | None = None,
                 actions_inv: torch.Tensor | None = None, rel_t_future: torch.Tensor | None = None,
@@ -194,38 +273,5 @@ class ACDiT(CDiT):
         Returns:
             (B, K, 2C, H, W).
         """
-        B, K = x.shape[:2]
-        cfg = self.ac_cfg
-        use_future = cfg.use_future and (future is not None or future_tokens is not None)
-        if K > cfg.chunk_size and cfg.use_chunk_attn:
-            raise ValueError(f"chunk of {K} frames exceeds chunk_size {cfg.chunk_size}")
-        rep = lambda z: z.repeat_interleave(K, dim=0)  # noqa: E731  (B, ...) -> (B*K, ...)
-
-        if context_tokens is None:
-            context_tokens = self.embed_context(context)
-        ctx = rep(context_tokens)
-        c = self.condition(rep(t), None if actions is None else actions.flatten(0, 1), rel_t.flatten(0, 1))
-        fut = fut_mask = None
-        if use_future:
-            if actions_inv is None or rel_t_future is None:
-                raise ValueError("a future anchor needs actions_inv (B, K, 3) and rel_t_future (B, K)")
-            c = c + self.gamma_cond * (self.inv_y_embedder(actions_inv.flatten(0, 1))
-                                       + self.future_time_embedder(rel_t_future.flatten(0, 1)))
-            fut = rep(future_tokens if future_tokens is not None else self.embed_future(future))
-        cross_mask = None
-        if cfg.use_mask and mask_past is not None:
-            cross_mask = cross_attention_mask(mask_past.flatten(0, 1), n_context=self.cfg.context_size,
-                                              geometry_frame=-1, n_extra_keys=1)
-        if cfg.use_mask and use_future and mask_future is not None:
-            fut_mask = cross_attention_mask(mask_future.flatten(0, 1), n_context=1, geometry_frame=0, n_extra_keys=1)
-
-        concat = self.embed_concat(context)
-        h = self.embed_target(x.flatten(0, 1), None if concat is None else rep(concat))
-        for block in self.blocks:
-            args = (h, c, ctx, cross_mask, fut, fut_mask, K, cfg.use_chunk_attn)
-            if self.cfg.grad_checkpointing and self.training and torch.is_grad_enabled():
-                h = checkpoint(block, *args, use_reentrant=False)
-            else:
-                h = block(*args)
-        out = self.unpatchify(self.final_layer(h, c))
-        return out.unflatten(0, (B, K))
+        return self.step(x, t, self.prepare(actions, rel_t, context, future, actions_inv, rel_t_future, mask_past,
+                                            mask_future, context_tokens, future_tokens, K=x.shape[1]))

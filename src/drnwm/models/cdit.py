@@ -422,24 +422,56 @@ class CDiT(nn.Module):
         tokens = self.x_embedder(x_cond.flatten(0, 1)).unflatten(0, (B, N)) + self.pos_embed[:N]
         return _layer_norm(tokens.flatten(1, 2))
 
-    def condition(self, t: torch.Tensor, y: torch.Tensor | None, rel_t: torch.Tensor) -> torch.Tensor:
-        """c = t_emb(t) + time_emb(rel_t) + action_emb(y) (the action term dropped when y is None)."""
-        c = self.t_embedder(t) + self.time_embedder(rel_t)
-        return c if y is None else c + self.y_embedder(y)
-
     def unpatchify(self, x: torch.Tensor) -> torch.Tensor:
         """(B, L, p*p*C) -> (B, C, H, W) ("nhwpqc -> nchpwq")."""
         c, p, g = self.cfg.out_channels, self.cfg.patch_size, self.cfg.grid_size
         x = x.reshape(x.shape[0], g, g, p, p, c)
         return torch.einsum("nhwpqc->nchpwq", x).reshape(x.shape[0], c, g * p, g * p)
 
-    def run_blocks(self, x, c, ctx_normed, cross_mask=None):
+    # -- one denoising step: prepare (once per conditioning) + step (per diffusion step) --------
+    def prepare(self, y: torch.Tensor | None, x_cond: torch.Tensor | None, rel_t: torch.Tensor,
+                context_tokens: torch.Tensor | None = None, cross_mask: torch.Tensor | None = None) -> dict:
+        """Everything of `forward` that does not depend on (x_t, t), for `step`; same arguments.
+
+        Returns a dict: ctx (B, N*L, D) LayerNorm'd context tokens; time (B, D) = time_embedder(rel_t);
+        act (B, D) = y_embedder(y) or None; concat (B, L, D) last-frame embedding or None (no
+        concatenation); cross_mask as given. forward(x, t, *cond) == step(x, t, prepare(*cond)).
+        """
+        if context_tokens is None:
+            context_tokens = self.embed_context(x_cond)
+        return dict(ctx=context_tokens, time=self.time_embedder(rel_t),
+                    act=None if y is None else self.y_embedder(y), concat=self.embed_concat(x_cond),
+                    cross_mask=cross_mask)
+
+    def step_condition(self, t: torch.Tensor, prepared: dict) -> torch.Tensor:
+        """c = t_embedder(t) + time_embedder(rel_t) [+ y_embedder(y)] [+ AC-DiT's inverse term]
+        (B, D), summed in that order (the prepared terms come from `prepare`)."""
+        c = self.t_embedder(t) + prepared["time"]
+        for term in ("act", "inverse"):
+            if prepared.get(term) is not None:
+                c = c + prepared[term]
+        return c
+
+    def step(self, x: torch.Tensor, t: torch.Tensor, prepared: dict, dtype: torch.dtype | None = None,
+             core=None) -> torch.Tensor:
+        """One denoising step: x (B, C, H, W), t (B,), prepared from `prepare` -> (B, 2C, H, W).
+
+        dtype: cast c to it before the blocks (a copy cast for inference keeps its embedders fp32);
+        core: a callable standing in for `self.core` (the fast path's compiled one)."""
+        c = self.step_condition(t, prepared)
+        h = self.embed_target(x, prepared["concat"])
+        return (core or self.core)(h, c if dtype is None else c.to(dtype), prepared)
+
+    def core(self, h: torch.Tensor, c: torch.Tensor, prepared: dict) -> torch.Tensor:
+        """The per-step transformer: blocks, final layer, unpatchify. h (B, L, D) target tokens,
+        c (B, D) -> (B, 2C, H, W)."""
+        ctx, cross_mask = prepared["ctx"], prepared["cross_mask"]
         for block in self.blocks:
             if self.cfg.grad_checkpointing and self.training and torch.is_grad_enabled():
-                x = checkpoint(block, x, c, ctx_normed, cross_mask, use_reentrant=False)
+                h = checkpoint(block, h, c, ctx, cross_mask, use_reentrant=False)
             else:
-                x = block(x, c, ctx_normed, cross_mask)
-        return x
+                h = block(h, c, ctx, cross_mask)
+        return self.unpatchify(self.final_layer(h, c))
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, y: torch.Tensor | None, x_cond: torch.Tensor | None,
                 rel_t: torch.Tensor, context_tokens: torch.Tensor | None = None,
@@ -457,11 +489,7 @@ class CDiT(nn.Module):
         Returns:
             (B, 2C, H, W): eps and the variance interpolation value (learn_sigma).
         """
-        if context_tokens is None:
-            context_tokens = self.embed_context(x_cond)
-        c = self.condition(t, y, rel_t)
-        tokens = self.run_blocks(self.embed_target(x, self.embed_concat(x_cond)), c, context_tokens, cross_mask)
-        return self.unpatchify(self.final_layer(tokens, c))
+        return self.step(x, t, self.prepare(y, x_cond, rel_t, context_tokens, cross_mask))
 
 
 def count_parameters(model: nn.Module) -> int:
