@@ -125,3 +125,47 @@ def load_world_model(spec: str | os.PathLike, dataset=None, *, sampler: str = "d
     if any(v is not None for v in switches):
         wm.notes.append(f"component switches ignored: {spec} is not an AC-DiT")
     return wm
+
+
+def shipped_checkpoints() -> dict[str, str]:
+    """{name: folder} of the checkpoints shipped inside the package (src/drnwm/assets/checkpoints)."""
+    root = os.path.join(os.path.dirname(os.path.dirname(__file__)), "assets", "checkpoints")
+    if not os.path.isdir(root):
+        return {}
+    return {n: os.path.join(root, n) for n in sorted(os.listdir(root))
+            if os.path.isfile(os.path.join(root, n, "config.json"))}
+
+
+def load(spec: str | os.PathLike, data: str | os.PathLike | None = None, *, sampler: str = "ddim", steps: int = 50,
+         device: str = "cpu", **kwargs) -> WorldModel:
+    """`drnwm.load`: a world model for notebooks. `spec` = a checkpoint folder, the name of a shipped
+    checkpoint (e.g. "synthetic-base-cdit"), "oracle" or "copy-last"; `data` = a dataset folder
+    (GNM layout) to check the model against (image size, camera, spacing) and, for the oracle, the
+    synthetic world to render. kwargs: those of `load_world_model` (vae_path, fast, compile,
+    spacing_override, use_future, use_mask, use_chunk_attn, max_batch).
+
+    The result has `predict(context, action, offset)` and `rollout(context, actions, mode)`
+    (`drnwm.rollout.api.WorldModel`), taking frames as uint8 arrays / PIL images / [-1, 1] tensors
+    and returning uint8 frames; `spacing` is the waypoint spacing its NWM actions use."""
+    spec = str(spec)
+    if spec not in SPECIAL and not os.path.exists(spec) and spec in shipped_checkpoints():
+        spec = shipped_checkpoints()[spec]
+    dataset = None
+    if data is not None:
+        from drnwm.data.gnm import GNMDataset
+
+        dataset = GNMDataset(data)
+    wm = load_world_model(spec, dataset, sampler=sampler, steps=steps, device=device, **kwargs)
+    if not hasattr(wm, "spacing"):  # oracle / copy-last: the dataset's spacing converts NWM actions
+        wm.spacing = float(dataset.config.metric_waypoint_spacing) if dataset is not None else 0.25
+    return wm
+
+
+def dataset_frames(data: str | os.PathLike, traj: str, indices):
+    """Frames and world poses of one trajectory: (uint8 (N, H, W, 3), float64 (N, 3) numpy)."""
+    from drnwm.data.gnm import GNMDataset
+    from drnwm.utils.images import to_uint8
+
+    ds = GNMDataset(data)
+    idx = list(indices)
+    return to_uint8(ds.frames(traj, idx)), ds.poses(traj)[idx].numpy()

@@ -46,7 +46,7 @@ def _one(x: Any) -> torch.Tensor:
 def _from_uint8(a: np.ndarray) -> torch.Tensor:
     if a.ndim < 3 or a.shape[-1] != 3:
         raise ConfigError(f"uint8 frames must be (..., H, W, 3) RGB, got shape {a.shape}")
-    return (torch.from_numpy(np.ascontiguousarray(a)).float() / 127.5 - 1.0).movedim(-1, -3).contiguous()
+    return (torch.from_numpy(np.array(a, copy=True)).float() / 127.5 - 1.0).movedim(-1, -3).contiguous()
 
 
 def as_images(frames: Any) -> torch.Tensor:
