@@ -142,3 +142,46 @@ def test_fast_model_prepares_once_per_conditioning_through_the_model(acdit_rando
     assert fm.model.ac_cfg.use_chunk_attn is False and fm._cache is None
     _call_acdit(fm, d)
     assert calls == [3, 3] and not any(fm._cache["ta"])
+
+
+SHIPPED = "synthetic-base-cdit"
+SHIPPED_SHA256 = "d7bbf49092dec80fb97eb523acff6d7e4cb59efda763395f2e4378f5c97228b1"
+# Recorded at 70bd54a with these weights: mean |output| and every 997th output value.
+SHIPPED_OUT = (0.23027025, [-0.1161, -0.25175, -0.10815, -0.05602, -0.25827, -0.25761, -0.21116, -0.27697, 0.07859,
+                            0.38285, -0.30324, -0.29984, 0.09934, 0.21822, -0.20048, -0.15133])
+
+
+def test_shipped_checkpoint_loads_and_gives_the_recorded_output():
+    import hashlib
+    from pathlib import Path
+
+    root = Path(models.__file__).parents[1] / "assets" / "checkpoints" / SHIPPED
+    if hashlib.sha256((root / "model.safetensors").read_bytes()).hexdigest() != SHIPPED_SHA256:
+        pytest.skip(f"{SHIPPED} was re-shipped: its recorded output no longer applies")
+    m, _ = models.from_pretrained(root)
+    c = m.eval().cfg
+    g = torch.Generator().manual_seed(0)
+    S, C, N = c.input_size, c.in_channels, c.context_size
+    x, t = torch.randn(2, C, S, S, generator=g), torch.tensor([900, 200])
+    y, ctx = torch.randn(2, 3, generator=g) * 0.3, torch.rand(2, N, C, S, S, generator=g) * 2 - 1
+    with torch.no_grad():
+        out = m(x, t, y, ctx, torch.tensor([1.0, 3.0]) / c.rel_t_scale)
+    assert out.abs().mean().item() == pytest.approx(SHIPPED_OUT[0], abs=1e-6)
+    torch.testing.assert_close(out.flatten()[::997][:16], torch.tensor(SHIPPED_OUT[1]), atol=1e-5, rtol=0)
+
+
+def test_named_modulation_chunks_follow_nwm_order(acdit_random):
+    block = acdit_random.blocks[0]
+    c = torch.randn(2, MICRO.hidden_size, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        m = block.modulation(c)
+        raw = block.adaLN_modulation(c).chunk(11, dim=-1)
+    assert m._fields[:3] == ("shift_msa", "scale_msa", "gate_msa") and m._fields[7] == "gate_ca_x"
+    assert all(torch.equal(a, b) for a, b in zip(m, raw))  # NWM's order: the PA gate is chunk 7
+    # FA as a method beside PA: an open gate changes the output, a zero gate leaves x as it was
+    x = torch.randn(2, MICRO.num_patches, MICRO.hidden_size, generator=torch.Generator().manual_seed(1))
+    fut = torch.randn_like(x)
+    with torch.no_grad():
+        assert not torch.equal(block.future_cross_attention(x, c, fut), x)
+        block_zero = models.ACDiT.from_cdit(randomize(models.CDiT(MICRO))).blocks[0]
+        assert torch.equal(block_zero.future_cross_attention(x, c, fut), x)

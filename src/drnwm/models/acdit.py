@@ -93,19 +93,27 @@ class ACDiTBlock(CDiTBlock):
         self.chunk_attn = ChunkAttention(hidden_size, num_heads, chunk_size)
         self.gate_chunk = nn.Parameter(torch.zeros(hidden_size))
 
+    def future_cross_attention(self, x: torch.Tensor, c: torch.Tensor, fut_normed: torch.Tensor,
+                               mask: torch.Tensor | None = None) -> torch.Tensor:
+        """FA: x (B*K, L, D) attends to the anchor tokens fut_normed (B*K, L, D) (mask (B*K, L, L + 1)),
+        query and anchor modulated by `fut_adaLN_modulation(c)`, gated by gate_fut."""
+        shift_fa_x, scale_fa_x, shift_fa_future, scale_fa_future = self.fut_adaLN_modulation(c).chunk(4, dim=-1)
+        q = modulate(_layer_norm(x), shift_fa_x, scale_fa_x)
+        kv = modulate(fut_normed, shift_fa_future, scale_fa_future)
+        return x + self.gate_fut * self.fttn(q, kv, mask)
+
     def forward(self, x, c, ctx_normed, cross_mask=None, fut_normed=None, fut_mask=None, K: int = 1,
                 chunk_attn: bool = True):
         """x (B*K, L, D), c (B*K, D), ctx_normed (B*K, N*L, D), cross_mask (B*K, L, N*L+1) | None,
-        fut_normed (B*K, L, D) | None, fut_mask (B*K, L, L+1) | None -> (B*K, L, D)."""
-        mods = self.modulation(c)
-        x = self.self_attention(x, mods)
-        x = self.past_cross_attention(x, mods, ctx_normed, cross_mask)
+        fut_normed (B*K, L, D) | None (None: no FA), fut_mask (B*K, L, L+1) | None -> (B*K, L, D)."""
+        m = self.modulation(c)
+        x = self.self_attention(x, m)
+        x = self.past_cross_attention(x, m, ctx_normed, cross_mask)
         if fut_normed is not None:
-            sq, cq, skv, ckv = self.fut_adaLN_modulation(c).chunk(4, dim=-1)
-            x = x + self.gate_fut * self.fttn(modulate(_layer_norm(x), sq, cq), modulate(fut_normed, skv, ckv), fut_mask)
+            x = self.future_cross_attention(x, c, fut_normed, fut_mask)
         if chunk_attn and K > 1:  # over one frame TA would be a plain linear map: skip it
             x = x + self.gate_chunk * self.chunk_attn(x, K)
-        return self.mlp_branch(x, mods)
+        return self.mlp_branch(x, m)
 
 
 class ACDiT(CDiT):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields, replace
+from typing import NamedTuple
 
 import torch
 import torch.nn as nn
@@ -283,10 +284,25 @@ def _layer_norm(x: torch.Tensor) -> torch.Tensor:
     return F.layer_norm(x, x.shape[-1:], eps=1e-6)
 
 
+class BlockModulation(NamedTuple):
+    """The 11 adaLN vectors (B, D) of a CDiT block, in NWM's chunk order."""
+
+    shift_msa: torch.Tensor         # self-attention: LN(x) * (1 + scale) + shift, gated
+    scale_msa: torch.Tensor
+    gate_msa: torch.Tensor
+    shift_ca_xcond: torch.Tensor    # the context tokens (keys / values of PA)
+    scale_ca_xcond: torch.Tensor
+    shift_ca_x: torch.Tensor        # PA's query, gated
+    scale_ca_x: torch.Tensor
+    gate_ca_x: torch.Tensor
+    shift_mlp: torch.Tensor         # MLP, gated
+    scale_mlp: torch.Tensor
+    gate_mlp: torch.Tensor
+
+
 class CDiTBlock(nn.Module):
-    """adaLN-Zero block: self-attention over the target tokens, cross-attention to the context,
-    MLP. Modulation chunks (NWM order): shift/scale/gate msa; shift/scale context; shift/scale/
-    gate cross-attention query; shift/scale/gate mlp."""
+    """adaLN-Zero block: self-attention over the target tokens, cross-attention to the context
+    (PA), MLP; modulated by the 11 chunks of `adaLN_modulation(c)` (`BlockModulation`)."""
 
     def __init__(self, hidden_size: int, num_heads: int, mlp_ratio: float = 4.0):
         super().__init__()
@@ -295,30 +311,31 @@ class CDiTBlock(nn.Module):
         self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden_size, 11 * hidden_size))
         self.mlp = Mlp(hidden_size, int(hidden_size * mlp_ratio))
 
-    def modulation(self, c: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """c (B, D) -> 11 tensors (B, D)."""
-        return self.adaLN_modulation(c).chunk(11, dim=-1)
+    def modulation(self, c: torch.Tensor) -> BlockModulation:
+        """c (B, D) -> the 11 named (B, D) modulation vectors."""
+        return BlockModulation(*self.adaLN_modulation(c).chunk(11, dim=-1))
 
-    def self_attention(self, x, mods):
-        shift, scale, gate = mods[0], mods[1], mods[2]
-        return x + gate.unsqueeze(1) * self.attn(modulate(_layer_norm(x), shift, scale))
+    def self_attention(self, x: torch.Tensor, m: BlockModulation) -> torch.Tensor:
+        return x + m.gate_msa.unsqueeze(1) * self.attn(modulate(_layer_norm(x), m.shift_msa, m.scale_msa))
 
-    def past_cross_attention(self, x, mods, ctx_normed, mask=None):
-        kv = modulate(ctx_normed, mods[3], mods[4])
-        q = modulate(_layer_norm(x), mods[5], mods[6])
-        return x + mods[7].unsqueeze(1) * self.cttn(q, kv, mask)
+    def past_cross_attention(self, x: torch.Tensor, m: BlockModulation, ctx_normed: torch.Tensor,
+                             mask: torch.Tensor | None = None) -> torch.Tensor:
+        """PA: x (B, L, D) attends to the context tokens ctx_normed (B, N*L, D) (mask (B, L, N*L + 1))."""
+        kv = modulate(ctx_normed, m.shift_ca_xcond, m.scale_ca_xcond)
+        q = modulate(_layer_norm(x), m.shift_ca_x, m.scale_ca_x)
+        return x + m.gate_ca_x.unsqueeze(1) * self.cttn(q, kv, mask)
 
-    def mlp_branch(self, x, mods):
-        return x + mods[10].unsqueeze(1) * self.mlp(modulate(_layer_norm(x), mods[8], mods[9]))
+    def mlp_branch(self, x: torch.Tensor, m: BlockModulation) -> torch.Tensor:
+        return x + m.gate_mlp.unsqueeze(1) * self.mlp(modulate(_layer_norm(x), m.shift_mlp, m.scale_mlp))
 
     def forward(self, x: torch.Tensor, c: torch.Tensor, ctx_normed: torch.Tensor,
                 cross_mask: torch.Tensor | None = None) -> torch.Tensor:
         """x (B, L, D) target tokens, c (B, D), ctx_normed (B, N*L, D) LayerNorm'd context tokens,
         cross_mask (B, L, N*L + 1) bool | None (or a prepared additive float mask) -> (B, L, D)."""
-        mods = self.modulation(c)
-        x = self.self_attention(x, mods)
-        x = self.past_cross_attention(x, mods, ctx_normed, cross_mask)
-        return self.mlp_branch(x, mods)
+        m = self.modulation(c)
+        x = self.self_attention(x, m)
+        x = self.past_cross_attention(x, m, ctx_normed, cross_mask)
+        return self.mlp_branch(x, m)
 
 
 class FinalLayer(nn.Module):
