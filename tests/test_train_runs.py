@@ -82,6 +82,8 @@ def test_train_export_is_a_subcommand(data, tmp_path):
     assert res.exit_code == 0, res.output  # a run folder: its newest checkpoint
     model, config = from_pretrained(tmp_path / "out")
     assert config["training"]["step"] == 1 and config["training"]["dtype"] == "fp32"
+    card = (tmp_path / "out" / "README.md").read_text()  # a model card in every exported folder
+    assert "step 1" in card and "parameters" in card and "drnwm.load" in card
     before = (run / "config.json").read_text()
     res = runner.invoke(build_app(), ["train", "export", str(run / "checkpoint.pt"), str(run)])
     assert res.exit_code != 0 and "run folder" in str(res.exception)  # exports never write into a run's files

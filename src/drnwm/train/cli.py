@@ -97,14 +97,7 @@ def register(app: typer.Typer) -> None:
         weights: str = typer.Option("ema", "--weights", help="ema (inference) | model (the raw weights)"),
     ) -> None:
         """Export a training checkpoint's EMA (or raw) weights as an inference folder with a model card."""
-        from drnwm.train.checkpoint import CHECKPOINT_NAME, latest_checkpoint
         from drnwm.train.export import export_checkpoint
 
-        if checkpoint.is_dir():
-            checkpoint = latest_checkpoint(checkpoint)
-        run_dir = checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint.parent
-        if out_dir.resolve() == run_dir.resolve() or (out_dir / CHECKPOINT_NAME).exists():
-            raise ConfigError(f"{out_dir} is a training run folder: the export would overwrite its config.json; "
-                              "export into another folder (e.g. a subfolder such as RUN/export)")
         out = export_checkpoint(checkpoint, out_dir, dtype=dtype, which=weights)
         typer.echo(f"exported {checkpoint} ({weights}, {dtype}) -> {out}")

@@ -21,9 +21,18 @@ DTYPES = {"fp16": torch.float16, "bf16": torch.bfloat16, "fp32": torch.float32}
 
 
 def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path, dtype: str = "fp16", which: str = "ema") -> Path:
-    """Write the EMA (or `which="model"`) weights of a drnwm training checkpoint to `out_dir`."""
+    """Write the EMA (or `which="model"`) weights of a drnwm training checkpoint to `out_dir`, with a
+    model card (README.md). `ckpt_path` may be a run folder (its newest checkpoint). `out_dir` may
+    not be a run folder: an export never writes into a run's files (a subfolder is fine)."""
     from drnwm.models import ACDiT, ACDiTConfig, CDiT, CDiTConfig, save_pretrained
 
+    ckpt_path, out_dir = Path(ckpt_path), Path(out_dir)
+    if ckpt_path.is_dir():
+        ckpt_path = ckpt_io.latest_checkpoint(ckpt_path)
+    run_dir = ckpt_path.parent.parent if ckpt_path.parent.name == ckpt_io.NUMBERED_DIR else ckpt_path.parent
+    if out_dir.resolve() == run_dir.resolve() or (out_dir / ckpt_io.CHECKPOINT_NAME).exists():
+        raise ConfigError(f"{out_dir} is a training run folder: the export would overwrite its config.json; "
+                          "export into another folder (a subfolder such as RUN/export is fine)")
     if dtype not in DTYPES:
         raise ConfigError(f"--dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
     if which not in ("ema", "model"):
@@ -63,7 +72,15 @@ def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path, dtype: str = "
     tok = meta.get("tokenizer") or {}
     if tok.get("name") == "autoencoder":
         extra["tokenizer"] = {**tok, "path": copy_tokenizer_folder(tok.get("path"), Path(out_dir) / "tokenizer", ckpt_path)}
-    return save_pretrained(model, out_dir, extra_config=extra)
+    out = save_pretrained(model, out_dir, extra_config=extra)
+    import json
+
+    from drnwm.models import count_parameters
+    from drnwm.utils.model_card import write_model_card
+
+    write_model_card(out, json.loads((out / "config.json").read_text()), count_parameters(model),
+                     title=f"{cls_name} exported from {ckpt_path} (step {int(ck['step'])})")
+    return out
 
 
 def copy_tokenizer_folder(src: str | None, dst: Path, ckpt_path) -> str:
