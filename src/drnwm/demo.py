@@ -124,6 +124,8 @@ def run_demo(out: str | Path, *, cases: int = 4, seeds=(0, 1), steps: int = 8, h
              f"{kind}; {len(seeds)} sampling seeds, "
              f"{runs[0]['protocols']['rollout']['n_cases']} cases, DDIM {steps} steps. "
              f"Gain (%) compares DR-NWM with the NWM baseline.")
+    gating = runs[1].get("mask_gating")  # the anchor run's epipolar masks (None: the model uses none)
+    intro += f" Epipolar masks: {gating['note'] if gating else 'not used by this model'}."
     rep = build_report(runs, out / "report", title="drnwm demo: NWM vs DR-NWM on the synthetic world",
                        extra_tables=extra, intro=intro)
     return {"report": rep["html"], "markdown": rep["markdown"], "runs": runs, "trained": trained,

@@ -52,6 +52,10 @@ def run_ablation(checkpoint: str, data: str, out: str | Path, *, tables=("5", "6
             variants.append({"future": fut, "mask": mask, "chunk": chunk, "by_interval": by_interval,
                              "default_interval": default_interval - 1})
         t6 = component_ablation_table(variants, se_horizon=f"{min(horizons):g}")
+        for v in variants:  # the masks' gated share, per variant (at the default interval)
+            g = v["by_interval"][str(v["default_interval"])].get("mask_gating")
+            if g is not None:
+                t6.notes.append(f"future={int(v['future'])} mask={int(v['mask'])} chunk={int(v['chunk'])}: {g['note']}")
         t6.notes.append("Components switched off at inference on one AC-DiT checkpoint. Without a future anchor "
                         "the chunk frames are generated one-shot from the past context, so the mask-without-future "
                         "row uses no mask in this build (line-variant masks are not wired into inference).")

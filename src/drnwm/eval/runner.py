@@ -37,6 +37,7 @@ from drnwm.metrics.perceptual import (FID_MIN_SAMPLES, PSNR_CAP_DB, DreamSimMetr
                                    map_distance, psnr, ssim, try_build)
 from drnwm.eval.results import METRICS, SCHEMA, aggregate, save_results, unavailable
 from drnwm.eval.stats import N_RESAMPLES, paired_difference
+from drnwm.rollout.inference_masks import mask_gating, reset_gate_stats
 from drnwm.rollout.factory import DEFAULT_MODE, CopyLastWorldModel  # noqa: F401 - CopyLastWorldModel: old imports
 from drnwm.rollout.factory import load_world_model as load_any
 
@@ -412,6 +413,7 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
     if world_model is None:
         say(f"loading the world model {cfg.checkpoint} ...")
     wm = world_model or load_world_model(cfg, dataset, camera)
+    reset_gate_stats(wm)  # count this run's gated mask triplets only
     gtg = _GroundTruthGeometry(root, camera)
     h_secs = [float(h) for h in cfg.horizons]
     h_frames = [int(round(h * fps)) for h in h_secs]
@@ -468,6 +470,12 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
         elif not strips:
             strips = _strips(per_seed[0], cases, h_frames, h_secs, cfg.n_strips)
         results["protocols"][protocol] = section
+    gating = mask_gating(wm)  # None when the world model uses no masks
+    if gating is not None:
+        results["mask_gating"] = gating
+        results["notes"] = [n for n in results["notes"] if not n.startswith("masks requested")] + [gating["note"]]
+        if gating["warn"]:
+            say(f"warning: {gating['note']}")
     results["unavailable"] = metrics.unavailable()
     results["psnr_cap_db"] = PSNR_CAP_DB
     results["wall_s"] = time.perf_counter() - t_start

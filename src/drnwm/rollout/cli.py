@@ -51,7 +51,10 @@ def register(app: typer.Typer) -> None:
         sched = build_schedule(mode, n_frames, ds.config.context_size, step=step, interval=interval,
                                chunk_context=chunk_context)
         (res,) = rollout_batch(wm, [c], sched, seed=seed, progress=True)
-        summary = write_rollout(res, out, ds.config.fps, schedule_out, extra={"notes": list(wm.notes)})
+        from drnwm.rollout.inference_masks import mask_gating
+
+        summary = write_rollout(res, out, ds.config.fps, schedule_out,
+                                extra={"notes": list(wm.notes), "mask_gating": mask_gating(wm)})
         for note in wm.notes:
             typer.echo(f"note: {note}")
         typer.echo(f"{summary['frames']} frames in {summary['calls']} model calls ({summary['wall_s']:.2f} s) -> {out}")

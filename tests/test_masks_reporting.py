@@ -1,0 +1,101 @@
+"""Runs record the share of gated mask triplets: the inference builder counts them on the world
+model (one "masks requested, gated off in N%" note, updated in place), eval writes it to
+results.json, its notes and the report, and warns above 90 %."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from drnwm.masks import MaskConfig
+from drnwm.masks.chunk import ChunkMasks, GateStats
+from drnwm.rollout.inference_masks import chunk_masks_from_poses, mask_gating, reset_gate_stats
+
+
+def _cm(gated):
+    K = len(gated)
+    m = torch.ones(K, 4, 4, dtype=torch.bool)
+    m[[k for k, g in enumerate(gated) if not g], 0, 1] = False
+    return ChunkMasks(m, m.clone(), torch.tensor([0.0 if g else 1.0 for g in gated]), torch.tensor(gated))
+
+
+def test_gate_stats_note_and_warning():
+    s = GateStats()
+    assert "no triplet" in s.note() and s.gated_share is None
+    s.add(_cm([True, True, False]))
+    assert (s.triplets, s.gated, s.restricting) == (3, 2, 1)
+    assert s.note().startswith("masks requested, gated off in 67% of 3 triplets") and "WARNING" not in s.note()
+    s.add(_cm([True] * 20))
+    d = s.to_dict()
+    assert d["warn"] and d["gated_share"] == pytest.approx(22 / 23) and "WARNING: more than 90% gated" in d["note"]
+
+
+@pytest.fixture(scope="module")
+def world64(tmp_path_factory):
+    from drnwm.world import generate_dataset
+
+    root = tmp_path_factory.mktemp("gating") / "data"
+    generate_dataset(root, trajectories=3, frames=72, size=64, seed=0, test_fraction=0.67, progress=False,
+                     profile="arcs")
+    return root
+
+
+class _MaskedOracle:
+    """The oracle's frames, plus the inference mask builder run on every chunk request (as
+    ModelWorldModel does), so that eval sees a world model that uses masks."""
+
+    def __init__(self, root, matcher):
+        from drnwm.data.gnm import GNMDataset
+        from drnwm.rollout.oracle import OracleWorldModel
+
+        self.oracle = OracleWorldModel.from_dir(root)
+        ds = GNMDataset(root)
+        self.image_size, self.camera, self.device = (ds.image_size, ds.image_size), ds.camera, torch.device("cpu")
+        self.model = SimpleNamespace(cfg=SimpleNamespace(input_size=16, patch_size=1))
+        self.mask_config = MaskConfig(matcher=matcher, match_upscale=4.0 if matcher == "klt" else 1.0)
+        self.matcher, self.use_masks, self.notes = None, True, list(self.oracle.notes)
+
+    def __getattr__(self, name):
+        return getattr(self.oracle, name)
+
+    def generate(self, requests, generator=None):
+        chunks = [r for r in requests if r.future is not None]
+        if chunks:
+            chunk_masks_from_poses(self, chunks)
+        return self.oracle.generate(requests, generator)
+
+
+def test_eval_records_the_gated_share(world64, tmp_path):
+    from drnwm.eval.report import build_report
+    from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
+
+    metrics = MetricSet(lpips_random=True, fid=False)
+    common = dict(data=str(world64), seeds=[0], horizons=[2], protocols=["rollout"], progress=False, mode="anchor",
+                  cases=2, baselines=False)
+    out = {}
+    for matcher in ("sift", "klt"):
+        wm = _MaskedOracle(world64, matcher)
+        res = run_eval(EvalConfig(checkpoint="oracle", out=str(tmp_path / matcher), name=matcher, **common), metrics,
+                       world_model=wm)
+        saved = json.loads((tmp_path / matcher / "results.json").read_text())
+        g = saved["mask_gating"]
+        assert g["triplets"] > 0 and g == res["mask_gating"]
+        notes = [n for n in saved["notes"] if n.startswith("masks requested")]
+        assert notes == [g["note"]] and f"gated off in {100 * g['gated_share']:.0f}%" in notes[0]
+        out[matcher] = g
+        # a second run on the same world model counts afresh
+        reset_gate_stats(wm)
+        assert wm.mask_stats.triplets == 0 and not any(n.startswith("masks requested") for n in wm.notes)
+    print({k: (v["gated"], v["triplets"]) for k, v in out.items()})
+    assert out["sift"]["warn"] and "WARNING" in out["sift"]["note"]  # 64 px, SIFT at 1x: all gated
+    assert out["klt"]["gated_share"] < out["sift"]["gated_share"]
+    md = build_report([res], tmp_path / "rep")["markdown"].read_text()
+    assert "masks requested, gated off in" in md
+
+
+def test_no_masks_no_gating_record():
+    assert mask_gating(SimpleNamespace(use_masks=False)) is None
+    assert mask_gating(SimpleNamespace(use_masks=True))["triplets"] == 0
