@@ -111,3 +111,29 @@ def test_rollout_index_rows_are_checked(tmp_path):
     (broken.root / "broken").mkdir()  # a trajectory folder without traj_data.pkl: an error, not "missing"
     with pytest.raises(DataError, match="broken"):
         index_rows(broken, horizon=8)
+
+
+def test_rollout_strip_is_labelled_and_readable(dataset, tmp_path):
+    import imageio.v3 as iio
+
+    from drnwm.rollout.outputs import strip_image
+
+    out = tmp_path / "out"
+    _run(["rollout", "--checkpoint", "oracle", "--data", str(dataset), "--horizon", "16s", "--out", str(out)])
+    strip = iio.imread(out / "strip.png")
+    assert strip.shape[0] >= 2 * 96 and strip.shape[1] >= 5 * 96  # 8 px frames enlarged to >= 96 px
+    import json
+
+    from drnwm.data.gnm import GNMDataset
+    from drnwm.rollout.cases import load_cases
+    from drnwm.rollout.oracle import OracleWorldModel
+    from drnwm.rollout.rollout import rollout
+
+    ds = GNMDataset(dataset)
+    (case,) = load_cases(ds, 64, [0])
+    res = rollout(OracleWorldModel.from_dir(dataset), case, "ar")
+    plain, labelled = strip_image(res, labels=False), strip_image(res)
+    assert labelled.shape[0] > plain.shape[0] and labelled.shape[1] > plain.shape[1]
+    # the label margins hold dark text pixels (the row names, the "+1 s" column titles)
+    assert (labelled[:14].min(-1) < 128).any() and (labelled[:, :64].min(-1) < 128).any()
+    assert json.loads((out / "summary.json").read_text())["frames"] == 64

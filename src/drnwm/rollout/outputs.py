@@ -25,22 +25,41 @@ def _png_bytes(arr: np.ndarray) -> bytes:
     return iio.imwrite("<bytes>", arr, extension=".png")
 
 
-def strip_image(result: RolloutResult, fps: int = 4, seconds=STRIP_SECONDS, gap: int = 2) -> np.ndarray:
-    """Ground truth (top row, when known) above prediction (bottom row) at the given seconds."""
+def strip_image(result: RolloutResult, fps: int = 4, seconds=STRIP_SECONDS, gap: int = 2, min_height: int = 96,
+                labels: bool = True) -> np.ndarray:
+    """Ground truth (top row, when known) above prediction (bottom row) at the given seconds, each
+    frame enlarged (nearest neighbour) to at least `min_height` px, with the row names on the left
+    and the time after the last observation above each column. -> uint8 (H, W, 3)."""
     idx = [s * fps for s in seconds if s * fps in result.indices]
     if not idx:
         idx = [result.indices[-1]]
     pred = [to_uint8(result.frame(i)) for i in idx]
-    rows = [pred]
+    rows, names = [pred], ["predicted"]
     case = result.case
     if case is not None and case.gt_frames is not None:
         rows.insert(0, [to_uint8(case.gt_frames[i - 1]) for i in idx])
-    h, w = pred[0].shape[:2]
-    out = np.full((len(rows) * h + (len(rows) - 1) * gap, len(idx) * w + (len(idx) - 1) * gap, 3), 255, np.uint8)
+        names.insert(0, "true")
+    scale = max(1, -(-min_height // pred[0].shape[0]))
+    rows = [[im.repeat(scale, 0).repeat(scale, 1) for im in row] for row in rows]
+    h, w = rows[0][0].shape[:2]
+    left, top = (64, 14) if labels else (0, 0)
+    out = np.full((top + len(rows) * h + (len(rows) - 1) * gap, left + len(idx) * w + (len(idx) - 1) * gap, 3),
+                  255, np.uint8)
     for r, row in enumerate(rows):
         for c, im in enumerate(row):
-            out[r * (h + gap):r * (h + gap) + h, c * (w + gap):c * (w + gap) + w] = im
-    return out
+            y, x = top + r * (h + gap), left + c * (w + gap)
+            out[y:y + h, x:x + w] = im
+    if not labels:
+        return out
+    from PIL import Image, ImageDraw
+
+    img = Image.fromarray(out)
+    draw = ImageDraw.Draw(img)
+    for c, i in enumerate(idx):
+        draw.text((left + c * (w + gap) + 2, 1), f"+{i / fps:g} s", fill=(0, 0, 0))
+    for r, name in enumerate(names):
+        draw.text((2, top + r * (h + gap) + h // 2 - 5), name, fill=(0, 0, 0))
+    return np.asarray(img)
 
 
 def write_rollout(result: RolloutResult, out_dir: str | Path, fps: int = 4, schedule_out: str | Path | None = None,
