@@ -126,3 +126,15 @@ def test_clip_x0_keeps_a_bad_model_in_range():
     out_clip = make_sampler("ddim", 10, clip_x0=1.0).sample(perfect, noise)
     torch.testing.assert_close(out_clip, out_free, atol=1e-4, rtol=0)
     torch.testing.assert_close(out_clip, x0, atol=1e-3, rtol=0)
+
+
+@pytest.mark.parametrize("num_timesteps", [1000, 100])
+def test_samplers_use_the_training_beta_schedule(num_timesteps):
+    """One schedule: the diffusers schedulers' betas are GaussianDiffusion's (float32), also for a
+    process of other than 1000 steps (IDDPM's scaled endpoints)."""
+    betas = GaussianDiffusion(num_timesteps).betas
+    for kind in ("ddim", "ddpm"):
+        sched = make_sampler(kind, 10, num_train_timesteps=num_timesteps).scheduler
+        torch.testing.assert_close(sched.betas.double(), betas, atol=1e-9, rtol=1e-6)
+        torch.testing.assert_close(sched.alphas_cumprod.double(), GaussianDiffusion(num_timesteps).alphas_cumprod,
+                                   atol=1e-6, rtol=1e-4)

@@ -16,10 +16,23 @@ from typing import Callable
 import torch
 
 
-def linear_betas(num_timesteps: int = 1000, start: float = 1e-4, end: float = 0.02) -> torch.Tensor:
-    """(T,) float64, scaled to the number of steps as in IDDPM (exactly 1e-4..0.02 for T = 1000)."""
+# NWM's (IDDPM's) beta schedule, defined here once: linear from BETA_START to BETA_END over 1000
+# steps, the endpoints scaled by 1000 / T for T steps. The samplers give diffusers the same
+# endpoints (`linear_beta_range`; its "linear" schedule is their float32 linspace).
+BETA_START, BETA_END = 1e-4, 0.02
+
+
+def linear_beta_range(num_timesteps: int = 1000, start: float = BETA_START,
+                      end: float = BETA_END) -> tuple[float, float]:
+    """The first and last beta for `num_timesteps` steps (IDDPM's scaling; exactly start, end at 1000)."""
     scale = 1000 / num_timesteps
-    return torch.linspace(scale * start, scale * end, num_timesteps, dtype=torch.float64)
+    return scale * start, scale * end
+
+
+def linear_betas(num_timesteps: int = 1000, start: float = BETA_START, end: float = BETA_END) -> torch.Tensor:
+    """(T,) float64, linear between `linear_beta_range`'s endpoints."""
+    first, last = linear_beta_range(num_timesteps, start, end)
+    return torch.linspace(first, last, num_timesteps, dtype=torch.float64)
 
 
 def space_timesteps(num_timesteps: int, steps: int) -> list[int]:
@@ -77,7 +90,7 @@ class GaussianDiffusion:
     than the eps loss does) or "min_snr" (Min-SNR-5, Hang et al. 2023, expressed for that target).
     """
 
-    def __init__(self, num_timesteps: int = 1000, beta_start: float = 1e-4, beta_end: float = 0.02,
+    def __init__(self, num_timesteps: int = 1000, beta_start: float = BETA_START, beta_end: float = BETA_END,
                  prediction: str = "eps", loss_weighting: str = "none", min_snr_gamma: float = 5.0):
         if prediction not in PREDICTIONS:
             raise ValueError(f"unknown prediction {prediction!r}; known: {list(PREDICTIONS)}")

@@ -18,7 +18,7 @@ from typing import Callable
 import torch
 from tqdm.auto import tqdm
 
-from drnwm.diffusion.gaussian import space_timesteps
+from drnwm.diffusion.gaussian import linear_beta_range, space_timesteps
 from drnwm.errors import ConfigError
 
 ModelFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -31,8 +31,9 @@ def _scheduler_kwargs(num_train_timesteps: int, clip_x0: float | None = None, pr
     clip = {"clip_sample": True, "clip_sample_range": float(clip_x0)} if clip_x0 else {"clip_sample": False}
     if prediction not in _PREDICTION_TYPES:
         raise ConfigError(f"unknown prediction {prediction!r}; known: {sorted(_PREDICTION_TYPES)}")
-    return dict(num_train_timesteps=num_train_timesteps, beta_start=1e-4, beta_end=0.02, beta_schedule="linear",
-                prediction_type=_PREDICTION_TYPES[prediction], **clip)
+    beta_start, beta_end = linear_beta_range(num_train_timesteps)  # the training schedule's
+    return dict(num_train_timesteps=num_train_timesteps, beta_start=beta_start, beta_end=beta_end,
+                beta_schedule="linear", prediction_type=_PREDICTION_TYPES[prediction], **clip)
 
 
 class Sampler:
@@ -40,6 +41,8 @@ class Sampler:
 
     def __init__(self, kind: str = "ddpm", steps: int = 250, num_train_timesteps: int = 1000,
                  clip_x0: float | None = None, prediction: str = "eps"):
+        # lazy: importing diffusers takes seconds (it loads much of its package), and training code
+        # imports drnwm.diffusion for GaussianDiffusion alone
         from diffusers import DDIMScheduler, DDPMScheduler
 
         self.kind, self.steps, self.num_train_timesteps, self.clip_x0 = kind, steps, num_train_timesteps, clip_x0
