@@ -24,7 +24,7 @@ from typing import Sequence
 
 import torch
 
-from drnwm.data.actions import model_inputs
+from drnwm.data.actions import REL_T_SCALE, model_inputs
 from drnwm.errors import CheckpointError, ConfigError
 from drnwm.models.acdit import ACDiT
 from drnwm.rollout.api import GenerationRequest, WorldModel
@@ -49,7 +49,7 @@ class ModelWorldModel(WorldModel):
         self.dtype = dtype
         self.notes: list[str] = []
         self.is_acdit = isinstance(model, ACDiT)
-        self.rel_t_scale = float(getattr(getattr(model, "cfg", None), "rel_t_scale", 128.0))
+        self.rel_t_scale = float(getattr(getattr(model, "cfg", None), "rel_t_scale", REL_T_SCALE))
         if fast or compile:  # opt-in fast path (drnwm.inference): bf16, step-invariant work cached
             from drnwm.inference import FastModel
 
