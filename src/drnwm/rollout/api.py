@@ -95,24 +95,6 @@ class WorldModel(ABC):
                  generator: torch.Generator | None = None) -> list[torch.Tensor]:
         """One batched model call. Returns, per request, (K, 3, H, W) images in [-1, 1]."""
 
-    # The notebook API. Frames: uint8 (H, W, 3) arrays, PIL images or (3, H, W) tensors in [-1, 1];
-    # actions: NWM's normalised (dx, dy, dyaw) (units="nwm") or metres / radians (units="metric").
-    # Both run through `drnwm.rollout.rollout.rollout_batch`, as every command does. (Imported here:
-    # drnwm.rollout.rollout imports this module.)
-    def predict(self, context, action, offset: int = 1, **kwargs):
-        """The frame `offset` frames after context[-1] at relative pose `action`, one shot.
-        -> uint8 (H, W, 3). kwargs: units, poses (world poses of the context), seed."""
-        from drnwm.rollout.rollout import predict_frame
-
-        return predict_frame(self, context, action, offset, **kwargs)
-
-    def rollout(self, context, actions, mode: str = "ar", **kwargs):
-        """One frame per action (one action per frame), `mode` ar | anchor. -> uint8 (T, H, W, 3).
-        kwargs: units, poses, seed, step, interval, chunk_context."""
-        from drnwm.rollout.rollout import rollout_actions
-
-        return rollout_actions(self, context, actions, mode, **kwargs)
-
 
 @dataclass
 class RolloutCase:

@@ -20,6 +20,7 @@ import torch
 
 from drnwm.errors import ConfigError
 from drnwm.rollout.api import GenerationRequest, WorldModel
+from drnwm.rollout.interactive import InteractiveMixin
 
 ORACLE, COPY_LAST = "oracle", "copy-last"
 SPECIAL = (ORACLE, COPY_LAST)
@@ -74,7 +75,7 @@ def check_mode(mode: str, extra: Sequence[str] = ()) -> str:
     return mode
 
 
-class CopyLastWorldModel(WorldModel):
+class CopyLastWorldModel(InteractiveMixin, WorldModel):
     """Trivial baseline: every predicted frame is the last conditioning frame (no motion at all).
     A learned model that scores worse than this has not learned to predict yet."""
 

@@ -28,9 +28,10 @@ from drnwm.data.actions import REL_T_SCALE, model_inputs
 from drnwm.errors import CheckpointError, ConfigError
 from drnwm.models.acdit import ACDiT
 from drnwm.rollout.api import GenerationRequest, WorldModel
+from drnwm.rollout.interactive import InteractiveMixin
 
 
-class ModelWorldModel(WorldModel):
+class ModelWorldModel(InteractiveMixin, WorldModel):
     def __init__(self, model: torch.nn.Module, tokenizer, sampler, *, spacing: float, image_size: tuple[int, int],
                  camera=None, device: str | torch.device = "cpu", max_batch: int | None = None,
                  use_masks: bool | None = None, matcher=None, dtype: torch.dtype = torch.float32,

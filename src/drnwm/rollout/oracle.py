@@ -16,6 +16,7 @@ import torch
 
 from drnwm.errors import ConfigError, DataError
 from drnwm.rollout.api import GenerationRequest, WorldModel
+from drnwm.rollout.interactive import InteractiveMixin
 
 RenderFn = Callable[[torch.Tensor], torch.Tensor]  # poses (K, 3) -> images (K, 3, H, W) in [-1, 1]
 
@@ -26,7 +27,7 @@ def uint8_to_image(rgb: np.ndarray | torch.Tensor) -> torch.Tensor:
     return (t.float() / 127.5 - 1.0).movedim(-1, -3).contiguous()
 
 
-class OracleWorldModel(WorldModel):
+class OracleWorldModel(InteractiveMixin, WorldModel):
     supports_future = True  # it accepts future anchors (and ignores them)
 
     def __init__(self, render_fn: RenderFn, image_size: tuple[int, int], camera=None, max_batch: int | None = None):
