@@ -146,7 +146,7 @@ def load(spec: str | os.PathLike, data: str | os.PathLike | None = None, *, samp
     spacing_override, use_future, use_mask, use_chunk_attn, max_batch).
 
     The result has `predict(context, action, offset)` and `rollout(context, actions, mode)`
-    (`drnwm.rollout.api.WorldModel`), taking frames as uint8 arrays / PIL images / [-1, 1] tensors
+    (`drnwm.rollout.interactive.InteractiveMixin`), taking frames as uint8 arrays / PIL images / [-1, 1] tensors
     and returning uint8 frames; `spacing` is the waypoint spacing its NWM actions use."""
     spec = str(spec)
     if spec not in SPECIAL and not os.path.exists(spec) and spec in shipped_checkpoints():
