@@ -96,8 +96,7 @@ def test_sift_at_64px_gates_everything_klt_at_4x_does_not(arcs):
 def test_klt_matches_are_geometrically_right(arcs):
     """KLT tracks at 4x that the masks use (within 3 px of the pose line) lie near the exact
     correspondence (the world's depth; test only), as often as SIFT's at 4x, and there are several
-    times as many. Measured on this trajectory: median error 0.94 px, 59 % within 1.5 px, a median of
-    66 pose-consistent matches per chunk (SIFT 4x: 0.90 px, 62 %, 17)."""
+    times as many (the measured values: docs/masks.md, "Small images")."""
     from drnwm.geometry.camera import backproject, project_points
     from drnwm.geometry.epipolar import epipolar_distance, fundamental_from_se2
     from drnwm.matching import KLTMatcher, SiftMatcher
@@ -123,6 +122,7 @@ def test_klt_matches_are_geometrically_right(arcs):
             counts.append(int(near.sum()))
         e = torch.cat(errs)
         out[name] = (float(e.median()), float((e < 1.5).float().mean()), float(np.median(counts)))
+    print("median error px, share within 1.5 px, median pose-consistent matches per chunk:", out)
     assert out["klt"][0] < 1.2 and out["klt"][1] > 0.5, out
     assert out["klt"][2] >= 2 * out["sift"][2], out
 

@@ -1,8 +1,8 @@
 """KLT (Shi-Tomasi corners tracked by pyramidal Lucas-Kanade, OpenCV) with a forward-backward check.
 
 Ours, not the paper's (the paper matches with LoFTR). At 64 px SIFT finds a median of 6-7
-past-future matches; corners tracked by LK on the frames enlarged 4 x give about 4 x as many
-pose-consistent ones at the same accuracy against the world's exact correspondences
+past-future matches; corners tracked by LK on the frames enlarged 4 x give about 3 x as many
+pose-consistent ones as SIFT at 4 x, a little less accurate against the exact correspondences
 (docs/masks.md, "Small images"). Weight-free and deterministic. Frames a few steps apart on a
 driving robot are a small-baseline pair, the case LK is made for.
 """
