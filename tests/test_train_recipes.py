@@ -84,10 +84,14 @@ def test_latent_cache_matches_on_the_fly_encoding(data, tmp_path):
 
     cache = encode_dataset(data, build_tokenizer({"name": "pixel", "space_to_depth": 2}), out=tmp_path / "lat",
                            progress=False)
-    over = {"train.steps": 2, "train.ckpt_every": 2}
+    # with the held-out probe too: it must read the same source as training (it once fed images
+    # from the dataset to a model that reads latents from the cache, and crashed the run)
+    over = {"train.steps": 2, "train.ckpt_every": 2, "train.diag_every": 2, "train.diag_samples": 4,
+            "data.diag_split": "train"}
     a = train(load_config(CDIT_CFG, tiny_overrides(data, tmp_path / "a", **over)))
     b = train(load_config(CDIT_CFG, tiny_overrides(data, tmp_path / "b", **over, **{"data.latent_cache": cache})))
     assert a["history"] == pytest.approx(b["history"], rel=1e-5)
+    assert a["diagnostics"] == pytest.approx(b["diagnostics"], rel=1e-4)
 
 
 def test_acdit_with_a_mask_cache(data, tmp_path):

@@ -250,7 +250,9 @@ def build_cdit(cfg: Config, device) -> Recipe:
     if cfg.train.diag_every:
         from drnwm.train.diagnostics import ConditioningProbe
 
-        held_out = oneshot_samples(cfg, ds, cfg.data.diag_split, None, seed=12345)
+        # the same source as training (the latent cache when there is one: step.flatten encodes
+        # images only when the run reads images)
+        held_out = oneshot_samples(cfg, ds, cfg.data.diag_split, latents, seed=12345)
         diag = ConditioningProbe(held_out, cfg.train.diag_samples, diffusion, lambda b: step.flatten(b)[1:3],
                                  device=device)
     return Recipe(model, step, samples, collate_dicts, step.preview, meta, diagnostics=diag)
