@@ -99,12 +99,12 @@ def test_loader_errors_name_traj_and_frame(tiny):
 
 
 def test_sample_index_cache_reused_and_invalidated(tiny, monkeypatch):
-    import drnwm.data.gnm as gnm
+    import drnwm.data.safe_pickle as safe_pickle  # every traj_data.pkl read goes through it
 
     s1 = OneShotSamples(GNMDataset(tiny), end_margin=4, max_offset=4)
     calls = []
-    real = gnm.safe_pickle.load
-    monkeypatch.setattr(gnm.safe_pickle, "load", lambda p: calls.append(p) or real(p))
+    real = safe_pickle.load
+    monkeypatch.setattr(safe_pickle, "load", lambda p: calls.append(p) or real(p))
     s2 = OneShotSamples(GNMDataset(tiny), end_margin=4, max_offset=4)
     assert calls == [] and s2.samples == s1.samples
     assert len(list((tiny / ".drnwm-cache").glob("index-*.json"))) == 1

@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from drnwm.data import safe_pickle
-from drnwm.data.index import make_index, validate_index, write_index
+from drnwm.data.index import make_index, protocol_problems, write_index
 from drnwm.data.ingest.split import make_split
 from drnwm.data.splits import load_index, read_traj_names
 
@@ -40,7 +40,7 @@ def test_make_index_valid_and_nwm_format(tmp_path, protocol, horizon):
     make_split(root, 0.0, seed=0)  # everything in train; index over all of it
     cases = make_index(root, protocol, n=20, seed=1, split="train")
     assert 0 < len(cases) <= 20 and len(set(cases)) == len(cases)
-    assert validate_index(root, cases, protocol, split="train") == []
+    assert protocol_problems(root, cases, protocol, split="train") == []
     for traj, t, lo, hi in cases:
         assert t % 8 == 3 and t + horizon <= LENGTHS[traj] - 1  # stride 8 from context_size - 1, as shipped
         assert (lo, hi) == ((8, 8) if protocol == "navigation" else (max(-64, -t), 64))
@@ -56,9 +56,9 @@ def test_make_index_valid_and_nwm_format(tmp_path, protocol, horizon):
 def test_validate_index_rejects_bad_cases(tmp_path):
     root = _dataset(tmp_path / "ds")
     bad = [("a", 10, -10, 64), ("zz", 3, -3, 64), ("d", 1, -1, 64), ("b", 11, 8, 8)]
-    problems = validate_index(root, bad, "time")
+    problems = protocol_problems(root, bad, "time")
     assert len(problems) >= 4 and any("zz" in p for p in problems)
-    assert validate_index(root, [("b", 11, 8, 8)], "navigation") == []
+    assert protocol_problems(root, [("b", 11, 8, 8)], "navigation") == []
 
 
 def test_shipped_nwm_indices_share_the_format(shared_dir):
@@ -82,4 +82,4 @@ def test_cli_split_and_make_index(tmp_path):
         res = runner.invoke(build_app(), ["data", "make-index", str(root), "--protocol", protocol, "--n", "5"])
         assert res.exit_code == 0, res.output
         cases = load_index(root / "splits" / "test" / fname)
-        assert cases and validate_index(root, cases, protocol, split="test") == []
+        assert cases and protocol_problems(root, cases, protocol, split="test") == []

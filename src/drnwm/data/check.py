@@ -11,10 +11,8 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from drnwm.data import safe_pickle
-from drnwm.data.gnm import (POSE_FILE, NotRegularFileError, frame_mode_problem, noncanonical_frame_names,
-                             open_regular, parse_traj_data, to_rgb)
-from drnwm.data.splits import read_traj_names
+from drnwm.data.gnm import NotRegularFileError, frame_mode_problem, noncanonical_frame_names, open_regular, to_rgb
+from drnwm.data.layout import CAMERA_FILE, POSE_FILE, SPLITS_DIR, TRAJ_NAMES_FILE, read_poses, read_traj_names
 from drnwm.errors import ConfigError, DataError, UnsafePickleError
 
 _FRAME_RE = re.compile(r"^(\d+)\.jpg$")
@@ -150,7 +148,7 @@ def check_trajectory(root: Path, traj: str, min_length: int, decode: bool = True
             out.append(Problem("missing_pose_file", traj, None, f"{pkl} does not exist"))
     else:
         try:
-            poses = parse_traj_data(safe_pickle.load(pkl), str(pkl))  # safe: restricted unpickler
+            poses = read_poses(pkl)  # safe: restricted unpickler
             n_poses = len(poses)
             out += _check_motion(traj, poses, max_step, spacing, horizon)
         except UnsafePickleError as e:
@@ -193,7 +191,7 @@ def check_dataset(
     spacing = None
     from drnwm.data.config import DatasetConfig
 
-    cam = root / "camera.json"
+    cam = root / CAMERA_FILE
     try:
         spacing = DatasetConfig.from_dir(root).metric_waypoint_spacing
     except (DataError, ConfigError) as e:
@@ -201,19 +199,19 @@ def check_dataset(
             problems.append(Problem("bad_camera_json", None, None, str(e)))
     trajs = sorted(
         p.name for p in root.iterdir()
-        if p.is_dir() and not p.name.startswith(".") and p.name != "splits"
+        if p.is_dir() and not p.name.startswith(".") and p.name != SPLITS_DIR
         and ((p / POSE_FILE).exists() or any(_FRAME_RE.match(n) for n in os.listdir(p)))
     )
     if not trajs:
         problems.append(Problem("empty_dataset", None, None, f"{root}: no trajectory folders found"))
     for traj in tqdm(trajs, desc="checking", unit="traj", disable=not progress):
         problems += check_trajectory(root, traj, context + horizon, decode, max_step, spacing, horizon)
-    split_roots = [root / "splits"] + ([Path(splits_dir)] if splits_dir else [])
+    split_roots = [root / SPLITS_DIR] + ([Path(splits_dir)] if splits_dir else [])
     on_disk = set(trajs)
     for sroot in split_roots:
         if not sroot.is_dir():
             continue
-        for names in sorted(sroot.glob("*/traj_names.txt")):
+        for names in sorted(sroot.glob(f"*/{TRAJ_NAMES_FILE}")):
             try:
                 listed = read_traj_names(names)
             except DataError as e:

@@ -18,14 +18,13 @@ import numpy as np
 import torch
 from PIL import Image
 
-from drnwm.data import safe_pickle
 from drnwm.data.config import DatasetConfig
-from drnwm.data.splits import check_split_name, check_traj_name, read_traj_names
+from drnwm.data.layout import (MAX_POSES, POSE_FILE, check_split_name, check_traj_name, parse_traj_data,  # noqa: F401
+                               frame_name, read_poses, read_traj_names)
 from drnwm.errors import DataError
 from drnwm.geometry.camera import Camera
 
 _FRAME_RE = re.compile(r"^(\d+)\.jpg$")  # any digit name (fingerprints, check); frames are read as f"{i}.jpg"
-POSE_FILE = "traj_data.pkl"
 
 
 class NotRegularFileError(DataError):
@@ -125,73 +124,6 @@ def transform_camera(camera: Camera, crop_aspect: float | None, size: int) -> Ca
     return cropped.resized(size, size)
 
 
-MAX_POSES = 10_000_000  # far beyond any real trajectory; bounds what a hostile pickle can make us allocate
-
-
-def _pose_array(value: object, name: str, source: str) -> np.ndarray:
-    """One traj_data field -> a float64 array, refusing anything that is not plain real numbers.
-
-    np.asarray alone would silently drop imaginary parts, parse numeric strings, or try to allocate
-    whatever a nested list built from shared (memoised) rows claims to be, so check first.
-    """
-    if isinstance(value, np.ndarray):
-        arr = value
-    elif isinstance(value, (list, tuple)):
-        if len(value) > MAX_POSES:
-            raise DataError(f"{source}: {name!r} has {len(value)} entries (more than {MAX_POSES})")
-        for item in value:
-            if isinstance(item, (list, tuple, np.ndarray)):
-                if len(item) > 3 or any(isinstance(v, (list, tuple, np.ndarray, dict)) for v in item):
-                    raise DataError(f"{source}: {name!r} is nested deeper than (T, 2) / (T,)")
-            elif isinstance(item, dict):
-                raise DataError(f"{source}: {name!r} holds dicts, not numbers")
-        try:
-            arr = np.asarray(value)
-        except (TypeError, ValueError, OverflowError) as e:
-            raise DataError(f"{source}: {name!r} is not a numeric array ({e})") from e
-    elif isinstance(value, (int, float, np.number)) and not isinstance(value, bool):
-        arr = np.asarray(value)
-    else:
-        raise DataError(f"{source}: {name!r} is a {type(value).__name__}, not a numeric array")
-    if arr.dtype.kind == "O":
-        flat = arr.reshape(-1)
-        if not all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) for v in flat):
-            raise DataError(f"{source}: {name!r} is an object array holding non-numbers")
-        try:
-            arr = arr.astype(np.float64)
-        except (OverflowError, TypeError, ValueError) as e:  # 10**400: an int too large for a float
-            raise DataError(f"{source}: {name!r} holds a number too large for a float64 ({e})") from None
-    if arr.dtype.kind not in "iuf":
-        raise DataError(f"{source}: {name!r} has dtype {arr.dtype}, expected real numbers (float or int)")
-    return arr.astype(np.float64, copy=False)
-
-
-def parse_traj_data(data: object, source: str) -> np.ndarray:
-    """Validate a traj_data dict and return float64 (T, 3) poses (x, y, yaw).
-
-    Accepted: position (T, 2) and yaw (T,) or (T, 1), any real int/float dtype (or lists, or object
-    arrays of plain numbers); extra keys are ignored. Refused with DataError naming `source`:
-    anything else (complex, strings, nested objects, wrong shapes, empty, NaN/inf).
-    """
-    if not isinstance(data, dict) or "position" not in data or "yaw" not in data:
-        raise DataError(f"{source}: expected a dict with 'position' (T, 2) and 'yaw' (T,)")
-    pos = _pose_array(data["position"], "position", source)
-    yaw = _pose_array(data["yaw"], "yaw", source)
-    if yaw.ndim == 2 and yaw.shape[1] == 1:  # some GNM exports store yaw as (T, 1)
-        yaw = yaw[:, 0]
-    if pos.ndim != 2 or pos.shape[1] != 2 or yaw.ndim != 1 or len(yaw) != len(pos):
-        raise DataError(
-            f"{source}: wrong pose shapes: position {tuple(pos.shape)} (want (T, 2)), yaw {tuple(yaw.shape)} (want (T,))"
-        )
-    if len(pos) == 0:
-        raise DataError(f"{source}: empty trajectory (0 poses)")
-    bad = ~(np.isfinite(pos).all(1) & np.isfinite(yaw))
-    if bad.any():
-        frames = np.flatnonzero(bad)
-        raise DataError(f"{source}: non-finite pose at frame(s) {frames[:10].tolist()}{' ...' if len(frames) > 10 else ''}")
-    return np.concatenate([pos, yaw[:, None]], 1)
-
-
 def count_frames(traj_dir: Path) -> int:
     """Number of `<i>.jpg` files in a trajectory folder. A digit-named file that is not `<i>.jpg`
     (`05.jpg`, beside or instead of `5.jpg`) is a DataError: which frame it is would be ambiguous."""
@@ -281,7 +213,7 @@ class GNMDataset:
             path = self.traj_dir(traj) / POSE_FILE
             if not path.is_file():
                 raise DataError(f"trajectory {traj!r}: missing {path}")
-            poses = parse_traj_data(safe_pickle.load(path), f"trajectory {traj!r} ({path})")  # safe: restricted unpickler
+            poses = read_poses(path, f"trajectory {traj!r} ({path})")  # safe: restricted unpickler
             self._poses[traj] = torch.from_numpy(poses)
         return self._poses[traj]
 
@@ -297,7 +229,7 @@ class GNMDataset:
 
     # ---- frames
     def frame_path(self, traj: str, i: int) -> Path:
-        return self.root / check_traj_name(traj) / f"{int(i)}.jpg"
+        return self.root / check_traj_name(traj) / frame_name(i)
 
     def frame(self, traj: str, i: int) -> torch.Tensor:
         """float32 (3, H, W) in [-1, 1] after the dataset transform."""

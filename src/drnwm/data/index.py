@@ -16,15 +16,15 @@ relative to `current_time`:
 from __future__ import annotations
 
 import os
-import pickle
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
 
+from drnwm.data.layout import (POSE_FILE, index_problems, list_trajectories, read_poses, read_traj_names,
+                               split_file, write_index)  # noqa: F401  (write_index: this module's writers' name)
 from drnwm.errors import ConfigError, DataError
-from drnwm.utils.io import atomic_write_bytes
 
 CONTEXT_SIZE = 4
 STRIDE = 8
@@ -58,27 +58,15 @@ def trajectory_lengths(dataset: str | os.PathLike | Mapping[str, int], split: st
     """Frames per trajectory of `split` (None: all) of dataset DIR; a mapping is passed through."""
     if isinstance(dataset, Mapping):
         return {str(k): int(v) for k, v in dataset.items()}
-    from drnwm.data import safe_pickle
-    from drnwm.data.ingest.split import list_trajectories
-
     root = Path(dataset)
     if split is None:
         names = list_trajectories(root)
     else:
-        from drnwm.data.splits import check_split_name, read_traj_names
-
-        split_file = root / "splits" / check_split_name(split) / "traj_names.txt"
-        if not split_file.is_file():
-            raise DataError(f"{split_file}: missing; run `drnwm data split {root}` first")
-        names = read_traj_names(split_file)  # names confined to the root
-    lengths = {}
-    for name in names:
-        data = safe_pickle.load(root / name / "traj_data.pkl")  # safe: restricted unpickler
-        try:
-            lengths[name] = len(data["position"])
-        except (TypeError, KeyError) as e:
-            raise DataError(f"{root / name / 'traj_data.pkl'}: no 'position' array") from e
-    return lengths
+        names_file = split_file(root, split)
+        if not names_file.is_file():
+            raise DataError(f"{names_file}: missing; run `drnwm data split {root}` first")
+        names = read_traj_names(names_file)  # names confined to the root
+    return {name: len(read_poses(root / name / POSE_FILE)) for name in names}
 
 
 def candidate_cases(lengths: Mapping[str, int], protocol: str, context_size: int = CONTEXT_SIZE,
@@ -116,48 +104,14 @@ def make_index(dataset: str | os.PathLike | Mapping[str, int], protocol: str, n:
     return [cands[int(i)] for i in pick]
 
 
-def write_index(path: str | os.PathLike, cases: Sequence[Case]) -> None:
-    """Pickle (protocol 4, as NWM's files) a list of plain (str, int, int, int) tuples, atomically."""
-    rows = [(str(a), int(b), int(c), int(d)) for a, b, c, d in cases]
-    atomic_write_bytes(path, pickle.dumps(rows, protocol=4))
-
-
-def validate_index(dataset: str | os.PathLike | Mapping[str, int], cases: Sequence, protocol: str,
-                   context_size: int = CONTEXT_SIZE, split: str | None = None) -> list[str]:
-    """Problems (empty list = valid) of `cases` for the protocol's horizon and the 4-frame context."""
+def protocol_problems(dataset: str | os.PathLike | Mapping[str, int], cases: Sequence, protocol: str,
+                      context_size: int = CONTEXT_SIZE, split: str | None = None) -> list[str]:
+    """Problems (empty list = valid) of `cases` for the protocol (its horizon, the 4-frame context,
+    plain ints, no duplicates), by `drnwm.data.layout.index_problems`."""
     proto = get_protocol(protocol)
-    lengths = trajectory_lengths(dataset, split)
-    problems = []
-    seen = set()
-    for i, case in enumerate(cases):
-        try:
-            traj, t, lo, hi = case
-            ok_types = isinstance(traj, str) and all(type(v) is int for v in (t, lo, hi))
-        except (TypeError, ValueError):
-            problems.append(f"case {i}: not a 4-tuple: {case!r}")
-            continue
-        if not ok_types:
-            problems.append(f"case {i}: types must be (str, int, int, int): {case!r}")
-            continue
-        if traj not in lengths:
-            problems.append(f"case {i}: unknown trajectory {traj!r}")
-            continue
-        n = lengths[traj]
-        if t < context_size - 1:
-            problems.append(f"case {i}: current_time {t} leaves no room for {context_size} context frames")
-        if t + proto.horizon > n - 1:
-            problems.append(f"case {i}: current_time {t} + horizon {proto.horizon} is past the last frame {n - 1}")
-        if lo > hi or t + lo < 0 or t + hi > n - 1:
-            problems.append(f"case {i}: offsets [{lo}, {hi}] leave the trajectory (0..{n - 1}) from {t}")
-        if proto.name == "navigation" and not (lo == hi == proto.horizon):
-            problems.append(f"case {i}: navigation goals are {proto.horizon} ahead, got [{lo}, {hi}]")
-        if proto.name != "navigation" and hi < proto.horizon:
-            problems.append(f"case {i}: max_offset {hi} below the horizon {proto.horizon}")
-        if tuple(case) in seen:
-            problems.append(f"case {i}: duplicate {case!r}")
-        seen.add(tuple(case))
-    return problems
+    return index_problems(cases, trajectory_lengths(dataset, split), horizon=proto.horizon, context_size=context_size,
+                          fixed_offset=proto.horizon if proto.name == "navigation" else None)
 
 
 def default_index_path(root: str | os.PathLike, protocol: str, split: str = "test") -> Path:
-    return Path(root) / "splits" / split / get_protocol(protocol).file_name
+    return split_file(root, split).parent / get_protocol(protocol).file_name

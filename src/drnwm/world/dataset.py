@@ -1,4 +1,4 @@
-"""Write a synthetic-world dataset in exactly the GNM layout (docs/architecture.md).
+"""Write a synthetic-world dataset in exactly the GNM layout (written by `drnwm.data.layout`).
 
 DIR/<traj>/{0..T-1}.jpg, DIR/<traj>/traj_data.pkl, DIR/camera.json, DIR/world.json,
 DIR/splits/{train,test}/traj_names.txt. Same arguments -> same bytes: every random choice comes
@@ -9,12 +9,9 @@ pickle is protocol 4 of plain numpy arrays, JSON is written with sorted keys.
 from __future__ import annotations
 
 import io
-
 import os
-import pickle
 import re
 import shutil
-import tempfile
 import time
 from pathlib import Path
 
@@ -22,8 +19,9 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from drnwm.data import layout
 from drnwm.errors import DataError
-from drnwm.utils.io import atomic_write_json, atomic_write_text
+from drnwm.utils.io import atomic_write_json
 from drnwm.world.scene import World, default_camera
 from drnwm.world.trajectory import DT
 
@@ -41,6 +39,16 @@ def _jpeg_bytes(rgb: np.ndarray) -> bytes:
     buf = io.BytesIO()
     Image.fromarray(rgb).save(buf, format="JPEG", quality=JPEG_QUALITY, subsampling=0, optimize=False)
     return buf.getvalue()
+
+
+def _render_jpegs(world: World, poses: np.ndarray, camera, size: int, bar):
+    """The JPEG bytes of every frame along `poses`, rendered a few at a time."""
+    chunk = max(1, 4096 // size)
+    for a in range(0, len(poses), chunk):
+        rgb, _ = world.render_many(poses[a:a + chunk], camera)
+        for img in rgb:
+            yield _jpeg_bytes(img)
+        bar.update(len(rgb))
 
 
 def traj_name(i: int) -> str:
@@ -100,7 +108,7 @@ def generate_dataset(out: str | os.PathLike, trajectories: int, frames: int = 80
     world = World.from_seed(world_seed, **world_params)
     camera = default_camera(size)
     atomic_write_json(out / "world.json", world.to_dict())
-    atomic_write_json(out / "camera.json", {
+    layout.write_camera_json(out, {
         "dataset": "synthetic",
         "camera": camera.to_dict(),
         "fps": FPS,
@@ -115,27 +123,12 @@ def generate_dataset(out: str | os.PathLike, trajectories: int, frames: int = 80
     for i, name in enumerate(names):
         poses = world.sample_trajectory(frames, np.random.default_rng([int(seed), 0x7A1, i]), profile=profile)
         metres += float(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1).sum())
-        tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=out))
-        try:
-            chunk = max(1, 4096 // size)
-            for a in range(0, frames, chunk):
-                rgb, _ = world.render_many(poses[a:a + chunk], camera)
-                for j, img in enumerate(rgb):
-                    (tmp / f"{a + j}.jpg").write_bytes(_jpeg_bytes(img))
-                bar.update(len(rgb))
-            traj = {"position": poses[:, :2].astype(np.float64).copy(), "yaw": poses[:, 2].astype(np.float64).copy()}
-            (tmp / "traj_data.pkl").write_bytes(pickle.dumps(traj, protocol=4))
-            final = out / name
-            if final.exists():
-                shutil.rmtree(final)
-            os.replace(tmp, final)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+        layout.write_trajectory(out, name, _render_jpegs(world, poses, camera, size, bar), poses[:, :2], poses[:, 2],
+                                tmp_prefix=f".{name}.", tmp_suffix=".tmp")
     bar.close()
     train, test = split_names(names, test_fraction, seed)
-    atomic_write_text(out / "splits" / "train" / "traj_names.txt", "".join(n + "\n" for n in train))
-    atomic_write_text(out / "splits" / "test" / "traj_names.txt", "".join(n + "\n" for n in test))
+    layout.write_traj_names(out, "train", train)
+    layout.write_traj_names(out, "test", test)
     return {
         "out": str(out), "trajectories": trajectories, "frames": trajectories * frames,
         "frames_per_trajectory": frames, "metres": metres, "seconds": time.time() - t0,

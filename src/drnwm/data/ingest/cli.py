@@ -75,11 +75,11 @@ def register(app: typer.Typer) -> None:
         out: Optional[Path] = typer.Option(None, help="Output file (default DIR/splits/<split>/<protocol file>)."),
     ) -> None:
         """Write an NWM-format test index (list of (trajectory, time, min_offset, max_offset))."""
-        from drnwm.data.index import default_index_path, make_index, validate_index, write_index
+        from drnwm.data.index import default_index_path, make_index, protocol_problems, write_index
         from drnwm.errors import DataError
 
         cases = make_index(root, protocol, n, seed, split)
-        problems = validate_index(root, cases, protocol, split=split)
+        problems = protocol_problems(root, cases, protocol, split=split)
         if problems:  # cannot happen unless the data changed underneath; never write a bad index
             raise DataError(f"generated index is invalid: {problems[0]}")
         path = out or default_index_path(root, protocol, split)

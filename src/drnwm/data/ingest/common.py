@@ -19,10 +19,8 @@ import json
 import math
 import multiprocessing
 import os
-import pickle
 import re
 import shutil
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -31,6 +29,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from drnwm.data import layout
+from drnwm.data.layout import traj_data_bytes  # noqa: F401  (importers' name for it)
 from drnwm.errors import ConfigError, DataError
 from drnwm.utils.io import atomic_write_json
 
@@ -127,35 +127,13 @@ class Trajectory:
         return float(np.linalg.norm(np.diff(self.position, axis=0), axis=1).sum())
 
 
-def traj_data_bytes(position: np.ndarray, yaw: np.ndarray) -> bytes:
-    """GNM's traj_data.pkl: dict(position=float64 (T, 2), yaw=float64 (T,)), pickle protocol 4."""
-    data = {
-        "position": np.ascontiguousarray(position, dtype=np.float64).reshape(-1, 2),
-        "yaw": np.ascontiguousarray(yaw, dtype=np.float64).reshape(-1),
-    }
-    return pickle.dumps(data, protocol=4)
-
-
 def write_trajectory(out_dir: Path, traj: Trajectory) -> None:
-    """Write `traj` into a temp folder, then rename it to OUT/<name> (replacing a leftover)."""
+    """Write `traj` into a temp folder `.tmp-<name>-*`, then rename it to OUT/<name> (replacing a
+    leftover of an interrupted attempt at this same input: same content); `drnwm.data.layout`."""
     if traj.num_frames != len(traj.position) or traj.num_frames != len(traj.yaw):
         raise ValueError(f"{traj.name}: {traj.num_frames} frames but {len(traj.position)} poses")
-    tmp = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{traj.name}-", dir=out_dir))
-    try:
-        for i, jpeg in enumerate(traj.jpegs):
-            (tmp / f"{i}.jpg").write_bytes(jpeg)
-        with open(tmp / "traj_data.pkl", "wb") as f:
-            f.write(traj_data_bytes(traj.position, traj.yaw))
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o755)  # mkdtemp makes 0700 folders
-        final = out_dir / traj.name
-        if final.exists():  # left by an interrupted attempt at this same input: same content
-            shutil.rmtree(final)
-        os.rename(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    layout.write_trajectory(out_dir, traj.name, traj.jpegs, traj.position, traj.yaw,
+                            tmp_prefix=f"{TMP_PREFIX}{traj.name}-")
 
 
 def split_segments(valid_step: np.ndarray, min_frames: int) -> list[tuple[int, int]]:
@@ -235,7 +213,7 @@ def _reusable(out_dir: Path, path: Path, key: str, options: dict) -> InputResult
         res = InputResult(**man["result"])
     except (OSError, ValueError, TypeError, KeyError):
         return None
-    if all((out_dir / t["name"] / "traj_data.pkl").is_file() for t in res.trajectories):
+    if all((out_dir / t["name"] / layout.POSE_FILE).is_file() for t in res.trajectories):
         return res
     return None
 
@@ -346,7 +324,7 @@ def run_import(
     ordered = [results[i] for i in range(len(inputs))]
     summary = summarize(ordered, dataset)
     if meta is not None:
-        atomic_write_json(out / "camera.json", meta)
+        layout.write_camera_json(out, meta)
     atomic_write_json(out / SUMMARY_FILE, summary)
     summary["reused_inputs"] = len(inputs) - len(todo)  # not written: the file is run-independent
     return summary

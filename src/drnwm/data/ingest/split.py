@@ -7,19 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from drnwm.data.layout import list_trajectories, write_traj_names
 from drnwm.errors import ConfigError, DataError
-from drnwm.utils.io import atomic_write_text
-
-
-def list_trajectories(root: str | os.PathLike) -> list[str]:
-    """Sorted names of DIR's sub-folders holding a traj_data.pkl (hidden and temp folders excluded)."""
-    root = Path(root)
-    if not root.is_dir():
-        raise DataError(f"{root}: not a folder")
-    return sorted(
-        p.name for p in root.iterdir()
-        if p.is_dir() and not p.name.startswith(".") and p.name != "splits" and (p / "traj_data.pkl").is_file()
-    )
 
 
 def make_split(root: str | os.PathLike, test_fraction: float = 0.2, seed: int = 0) -> tuple[list[str], list[str]]:
@@ -37,5 +26,5 @@ def make_split(root: str | os.PathLike, test_fraction: float = 0.2, seed: int = 
     test = sorted(names[i] for i in order[:n_test])
     train = sorted(names[i] for i in order[n_test:])
     for split, items in (("train", train), ("test", test)):
-        atomic_write_text(Path(root) / "splits" / split / "traj_names.txt", "".join(f"{n}\n" for n in items))
+        write_traj_names(root, split, items)
     return train, test
