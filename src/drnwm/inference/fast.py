@@ -39,7 +39,7 @@ import torch
 import torch.nn as nn
 
 from drnwm.inference.kernels import install_fast_kernels, split_bias_mask
-from drnwm.masks.attention import ensure_nonempty_rows
+from drnwm.models.attention_masks import ensure_nonempty_rows
 
 log = logging.getLogger(__name__)
 

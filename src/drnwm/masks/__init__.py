@@ -1,6 +1,6 @@
 """Bidirectional epipolar masks: construction, reliability gating, temporal smoothing, cache.
 
-`drnwm.masks.attention` (the models engineer's) turns the L x L masks into SDPA masks.
+`drnwm.models.attention_masks` turns the L x L masks into SDPA masks (re-exported as `drnwm.masks.attention`).
 """
 
 from drnwm.masks.epipolar import (

@@ -24,7 +24,7 @@ import torch.nn as nn
 from torch.utils.checkpoint import checkpoint
 
 from drnwm.errors import ConfigError
-from drnwm.masks.attention import cross_attention_mask
+from drnwm.models.attention_masks import cross_attention_mask
 from drnwm.models.cdit import (ActionEmbedder, CDiT, CDiTBlock, CDiTConfig, CrossAttention,
                                SelfAttention, TimestepEmbedder, _layer_norm, cdit_config, modulate)
 

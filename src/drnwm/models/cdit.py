@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from drnwm.errors import ConfigError
-from drnwm.masks.attention import ensure_nonempty_rows
+from drnwm.models.attention_masks import ensure_nonempty_rows
 
 
 # ----------------------------------------------------------------------------------------------
@@ -502,7 +502,7 @@ class CDiT(nn.Module):
             rel_t: (B,) goal offset in frames / cfg.rel_t_scale (`drnwm.data.actions.model_inputs`).
             context_tokens: (B, N*L, D) from `embed_context`, to skip recomputing it.
             cross_mask: (B, L, N*L + 1) bool SDPA mask for the cross-attention (True = attend),
-                e.g. from `drnwm.masks.attention.cross_attention_mask`.
+                e.g. from `drnwm.models.attention_masks.cross_attention_mask`.
         Returns:
             (B, 2C, H, W): eps and the variance interpolation value (learn_sigma).
         """
