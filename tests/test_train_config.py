@@ -24,7 +24,7 @@ def test_paper_configs_carry_the_paper_settings():
         cfg = load_config(REPO / "configs" / f"{name}.yaml")
         assert cfg.model.arch == "CDiT-XL/2" and cfg.tokenizer.name == "sd-vae"
         assert cfg.optim.lr == pytest.approx(8e-6) and cfg.train.batch_size == 4 and cfg.recipe.chunk_size == 3
-        assert (cfg.masks.n_min, cfg.masks.n_sat, cfg.masks.tau_rel, cfg.masks.alpha, cfg.masks.threshold) == \
+        assert (cfg.masks.n_min, cfg.masks.n_sat, cfg.masks.tau_rel, cfg.masks.alpha, cfg.masks.tau_temp) == \
             (16, 64, pytest.approx(0.1), pytest.approx(0.6), pytest.approx(0.5))
 
 
@@ -92,3 +92,21 @@ def test_cli_reports_errors_before_work(tmp_path):
     r = cli("train", "--config", str(REPO / "configs" / "synthetic-tiny-cdit.yaml"), "--resume",
             *tiny_overrides(data, run))
     assert r.returncode == 2 and "no checkpoint" in r.stderr
+
+
+def test_old_key_masks_threshold_loads_as_tau_temp():
+    """One name per paper symbol: masks.tau_temp; the old masks.threshold (configs/*.yaml, configs
+    stored in checkpoints) still loads under it, in the file and in overrides; both with different
+    values is an error, not a silent pick."""
+    from drnwm.train.config import config_from_dict
+
+    path = REPO / "configs" / "synthetic-tiny-acdit.yaml"
+    assert "threshold:" in path.read_text()  # the shipped file uses the old key
+    assert load_config(path, ["masks.threshold=0.3"]).masks.tau_temp == pytest.approx(0.3)
+    assert load_config(path, ["masks.tau_temp=0.4"]).masks.tau_temp == pytest.approx(0.4)
+    assert not hasattr(load_config(path).masks, "threshold")
+    assert config_from_dict({"masks": {"threshold": 0.7}}).masks.tau_temp == pytest.approx(0.7)
+    with pytest.raises(ConfigError, match="old name of masks.tau_temp"):
+        config_from_dict({"masks": {"threshold": 0.7, "tau_temp": 0.5}})
+    with pytest.raises(ConfigError, match="masks.tau_temp must be in"):
+        load_config(None, ["masks.threshold=1.5"])

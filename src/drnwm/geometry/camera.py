@@ -17,6 +17,8 @@ from dataclasses import asdict, dataclass, replace
 
 import torch
 
+from drnwm.utils.config import strict_from_dict
+
 
 @dataclass(frozen=True)
 class Camera:
@@ -56,11 +58,7 @@ class Camera:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Camera":
-        fields = {f for f in cls.__dataclass_fields__}
-        unknown = set(d) - fields
-        if unknown:
-            raise ValueError(f"unknown camera fields: {sorted(unknown)}")
-        return cls(**d)
+        return strict_from_dict(cls, d, "camera", error=ValueError)  # camera.json readers catch ValueError
 
 
 def _rotation_robot_camera(pitch: float, dtype, device) -> torch.Tensor:

@@ -21,6 +21,7 @@ from typing import Any
 import yaml
 
 from drnwm.errors import ConfigError
+from drnwm.utils.config import check_fields
 
 RECIPES = ("cdit", "acdit")
 
@@ -115,8 +116,8 @@ class MaskSection:
     source: str = "poses"             # poses (computed on the fly) | cache (read mask_cache) | none
     cache: str | None = None          # folder of a mask cache (source = cache)
     variant: str = "point"            # point | line
-    alpha: float = 0.6                # temporal smoothing
-    threshold: float = 0.5
+    alpha: float = 0.6                # temporal smoothing: EMA weight (paper: alpha)
+    tau_temp: float = 0.5             # ... then threshold (paper: tau_temp; old key: masks.threshold)
     n_min: int = 16
     n_sat: int = 64
     tau_rel: float = 0.1
@@ -225,16 +226,39 @@ def _coerce(value: Any, tp, where: str) -> Any:
 
 def _from_dict(cls, d: dict, where: str):
     hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(d) - set(names))
-    if unknown:
-        raise ConfigError(f"{where or 'config'}: unknown key(s) {unknown}; valid keys: {names}")
+    check_fields(cls, d, where or "config")
     kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in d.items()}
     return cls(**kwargs)
 
 
+# Old keys that still load, with their current name (one name per paper symbol). configs/*.yaml
+# and the configs stored in checkpoints written before the rename use the old ones.
+RENAMED_KEYS: dict[str, str] = {"masks.threshold": "masks.tau_temp"}
+
+
+def _renamed(key: str) -> str:
+    return RENAMED_KEYS.get(key, key)
+
+
+def rename_old_keys(d: dict) -> dict:
+    """A copy of the config dict `d` with every old key (RENAMED_KEYS) under its new name; both
+    names in one section with different values is a ConfigError."""
+    d = dict(d or {})
+    for old, new in RENAMED_KEYS.items():
+        (section, old_key), new_key = old.split("."), new.split(".")[1]
+        sec = d.get(section)
+        if isinstance(sec, dict) and old_key in sec:
+            sec = dict(sec)
+            value = sec.pop(old_key)
+            if new_key in sec and sec[new_key] != value:
+                raise ConfigError(f"{old} is the old name of {new}: give one of them (got {value!r} and {sec[new_key]!r})")
+            sec[new_key] = value
+            d[section] = sec
+    return d
+
+
 def config_from_dict(d: dict) -> Config:
-    cfg = _from_dict(Config, d or {}, "")
+    cfg = _from_dict(Config, rename_old_keys(d), "")
     check_values(cfg)
     return cfg
 
@@ -268,7 +292,7 @@ def apply_overrides(d: dict, overrides: list[str]) -> dict:
             value = yaml.safe_load(raw) if raw.strip() else None
         except yaml.YAMLError as e:
             raise ConfigError(f"override {item!r}: cannot parse the value ({e})") from None
-        _set_dotted(d, key, value)
+        _set_dotted(d, _renamed(key), value)
     return d
 
 
@@ -284,6 +308,7 @@ def load_config(path: str | Path | None, overrides: list[str] = ()) -> Config:
             raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
         if not isinstance(d, dict):
             raise ConfigError(f"config file {path}: the top level must be a mapping of sections")
+    d = rename_old_keys(d)  # before the overrides, which may use either name
     apply_overrides(d, list(overrides))
     return config_from_dict(d)
 
@@ -344,7 +369,7 @@ def check_values(cfg: Config) -> None:
     _need(m.source in ("poses", "cache", "none"), f"masks.source must be poses, cache or none, got {m.source!r}")
     _need(m.variant in ("point", "line"), f"masks.variant must be point or line, got {m.variant!r}")
     _need(0.0 <= m.alpha < 1.0, f"masks.alpha must be in [0, 1), got {m.alpha}")
-    _need(0.0 < m.threshold < 1.0, f"masks.threshold must be in (0, 1), got {m.threshold}")
+    _need(0.0 < m.tau_temp < 1.0, f"masks.tau_temp must be in (0, 1), got {m.tau_temp}")
     _need(0 <= m.n_min < m.n_sat, f"masks need 0 <= n_min < n_sat, got {m.n_min}, {m.n_sat}")
     _need(0.0 <= m.tau_rel <= 1.0, f"masks.tau_rel must be in [0, 1], got {m.tau_rel}")
     _need(m.matcher in ("sift", "klt"), f"masks.matcher must be sift or klt, got {m.matcher!r}")

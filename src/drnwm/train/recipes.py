@@ -481,7 +481,7 @@ def build_acdit(cfg: Config, device) -> Recipe:
             cache.check_compatible(ds, chunk_size=chunks.chunk_size, strides=chunks.strides,
                                    context_size=cfg.data.context_size, split=cfg.data.split)
         chunks = MaskedChunks(chunks, mask_config_for(cfg, ds.image_size, mcfg.grid_size), cfg.masks.source,
-                              cache=cache, smooth=(cfg.masks.alpha, cfg.masks.threshold))
+                              cache=cache, smooth=(cfg.masks.alpha, cfg.masks.tau_temp))
     samples = MixtureSamples(anchors, chunks, r.chunk_fraction, cfg.train.seed)
     diffusion = build_diffusion(cfg)
     step = ACDiTStep(model, diffusion, tok, cfg.train.seed, cfg.tokenizer.sample, latents is not None,
@@ -495,7 +495,7 @@ def build_acdit(cfg: Config, device) -> Recipe:
         held_out = ChunkSamples(ds, chunk_size=r.chunk_size, **{**common, "split": cfg.data.diag_split, "seed": 12345})
         if use_mask and cfg.masks.source == "poses":
             held_out = MaskedChunks(held_out, mask_config_for(cfg, ds.image_size, mcfg.grid_size), "poses",
-                                    smooth=(cfg.masks.alpha, cfg.masks.threshold))
+                                    smooth=(cfg.masks.alpha, cfg.masks.tau_temp))
         diag = AnchorProbe(held_out, cfg.train.diag_samples, diffusion, step._chunk_inputs, device=device)
     return Recipe(model, step, samples, collate_mixture, step.preview, meta, find_unused_parameters=True,
                   diagnostics=diag)
@@ -506,7 +506,7 @@ def mask_config_for(cfg: Config, image_size: int, grid: int):
 
     mk = cfg.masks
     return MaskConfig(image_size=(image_size, image_size), grid=(grid, grid), n_min=mk.n_min, n_sat=mk.n_sat,
-                      tau_rel=mk.tau_rel, alpha=mk.alpha, tau_temp=mk.threshold, variant=mk.variant,
+                      tau_rel=mk.tau_rel, alpha=mk.alpha, tau_temp=mk.tau_temp, variant=mk.variant,
                       seed=cfg.train.seed, matcher=mk.matcher, match_upscale=float(mk.match_upscale))
 
 

@@ -26,6 +26,7 @@ import torch
 
 from drnwm.errors import DataError
 from drnwm.geometry.camera import Camera, camera_to_world
+from drnwm.utils.config import check_fields
 from drnwm.world import textures as tx
 
 # Surface kinds stored in Hits.kind.
@@ -55,12 +56,8 @@ class WorldParams:
 
     @classmethod
     def from_dict(cls, d: dict) -> "WorldParams":
-        known = set(cls.__dataclass_fields__)
-        unknown = set(d) - known
-        if unknown:
-            raise DataError(f"world params: unknown fields {sorted(unknown)} (known: {sorted(known)})")
-        d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-        return cls(**d)
+        check_fields(cls, d, "world params", error=DataError)  # world.json: a dataset file
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 class Hits(NamedTuple):
