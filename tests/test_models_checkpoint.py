@@ -128,3 +128,17 @@ def test_convert_nwm_cli(tmp_path):
     assert config["source"]["which"] == "ema"
     with torch.no_grad():
         torch.testing.assert_close(back(*_inputs()), ema(*_inputs()))
+
+
+def test_config_value_reads_settings_by_path():
+    from drnwm.models.checkpoint import config_value
+
+    exported = {"tokenizer": {"name": "pixel"}, "dataset": {"image_size": 64, "metric_waypoint_spacing": 0.137},
+                "training": {"config": {"data": {"image_size": 32}, "tokenizer": {"name": "sd-vae"}}}}
+    assert config_value(exported, "image_size") == 64 and config_value(exported, "metric_waypoint_spacing") == 0.137
+    assert config_value(exported, "tokenizer") == {"name": "pixel"}
+    assert config_value({"image_size": 16, "dataset": {"image_size": 64}}, "image_size") == 16  # top level first
+    # not a search: a value only inside the stored training config is not the checkpoint's
+    assert config_value({"training": {"config": {"data": {"image_size": 32}}}}, "image_size") is None
+    assert config_value({"dataset": {"image_size": None}}, "image_size", 224) == 224
+    assert config_value(exported, "training.config.data.image_size") == 32

@@ -235,6 +235,29 @@ def save_pretrained(model: CDiT, directory: str | Path, extra_config: dict | Non
     return directory
 
 
+# Where a setting sits in a checkpoint folder's config.json, first path first: training exports
+# write the "tokenizer" and "dataset" sections (`drnwm.train.recipes.dataset_meta`); folders written
+# by hand or by tests may hold the value at the top level.
+CONFIG_PATHS: dict[str, tuple[str, ...]] = {
+    "tokenizer": ("tokenizer",),
+    "image_size": ("image_size", "dataset.image_size"),
+    "metric_waypoint_spacing": ("metric_waypoint_spacing", "dataset.metric_waypoint_spacing"),
+}
+
+
+def config_value(config: dict | None, name: str, default=None):
+    """The value of setting `name` in a checkpoint config, read at its known paths (CONFIG_PATHS;
+    a dotted path of its own also works), not found by searching the nested blob (`image_size`
+    appears in more than one section). None values count as absent."""
+    for path in CONFIG_PATHS.get(name, (name,)):
+        node = config
+        for part in path.split("."):
+            node = node.get(part) if isinstance(node, dict) else None
+        if node is not None:
+            return node
+    return default
+
+
 def from_pretrained(directory: str | Path, device: str | torch.device = "cpu",
                     max_params: int | None = None) -> tuple[CDiT, dict]:
     """(model in eval mode, the config dict) from a save_pretrained folder. A config.json describing
