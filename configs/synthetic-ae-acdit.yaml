@@ -60,6 +60,9 @@ masks:
   n_min: 16
   n_sat: 64
   tau_rel: 0.1
+  # 64 px: KLT on frames enlarged 4x leaves ~70% of triplets ungated, SIFT at 1x 0% (docs/masks.md)
+  matcher: klt
+  match_upscale: 4
 recipe:
   name: acdit
   init: runs/synthetic-ae-cdit/snapshot-S0.pt
