@@ -27,6 +27,7 @@ import torch
 from drnwm.data.actions import REL_T_SCALE, model_inputs
 from drnwm.errors import CheckpointError, ConfigError
 from drnwm.models.acdit import ACDiT
+from drnwm.models.checkpoint import config_value
 from drnwm.rollout.api import GenerationRequest, WorldModel
 from drnwm.rollout.interactive import InteractiveMixin
 
@@ -130,14 +131,14 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
         if tokenizer is None:
             from drnwm.tokenizers import build_tokenizer
 
-            tok_cfg = _find(config, "tokenizer") or {"name": "pixel"}
+            tok_cfg = config_value(config, "tokenizer") or {"name": "pixel"}
             if isinstance(tok_cfg, dict):
                 tok_cfg = {k: v for k, v in tok_cfg.items() if k in ("name", "path", "space_to_depth")}
                 # an exported folder carries its autoencoder as a relative "tokenizer" subfolder
                 if tok_cfg.get("path") and not Path(tok_cfg["path"]).is_absolute() and (path / tok_cfg["path"]).is_dir():
                     tok_cfg["path"] = str(path / tok_cfg["path"])
             tokenizer = build_tokenizer(tok_cfg)
-        trained = _find(config, "metric_waypoint_spacing")
+        trained = config_value(config, "metric_waypoint_spacing")
         if spacing_override is not None:
             spacing = float(spacing_override)
             notes.append(f"waypoint spacing overridden: {spacing:g} m (trained with {trained} m)")
@@ -154,7 +155,7 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
             spacing = 0.25
             notes.append("waypoint spacing not in the checkpoint config: using 0.25 m")
         if image_size is None:
-            image_size = _find(config, "image_size")
+            image_size = config_value(config, "image_size")
             if isinstance(image_size, (list, tuple)):
                 image_size = image_size[0]
         if image_size is None:
@@ -314,10 +315,12 @@ def check_fit(path, config: dict, model, tokenizer, image_size: int, camera=None
     checkpoint: its training image size, its model's latent input vs the tokenizer's latent of such
     a frame, and the camera it was trained with (config.json dataset.camera)."""
     trained = _trained_image_size(config)
-    if trained is not None and trained != int(image_size):
-        raise ConfigError(f"{path} was trained on {trained} x {trained} frames, but the frames given are "
-                          f"{image_size} x {image_size}: use a dataset made at {trained} px")
     cdit_cfg = getattr(model, "cfg", None)
+    if trained is not None and trained != int(image_size):
+        latents = (f" (its model takes {cdit_cfg.in_channels} x {cdit_cfg.input_size} x {cdit_cfg.input_size} latents)"
+                   if cdit_cfg is not None else "")
+        raise ConfigError(f"{path} was trained on {trained} x {trained} frames, but the frames given are "
+                          f"{image_size} x {image_size}{latents}: use a dataset of image size {trained} px")
     if cdit_cfg is not None and hasattr(tokenizer, "latent_shape"):
         try:
             got = tuple(int(v) for v in tokenizer.latent_shape((int(image_size), int(image_size))))
@@ -358,17 +361,3 @@ def _mask_config(section, notes: list):
     except (ConfigError, TypeError, ValueError) as e:
         notes.append(f"checkpoint mask settings not used ({e}); inference masks use the defaults")
         return None
-
-
-def _find(config: dict, key: str):
-    """config[key], or the first nested dict's [key] (configs nest data/tokenizer sections)."""
-    if not isinstance(config, dict):
-        return None
-    if key in config:
-        return config[key]
-    for v in config.values():
-        if isinstance(v, dict):
-            found = _find(v, key)
-            if found is not None:
-                return found
-    return None
