@@ -8,9 +8,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 from PIL import Image
 from tqdm import tqdm
 
+from drnwm.data.actions import action_between
+from drnwm.data.config import DatasetConfig
 from drnwm.data.gnm import NotRegularFileError, frame_mode_problem, noncanonical_frame_names, open_regular, to_rgb
 from drnwm.data.layout import CAMERA_FILE, POSE_FILE, SPLITS_DIR, TRAJ_NAMES_FILE, read_poses, read_traj_names
 from drnwm.errors import ConfigError, DataError, UnsafePickleError
@@ -118,10 +121,6 @@ def _check_motion(traj: str, poses: np.ndarray, max_step: float, spacing: float 
                            f"{bad.size} pose step(s) longer than {max_step:g} m (first: frame {i} -> {i + 1}, "
                            f"{step[i]:.3g} m); pass a larger --max-step if the poses really move that far"))
     if spacing is not None:
-        import torch
-
-        from drnwm.data.actions import action_between
-
         p = torch.from_numpy(np.ascontiguousarray(poses, dtype=np.float64))
         for k in sorted({1, max(1, min(horizon or 1, len(poses) - 1))}):
             a = action_between(p[:-k], p[k:], spacing).float()
@@ -189,8 +188,6 @@ def check_dataset(
         return [Problem("empty_dataset", None, None, f"{root} is not a folder")]
     problems: list[Problem] = []
     spacing = None
-    from drnwm.data.config import DatasetConfig
-
     cam = root / CAMERA_FILE
     try:
         spacing = DatasetConfig.from_dir(root).metric_waypoint_spacing

@@ -23,9 +23,11 @@ from pathlib import Path
 from typing import Sequence
 
 import torch
+from safetensors import SafetensorError, safe_open
 from tqdm import tqdm
 
 from drnwm.data.fingerprint import files_fingerprint, trajectory_fingerprint
+from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError, DataError
 from drnwm.utils.io import atomic_save_safetensors, atomic_write_json
 
@@ -54,8 +56,6 @@ def encode_dataset(
 
     Returns the cache folder (default `root/.drnwm-cache/latents-<key>`). Resumable.
     """
-    from drnwm.data.gnm import GNMDataset
-
     check_encode_options(shard_size, batch_size, dtype)
     ds = dataset or (root if isinstance(root, GNMDataset) else GNMDataset(root))
     tok_cfg, transform = tokenizer.config(), ds.transform_config()
@@ -187,8 +187,6 @@ class LatentCache:
             return self._lru[traj]
         if traj not in self._where:
             raise DataError(f"trajectory {traj!r} is not in the latent cache {self.path}")
-        from safetensors import SafetensorError, safe_open
-
         shard = self.path / self._where[traj]
         try:
             with safe_open(str(shard), framework="pt") as f:

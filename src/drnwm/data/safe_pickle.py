@@ -7,7 +7,9 @@ Anything else raises `UnsafePickleError` naming the global and the file, before 
 
 from __future__ import annotations
 
+import _codecs
 import _compat_pickle
+import collections
 import contextvars
 import io
 import os
@@ -143,8 +145,6 @@ def _safe_frozenset(*args):
 
 
 def _safe_ordered_dict(*args, **kwargs):
-    import collections
-
     _charge(elements=(_sized(args[0], "OrderedDict") if args else 0) + len(kwargs), what="OrderedDict")
     return collections.OrderedDict(*args, **kwargs)
 
@@ -157,8 +157,6 @@ def _safe_range(*args):
 
 
 def _safe_encode(obj, encoding="utf-8", errors="strict"):
-    import _codecs
-
     if not isinstance(obj, str) or encoding.lower().replace("-", "_") not in ("latin1", "latin_1", "utf_8", "utf8", "ascii"):
         raise UnsafePickleError(f"_codecs.encode with {type(obj).__name__} / {encoding!r} in pickle")
     _charge(nbytes=len(obj), what="_codecs.encode")

@@ -17,16 +17,16 @@ embedders into the inverse ones and cttn into fttn (an option for experiments).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn
 from torch.utils.checkpoint import checkpoint
 
-from drnwm.errors import ConfigError
 from drnwm.models.attention_masks import cross_attention_mask
 from drnwm.models.cdit import (ActionEmbedder, CDiT, CDiTBlock, CDiTConfig, CrossAttention,
                                SelfAttention, TimestepEmbedder, _layer_norm, cdit_config, modulate)
+from drnwm.utils.config import check_fields
 
 
 @dataclass(frozen=True)
@@ -45,11 +45,8 @@ class ACDiTConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ACDiTConfig":
+        check_fields(cls, d)
         d = dict(d)
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ConfigError(f"unknown ACDiTConfig field(s) {sorted(unknown)}; known: {sorted(known)}")
         cdit = d.pop("cdit", {})
         cdit = cdit if isinstance(cdit, CDiTConfig) else CDiTConfig.from_dict(cdit)
         return cls(cdit=cdit, **d)

@@ -16,7 +16,7 @@ has no affine parameters, so it is the same in every block) is computed once by 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from typing import NamedTuple
 
 import torch
@@ -26,6 +26,7 @@ from torch.utils.checkpoint import checkpoint
 
 from drnwm.errors import ConfigError
 from drnwm.models.attention_masks import ensure_nonempty_rows
+from drnwm.utils.config import strict_from_dict
 
 
 # ----------------------------------------------------------------------------------------------
@@ -72,11 +73,7 @@ class CDiTConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "CDiTConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ConfigError(f"unknown CDiTConfig field(s) {sorted(unknown)}; known: {sorted(known)}")
-        return cls(**d)
+        return strict_from_dict(cls, d)
 
     def __post_init__(self):
         if self.input_size % self.patch_size:

@@ -17,10 +17,11 @@ from pathlib import Path
 
 import torch
 import torch.nn as nn
+from safetensors.torch import load_file
 
 from drnwm.errors import CheckpointError
 from drnwm.models.acdit import ACDiT, ACDiTConfig
-from drnwm.models.cdit import CDIT_CONFIGS, CDiT, CDiTConfig, cdit_config
+from drnwm.models.cdit import CDIT_CONFIGS, CDiT, CDiTConfig, cdit_config, cdit_param_count
 from drnwm.utils.io import atomic_save_safetensors, atomic_write_json
 from drnwm.utils.text import printable
 
@@ -46,8 +47,6 @@ def _max_params(override: int | None) -> int:
 def check_model_size(cfg: CDiTConfig | ACDiTConfig, source: str, max_params: int | None = None) -> int:
     """Refuse (CheckpointError) a model whose analytic parameter count exceeds the limit, before it
     is built; returns the count (for an ACDiTConfig: its CDiT part, a lower bound)."""
-    from drnwm.models.cdit import cdit_param_count
-
     cdit = cfg.cdit if isinstance(cfg, ACDiTConfig) else cfg
     try:
         n = cdit_param_count(cdit)
@@ -262,8 +261,6 @@ def from_pretrained(directory: str | Path, device: str | torch.device = "cpu",
                     max_params: int | None = None) -> tuple[CDiT, dict]:
     """(model in eval mode, the config dict) from a save_pretrained folder. A config.json describing
     a model larger than `max_params` (default MAX_PARAMS / DRNWM_MAX_PARAMS) is refused unbuilt."""
-    from safetensors.torch import load_file
-
     directory = Path(directory)
     cfg_path, w_path = directory / "config.json", directory / "model.safetensors"
     for p in (cfg_path, w_path):

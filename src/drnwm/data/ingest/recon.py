@@ -10,6 +10,7 @@ import os
 from pathlib import Path
 from typing import Sequence
 
+import h5py
 import numpy as np
 
 from drnwm.data.ingest.common import (
@@ -39,8 +40,6 @@ def recon_inputs(raw: Sequence[str | os.PathLike]) -> list[tuple[Path, str]]:
 
 
 def recon_worker(path: Path, base: str, options: dict) -> tuple[list[Trajectory], list[str]]:
-    import h5py
-
     opts = ImageOptions(**options["image"])
     warnings: list[str] = []
     try:

@@ -22,6 +22,8 @@ from typing import Sequence
 
 import cv2
 import numpy as np
+from rosbags.rosbag1 import Reader
+from rosbags.typesys import Stores, get_typestore
 
 from drnwm.data.ingest.common import (
     FPS,
@@ -102,9 +104,6 @@ def _pick_topic(connections, wanted: Sequence[str], types: Sequence[str], counts
 
 def read_bag(path: Path, options: dict) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, list[str]]:
     """One bag -> per 4 Hz tick: images (BGR, None at gaps), position (T, 2), yaw (T,), valid (T,)."""
-    from rosbags.rosbag1 import Reader
-    from rosbags.typesys import Stores, get_typestore
-
     typestore = get_typestore(Stores.ROS1_NOETIC)
     warnings: list[str] = []
     try:
