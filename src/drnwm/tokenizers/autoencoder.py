@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from drnwm.errors import MissingWeightsError
-from drnwm.tokenizers.base import Tokenizer
+from drnwm.tokenizers.base import Tokenizer, quiet_from_pretrained
 
 _HOW_TO = "train one with `drnwm tokenizer train --data DATASET --out FOLDER`"
 
@@ -53,7 +53,7 @@ class AutoencoderTokenizer(Tokenizer):
             if folder is None or not (folder / "config.json").is_file():
                 raise MissingWeightsError(f"autoencoder tokenizer not found in {folder} (no config.json): {_HOW_TO}")
             try:
-                vae = AutoencoderKL.from_pretrained(str(folder), local_files_only=True)
+                vae = quiet_from_pretrained(AutoencoderKL, folder)
             except (OSError, EnvironmentError, ValueError) as e:
                 raise MissingWeightsError(f"autoencoder in {folder} could not be loaded ({e}): {_HOW_TO}") from None
         self.vae = vae.eval().requires_grad_(False)

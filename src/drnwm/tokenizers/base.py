@@ -32,3 +32,17 @@ class Tokenizer:
     @staticmethod
     def _hw(image_size) -> tuple[int, int]:
         return (image_size, image_size) if isinstance(image_size, int) else (int(image_size[0]), int(image_size[1]))
+
+
+def quiet_from_pretrained(cls, folder):
+    """cls.from_pretrained(folder) from local files, without diffusers' "install accelerate"
+    warning: noise for a user, and its handler may write to a stream that is gone (a closed
+    capture stream under pytest), which printed a traceback into a one-line error."""
+    from diffusers.utils import logging as diffusers_logging
+
+    level = diffusers_logging.get_verbosity()
+    diffusers_logging.set_verbosity_error()
+    try:
+        return cls.from_pretrained(str(folder), local_files_only=True)
+    finally:
+        diffusers_logging.set_verbosity(level)

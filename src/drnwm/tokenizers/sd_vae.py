@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 
 from drnwm.errors import MissingWeightsError
-from drnwm.tokenizers.base import Tokenizer
+from drnwm.tokenizers.base import Tokenizer, quiet_from_pretrained
 
 SD_VAE_SCALE = 0.18215
 _HOW_TO = ("download the diffusers folder of 'stabilityai/sd-vae-ft-ema' (config.json + "
@@ -33,7 +33,7 @@ class SDVAETokenizer(Tokenizer):
             if folder is None or not (folder / "config.json").is_file():
                 raise MissingWeightsError(f"SD-VAE weights not found in {folder} (no config.json): {_HOW_TO}")
             try:
-                vae = AutoencoderKL.from_pretrained(str(folder), local_files_only=True)
+                vae = quiet_from_pretrained(AutoencoderKL, folder)
             except (OSError, EnvironmentError) as e:
                 raise MissingWeightsError(f"SD-VAE weights in {folder} could not be loaded ({e}): {_HOW_TO}") from None
         self.vae = vae.eval().requires_grad_(False)
