@@ -244,6 +244,17 @@ class CrossAttention(nn.Module):
     def forward(self, query: torch.Tensor, kv: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
         """query (B, Lq, D), kv (B, Lk, D), attn_mask (B, Lq, Lk + n_extra_keys) bool | None
         (True = may attend) -> (B, Lq, D)."""
+        q, k, v = self._project(query, kv)
+        if attn_mask is not None:
+            if attn_mask.shape[-1] != k.shape[1]:
+                raise ValueError(f"cross-attention mask has {attn_mask.shape[-1]} keys, expected {k.shape[1]}")
+            attn_mask = sdpa_mask(attn_mask)
+        out = F.scaled_dot_product_attention(_heads(q, self.num_heads), _heads(k, self.num_heads),
+                                             _heads(v, self.num_heads), attn_mask=attn_mask)
+        return self.out_proj(_merge(out))
+
+    def _project(self, query: torch.Tensor, kv: torch.Tensor):
+        """q (B, Lq, D), k and v (B, Lk + n_extra_keys, D): the in-projections, bias_k / bias_v appended."""
         D = query.shape[-1]
         w_q, w_k, w_v = self.in_proj_weight.split(D)
         b_q, b_k, b_v = self.in_proj_bias.split(D)
@@ -254,13 +265,16 @@ class CrossAttention(nn.Module):
             B = kv.shape[0]
             k = torch.cat([k, self.bias_k.to(k.dtype).expand(B, 1, D)], dim=1)
             v = torch.cat([v, self.bias_v.to(v.dtype).expand(B, 1, D)], dim=1)
+        return q, k, v
+
+    def attention_probs(self, query: torch.Tensor, kv: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """The attention weights forward() applies, explicitly (diagnostics): (B, heads, Lq, Lk + n_extra_keys)."""
+        q, k, _ = self._project(query, kv)
+        qh, kh = _heads(q, self.num_heads), _heads(k, self.num_heads)
+        logits = qh @ kh.transpose(-1, -2) / qh.shape[-1] ** 0.5
         if attn_mask is not None:
-            if attn_mask.shape[-1] != k.shape[1]:
-                raise ValueError(f"cross-attention mask has {attn_mask.shape[-1]} keys, expected {k.shape[1]}")
-            attn_mask = sdpa_mask(attn_mask)
-        out = F.scaled_dot_product_attention(_heads(q, self.num_heads), _heads(k, self.num_heads),
-                                             _heads(v, self.num_heads), attn_mask=attn_mask)
-        return self.out_proj(_merge(out))
+            logits = logits.masked_fill(~attn_mask[:, None], float("-inf"))
+        return logits.softmax(-1)
 
 
 class Mlp(nn.Module):

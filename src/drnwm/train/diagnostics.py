@@ -22,13 +22,15 @@ from drnwm.train.sampler import per_sample_randint, per_sample_randn
 _SALT_PROBE = 777
 
 
-class ConditioningProbe:
-    """probe(model) -> {"x0_mse_true", "x0_mse_ctx_swap", "x0_mse_act_swap", "x0_mse_copy_last",
-    "ctx_gap", "act_gap"} (gaps = swapped / true MSE), all on the same held-out samples and noise."""
+class _HeldOutProbe:
+    """Fixed held-out samples (evenly spaced over `samples`, keyed 0..n-1) collated once, and the
+    per-sample t in t_range and noise both probes draw from those keys."""
 
-    def __init__(self, samples, n: int, diffusion, to_latents, device="cpu", t_range=(500, 1000), seed: int = 0):
+    too_few = "the probe needs at least 2 held-out samples"
+
+    def __init__(self, samples, n: int, diffusion, device="cpu", t_range=(500, 1000), seed: int = 0):
         if len(samples) < 2:
-            raise ValueError("the conditioning probe needs at least 2 held-out samples (check data.diag_split)")
+            raise ValueError(f"{self.too_few} (check data.diag_split)")
         n = min(int(n), len(samples))
         idx = np.linspace(0, len(samples) - 1, n).round().astype(int)
         items = []
@@ -39,21 +41,39 @@ class ConditioningProbe:
         from drnwm.train.recipes import collate_dicts
 
         self.batch = collate_dicts(items)
-        self.diffusion, self.to_latents, self.device = diffusion, to_latents, torch.device(device)
+        self.diffusion, self.device = diffusion, torch.device(device)
         self.t_range, self.seed, self.n = t_range, seed, n
+
+    def _batch(self) -> dict:
+        return {k: (v.to(self.device) if isinstance(v, torch.Tensor) else v) for k, v in self.batch.items()}
+
+    def _noised(self, keys: torch.Tensor, x0: torch.Tensor):
+        """(t, x_t) for the samples `keys`: t in t_range, the same noise at every call."""
+        keys = keys.cpu()
+        lo, hi = self.t_range
+        t = (lo + per_sample_randint(keys, hi - lo, self.seed, _SALT_PROBE)).to(self.device)
+        noise = per_sample_randn(keys, tuple(x0.shape[1:]), self.seed, _SALT_PROBE + 1).to(x0)
+        return t, self.diffusion.q_sample(x0, t, noise)
+
+
+class ConditioningProbe(_HeldOutProbe):
+    """probe(model) -> {"x0_mse_true", "x0_mse_ctx_swap", "x0_mse_act_swap", "x0_mse_copy_last",
+    "ctx_gap", "act_gap"} (gaps = swapped / true MSE), all on the same held-out samples and noise."""
+
+    too_few = "the conditioning probe needs at least 2 held-out samples"
+
+    def __init__(self, samples, n: int, diffusion, to_latents, device="cpu", t_range=(500, 1000), seed: int = 0):
+        super().__init__(samples, n, diffusion, device, t_range, seed)
+        self.to_latents = to_latents
 
     @torch.no_grad()
     def __call__(self, model) -> dict[str, float]:
         was_training = model.training
         model.eval()
-        b = {k: (v.to(self.device) if isinstance(v, torch.Tensor) else v) for k, v in self.batch.items()}
+        b = self._batch()
         ctx, tgt = self.to_latents(b)                       # (B, N, C, h, w), (B, G, C, h, w)
         x0, y, rel_t = tgt[:, 0].float(), b["actions"][:, 0], b["rel_t"][:, 0]
-        keys = b["sample_key"].cpu()
-        lo, hi = self.t_range
-        t = (lo + per_sample_randint(keys, hi - lo, self.seed, _SALT_PROBE)).to(self.device)
-        noise = per_sample_randn(keys, tuple(x0.shape[1:]), self.seed, _SALT_PROBE + 1).to(x0)
-        x_t = self.diffusion.q_sample(x0, t, noise)
+        t, x_t = self._noised(b["sample_key"], x0)
 
         def mse(context, action):
             out = model(x_t, t, action, context, rel_t)
@@ -72,7 +92,7 @@ class ConditioningProbe:
         return out
 
 
-class AnchorProbe:
+class AnchorProbe(_HeldOutProbe):
     """probe(acdit) -> does the AC-DiT use its future anchor (issue 14)?
 
     On fixed held-out chunk samples, at t in [500, 1000) with the same noise: the x0-MSE over the
@@ -82,34 +102,20 @@ class AnchorProbe:
     the blocks, gamma_cond, and FA's attention entropy as a fraction of uniform (1.0 = FA attends
     to every anchor token alike, i.e. carries no spatial information)."""
 
-    def __init__(self, samples, n: int, diffusion, chunk_inputs, device="cpu", t_range=(500, 1000), seed: int = 0):
-        if len(samples) < 2:
-            raise ValueError("the anchor probe needs at least 2 held-out chunk samples (check data.diag_split)")
-        n = min(int(n), len(samples))
-        idx = np.linspace(0, len(samples) - 1, n).round().astype(int)
-        items = []
-        for k, i in enumerate(idx):
-            it = samples[int(i)]
-            it["sample_key"] = torch.tensor(int(k), dtype=torch.int64)
-            items.append(it)
-        from drnwm.train.recipes import collate_dicts
+    too_few = "the anchor probe needs at least 2 held-out chunk samples"
 
-        self.batch = collate_dicts(items)
-        self.diffusion, self.chunk_inputs, self.device = diffusion, chunk_inputs, torch.device(device)
-        self.t_range, self.seed, self.n = t_range, seed, n
+    def __init__(self, samples, n: int, diffusion, chunk_inputs, device="cpu", t_range=(500, 1000), seed: int = 0):
+        super().__init__(samples, n, diffusion, device, t_range, seed)
+        self.chunk_inputs = chunk_inputs
 
     @torch.no_grad()
     def __call__(self, model) -> dict[str, float]:
         was_training = model.training
         model.eval()
-        b = {k: (v.to(self.device) if isinstance(v, torch.Tensor) else v) for k, v in self.batch.items()}
+        b = self._batch()
         keys, ctx, x0, kw = self.chunk_inputs(b)          # x0 (B, K, C, h, w)
         x0 = x0.float()
-        lo, hi = self.t_range
-        kcpu = keys.cpu()
-        t = (lo + per_sample_randint(kcpu, hi - lo, self.seed, _SALT_PROBE)).to(self.device)
-        noise = per_sample_randn(kcpu, tuple(x0.shape[1:]), self.seed, _SALT_PROBE + 1).to(x0)
-        x_t = self.diffusion.q_sample(x0, t, noise)
+        t, x_t = self._noised(keys, x0)
 
         def mse(**extra):
             out = model(x_t, t, b["actions"], b["rel_t"], ctx, **extra)
@@ -118,21 +124,9 @@ class AnchorProbe:
         entropies, hooks = [], []
 
         def fa_hook(mod, args, kwargs_):
-            q, kv = args[0], args[1]
-            D, H = q.shape[-1], mod.num_heads
-            w_q, w_k, _ = mod.in_proj_weight.split(D)
-            b_q, b_k, _ = mod.in_proj_bias.split(D)
-            qh = torch.nn.functional.linear(q, w_q, b_q).unflatten(-1, (H, D // H)).transpose(1, 2)
-            kh = torch.nn.functional.linear(kv, w_k, b_k)
-            if mod.bias_k is not None:
-                kh = torch.cat([kh, mod.bias_k.to(kh.dtype).expand(kh.shape[0], 1, D)], 1)
-            kh = kh.unflatten(-1, (H, D // H)).transpose(1, 2)
-            logits = qh @ kh.transpose(-1, -2) / (D // H) ** 0.5          # (B, H, Lq, Lk)
             mask = args[2] if len(args) > 2 else kwargs_.get("attn_mask")
-            if mask is not None:
-                logits = logits.masked_fill(~mask[:, None], float("-inf"))
-            p = logits.softmax(-1)
-            ent = -(p * p.clamp_min(1e-12).log()).sum(-1) / np.log(kh.shape[2])
+            p = mod.attention_probs(args[0], args[1], mask)                  # (B, H, Lq, Lk)
+            ent = -(p * p.clamp_min(1e-12).log()).sum(-1) / np.log(p.shape[-1])
             entropies.append(ent.mean().item())
 
         for blk in getattr(model, "blocks", []):

@@ -30,6 +30,7 @@ from torch.utils.data import DataLoader
 from drnwm.errors import CheckpointError, ConfigError, TrainingError
 from drnwm.train import checkpoint as ckpt_io
 from drnwm.train.config import Config, validate_paths
+from drnwm.train.diagnostics import describe
 from drnwm.train.sampler import KeyedSamples, ResumableBatchSampler
 from drnwm.utils.io import atomic_open, atomic_write_text
 
@@ -350,8 +351,6 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, 
                     for k, v in diag.items():
                         writer.add_scalar(f"diag/{k}", v, step)
                         writer.add_scalar(f"diag_raw/{k}", raw[k], step)
-                from drnwm.train.diagnostics import describe
-
                 bar.write(f"step {step}: {describe(diag, raw)}")
                 last_diag = diag
             if tc.preview_every and step % tc.preview_every == 0 and recipe.preview is not None:
