@@ -45,7 +45,7 @@ masks:
   source: poses
   variant: point
   alpha: 0.6
-  threshold: 0.5
+  tau_temp: 0.5
   n_min: 16
   n_sat: 64
   tau_rel: 0.1

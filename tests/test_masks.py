@@ -167,7 +167,7 @@ def test_smooth_chunk_masks():
     m[2, 1, 3] = True
     m[:, 2:] = True  # unrestricted rows
     m[1, 0, 1] = True  # a one-frame flicker is suppressed (0.4 < 0.5)
-    out = smooth_chunk_masks(m, alpha=0.6, threshold=0.5)
+    out = smooth_chunk_masks(m, alpha=0.6, tau_temp=0.5)
     assert out.shape == m.shape and out.dtype == torch.bool
     assert out[:, 0, 0].all() and not out[1, 0, 1]
     assert out[1, 1].tolist() == [False, True, False, False]  # 0.6 on the old cell wins

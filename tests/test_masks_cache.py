@@ -77,3 +77,13 @@ def test_build_read_resume_and_cli(tmp_path):
                                       "--goal", "5", "--future", "7", "--out", str(png)])
     assert res.exit_code == 0, res.output
     assert png.stat().st_size > 1000 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_mask_config_key_survives_the_removal_of_the_unused_tau_match():
+    """tau_match was validated but never used and is gone; caches built before keep their key (the
+    hash still holds its old default) and an old stored dict with it still loads."""
+    from drnwm.masks.epipolar import MaskConfig
+
+    assert MaskConfig().key() == "b55cf0cf2bf03b5c"  # the key of the defaults before the removal
+    old = {**MaskConfig().to_dict(), "tau_match": 0.8}
+    assert "tau_match" not in MaskConfig().to_dict() and MaskConfig.from_dict(old).key() == MaskConfig().key()

@@ -31,6 +31,9 @@ from drnwm.geometry.epipolar import (
 
 MASK_MATCHERS = ("sift", "klt")
 _KEY_OPTIONAL = ("matcher", "match_upscale")
+# A field that was validated but never used (the matchers' own ratio tests decide), removed; its old
+# default stays in the hash and is dropped from old dicts, so caches built before keep their key.
+_REMOVED_FIELDS = {"tau_match": 0.8}
 
 
 @dataclass(frozen=True)
@@ -40,7 +43,6 @@ class MaskConfig:
 
     image_size: tuple[int, int] = (224, 224)
     grid: tuple[int, int] = (14, 14)
-    tau_match: float = 0.8
     ransac_threshold: float = 3.0
     min_matches: int = 8
     ransac_method: str = "ransac"
@@ -91,6 +93,7 @@ class MaskConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "MaskConfig":
+        d = {k: v for k, v in d.items() if k not in _REMOVED_FIELDS}
         unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
             raise ConfigError(f"unknown MaskConfig fields: {sorted(unknown)}")
@@ -98,7 +101,7 @@ class MaskConfig:
 
     def key(self, **extra) -> str:
         """Short hash of these settings plus anything else that produced a mask (source, matcher)."""
-        cfg = self.to_dict()
+        cfg = {**self.to_dict(), **_REMOVED_FIELDS}
         for name in _KEY_OPTIONAL:  # fields added later: absent at their default, so old keys stay valid
             if cfg[name] == type(self).__dataclass_fields__[name].default:
                 del cfg[name]
@@ -328,12 +331,12 @@ def build_triplet_masks(
     return TripletMasks(M_past, M_fut, r, gated, pairs, result, pts_p, pts_f, F_pg, F_fg, h_ratio)
 
 
-def smooth_chunk_masks(masks: torch.Tensor, alpha: float = 0.6, threshold: float = 0.5) -> torch.Tensor:
+def smooth_chunk_masks(masks: torch.Tensor, alpha: float = 0.6, tau_temp: float = 0.5) -> torch.Tensor:
     """EMA over the K frames of a chunk, then threshold (paper: alpha 0.6, tau_temp 0.5).
 
     masks (K, L, L) or (B, K, L, L) bool -> same shape bool. M_bar_0 = M_0 (the paper leaves the
     start open), M_bar_t = alpha M_bar_{t-1} + (1 - alpha) M_t on the float state, output
-    M_bar_t >= threshold. A row the smoothing would leave all False (its enabled goal tokens moved
+    M_bar_t >= tau_temp. A row the smoothing would leave all False (its enabled goal tokens moved
     from frame to frame) falls back to that frame's unsmoothed row, so no row is ever all False.
     """
     masks = masks.to(torch.bool)
@@ -341,7 +344,7 @@ def smooth_chunk_masks(masks: torch.Tensor, alpha: float = 0.6, threshold: float
     out = [masks[..., 0, :, :].clone()]
     for t in range(1, masks.shape[-3]):
         state = alpha * state + (1 - alpha) * masks[..., t, :, :].float()
-        m = state >= threshold - 1e-6
+        m = state >= tau_temp - 1e-6
         empty = ~m.any(-1, keepdim=True)
         out.append(torch.where(empty, masks[..., t, :, :], m))
     result = torch.stack(out, -3)
