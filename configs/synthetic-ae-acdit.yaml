@@ -2,12 +2,18 @@
 # at a snapshot of its run, so the base run's own continuation is the equal-compute CDiT baseline.
 # This file is the variant the gate dynamics favour (docs/training.md, "AC-DiT from the base
 # model"): FA initialised from the past cross-attention (model.init_new_from_pretrained), the new
-# modules at 10x the learning rate, 90% chunk samples. The paper's recipe is
-#   model.init_new_from_pretrained=false optim.new_params_lr_mult=1 recipe.chunk_fraction=0.5
+# modules at 10x the learning rate, 90% chunk samples, and the anchor added by concatenation
+# (model.concat_future, a deviation; without it the anchor was unused after 100 steps:
+# docs/training.md). The paper's recipe is
+#   model.init_new_from_pretrained=false model.concat_future=false optim.new_params_lr_mult=1 recipe.chunk_fraction=0.5
 # Masks off here (at 64 px SIFT gates every triplet; docs/masks.md).
 #
-#   cp runs/synthetic-ae-cdit/checkpoint.pt runs/synthetic-ae-cdit/snapshot-S0.pt   (at step S0)
+# The base run's raw weights at step 1,750 (the shipped synthetic-ae-cdit; its EMA still held 17% of
+# the init). Equal compute: this run and the base run's continuation each get the same wall time
+# on the 2 cores, one after the other (two 1-thread jobs side by side stalled each other):
+#   cp runs/synthetic-ae-cdit/checkpoints/step_0001750.pt runs/synthetic-ae-cdit/snapshot-1750.pt
 #   drnwm train --config configs/synthetic-ae-acdit.yaml
+#   drnwm train --config configs/synthetic-ae-cdit.yaml --resume   (the CDiT continuation)
 data:
   root: data/arcs-64
   latent_cache: data/arcs-64/latents-ae
@@ -26,6 +32,7 @@ model:
   use_future: true
   use_mask: false
   init_new_from_pretrained: true
+  concat_future: true
   use_chunk_attn: true
 tokenizer:
   name: autoencoder
@@ -45,10 +52,10 @@ train:
   out_dir: runs/synthetic-ae-acdit
   seed: 0
   steps: 1500
-  diag_every: 150
+  diag_every: 100
   diag_samples: 96
   batch_size: 32
-  ckpt_every: 250
+  ckpt_every: 50
   log_every: 25
   preview_every: 0
   threads: 2
@@ -56,7 +63,7 @@ masks:
   source: none
   variant: point
   alpha: 0.6
-  threshold: 0.5
+  tau_temp: 0.5
   n_min: 16
   n_sat: 64
   tau_rel: 0.1
@@ -65,8 +72,8 @@ masks:
   match_upscale: 4
 recipe:
   name: acdit
-  init: runs/synthetic-ae-cdit/snapshot-S0.pt
-  init_which: ema
+  init: runs/synthetic-ae-cdit/snapshot-1750.pt
+  init_which: model
   chunk_size: 3
   chunk_fraction: 0.9
   max_jump: 16

@@ -185,3 +185,30 @@ def test_named_modulation_chunks_follow_nwm_order(acdit_random):
         assert not torch.equal(block.future_cross_attention(x, c, fut), x)
         block_zero = models.ACDiT.from_cdit(randomize(models.CDiT(MICRO))).blocks[0]
         assert torch.equal(block_zero.future_cross_attention(x, c, fut), x)
+
+
+def test_concat_future_starts_as_the_cdit_and_then_uses_the_anchor_pixel_aligned():
+    """concat_future (deviation): a zero-initialised anchor patch embedder added to the chunk tokens.
+    At init the AC-DiT is its CDiT's AC-DiT exactly; once trained (random weights here) the output
+    depends on the anchor through it, the fast path matches, and the no-anchor ablation drops it."""
+    from drnwm.models.acdit import ACDiTConfig
+
+    cdit = randomize(models.CDiT(MICRO))
+    plain = models.ACDiT.from_cdit(cdit).eval()
+    cat = models.ACDiT.from_cdit(cdit, concat_future=True).eval()
+    assert "future_concat_embedder.proj.weight" in cat.new_parameters()
+    d = acdit_inputs()
+    with torch.no_grad():
+        assert torch.equal(_call_acdit(cat, d), _call_acdit(plain, d))
+        randomize(cat.future_concat_embedder, seed=5)
+        out = _call_acdit(cat, d)
+        assert not torch.allclose(out, _call_acdit(plain, d), atol=1e-4)
+        assert not torch.allclose(out, _call_acdit(cat, {**d, "future": d["future"].flip(0)}), atol=1e-4)
+        cond = {k: v for k, v in d.items() if k not in ("x", "t")}
+        assert torch.equal(cat.step(d["x"], d["t"], cat.prepare(**cond)), out)
+        fm = FastModel(cat, dtype=torch.float32, fast_kernels=False)
+        assert torch.equal(_call_acdit(fm, d), out)
+        cat.ac_cfg = ACDiTConfig(cdit=cat.cfg, concat_future=True, use_future=False)
+        no_anchor = cat.prepare(**cond)
+        assert no_anchor["fut"] is None and no_anchor["concat"] is None
+    assert ACDiTConfig.from_dict(cat.ac_cfg.to_dict()).concat_future

@@ -48,6 +48,7 @@ def test_overrides_are_typed_and_dotted():
     ({"recipe": {"name": "gan"}}, ["recipe.name"]),
     ({"masks": {"source": "magic"}}, ["masks.source"]),
     ({"recipe": {"chunk_fraction": 2.0}}, ["chunk_fraction"]),
+    ({"model": {"concat_future": True}}, ["model.concat_future", "acdit"]),
 ])
 def test_bad_values_are_rejected(bad, words):
     with pytest.raises(ConfigError) as e:
@@ -94,14 +95,17 @@ def test_cli_reports_errors_before_work(tmp_path):
     assert r.returncode == 2 and "no checkpoint" in r.stderr
 
 
-def test_old_key_masks_threshold_loads_as_tau_temp():
-    """One name per paper symbol: masks.tau_temp; the old masks.threshold (configs/*.yaml, configs
+def test_old_key_masks_threshold_loads_as_tau_temp(tmp_path):
+    """One name per paper symbol: masks.tau_temp; the old masks.threshold (older configs/*.yaml, configs
     stored in checkpoints) still loads under it, in the file and in overrides; both with different
     values is an error, not a silent pick."""
     from drnwm.train.config import config_from_dict
 
-    path = REPO / "configs" / "synthetic-tiny-acdit.yaml"
-    assert "threshold:" in path.read_text()  # the shipped file uses the old key
+    shipped = (REPO / "configs" / "synthetic-tiny-acdit.yaml").read_text()
+    assert "  tau_temp:" in shipped and "  threshold:" not in shipped  # the configs use the paper's name
+    path = tmp_path / "old.yaml"  # a config written before the rename
+    path.write_text(shipped.replace("  tau_temp:", "  threshold:"))
+    assert "  threshold:" in path.read_text()
     assert load_config(path, ["masks.threshold=0.3"]).masks.tau_temp == pytest.approx(0.3)
     assert load_config(path, ["masks.tau_temp=0.4"]).masks.tau_temp == pytest.approx(0.4)
     assert not hasattr(load_config(path).masks, "threshold")

@@ -13,6 +13,11 @@ With the new gates and gamma_cond at zero, or with future=None and K=1, AC-DiT i
 it was built from. New modules are initialised from scratch as the paper says (fresh xavier /
 N(0, 0.02) like NWM's own init); `init_new_from_pretrained=True` instead copies the forward
 embedders into the inverse ones and cttn into fttn (an option for experiments).
+
+`concat_future=True` (a deviation, like CDiT's `concat_context`; docs/models.md) also adds the
+anchor's patch embedding, through a zero-initialised patch embedder, to every noisy chunk token: the
+pixel-aligned path from the anchor that FA's zero gate otherwise has to open first (docs/training.md,
+"AC-DiT on the autoencoder latents").
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import torch.nn as nn
 from torch.utils.checkpoint import checkpoint
 
 from drnwm.models.attention_masks import cross_attention_mask
-from drnwm.models.cdit import (ActionEmbedder, CDiT, CDiTBlock, CDiTConfig, CrossAttention,
+from drnwm.models.cdit import (ActionEmbedder, CDiT, CDiTBlock, CDiTConfig, CrossAttention, PatchEmbed,
                                SelfAttention, TimestepEmbedder, _layer_norm, cdit_config, modulate)
 from drnwm.utils.config import check_fields
 
@@ -37,6 +42,7 @@ class ACDiTConfig:
     use_mask: bool = True          # ablation "no epipolar mask": masks ignored
     use_chunk_attn: bool = True    # ablation "no chunk attention": TA off
     init_new_from_pretrained: bool = False
+    concat_future: bool = False    # deviation: anchor patch embedding added to the chunk tokens
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -52,7 +58,8 @@ class ACDiTConfig:
         return cls(cdit=cdit, **d)
 
 
-_NEW_PREFIXES = ("inv_y_embedder.", "future_time_embedder.", "gamma_cond", "future_pos_embed")
+_NEW_PREFIXES = ("inv_y_embedder.", "future_time_embedder.", "gamma_cond", "future_pos_embed",
+                 "future_concat_embedder.")
 _NEW_IN_BLOCK = (".fttn.", ".fut_adaLN_modulation.", ".gate_fut", ".chunk_attn.", ".gate_chunk")
 
 
@@ -136,6 +143,8 @@ class ACDiT(CDiT):
         self.future_time_embedder = TimestepEmbedder(h)
         self.gamma_cond = nn.Parameter(torch.zeros(()))
         self.future_pos_embed = nn.Parameter(torch.zeros(self.cfg.num_patches, h))
+        if self.ac_cfg.concat_future:
+            self.future_concat_embedder = PatchEmbed(self.cfg.patch_size, self.cfg.in_channels, h)
 
     def initialize_weights(self) -> None:
         super().initialize_weights()  # CDiT modules + xavier on every new Linear
@@ -145,6 +154,9 @@ class ACDiT(CDiT):
             nn.init.normal_(emb.mlp[2].weight, std=0.02)
         nn.init.normal_(self.future_pos_embed, std=0.02)
         nn.init.zeros_(self.gamma_cond)
+        if self.ac_cfg.concat_future:  # zero: the AC-DiT starts as its CDiT, like every new branch
+            nn.init.zeros_(self.future_concat_embedder.proj.weight)
+            nn.init.zeros_(self.future_concat_embedder.proj.bias)
         for block in self.blocks:
             nn.init.zeros_(block.fut_adaLN_modulation[-1].weight)
             nn.init.zeros_(block.fut_adaLN_modulation[-1].bias)
@@ -227,6 +239,12 @@ class ACDiT(CDiT):
                 out["inverse"] = self.gamma_cond * (self.inv_y_embedder(actions_inv.flatten(0, 1))
                                                     + self.future_time_embedder(rel_t_future.flatten(0, 1)))
             out["fut"] = rep(future_tokens if future_tokens is not None else self.embed_future(future))
+            if cfg.concat_future:
+                if future is None:
+                    raise ValueError("this AC-DiT adds the anchor by concatenation (concat_future): pass the "
+                                     "anchor latent `future`, not only its tokens")
+                anchor = rep(self.future_concat_embedder(future))
+                out["concat"] = anchor if out["concat"] is None else out["concat"] + anchor
         if cfg.use_mask and mask_past is not None:
             out["cross_mask"] = cross_attention_mask(mask_past.flatten(0, 1), n_context=self.cfg.context_size,
                                                      geometry_frame=-1, n_extra_keys=1)

@@ -424,11 +424,9 @@ class CDiT(nn.Module):
         """x (B, C, H, W) -> (B, L, D) target tokens with the target row of pos_embed, plus
         `concat` (B, L, D) from `embed_concat` when the model conditions by concatenation."""
         h = self.x_embedder(x) + self.pos_embed[self.cfg.context_size]
-        if self.cfg.concat_context:
-            if concat is None:
-                raise ValueError("this model conditions by concatenation: pass the last context frame")
-            h = h + concat
-        return h
+        if self.cfg.concat_context and concat is None:
+            raise ValueError("this model conditions by concatenation: pass the last context frame")
+        return h if concat is None else h + concat  # (AC-DiT's concat_future adds its anchor here too)
 
     def embed_concat(self, x_cond: torch.Tensor | None) -> torch.Tensor | None:
         """x_cond (B, N, C, H, W) -> (B, L, D) embedding of the last context frame (None when the

@@ -57,6 +57,9 @@ class ModelConfig:
     # Deviation from CDiT (docs/models.md): add the last context frame's patch embedding to the
     # noisy target tokens (conditioning by concatenation, as DIAMOND / GameNGen).
     concat_context: bool = False
+    # acdit, deviation (docs/models.md): add the future anchor's patch embedding (zero-initialised
+    # embedder) to the noisy chunk tokens as well.
+    concat_future: bool = False
     rel_t_scale: float = 128.0        # rel_t = offset in frames / rel_t_scale (NWM: 128)
     action_scale: float = 1.0         # actions x this before their sinusoidal features (NWM: 1)
     learn_sigma: bool | None = None   # None: True for eps prediction (NWM), False for x0 / v
@@ -331,6 +334,8 @@ def check_values(cfg: Config) -> None:
     _need(r.max_jump >= 1, f"recipe.max_jump must be >= 1, got {r.max_jump}")
     _need(r.anchor_interval >= 2, f"recipe.anchor_interval must be >= 2, got {r.anchor_interval}")
     _need(r.init_which in ("ema", "model"), f"recipe.init_which must be ema or model, got {r.init_which!r}")
+    _need(not cfg.model.concat_future or r.name == "acdit",
+          "model.concat_future adds the future anchor: only the acdit recipe has one")
     _need(d.context_size >= 1, f"data.context_size must be >= 1, got {d.context_size}")
     _need(d.image_size is None or d.image_size >= 8, f"data.image_size must be >= 8, got {d.image_size}")
     _need(d.num_workers >= 0, f"data.num_workers must be >= 0, got {d.num_workers}")

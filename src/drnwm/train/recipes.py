@@ -466,7 +466,8 @@ def build_acdit(cfg: Config, device) -> Recipe:
     mcfg = cdit_config_for(cfg, tok, ds.image_size)
     cdit = load_init_cdit(cfg, expect=mcfg)
     model = ACDiT.from_cdit(cdit, chunk_size=r.chunk_size, use_future=m.use_future, use_mask=m.use_mask,
-                            use_chunk_attn=m.use_chunk_attn, init_new_from_pretrained=m.init_new_from_pretrained)
+                            use_chunk_attn=m.use_chunk_attn, init_new_from_pretrained=m.init_new_from_pretrained,
+                            concat_future=m.concat_future)
     if cfg.train.grad_checkpointing:
         from dataclasses import replace
 
