@@ -10,6 +10,7 @@ import torch.nn as nn
 from drnwm.diffusion import make_sampler
 from drnwm.inference import FastModel, FastSampler, activation_bytes_per_sample, plan_batches, step_flops
 from drnwm.models import ACDiT, CDiT, cdit_config
+from rollout_cases import arc_case
 
 MICRO = cdit_config("CDiT-micro")  # 3x8x8, 16 tokens, hidden 64, depth 2
 
@@ -240,8 +241,6 @@ def test_cache_hit_for_fresh_views_of_the_same_tensors(acdit):
 def test_model_world_model_fast_hook(tmp_path):
     """ModelWorldModel(fast=True) rolls out the same frames as the fp32 path, to bf16 tolerance."""
     from drnwm import models
-    from drnwm.geometry.se2 import se2_compose
-    from drnwm.rollout.api import RolloutCase
     from drnwm.rollout.model import ModelWorldModel
     from drnwm.rollout.rollout import rollout
 
@@ -253,13 +252,7 @@ def test_model_world_model_fast_hook(tmp_path):
     fast = ModelWorldModel(wm.model, wm.tokenizer, wm.sampler, spacing=wm.spacing, image_size=wm.image_size,
                            camera=wm.camera, fast=True)
     assert isinstance(fast.model, FastModel) and fast.is_acdit and fast.supports_future
-    step = torch.tensor([0.1, 0.0, 0.05], dtype=torch.float64)
-    poses = [torch.zeros(3, dtype=torch.float64)]
-    for _ in range(3 + 8):
-        poses.append(se2_compose(poses[-1], step))
-    poses = torch.stack(poses)
-    ctx = torch.rand(4, 3, 16, 16, generator=torch.Generator().manual_seed(0)) * 2 - 1
-    case = RolloutCase(ctx, poses[:4], poses[4:], traj="t0", time=3, case_id=0)
+    case = arc_case(16)
     a = rollout(wm, case, "anchor", 8, seed=3).frames
     b = rollout(fast, case, "anchor", 8, seed=3).frames
     assert (a - b).abs().mean() < 0.05  # bf16 (random weights saturate pixels: a mean, not a max)

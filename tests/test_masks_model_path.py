@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from drnwm import models
+from rollout_cases import arc_case
 
 G = 4            # token grid 4 x 4 (input 8, patch 2)
 L = G * G
@@ -121,16 +122,7 @@ def open_gate_acdit(tmp_path_factory):
 
 
 def _case():
-    from drnwm.geometry.se2 import se2_compose
-    from drnwm.rollout.api import RolloutCase
-
-    step = torch.tensor([0.1, 0.0, 0.05], dtype=torch.float64)
-    poses = [torch.zeros(3, dtype=torch.float64)]
-    for _ in range(3 + 8):
-        poses.append(se2_compose(poses[-1], step))
-    poses = torch.stack(poses)
-    ctx = torch.rand(4, 3, 8, 8, generator=torch.Generator().manual_seed(0)) * 2 - 1
-    return RolloutCase(ctx, poses[:4], poses[4:], traj="t0", time=3, case_id=0)
+    return arc_case(8)
 
 
 def test_ablation_switches_change_an_anchor_rollout_when_the_gates_are_open(open_gate_acdit, monkeypatch):

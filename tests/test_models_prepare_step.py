@@ -10,13 +10,12 @@ import torch
 
 from drnwm import models
 from drnwm.diffusion import make_sampler
-from drnwm.geometry.se2 import se2_compose
 from drnwm.inference import FastModel
-from drnwm.rollout.api import RolloutCase
 from drnwm.rollout.model import ModelWorldModel
 from drnwm.rollout.rollout import rollout
 from drnwm.tokenizers import build_tokenizer
 
+from rollout_cases import arc_case
 from test_inference import MICRO, _call_acdit, _call_cdit, acdit_inputs, cdit_inputs, randomize
 
 # Recorded at 70bd54a (x0 prediction keeps the random-weight frames off the [-1, 1] clip):
@@ -53,13 +52,7 @@ def _pinned_setup():
     cfg = models.cdit_config("CDiT-micro", input_size=16, in_channels=3, learn_sigma=False)
     nets = {"acdit": randomize(models.ACDiT(models.ACDiTConfig(cdit=cfg, chunk_size=3)), std=0.02, seed=1),
             "cdit": randomize(models.CDiT(cfg), std=0.02, seed=2)}
-    step = torch.tensor([0.1, 0.0, 0.05], dtype=torch.float64)
-    poses = [torch.zeros(3, dtype=torch.float64)]
-    for _ in range(3 + 8):
-        poses.append(se2_compose(poses[-1], step))
-    poses = torch.stack(poses)
-    ctx = torch.rand(4, 3, 16, 16, generator=torch.Generator().manual_seed(0)) * 2 - 1
-    case = RolloutCase(ctx, poses[:4], poses[4:], traj="t0", time=3, case_id=0)
+    case = arc_case(16)
     return nets, case
 
 
