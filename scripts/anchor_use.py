@@ -15,6 +15,7 @@ rel_t_scale (the input contract, drnwm.data.actions.model_inputs).
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import torch
 
@@ -46,7 +47,10 @@ def main() -> None:
     chunks = MaskedChunks(ChunkSamples(ds, split="test", chunk_size=acdit.ac_cfg.chunk_size, seed=123,
                                        rel_t_scale=acdit.cfg.rel_t_scale),
                           MaskConfig(image_size=(size, size), grid=(grid, grid)), "poses")
-    tok = build_tokenizer(acfg["tokenizer"])
+    tok_cfg = dict(acfg["tokenizer"])
+    if tok_cfg.get("path") and (Path(args.acdit) / tok_cfg["path"]).is_dir():  # an export's own tokenizer/
+        tok_cfg["path"] = str(Path(args.acdit) / tok_cfg["path"])
+    tok = build_tokenizer(tok_cfg)
     cdits = {path: from_pretrained(path)[0].float().eval() for path in args.cdit}
     for path, m in cdits.items():
         if m.cfg.rel_t_scale != acdit.cfg.rel_t_scale or m.cfg.action_scale != acdit.cfg.action_scale:
@@ -101,7 +105,7 @@ def main() -> None:
     from drnwm.eval.stats import paired_difference
 
     ref = res["acdit (anchor + masks)"].numpy()
-    for other in ("acdit (no future anchor)", "acdit (swapped anchor)", "linear blend last frame -> anchor"):
+    for other in ("acdit (no future anchor)", "acdit (swapped anchor)", "linear blend last frame -> anchor", *cdits):
         pd = paired_difference(res[other].numpy().mean(1), ref.mean(1), lower_is_better=True)
         print(f"paired: {other} minus anchor: {pd['diff']:+.4f} [{pd['ci_low']:+.4f}, {pd['ci_high']:+.4f}] "
               f"({pd['diff'] / max(pd['a_mean'], 1e-12):+.1%} of its error; anchor better in "

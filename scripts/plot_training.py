@@ -4,7 +4,8 @@
 
 Left: the training loss (each logged step's batch mean, and a 20-point running mean). Right: the
 held-out probe's x0-MSE at t in [500, 1000) with the true context, a swapped context and a swapped
-action, and copy-last (EMA weights, as logged by `train.diag_every`). Also prints the probe rows.
+action, and copy-last (the raw weights when logged, else the EMA, as `train.diag_every` wrote them;
+an AC-DiT run: true / swapped / no anchor, the linear blend and copy-last). Also prints the probe rows.
 """
 
 from __future__ import annotations
@@ -28,7 +29,15 @@ def main() -> None:
 
     rows = [json.loads(line) for line in (a.run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     loss = [(r["step"], r["loss"]) for r in rows if "loss" in r]
-    diag = [r for r in rows if "diag/x0_mse_true" in r]
+    # the conditioning probe (cdit) or the anchor probe (acdit); raw weights when logged, else EMA
+    kind = "anchor" if any("diag/x0_mse_anchor" in r for r in rows) else "true"
+    pre = "diag_raw/" if any(f"diag_raw/x0_mse_{kind}" in r for r in rows) else "diag/"
+    diag = [r for r in rows if f"{pre}x0_mse_{kind}" in r]
+    curves = ((("anchor", "true anchor"), ("anchor_swap", "another sample's anchor"), ("no_anchor", "no anchor"),
+               ("blend", "linear blend last frame -> anchor"), ("copy_last", "copy-last (no model)"))
+              if kind == "anchor" else
+              (("true", "true context + action"), ("ctx_swap", "another sample's context"),
+               ("act_swap", "another sample's action"), ("copy_last", "copy-last (no model)")))
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
     s, v = np.array(loss).T
     ax1.plot(s, v, lw=0.6, alpha=0.4, label="logged batch loss")
@@ -37,18 +46,16 @@ def main() -> None:
     ax1.set(xlabel="step", ylabel="x0 loss (uniform t)", yscale="log", title="training loss")
     ax1.legend()
     ds = [r["step"] for r in diag]
-    for key, label in (("true", "true context + action"), ("ctx_swap", "another sample's context"),
-                       ("act_swap", "another sample's action"), ("copy_last", "copy-last (no model)")):
-        ax2.plot(ds, [r[f"diag/x0_mse_{key}"] for r in diag], marker=".", label=label)
-    ax2.set(xlabel="step", ylabel="held-out x0-MSE, t in [500, 1000)", title="held-out probe (EMA)")
+    for key, label in curves:
+        ax2.plot(ds, [r[f"{pre}x0_mse_{key}"] for r in diag], marker=".", label=label)
+    weights = "raw weights" if pre == "diag_raw/" else "EMA"
+    ax2.set(xlabel="step", ylabel="held-out x0-MSE, t in [500, 1000)", title=f"held-out {kind if kind == 'anchor' else 'conditioning'} probe ({weights})")
     ax2.legend(fontsize=8)
     fig.tight_layout()
     a.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(a.out, dpi=110)
     for r in diag:
-        print(r["step"], f"true {r['diag/x0_mse_true']:.4f} ctx-swap {r['diag/x0_mse_ctx_swap']:.4f} "
-              f"({r['diag/ctx_gap']:.2f}x) act-swap {r['diag/x0_mse_act_swap']:.4f} ({r['diag/act_gap']:.2f}x)")
-
+        print(r["step"], " ".join(f"{key} {r[pre + 'x0_mse_' + key]:.4f}" for key, _ in curves))
 
 if __name__ == "__main__":
     main()

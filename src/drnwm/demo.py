@@ -3,9 +3,9 @@
 1. Render a small held-out split of the synthetic world the shipped checkpoints were trained on
    (same world seed, new trajectories).
 2. Load the shipped checkpoints (src/drnwm/assets/checkpoints/): the base world model
-   `synthetic-base-cdit` (a CDiT with the cdit recipe) rolled out autoregressively (NWM's way),
-   and DR-NWM's anchor-guided rollout: with an AC-DiT fine-tuned from it when one is shipped
-   (`synthetic-base-acdit`), else with the same CDiT (the paper's Table 5 setting: AR vs anchor
+   `synthetic-ae-cdit` (a CDiT with the cdit recipe, autoencoder latents) rolled out
+   autoregressively (NWM's way), and DR-NWM's anchor-guided rollout: with the AC-DiT fine-tuned
+   from it at equal compute (`synthetic-ae-acdit`) when shipped, else with the same CDiT (the paper's Table 5 setting: AR vs anchor
    inference, same model; the report says which). Without a shipped base model (or with
    --random-weights) random-weight tiny models stand in, so the pipeline still runs end to end; the
    report then says so in its title.
@@ -25,8 +25,8 @@ import typer
 from drnwm.errors import ConfigError
 
 CHECKPOINTS = Path(__file__).resolve().parent / "assets" / "checkpoints"
-BASELINE = "synthetic-base-cdit"
-OURS = "synthetic-base-acdit"  # used when shipped; else the base CDiT runs the anchor-guided schedule
+BASELINE = "synthetic-ae-cdit"  # the AC-DiT's equal-compute CDiT continuation (docs/training.md)
+OURS = "synthetic-ae-acdit"  # used when shipped; else the base CDiT runs the anchor-guided schedule
 
 
 def _checkpoint_world(ckpt: Path) -> dict:
