@@ -15,7 +15,6 @@ rel_t_scale (the input contract, drnwm.data.actions.model_inputs).
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import torch
 
@@ -24,7 +23,7 @@ from drnwm.data.samples import ChunkSamples
 from drnwm.diffusion import GaussianDiffusion
 from drnwm.masks.epipolar import MaskConfig
 from drnwm.models import from_pretrained
-from drnwm.tokenizers import build_tokenizer
+from drnwm.rollout.model import checkpoint_tokenizer
 from drnwm.train.recipes import MaskedChunks, collate_dicts
 
 
@@ -47,10 +46,7 @@ def main() -> None:
     chunks = MaskedChunks(ChunkSamples(ds, split="test", chunk_size=acdit.ac_cfg.chunk_size, seed=123,
                                        rel_t_scale=acdit.cfg.rel_t_scale),
                           MaskConfig(image_size=(size, size), grid=(grid, grid)), "poses")
-    tok_cfg = dict(acfg["tokenizer"])
-    if tok_cfg.get("path") and (Path(args.acdit) / tok_cfg["path"]).is_dir():  # an export's own tokenizer/
-        tok_cfg["path"] = str(Path(args.acdit) / tok_cfg["path"])
-    tok = build_tokenizer(tok_cfg)
+    tok = checkpoint_tokenizer(args.acdit, acfg)  # an export's own tokenizer/ resolved as rollouts do
     cdits = {path: from_pretrained(path)[0].float().eval() for path in args.cdit}
     for path, m in cdits.items():
         if m.cfg.rel_t_scale != acdit.cfg.rel_t_scale or m.cfg.action_scale != acdit.cfg.action_scale:

@@ -48,8 +48,9 @@ def main() -> None:
     ds = [r["step"] for r in diag]
     for key, label in curves:
         ax2.plot(ds, [r[f"{pre}x0_mse_{key}"] for r in diag], marker=".", label=label)
+    probe = "anchor" if kind == "anchor" else "conditioning"
     weights = "raw weights" if pre == "diag_raw/" else "EMA"
-    ax2.set(xlabel="step", ylabel="held-out x0-MSE, t in [500, 1000)", title=f"held-out {kind if kind == 'anchor' else 'conditioning'} probe ({weights})")
+    ax2.set(xlabel="step", ylabel="held-out x0-MSE, t in [500, 1000)", title=f"held-out {probe} probe ({weights})")
     ax2.legend(fontsize=8)
     fig.tight_layout()
     a.out.parent.mkdir(parents=True, exist_ok=True)

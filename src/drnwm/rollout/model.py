@@ -129,15 +129,7 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
         if tokenizer is None and vae_path is not None:
             tokenizer = _vae_tokenizer(path, config, vae_path)
         if tokenizer is None:
-            from drnwm.tokenizers import build_tokenizer
-
-            tok_cfg = config_value(config, "tokenizer") or {"name": "pixel"}
-            if isinstance(tok_cfg, dict):
-                tok_cfg = {k: v for k, v in tok_cfg.items() if k in ("name", "path", "space_to_depth")}
-                # an exported folder carries its autoencoder as a relative "tokenizer" subfolder
-                if tok_cfg.get("path") and not Path(tok_cfg["path"]).is_absolute() and (path / tok_cfg["path"]).is_dir():
-                    tok_cfg["path"] = str(path / tok_cfg["path"])
-            tokenizer = build_tokenizer(tok_cfg)
+            tokenizer = checkpoint_tokenizer(path, config)
         trained = config_value(config, "metric_waypoint_spacing")
         if spacing_override is not None:
             spacing = float(spacing_override)
@@ -288,6 +280,19 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
                 self.notes.append(str(e))
             self.use_masks = False
             return None
+
+
+def checkpoint_tokenizer(path: Path, config: dict):
+    """The tokenizer a checkpoint folder's config.json names (default: pixel); a relative path is
+    the folder's own copy (an export carries its autoencoder in `tokenizer/`)."""
+    from drnwm.tokenizers import build_tokenizer
+
+    tok_cfg = config_value(config, "tokenizer") or {"name": "pixel"}
+    if isinstance(tok_cfg, dict):
+        tok_cfg = {k: v for k, v in tok_cfg.items() if k in ("name", "path", "space_to_depth")}
+        if tok_cfg.get("path") and not Path(tok_cfg["path"]).is_absolute() and (Path(path) / tok_cfg["path"]).is_dir():
+            tok_cfg["path"] = str(Path(path) / tok_cfg["path"])
+    return build_tokenizer(tok_cfg)
 
 
 def _vae_tokenizer(path: Path, config: dict, vae_path):
