@@ -258,3 +258,20 @@ def test_model_world_model_fast_hook(tmp_path):
     assert (a - b).abs().mean() < 0.05  # bf16 (random weights saturate pixels: a mean, not a max)
     fast.model = FastModel(wm.model, dtype=torch.float32)  # the same wiring in fp32 is exact
     torch.testing.assert_close(rollout(fast, case, "anchor", 8, seed=3).frames, a, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_fast_path_warns_on_a_cpu_without_bf16_instructions(cdit, monkeypatch, native):
+    """Without AVX512-BF16 / AMX, bf16 is emulated and the fast path is slower than fp32 (measured
+    5-6x on an AVX2 EPYC): FastModel warns; with them, or in fp32, it does not."""
+    import warnings
+
+    import drnwm.inference.fast as fast
+
+    monkeypatch.setattr(fast, "cpu_has_native_bf16", lambda: native)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fm = FastModel(cdit)
+        FastModel(cdit, dtype=torch.float32)
+    slow = [w for w in caught if "no bf16 matrix instructions" in str(w.message)]
+    assert fm.slow_bf16 is (not native) and len(slow) == (0 if native else 1)

@@ -66,3 +66,36 @@ def test_resume_of_a_finished_run_is_a_no_op(tmp_path):
     first = train(cfg)
     again = train(cfg, resume=True)
     assert again["step"] == 2 and again["history"] == first["history"]
+
+
+def test_sigterm_stops_after_the_step_with_a_checkpoint_and_resume_is_bit_exact(tmp_path):
+    """SIGTERM (what a scheduler or `kill` sends) finishes the current step, writes a checkpoint at
+    that step even off the ckpt_every grid, exits 0 saying so; --resume then ends bit-identical to an
+    uninterrupted run."""
+    steps = 64
+    data = tiny_dataset(tmp_path / "ds")
+    common = dict(**{"train.steps": steps, "train.ckpt_every": 1000, "recipe.name": "cdit"})
+    ref = tmp_path / "ref"
+    train(load_config(CFG, tiny_overrides(data, ref, **common)))
+
+    run = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([PY, "-m", "drnwm.cli", "train", "--config", CFG, *tiny_overrides(data, run, **common)],
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    log = run / "metrics.jsonl"
+    deadline = time.time() + 240
+    while (not log.exists() or len(log.read_text().splitlines()) < 2) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
+    os.kill(proc.pid, signal.SIGTERM)
+    out, _ = proc.communicate(timeout=240)
+    assert proc.returncode == 0, out
+    ck = load_checkpoint(run / "checkpoint.pt")
+    assert 2 <= ck["step"] < steps, "the run finished before the signal arrived"
+    assert f"stopped: step {ck['step']}" in out and "--resume" in out
+    logged = [int(line.split('"step": ')[1].split(",")[0]) for line in log.read_text().splitlines()]
+    assert logged[-1] == ck["step"]  # the checkpoint is the last step that ran
+
+    train(load_config(CFG, tiny_overrides(data, run, **common)), resume=True)
+    a, b = load_checkpoint(ref / "checkpoint.pt"), load_checkpoint(run / "checkpoint.pt")
+    assert a["step"] == b["step"] == steps and a["history"] == b["history"]
+    _assert_same_state(a, b)

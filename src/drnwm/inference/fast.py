@@ -40,6 +40,7 @@ import torch.nn as nn
 
 from drnwm.inference.kernels import install_fast_kernels, split_bias_mask
 from drnwm.models.attention_masks import ensure_nonempty_rows
+from drnwm.utils.hardware import SLOW_BF16_WARNING, cpu_has_native_bf16
 
 log = logging.getLogger(__name__)
 
@@ -110,6 +111,9 @@ class FastModel:
             install_fast_kernels(self.model, compiled=self.compiled_kernels)
         self.dtype = dtype
         self.device = next(self.model.parameters()).device
+        self.slow_bf16 = dtype == torch.bfloat16 and self.device.type == "cpu" and not cpu_has_native_bf16()
+        if self.slow_bf16:
+            warnings.warn(SLOW_BF16_WARNING)
         self._forward_signature = inspect.signature(self.model.forward)
         self._prepare_signature = inspect.signature(self.model.prepare)
         self._cache_key: tuple | None = None

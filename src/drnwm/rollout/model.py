@@ -57,6 +57,10 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
 
             self.model = FastModel(self.model, compile=compile)
             self.notes.append("fast inference path: bf16" + (" + torch.compile" if compile else ""))
+            if getattr(self.model, "slow_bf16", False):
+                from drnwm.utils.hardware import SLOW_BF16_WARNING
+
+                self.notes.append(SLOW_BF16_WARNING)
         switched = any(v is not None for v in (use_future, use_masks, use_chunk_attn))
         if self.is_acdit:
             ac = self.model.ac_cfg  # FastModel keeps its own copy: switch the one that runs

@@ -80,8 +80,9 @@ def register(app: typer.Typer) -> None:
         result = train(cfg, resume=resume, allow_changes=allow_changes, keep_last=keep_last)
         if int(os.environ.get("RANK", "0")) == 0:
             h = result["history"]
-            typer.echo(f"done: step {result['step']}, last loss {h[-1]:.4f} -> {result['out_dir']}" if h else
-                       f"done: step {result['step']}")
+            word = "stopped" if result.get("stopped") else "done"
+            typer.echo(f"{word}: step {result['step']}, last loss {h[-1]:.4f} -> {result['out_dir']}" if h else
+                       f"{word}: step {result['step']}")
             d = result.get("diagnostics")
             if d:
                 typer.echo(f"held-out x0-MSE at t in [500, 1000): true context {d['x0_mse_true']:.4f}, swapped context "

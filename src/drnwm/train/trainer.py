@@ -17,7 +17,10 @@ import json
 import math
 import os
 import random
+import signal
+import threading
 import time
+import warnings
 from contextlib import nullcontext
 from pathlib import Path
 
@@ -32,7 +35,50 @@ from drnwm.train import checkpoint as ckpt_io
 from drnwm.train.config import Config, validate_paths
 from drnwm.train.diagnostics import describe
 from drnwm.train.sampler import KeyedSamples, ResumableBatchSampler
+from drnwm.utils.hardware import SLOW_BF16_WARNING, cpu_has_native_bf16
 from drnwm.utils.io import atomic_open, atomic_write_text
+
+
+# ---------------------------------------------------------------------------------------------
+# stopping on request
+
+class StopRequest:
+    """SIGTERM / SIGINT -> finish the current step, write a checkpoint, return (`--resume` goes on).
+
+    The first signal only sets `requested`; a second one does what the signal would have done
+    (SIGINT: KeyboardInterrupt, SIGTERM: exit), so a stuck run can still be killed. The vote is
+    carried in the per-step all-reduce of the loss, so under torchrun every rank stops at the same
+    step. Handlers can only be installed from the main thread; elsewhere this does nothing."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.requested = False
+        self._old: dict = {}
+
+    def _handle(self, signum, frame):
+        if self.requested:  # the second signal: the default behaviour
+            self.restore()
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            raise SystemExit(128 + signum)
+        self.requested = True
+        print(f"\n{signal.Signals(signum).name}: stopping after this step (a checkpoint is written; "
+              "send it again to stop at once)", flush=True)
+
+    def __enter__(self) -> "StopRequest":
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old = {}
+
+    def __exit__(self, *exc) -> None:
+        self.restore()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -183,13 +229,14 @@ def train(cfg: Config, resume: bool = False, *, allow_changes: bool = False, kee
         if micro * env.world_size * tc.grad_accum != tc.batch_size:
             raise ConfigError(f"train.batch_size {tc.batch_size} is not divisible by world_size ({env.world_size}) "
                               f"* grad_accum ({tc.grad_accum})")
-        return _train(cfg, env, resume, ckpt_path, build_recipe, allow_changes, keep_last)
+        with StopRequest() as stop:
+            return _train(cfg, env, resume, ckpt_path, build_recipe, allow_changes, keep_last, stop)
     finally:
         env.close()
 
 
 def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, allow_changes: bool = False,
-           keep_last: int = KEEP_LAST) -> dict:
+           keep_last: int = KEEP_LAST, stop: StopRequest | None = None) -> dict:
     tc, oc = cfg.train, cfg.optim
     out_dir = ckpt_path.parent
     seed_all(tc.seed)  # identical model init on every rank
@@ -253,6 +300,8 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, 
     # bf16 autocast: on GPUs by default; on CPUs with bf16 matrix units when train.cpu_bf16
     # (fp32 master weights either way; benchmarks/bench_train.py measures the speed-up).
     bf16 = (tc.bf16 and env.device.type == "cuda") or (tc.cpu_bf16 and env.device.type == "cpu")
+    if bf16 and env.device.type == "cpu" and not cpu_has_native_bf16() and env.main:
+        warnings.warn(f"train.cpu_bf16: {SLOW_BF16_WARNING.replace('--fast', 'train.cpu_bf16')}")
     autocast = (lambda: torch.autocast(env.device.type, dtype=torch.bfloat16)) if bf16 else nullcontext
 
     samples = KeyedSamples(recipe.dataset)
@@ -294,7 +343,7 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, 
     from tqdm import tqdm
 
     bar = tqdm(total=tc.steps, initial=step, disable=not env.main, dynamic_ncols=True, desc=cfg.recipe.name)
-    last_diag = None
+    last_diag, stopped = None, False
     t_last, n_last = time.perf_counter(), 0
     model.train()
     while step < tc.steps:
@@ -309,8 +358,10 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, 
             loss.backward()
             loss_sum += loss.detach().float()
         grad_norm = torch.nn.utils.clip_grad_norm_(params, oc.grad_clip if oc.grad_clip > 0 else math.inf)
-        # one all-reduce for both: a NaN on any rank makes the mean NaN on every rank, so all stop together
-        mean_loss, mean_gn = env.mean(torch.stack([loss_sum, grad_norm.detach().float()])).tolist()
+        # one all-reduce for all three: a NaN on any rank makes the mean NaN on every rank, and a
+        # stop request on any rank makes the mean positive, so all ranks stop together
+        asked = torch.tensor(float(stop is not None and stop.requested), device=env.device)
+        mean_loss, mean_gn, stop_vote = env.mean(torch.stack([loss_sum, grad_norm.detach().float(), asked])).tolist()
         if not (math.isfinite(mean_loss) and math.isfinite(mean_gn)):
             names = sorted(set(step_trajs))
             raise TrainingError(
@@ -355,14 +406,20 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, 
                 last_diag = diag
             if tc.preview_every and step % tc.preview_every == 0 and recipe.preview is not None:
                 _write_preview(out_dir / "previews" / f"step_{step:07d}.png", recipe, ema, batch, autocast)
-        if step % tc.ckpt_every == 0 or step == tc.steps:
+        if step % tc.ckpt_every == 0 or step == tc.steps or stop_vote > 0:
             save()
+        if stop_vote > 0:
+            stopped = True
+            break
     bar.close()
     if env.ddp:
         _write_replica_check(out_dir, env, model)
     if writer is not None:
         writer.close()
-    result = {"step": step, "history": history, "out_dir": str(out_dir)}
+    result = {"step": step, "history": history, "out_dir": str(out_dir), "stopped": stopped}
+    if stopped and env.main:
+        print(f"stopped on request at step {step} of {tc.steps}; checkpoint written; continue with --resume",
+              flush=True)
     if last_diag is not None:
         result["diagnostics"] = last_diag
     return result
