@@ -40,7 +40,7 @@ import torch.nn as nn
 
 from drnwm.inference.kernels import install_fast_kernels, split_bias_mask
 from drnwm.models.attention_masks import ensure_nonempty_rows
-from drnwm.utils.hardware import SLOW_BF16_WARNING, cpu_has_native_bf16
+from drnwm.utils.hardware import cpu_has_native_bf16, slow_bf16_warning
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +113,7 @@ class FastModel:
         self.device = next(self.model.parameters()).device
         self.slow_bf16 = dtype == torch.bfloat16 and self.device.type == "cpu" and not cpu_has_native_bf16()
         if self.slow_bf16:
-            warnings.warn(SLOW_BF16_WARNING)
+            warnings.warn(slow_bf16_warning("the fast path", "--fast"))
         self._forward_signature = inspect.signature(self.model.forward)
         self._prepare_signature = inspect.signature(self.model.prepare)
         self._cache_key: tuple | None = None

@@ -30,6 +30,7 @@ from drnwm.models.acdit import ACDiT
 from drnwm.models.checkpoint import config_value
 from drnwm.rollout.api import GenerationRequest, WorldModel
 from drnwm.rollout.interactive import InteractiveMixin
+from drnwm.utils.hardware import slow_bf16_warning
 
 
 class ModelWorldModel(InteractiveMixin, WorldModel):
@@ -57,10 +58,8 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
 
             self.model = FastModel(self.model, compile=compile)
             self.notes.append("fast inference path: bf16" + (" + torch.compile" if compile else ""))
-            if getattr(self.model, "slow_bf16", False):
-                from drnwm.utils.hardware import SLOW_BF16_WARNING
-
-                self.notes.append(SLOW_BF16_WARNING)
+            if self.model.slow_bf16:
+                self.notes.append(slow_bf16_warning("the fast path", "--fast"))
         switched = any(v is not None for v in (use_future, use_masks, use_chunk_attn))
         if self.is_acdit:
             ac = self.model.ac_cfg  # FastModel keeps its own copy: switch the one that runs

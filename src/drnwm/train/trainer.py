@@ -35,7 +35,7 @@ from drnwm.train import checkpoint as ckpt_io
 from drnwm.train.config import Config, validate_paths
 from drnwm.train.diagnostics import describe
 from drnwm.train.sampler import KeyedSamples, ResumableBatchSampler
-from drnwm.utils.hardware import SLOW_BF16_WARNING, cpu_has_native_bf16
+from drnwm.utils.hardware import cpu_has_native_bf16, slow_bf16_warning
 from drnwm.utils.io import atomic_open, atomic_write_text
 
 
@@ -301,7 +301,7 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, 
     # (fp32 master weights either way; benchmarks/bench_train.py measures the speed-up).
     bf16 = (tc.bf16 and env.device.type == "cuda") or (tc.cpu_bf16 and env.device.type == "cpu")
     if bf16 and env.device.type == "cpu" and not cpu_has_native_bf16() and env.main:
-        warnings.warn(f"train.cpu_bf16: {SLOW_BF16_WARNING.replace('--fast', 'train.cpu_bf16')}")
+        warnings.warn(slow_bf16_warning("bf16 autocast training", "train.cpu_bf16"))
     autocast = (lambda: torch.autocast(env.device.type, dtype=torch.bfloat16)) if bf16 else nullcontext
 
     samples = KeyedSamples(recipe.dataset)
