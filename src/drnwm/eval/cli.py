@@ -55,6 +55,13 @@ def register(app: typer.Typer) -> None:
         device: str = typer.Option("cpu", "--device", help=F.DEVICE_HELP),
         fast: bool = typer.Option(False, "--fast", help=F.FAST_HELP),
         compile: bool = typer.Option(False, "--compile", help=F.COMPILE_HELP),
+        future: Optional[bool] = typer.Option(None, "--future/--no-future",
+                                              help="AC-DiT: condition the chunk frames on the future anchor "
+                                                   "(default: as trained); Table 6's switch"),
+        mask: Optional[bool] = typer.Option(None, "--mask/--no-mask",
+                                            help="AC-DiT: epipolar masks at inference (default: as trained)"),
+        chunk_attn: Optional[bool] = typer.Option(None, "--chunk-attn/--no-chunk-attn",
+                                                  help="AC-DiT: chunk attention at inference (default: as trained)"),
     ) -> None:
         """Evaluate a world model on NWM's protocols; write results.json and a report."""
         if ctx.invoked_subcommand is not None:
@@ -69,7 +76,8 @@ def register(app: typer.Typer) -> None:
                          horizons=parse_list(horizons), interval=interval, chunk_context=chunk_context, name=name,
                          lpips_backbone=lpips_backbone, dreamsim_dir=dreamsim_dir, fid=fid, geometric=geometric,
                          baselines=baselines, flow=flow, bootstrap=bootstrap, device=device, fast=fast,
-                         compile=compile, vae_path=None if vae_path is None else str(vae_path))
+                         compile=compile, vae_path=None if vae_path is None else str(vae_path),
+                         use_future=future, use_mask=mask, use_chunk_attn=chunk_attn)
         res = run_eval(cfg)
         rep = build_report([res], out / "report", title=f"drnwm eval: {res['name']}")
         typer.echo(f"results: {out / 'results.json'}\nreport:  {rep['html']}")
