@@ -84,9 +84,19 @@ def test_eval_cli_writes_results_and_report(world_dir, tmp_path):
     assert data["protocols"]["rollout"]["n_cases"] == 1
     assert "disabled" in data["protocols"]["rollout"]["perceptual"]["1"]["fid"]["unavailable"]
     assert (out / "report" / "report.html").is_file()
+    assert data["config"]["use_future"] is None and data["config"]["use_chunk_attn"] is None
     res = CliRunner().invoke(build_app(), ["eval", "--checkpoint", "oracle", "--data", str(world_dir), "--out",
                                            str(out), "--mode", "sideways"])
     assert res.exit_code != 0
+    # Table 6's switches reach the run (a world model that is not an AC-DiT notes that it ignores them)
+    res = CliRunner().invoke(build_app(), ["eval", "--checkpoint", "oracle", "--data", str(world_dir), "--out",
+                                           str(tmp_path / "switched"), "--seeds", "0", "--horizons", "1", "--no-fid",
+                                           "--cases", "1", "--no-future", "--no-chunk-attn", "--mask"])
+    assert res.exit_code == 0, res.output
+    data = json.loads((tmp_path / "switched" / "results.json").read_text())
+    assert (data["config"]["use_future"], data["config"]["use_mask"], data["config"]["use_chunk_attn"]) == \
+        (False, True, False)
+    assert any("component switches ignored" in n for n in data["notes"])
 
 
 def test_ablate_builds_tables_5_and_6(world_dir, tmp_path):

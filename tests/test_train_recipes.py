@@ -218,3 +218,34 @@ def test_acdit_run_logs_the_anchor_probe(data, base_ckpt, tmp_path):
     opened = recipe.diagnostics(recipe.model)
     assert opened["gate_fut"] == pytest.approx(1.0)
     assert abs(opened["anchor_gap"] - 1.0) > max(10 * abs(diag["anchor_gap"] - 1.0), 1e-5)
+
+
+def test_acdit_continues_an_acdit_folder_with_its_masks_switched_on(data, base_ckpt, tmp_path):
+    """recipe.init = an exported AC-DiT folder: the run starts from its weights exactly, with this
+    config's switches (masks on here); an architecture that differs is refused by name; a masked
+    run logs the share of gated mask triplets (16 px: every triplet is gated)."""
+    from drnwm.errors import CheckpointError
+    from drnwm.models import from_pretrained
+    from drnwm.train.recipes import build_recipe
+
+    first = tmp_path / "first"
+    train(load_config(ACDIT_CFG, tiny_overrides(data, first, **{
+        "recipe.init": base_ckpt, "train.steps": 1, "model.use_mask": "false", "masks.source": "none"})))
+    folder = export_checkpoint(first / "checkpoint.pt", tmp_path / "acdit", dtype="fp32", which="model")
+    old, _ = from_pretrained(folder)
+    assert not old.ac_cfg.use_mask
+    cont = {"recipe.init": str(folder), "model.use_mask": "true", "masks.source": "poses",
+            "recipe.chunk_fraction": 1.0, "train.steps": 2}
+    recipe = build_recipe(load_config(ACDIT_CFG, tiny_overrides(data, tmp_path / "cont", **cont)))
+    assert recipe.model.ac_cfg.use_mask and recipe.batch_stats is not None
+    new_state = recipe.model.state_dict()
+    assert all(torch.equal(new_state[k], v) for k, v in old.state_dict().items())
+    with pytest.raises(CheckpointError, match="chunk_size"):
+        build_recipe(load_config(ACDIT_CFG, tiny_overrides(data, tmp_path / "bad", **{**cont, "recipe.chunk_size": 2})))
+    out = train(load_config(ACDIT_CFG, tiny_overrides(data, tmp_path / "cont", **cont)))
+    assert out["step"] == 2
+    rows = [json.loads(line) for line in (tmp_path / "cont" / "metrics.jsonl").read_text().splitlines()]
+    shares = [r["mask_gated_share"] for r in rows if "loss" in r]
+    assert shares == [1.0, 1.0]
+    unmasked = [json.loads(line) for line in (first / "metrics.jsonl").read_text().splitlines()]
+    assert all("mask_gated_share" not in r for r in unmasked)

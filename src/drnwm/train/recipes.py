@@ -18,6 +18,7 @@ Noise and timesteps of sample b come from (train.seed, sample_key[b]) (sampler.p
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -44,6 +45,9 @@ class Recipe:
     export_meta: dict = field(default_factory=dict)
     find_unused_parameters: bool = False
     diagnostics: Callable | None = None   # diagnostics(model) -> dict of floats (held-out probes)
+    # batch_stats(batch) -> {name: (numerator, denominator)}; the trainer sums both over each log
+    # interval and logs name = numerator / denominator (e.g. the share of gated mask triplets)
+    batch_stats: Callable | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -308,7 +312,18 @@ class MaskedChunks(Dataset):
                              cfg, self._matcher)
         item["mask_past"], item["mask_future"] = cm.mask_past, cm.mask_future
         item["mask_reliability"] = cm.reliability
+        item["mask_gated"] = cm.gated
         return item
+
+
+def mask_gating_stats(batch: dict) -> dict:
+    """{"mask_gated_share": (gated triplets, triplets)} of a mixture batch's chunk samples (empty
+    when it has none): the training side of the gated share every eval run reports."""
+    chunk = batch.get("chunk")
+    if chunk is None or "mask_gated" not in chunk:
+        return {}
+    gated = chunk["mask_gated"]
+    return {"mask_gated_share": (float(gated.sum()), float(gated.numel()))}
 
 
 class MixtureSamples(Dataset):
@@ -451,6 +466,42 @@ def load_init_cdit(cfg: Config, expect=None):
     return model
 
 
+def load_init_acdit(cfg: Config, expect, **switches):
+    """The AC-DiT that `recipe.init` names when it is a from_pretrained folder of an AC-DiT (else
+    None): its weights in an AC-DiT built with this config's switches. Only the switches may differ
+    (use_mask / use_future / use_chunk_attn change no parameter; a continuation with masks on is
+    the use); the architecture (CDiT config, chunk size, concat_future) must match, else a
+    CheckpointError names what differs."""
+    from dataclasses import replace
+
+    from drnwm.models import from_pretrained
+    from drnwm.models.acdit import ACDiT
+
+    path = Path(cfg.recipe.init)
+    if not (path.is_dir() and (path / "config.json").is_file()):
+        return None
+    try:
+        arch = json.loads((path / "config.json").read_text()).get("arch")
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+        return None  # from_pretrained in load_init_cdit reports it
+    if arch != "ACDiT":
+        return None
+    old, _ = from_pretrained(path)
+    got = {k: v for k, v in old.ac_cfg.cdit.to_dict().items() if k != "grad_checkpointing"}
+    want = {k: v for k, v in expect.to_dict().items() if k != "grad_checkpointing"}
+    diff = {k: (got.get(k), want.get(k)) for k in want if got.get(k) != want.get(k)}
+    for k in ("chunk_size", "concat_future"):
+        if getattr(old.ac_cfg, k) != switches[k]:
+            diff[k] = (getattr(old.ac_cfg, k), switches[k])
+    if diff:
+        raise CheckpointError(f"recipe.init {path}: its AC-DiT differs from the configured one (checkpoint, config): "
+                              f"{diff}")
+    model = ACDiT(replace(old.ac_cfg, use_future=switches["use_future"], use_mask=switches["use_mask"],
+                          use_chunk_attn=switches["use_chunk_attn"]))
+    model.load_state_dict(old.state_dict())
+    return model
+
+
 def build_acdit(cfg: Config, device) -> Recipe:
     from drnwm.data.samples import AnchorSamples, ChunkSamples
     from drnwm.models.acdit import ACDiT
@@ -464,10 +515,14 @@ def build_acdit(cfg: Config, device) -> Recipe:
     _need_samples(anchors, cfg)
     _need_samples(chunks, cfg)
     mcfg = cdit_config_for(cfg, tok, ds.image_size)
-    cdit = load_init_cdit(cfg, expect=mcfg)
-    model = ACDiT.from_cdit(cdit, chunk_size=r.chunk_size, use_future=m.use_future, use_mask=m.use_mask,
-                            use_chunk_attn=m.use_chunk_attn, init_new_from_pretrained=m.init_new_from_pretrained,
-                            concat_future=m.concat_future)
+    switches = dict(chunk_size=r.chunk_size, use_future=m.use_future, use_mask=m.use_mask,
+                    use_chunk_attn=m.use_chunk_attn, init_new_from_pretrained=m.init_new_from_pretrained,
+                    concat_future=m.concat_future)
+    init_acdit = load_init_acdit(cfg, expect=mcfg, **switches)
+    if init_acdit is not None:  # continue an AC-DiT (e.g. with its masks switched on)
+        model = init_acdit
+    else:
+        model = ACDiT.from_cdit(load_init_cdit(cfg, expect=mcfg), **switches)
     if cfg.train.grad_checkpointing:
         from dataclasses import replace
 
@@ -499,7 +554,7 @@ def build_acdit(cfg: Config, device) -> Recipe:
                                     smooth=(cfg.masks.alpha, cfg.masks.tau_temp))
         diag = AnchorProbe(held_out, cfg.train.diag_samples, diffusion, step._chunk_inputs, device=device)
     return Recipe(model, step, samples, collate_mixture, step.preview, meta, find_unused_parameters=True,
-                  diagnostics=diag)
+                  diagnostics=diag, batch_stats=mask_gating_stats if use_mask else None)
 
 
 def mask_config_for(cfg: Config, image_size: int, grid: int):

@@ -345,6 +345,7 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, 
     bar = tqdm(total=tc.steps, initial=step, disable=not env.main, dynamic_ncols=True, desc=cfg.recipe.name)
     last_diag, stopped = None, False
     t_last, n_last = time.perf_counter(), 0
+    stat_sums: dict[str, tuple[float, float]] = {}  # recipe.batch_stats over the log interval (this rank)
     model.train()
     while step < tc.steps:
         loss_sum = torch.zeros((), device=env.device)
@@ -352,6 +353,10 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, 
         for micro_step in range(tc.grad_accum):
             batch = to_device(next(batches), env.device)
             step_trajs += _batch_trajs(batch)
+            if recipe.batch_stats is not None:
+                for k, (num, den) in recipe.batch_stats(batch).items():
+                    prev = stat_sums.get(k, (0.0, 0.0))
+                    stat_sums[k] = (prev[0] + num, prev[1] + den)
             sync = micro_step == tc.grad_accum - 1 or not env.ddp
             with (nullcontext() if sync else net.no_sync()), autocast():
                 loss = net(batch) / tc.grad_accum
@@ -384,14 +389,17 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, 
                 sps = n_last / max(dt, 1e-9)
                 lr = sched.get_last_lr()[0]
                 bar.set_postfix(loss=f"{mean_loss:.4f}", samples_s=f"{sps:.1f}")
+                stats = {k: num / den for k, (num, den) in stat_sums.items() if den > 0}
                 _append_metrics(out_dir, {"step": step, "loss": mean_loss, "lr": lr,
-                                          "grad_norm": float(grad_norm), "samples_per_s": sps})
+                                          "grad_norm": float(grad_norm), "samples_per_s": sps, **stats})
                 if writer is not None:
                     writer.add_scalar("train/loss", mean_loss, step)
                     writer.add_scalar("train/lr", lr, step)
                     writer.add_scalar("train/grad_norm", float(grad_norm), step)
                     writer.add_scalar("train/samples_per_s", sps, step)
-                t_last, n_last = time.perf_counter(), 0
+                    for k, v in stats.items():
+                        writer.add_scalar(f"train/{k}", v, step)
+                t_last, n_last, stat_sums = time.perf_counter(), 0, {}
             if tc.diag_every and recipe.diagnostics is not None and (step % tc.diag_every == 0 or step == tc.steps):
                 # the EMA (what is exported) and the raw weights (the EMA lags by ~1 / (1 - decay)
                 # steps, so early on only the raw weights show what is being learnt)
