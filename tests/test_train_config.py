@@ -114,3 +114,35 @@ def test_old_key_masks_threshold_loads_as_tau_temp(tmp_path):
         config_from_dict({"masks": {"threshold": 0.7, "tau_temp": 0.5}})
     with pytest.raises(ConfigError, match="masks.tau_temp must be in"):
         load_config(None, ["masks.threshold=1.5"])
+
+
+def test_model_and_mask_sections_are_the_models_and_masks_own_fields():
+    """One owner per field: every CDiTConfig / ACDiTConfig / MaskConfig field the run does not fix
+    itself is a key of the `model` / `masks` section and reaches the object built from it (set to a
+    non-default value here, it comes out unchanged); a value MaskConfig refuses is a ConfigError
+    naming the section before any work starts."""
+    import dataclasses
+
+    from drnwm.masks.epipolar import MaskConfig
+    from drnwm.models.acdit import ACDiTConfig
+    from drnwm.models.cdit import CDiTConfig
+    from drnwm.tokenizers.pixel import PixelTokenizer
+    from drnwm.train.config import CDIT_RUN_FIELDS, MASK_RUN_FIELDS
+    from drnwm.train.recipes import cdit_config_for, mask_config_for
+
+    cdit_keys = {f.name for f in dataclasses.fields(CDiTConfig)} - set(CDIT_RUN_FIELDS)
+    acdit_keys = {f.name for f in dataclasses.fields(ACDiTConfig)} - {"cdit", "chunk_size"}
+    mask_keys = {f.name for f in dataclasses.fields(MaskConfig)} - set(MASK_RUN_FIELDS)
+    cfg = Config()
+    assert cdit_keys | acdit_keys <= set(vars(cfg.model)) and mask_keys <= set(vars(cfg.masks))
+    over = ["model.arch=CDiT-micro", "model.mlp_ratio=2.0", "model.action_scale=7.0", "model.rel_t_scale=3.0",
+            "model.concat_context=true", "diffusion.prediction=x0", "masks.min_angle_deg=9.0",
+            "masks.ransac_threshold=2.5", "masks.max_homography_ratio=null", "masks.tau_temp=0.3"]
+    cfg = load_config(None, over)
+    mc = cdit_config_for(cfg, PixelTokenizer(space_to_depth=2), 16)
+    assert (mc.mlp_ratio, mc.action_scale, mc.rel_t_scale, mc.concat_context, mc.learn_sigma) == (2.0, 7.0, 3.0, True, False)
+    mk = mask_config_for(cfg, 16, 4)
+    assert (mk.min_angle_deg, mk.ransac_threshold, mk.max_homography_ratio, mk.tau_temp) == (9.0, 2.5, None, 0.3)
+    assert (mk.image_size, mk.grid) == ((16, 16), (4, 4))
+    with pytest.raises(ConfigError, match="masks: .*max_homography_ratio"):
+        load_config(None, ["masks.max_homography_ratio=1.5"])

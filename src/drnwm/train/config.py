@@ -21,6 +21,9 @@ from typing import Any
 import yaml
 
 from drnwm.errors import ConfigError
+from drnwm.masks.epipolar import MaskConfig
+from drnwm.models.acdit import ACDiTConfig
+from drnwm.models.cdit import CDiTConfig
 from drnwm.utils.config import check_fields
 
 RECIPES = ("cdit", "acdit")
@@ -39,30 +42,43 @@ class DataConfig:
     diag_split: str = "test"          # split of the held-out samples for train.diag_every
 
 
-@dataclass
-class ModelConfig:
-    arch: str = "CDiT-XL/2"           # a preset of drnwm.models.CDIT_CONFIGS
-    # Any of these replace the preset's value (None = keep the preset's).
-    depth: int | None = None
-    hidden_size: int | None = None
-    num_heads: int | None = None
-    patch_size: int | None = None
-    # AC-DiT ablation switches (acdit recipe only).
-    use_future: bool = True
-    use_mask: bool = True
-    use_chunk_attn: bool = True
-    # acdit: start the new modules from the CDiT's (FA from the past cross-attention, the inverse
-    # embedders from the forward ones) instead of from scratch (the paper's choice: False).
-    init_new_from_pretrained: bool = False
-    # Deviation from CDiT (docs/models.md): add the last context frame's patch embedding to the
-    # noisy target tokens (conditioning by concatenation, as DIAMOND / GameNGen).
-    concat_context: bool = False
-    # acdit, deviation (docs/models.md): add the future anchor's patch embedding (zero-initialised
-    # embedder) to the noisy chunk tokens as well.
-    concat_future: bool = False
-    rel_t_scale: float = 128.0        # rel_t = offset in frames / rel_t_scale (NWM: 128)
-    action_scale: float = 1.0         # actions x this before their sinusoidal features (NWM: 1)
-    learn_sigma: bool | None = None   # None: True for eps prediction (NWM), False for x0 / v
+def _section(name: str, owners, *, own=(), skip=(), unset=(), doc: str = ""):
+    """A config section (a dataclass) made of the fields of the `owners` dataclasses, with their
+    names, types and defaults (one owner per field: the model's / the masks' own config), after the
+    section's `own` fields ((name, type, default) triples). Fields in `skip` come from elsewhere in
+    the run (the data, the tokenizer, another section); fields in `unset` default to None there
+    ("the preset's value" / "derived")."""
+    fields, seen = [(n, tp, field(default=d)) for n, tp, d in own], {n for n, _, _ in own}
+    for owner in owners:
+        hints = typing.get_type_hints(owner)
+        for f in dataclasses.fields(owner):
+            if f.name in skip or f.name in seen:
+                continue
+            seen.add(f.name)
+            if f.name in unset:
+                fields.append((f.name, hints[f.name] | None, field(default=None)))
+            else:
+                fields.append((f.name, hints[f.name], field(default=f.default)))
+    cls = dataclasses.make_dataclass(name, fields)
+    cls.__module__, cls.__doc__ = __name__, doc
+    return cls
+
+
+# model: the arch preset, then CDiTConfig's fields (depth, hidden_size, num_heads, patch_size,
+# mlp_ratio: None = the preset's; learn_sigma: None = True for eps prediction (NWM), False for x0 /
+# v; concat_context, rel_t_scale, action_scale as in CDiTConfig, where they are documented), then
+# ACDiTConfig's switches (use_future / use_mask / use_chunk_attn: the ablations;
+# init_new_from_pretrained; concat_future: acdit recipe only). The latent size and channels come
+# from the tokenizer, context_size from data.context_size, grad_checkpointing from
+# train.grad_checkpointing, chunk_size from recipe.chunk_size.
+CDIT_PRESET_FIELDS = ("depth", "hidden_size", "num_heads", "patch_size", "mlp_ratio")
+CDIT_RUN_FIELDS = ("input_size", "in_channels", "context_size", "grad_checkpointing")
+ACDIT_SWITCHES = ("use_future", "use_mask", "use_chunk_attn", "init_new_from_pretrained", "concat_future")
+ModelConfig = _section(
+    "ModelConfig", (CDiTConfig, ACDiTConfig), own=[("arch", str, "CDiT-XL/2")],
+    skip=CDIT_RUN_FIELDS + ("cdit", "chunk_size"), unset=CDIT_PRESET_FIELDS + ("learn_sigma",),
+    doc="The `model` section: a preset of drnwm.models.CDIT_CONFIGS, overrides of CDiTConfig's fields, "
+        "and ACDiTConfig's switches (acdit recipe).")
 
 
 @dataclass
@@ -114,18 +130,14 @@ class TrainConfig:
     tensorboard: bool = True
 
 
-@dataclass
-class MaskSection:
-    source: str = "poses"             # poses (computed on the fly) | cache (read mask_cache) | none
-    cache: str | None = None          # folder of a mask cache (source = cache)
-    variant: str = "point"            # point | line
-    alpha: float = 0.6                # temporal smoothing: EMA weight (paper: alpha)
-    tau_temp: float = 0.5             # ... then threshold (paper: tau_temp; old key: masks.threshold)
-    n_min: int = 16
-    n_sat: int = 64
-    tau_rel: float = 0.1
-    matcher: str = "sift"             # sift | klt: correspondences for the poses source (docs/masks.md)
-    match_upscale: float = 1.0        # the matcher works on frames enlarged this much (64 px: klt at 4)
+# masks: where the masks come from (source: poses = computed on the fly, cache = read masks.cache,
+# none), then MaskConfig's fields (the paper's n_min, n_sat, tau_rel, alpha, tau_temp, variant; the
+# matcher and match_upscale; RANSAC settings), documented there. The frame size and token grid come
+# from the data and the model, the seed from train.seed (mask_config_for).
+MASK_RUN_FIELDS = ("image_size", "grid", "seed")
+MaskSection = _section(
+    "MaskSection", (MaskConfig,), own=[("source", str, "poses"), ("cache", str | None, None)], skip=MASK_RUN_FIELDS,
+    doc="The `masks` section: source and cache, then drnwm.masks.epipolar.MaskConfig's fields.")
 
 
 @dataclass
@@ -379,9 +391,14 @@ def check_values(cfg: Config) -> None:
     _need(0.0 <= m.tau_rel <= 1.0, f"masks.tau_rel must be in [0, 1], got {m.tau_rel}")
     _need(m.matcher in ("sift", "klt"), f"masks.matcher must be sift or klt, got {m.matcher!r}")
     _need(1.0 <= m.match_upscale <= 16.0, f"masks.match_upscale must be in [1, 16], got {m.match_upscale}")
+    try:  # MaskConfig's own checks (the fields are its fields), before any work starts
+        MaskConfig(**{f.name: getattr(m, f.name) for f in dataclasses.fields(MaskConfig) if f.name not in MASK_RUN_FIELDS})
+    except ConfigError as e:
+        raise ConfigError(f"masks: {e}") from None
     for k in ("depth", "hidden_size", "num_heads", "patch_size"):
         v = getattr(cfg.model, k)
         _need(v is None or v >= 1, f"model.{k} must be >= 1, got {v}")
+    _need(cfg.model.mlp_ratio is None or cfg.model.mlp_ratio > 0, f"model.mlp_ratio must be > 0, got {cfg.model.mlp_ratio}")
 
 
 def validate_paths(cfg: Config) -> None:

@@ -18,6 +18,7 @@ Noise and timesteps of sample b come from (train.seed, sample_key[b]) (sampler.p
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +30,7 @@ import torch.nn as nn
 from torch.utils.data import Dataset, default_collate
 
 from drnwm.errors import CheckpointError, ConfigError
-from drnwm.train.config import Config
+from drnwm.train.config import ACDIT_SWITCHES, CDIT_PRESET_FIELDS, CDIT_RUN_FIELDS, MASK_RUN_FIELDS, Config
 from drnwm.train.sampler import per_sample_randint, per_sample_randn
 
 _SALT_T, _SALT_NOISE, _SALT_VAE, _SALT_KIND = 1, 2, 3, 4
@@ -117,19 +118,20 @@ def _world_settings(root: Path) -> dict | None:
 
 
 def cdit_config_for(cfg: Config, tokenizer, image_size: int):
-    from drnwm.models.cdit import cdit_config
+    from drnwm.models.cdit import CDiTConfig, cdit_config
 
     C, h, w = tokenizer.latent_shape(image_size)
     if h != w:
         raise ConfigError(f"the tokenizer gives a non-square latent {C}x{h}x{w}")
     m = cfg.model
-    over = {k: getattr(m, k) for k in ("depth", "hidden_size", "num_heads", "patch_size") if getattr(m, k) is not None}
+    over = {k: getattr(m, k) for k in CDIT_PRESET_FIELDS if getattr(m, k) is not None}
     learn_sigma = m.learn_sigma if m.learn_sigma is not None else cfg.diffusion.prediction == "eps"
     if learn_sigma and cfg.diffusion.prediction != "eps":
         raise ConfigError(f"model.learn_sigma needs diffusion.prediction=eps (got {cfg.diffusion.prediction!r})")
+    passed = {f.name: getattr(m, f.name) for f in dataclasses.fields(CDiTConfig)
+              if f.name not in CDIT_PRESET_FIELDS + CDIT_RUN_FIELDS + ("learn_sigma",)}
     return cdit_config(m.arch, input_size=h, in_channels=C, context_size=cfg.data.context_size,
-                       grad_checkpointing=cfg.train.grad_checkpointing, concat_context=m.concat_context,
-                       rel_t_scale=m.rel_t_scale, action_scale=m.action_scale, learn_sigma=learn_sigma, **over)
+                       grad_checkpointing=cfg.train.grad_checkpointing, learn_sigma=learn_sigma, **passed, **over)
 
 
 def build_diffusion(cfg: Config):
@@ -515,9 +517,7 @@ def build_acdit(cfg: Config, device) -> Recipe:
     _need_samples(anchors, cfg)
     _need_samples(chunks, cfg)
     mcfg = cdit_config_for(cfg, tok, ds.image_size)
-    switches = dict(chunk_size=r.chunk_size, use_future=m.use_future, use_mask=m.use_mask,
-                    use_chunk_attn=m.use_chunk_attn, init_new_from_pretrained=m.init_new_from_pretrained,
-                    concat_future=m.concat_future)
+    switches = dict(chunk_size=r.chunk_size, **{k: getattr(m, k) for k in ACDIT_SWITCHES})
     init_acdit = load_init_acdit(cfg, expect=mcfg, **switches)
     if init_acdit is not None:  # continue an AC-DiT (e.g. with its masks switched on)
         model = init_acdit
@@ -560,10 +560,9 @@ def build_acdit(cfg: Config, device) -> Recipe:
 def mask_config_for(cfg: Config, image_size: int, grid: int):
     from drnwm.masks.epipolar import MaskConfig
 
-    mk = cfg.masks
-    return MaskConfig(image_size=(image_size, image_size), grid=(grid, grid), n_min=mk.n_min, n_sat=mk.n_sat,
-                      tau_rel=mk.tau_rel, alpha=mk.alpha, tau_temp=mk.tau_temp, variant=mk.variant,
-                      seed=cfg.train.seed, matcher=mk.matcher, match_upscale=float(mk.match_upscale))
+    fields = {f.name: getattr(cfg.masks, f.name) for f in dataclasses.fields(MaskConfig)
+              if f.name not in MASK_RUN_FIELDS}
+    return MaskConfig(image_size=(image_size, image_size), grid=(grid, grid), seed=cfg.train.seed, **fields)
 
 
 def open_mask_cache(cfg: Config):
