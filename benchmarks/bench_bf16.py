@@ -28,7 +28,7 @@ def _ms(fn, repeats: int) -> float:
 
 
 def run(quick: bool = False) -> list[dict]:
-    from drnwm.inference import FastModel
+    from drnwm.fastpath import FastModel
     from drnwm.models import from_pretrained
     from drnwm.utils.hardware import cpu_has_native_bf16
 

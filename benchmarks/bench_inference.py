@@ -1,6 +1,6 @@
 """Fast inference benchmark (CPU): the fp32 model vs the fast path (bf16 weights/activations, cached
 step-invariant work, prepared masks) in eager mode and compiled (torch.compile/inductor with frozen
-weights and the compile-only kernels of `drnwm.inference.kernels`) on
+weights and the compile-only kernels of `drnwm.fastpath.kernels`) on
 
 - NWM-equivalent CDiT-S/2 denoising steps (224 px -> 4x28x28 latents, 4 context frames), batch 1, 8;
 - an AC-DiT-S/2 chunk step (K = 3 targets, epipolar masks, every gate non-zero as in a trained
@@ -11,7 +11,7 @@ weights and the compile-only kernels of `drnwm.inference.kernels`) on
 - the agreement of fast-path and fp32 samples of that rollout from the same noise, synthetic-world
   context frames, PSNR after decoding on [-1, 1].
 
-GFLOP/s use `drnwm.inference.step_flops` (analytic, from the config; 2 FLOPs per MAC of every
+GFLOP/s use `drnwm.fastpath.step_flops` (analytic, from the config; 2 FLOPs per MAC of every
 matmul/conv plus attention QK^T and PV). The bf16 / fp32 peaks are 2048^3 matmuls timed in the same
 rounds as the model steps (each round runs every variant once, in turn; medians over the rounds), so a
 slower or faster moment of the machine moves both. Weights of the S/2 models are random (timing does
@@ -32,7 +32,7 @@ import time
 import torch
 
 from drnwm.diffusion import make_sampler
-from drnwm.inference import FastModel, FastSampler, step_flops
+from drnwm.fastpath import FastModel, FastSampler, step_flops
 from drnwm.models import ACDiT, CDiT, cdit_config
 
 
@@ -225,7 +225,7 @@ def run(quick: bool = False) -> list[dict]:
 
 
 def _world_frames(n: int, size: int):
-    from drnwm.world.scene import World, default_camera
+    from drnwm.synthetic.scene import World, default_camera
 
     world = World.from_seed(0)
     poses = world.sample_trajectory(n, rng=__import__("numpy").random.default_rng(0))

@@ -33,7 +33,7 @@ def _accuracy(quick: bool) -> list[dict]:
     from drnwm.geometry.epipolar import fundamental_from_se2, pixel_to_token
     from drnwm.masks import MaskConfig, build_triplet_masks, masks_from_correspondences
     from drnwm.matching import SiftMatcher
-    from drnwm.world import World, default_camera
+    from drnwm.synthetic import World, default_camera
 
     w = World.from_seed(0)
     cam = default_camera(224)
@@ -96,8 +96,8 @@ def run(quick: bool = False) -> list[dict]:
     from drnwm.masks import MaskConfig, build_triplet_masks
     from drnwm.masks.cache import MaskCache, build_cache
     from drnwm.matching import SiftMatcher
-    from drnwm.world import World, default_camera
-    from drnwm.world.dataset import generate_dataset
+    from drnwm.synthetic import World, default_camera
+    from drnwm.synthetic.dataset import generate_dataset
 
     world, cam = World.from_seed(0), default_camera(224)
     rng = np.random.default_rng(0)

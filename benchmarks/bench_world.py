@@ -20,7 +20,7 @@ import torch  # noqa: E402
 
 
 def run(quick: bool = False) -> list[dict]:
-    from drnwm.world import World, default_camera
+    from drnwm.synthetic import World, default_camera
 
     torch.set_num_threads(1)
     world = World.from_seed(0)

@@ -17,7 +17,7 @@ import torch
 
 from drnwm.data.gnm import GNMDataset
 from drnwm.eval.flow import _grey_u8, exact_flow, farneback_flow
-from drnwm.world import World
+from drnwm.synthetic import World
 
 
 def dis_flow(a, b, preset, scale):

@@ -3,7 +3,7 @@
     python scripts/mask_gating_probe.py [--size 64 --trajectories 3 --frames 40 --seed 0 --profile classic]
         [--matcher sift --upscale 1] [--geometry-scale 1] [--oracle] [--data DIR --max-trajectories N] [--json OUT]
 
-Renders a synthetic world (drnwm.world) into a temporary folder (or reads --data, a generated
+Renders a synthetic world (drnwm.synthetic) into a temporary folder (or reads --data, a generated
 dataset, taking the first --max-trajectories of each split), then for every chunk of every
 trajectory (p = last context frame c, goals c+1..c+3, future anchor f = c+4: the triplets of
 `drnwm.masks.cache.triplets`, i.e. of training with masks.source poses / cache) builds the masks
@@ -15,7 +15,7 @@ at the paper's thresholds (n_min 16, n_sat 64, tau_rel 0.1) on a 16 x 16 token g
   F from the poses (privileged 3-D information: an upper bound, never a paper-like row).
 
 Matching: --matcher (sift | klt) on the frames enlarged --upscale times (`matcher_for`), or, with
---geometry-scale S, on the same views rendered at S x the resolution (`drnwm.world.geometry`).
+--geometry-scale S, on the same views rendered at S x the resolution (`drnwm.synthetic.geometry`).
 Prints, per split and source: triplets, share not gated, share with a restricting mask (not gated
 and at least one valid intersection, so some row is not all True), the median p-f match count and
 the median valid intersections of the ungated triplets. docs/masks.md quotes its output.
@@ -110,8 +110,8 @@ def main() -> None:
     from drnwm.data.gnm import GNMDataset
     from drnwm.masks import MaskConfig, build_triplet_masks
     from drnwm.masks.chunk import chunk_masks, matcher_for, smooth_chunk
-    from drnwm.world import World, generate_dataset
-    from drnwm.world.geometry import GeometryFrames
+    from drnwm.synthetic import World, generate_dataset
+    from drnwm.synthetic.geometry import GeometryFrames
 
     torch.set_num_threads(1)
     t0 = time.time()

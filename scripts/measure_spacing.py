@@ -12,7 +12,7 @@ import argparse
 
 import numpy as np
 
-from drnwm.world import World
+from drnwm.synthetic import World
 
 
 def main() -> None:

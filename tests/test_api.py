@@ -13,7 +13,7 @@ import torch
 import drnwm
 
 README = Path(__file__).resolve().parents[1] / "README.md"
-pytest.importorskip("drnwm.world")
+pytest.importorskip("drnwm.synthetic")
 
 
 def test_readme_python_example_runs_as_written(tmp_path, monkeypatch, capsys):
@@ -40,7 +40,7 @@ def test_readme_python_example_runs_as_written(tmp_path, monkeypatch, capsys):
 def test_predict_accepts_arrays_pil_and_tensors_and_is_deterministic(tmp_path):
     from PIL import Image
 
-    from drnwm.world import generate_dataset
+    from drnwm.synthetic import generate_dataset
 
     generate_dataset(tmp_path / "d", trajectories=2, frames=12, size=8, seed=0, test_fraction=0.5, progress=False)
     oracle = drnwm.load("oracle", data=tmp_path / "d")

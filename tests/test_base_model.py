@@ -169,7 +169,7 @@ def test_concat_context_conditions_every_target_token_on_the_last_frame():
 
 
 def test_fast_path_matches_eager_with_concat_and_x0():
-    from drnwm.inference import FastModel
+    from drnwm.fastpath import FastModel
 
     torch.manual_seed(0)
     cfg = cdit_config("CDiT-micro", input_size=8, in_channels=3, concat_context=True, learn_sigma=False,
@@ -186,7 +186,7 @@ def test_fast_path_matches_eager_with_concat_and_x0():
 
 
 def test_arcs_profile_drives_smoothly_and_classic_is_unchanged():
-    from drnwm.world import World
+    from drnwm.synthetic import World
 
     world = World.from_seed(0)
     moving, dyaw = [], []
@@ -206,7 +206,7 @@ def test_arcs_profile_drives_smoothly_and_classic_is_unchanged():
 
 
 def test_generate_writes_the_profile_and_its_spacing(tmp_path):
-    from drnwm.world.dataset import PROFILE_SPACING, generate_dataset
+    from drnwm.synthetic.dataset import PROFILE_SPACING, generate_dataset
 
     generate_dataset(tmp_path / "w", trajectories=1, frames=6, size=16, profile="arcs", progress=False)
     meta = json.loads((tmp_path / "w" / "camera.json").read_text())
@@ -254,7 +254,7 @@ def test_a_trained_concat_model_uses_its_context_on_held_out_windows():
     (measured 1.46x; the same model without concatenation, cross-attention only: 1.03x, so this
     test fails for it), where a blind model has 1.00x."""
     from drnwm.train.diagnostics import ConditioningProbe
-    from drnwm.world import World, default_camera
+    from drnwm.synthetic import World, default_camera
 
     torch.manual_seed(0)
     world = World.from_seed(0)

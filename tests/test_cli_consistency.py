@@ -139,7 +139,7 @@ def test_readme_table_matches_the_cli():
 
 
 def test_oracle_and_copy_last_through_rollout(tmp_path):
-    world = pytest.importorskip("drnwm.world")
+    world = pytest.importorskip("drnwm.synthetic")
     root = tmp_path / "synth"
     world.generate_dataset(root, trajectories=2, frames=40, size=8, seed=0, test_fraction=0.5, progress=False)
     runner = CliRunner()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-world = pytest.importorskip("drnwm.world")
+world = pytest.importorskip("drnwm.synthetic")
 
 
 def test_gnm_round_trip_on_generated_world(tmp_path):

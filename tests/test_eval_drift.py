@@ -13,7 +13,7 @@ from drnwm.eval import drift
 @pytest.fixture(scope="module")
 def views():
     from drnwm.rollout.oracle import uint8_to_image
-    from drnwm.world import World, default_camera
+    from drnwm.synthetic import World, default_camera
 
     world = World.from_seed(0)
     cam = default_camera(64)

@@ -104,7 +104,7 @@ def flow_pairs(tmp_path_factory):
     motions (0.3 m forward, +-0.08 rad: a few px per frame, as in a 1 s step of a smooth profile)
     from the start poses of a tiny world's trajectories; rendered, so independent of the motion profile."""
     from drnwm.data.gnm import GNMDataset
-    from drnwm.world import World, generate_dataset
+    from drnwm.synthetic import World, generate_dataset
 
     root = tmp_path_factory.mktemp("flowworld") / "data"
     generate_dataset(root, trajectories=3, frames=12, size=64, seed=3, test_fraction=0.34, progress=False)
@@ -164,7 +164,7 @@ def test_flow_error_of_the_true_frame_is_clearly_below_copy_last(flow_pairs):
 
 @pytest.fixture(scope="module")
 def world_dir(tmp_path_factory):
-    from drnwm.world import generate_dataset
+    from drnwm.synthetic import generate_dataset
 
     root = tmp_path_factory.mktemp("pairedworld") / "data"
     generate_dataset(root, trajectories=4, frames=80, size=48, seed=0, test_fraction=0.67, progress=False)

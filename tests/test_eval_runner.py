@@ -13,7 +13,7 @@ from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
 
 @pytest.fixture(scope="module")
 def world_dir(tmp_path_factory):
-    from drnwm.world import generate_dataset
+    from drnwm.synthetic import generate_dataset
 
     root = tmp_path_factory.mktemp("evalworld") / "data"
     generate_dataset(root, trajectories=3, frames=72, size=48, seed=0, test_fraction=0.67, progress=False)
@@ -138,7 +138,7 @@ def test_generated_index_has_the_standard_size_not_the_first_runs(tmp_path):
     from drnwm.data.index import candidate_cases, get_protocol, trajectory_lengths
     from drnwm.data.splits import load_index
     from drnwm.eval.runner import ensure_index
-    from drnwm.world import generate_dataset
+    from drnwm.synthetic import generate_dataset
 
     root = tmp_path / "data"
     generate_dataset(root, trajectories=4, frames=90, size=16, seed=1, test_fraction=0.5, progress=False)
@@ -152,7 +152,7 @@ def test_fast_path_and_component_switches_reach_the_model(world_dir, tmp_path):
     """EvalConfig(fast=True): the world model samples through FastModel, and the Table 6 switches
     still reach it (FastModel keeps its own ac_cfg)."""
     from drnwm.eval.runner import load_world_model
-    from drnwm.inference import FastModel
+    from drnwm.fastpath import FastModel
     from drnwm.models import ACDiT, ACDiTConfig, cdit_config, save_pretrained
 
     cfg = cdit_config("CDiT-micro", input_size=48, in_channels=3, patch_size=4)

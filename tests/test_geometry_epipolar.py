@@ -56,7 +56,7 @@ def test_epipolar_constraint_from_poses_random_points():
 
 
 def test_epipolar_constraint_from_world_depth():
-    scene = pytest.importorskip("drnwm.world.scene")
+    scene = pytest.importorskip("drnwm.synthetic.scene")
     world, cam = scene.World.from_seed(0), scene.default_camera(224)
     p1, p2 = TURN[0], TURN[1]
     _, depth = world.render(p1.numpy(), cam, supersample=1)

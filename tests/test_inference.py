@@ -8,7 +8,7 @@ import torch
 import torch.nn as nn
 
 from drnwm.diffusion import make_sampler
-from drnwm.inference import FastModel, FastSampler, activation_bytes_per_sample, plan_batches, step_flops
+from drnwm.fastpath import FastModel, FastSampler, activation_bytes_per_sample, plan_batches, step_flops
 from drnwm.models import ACDiT, CDiT, cdit_config
 from rollout_cases import arc_case
 
@@ -266,7 +266,7 @@ def test_fast_path_warns_on_a_cpu_without_bf16_instructions(cdit, monkeypatch, n
     5-6x on an AVX2 EPYC): FastModel warns; with them, or in fp32, it does not."""
     import warnings
 
-    import drnwm.inference.fast as fast
+    import drnwm.fastpath.fast as fast
 
     monkeypatch.setattr(fast, "cpu_has_native_bf16", lambda: native)
     with warnings.catch_warnings(record=True) as caught:
@@ -275,3 +275,14 @@ def test_fast_path_warns_on_a_cpu_without_bf16_instructions(cdit, monkeypatch, n
         FastModel(cdit, dtype=torch.float32)
     slow = [w for w in caught if "no bf16 matrix instructions" in str(w.message)]
     assert fm.slow_bf16 is (not native) and len(slow) == (0 if native else 1)
+
+
+def test_old_inference_name_is_the_same_package():
+    """`drnwm.inference` (kept for old imports) and its submodules name drnwm.fastpath's objects."""
+    import drnwm.fastpath.kernels
+    import drnwm.inference.kernels
+    from drnwm.inference import FastModel as OldFastModel
+    from drnwm.inference.fast import FastModel as OldFastModel2
+
+    assert drnwm.inference.kernels is drnwm.fastpath.kernels
+    assert OldFastModel is FastModel and OldFastModel2 is FastModel

@@ -8,9 +8,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from drnwm.inference import FastModel, additive_mask
-from drnwm.inference.kernels import (FastChunkAttention, FastCrossAttention, attention_with_bias_key,
-                                    chunk_attention, gelu_tanh_exp, split_bias_mask)
+from drnwm.fastpath import FastModel, additive_mask
+from drnwm.fastpath.kernels import (FastChunkAttention, FastCrossAttention, attention_with_bias_key,
+                                   chunk_attention, gelu_tanh_exp, split_bias_mask)
 from drnwm.masks.attention import cross_attention_mask
 from drnwm.models import ACDiT, CDiT
 
@@ -136,7 +136,7 @@ def test_compiled_fast_path_agrees_with_fp32():
 
 def test_bias_key_fold_without_the_cpu_kernel(monkeypatch):
     """Devices without the CPU flash op (CUDA) take the concatenation path: same result."""
-    import drnwm.inference.kernels as kernels
+    import drnwm.fastpath.kernels as kernels
 
     monkeypatch.setattr(kernels, "_cpu_flash", None)
     q, k, v, kb, vb = _qkv(seed=2)

@@ -19,7 +19,7 @@ P = torch.tensor([[0.0, 0.0, 0.0], [0.45, 0.08, 0.18], [0.9, 0.3, 0.36]], dtype=
 
 @pytest.fixture(scope="module")
 def world():
-    scene = pytest.importorskip("drnwm.world.scene")
+    scene = pytest.importorskip("drnwm.synthetic.scene")
     return scene.World.from_seed(0), scene.default_camera(224)
 
 

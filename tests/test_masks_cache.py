@@ -17,7 +17,7 @@ from drnwm.masks.cache import MaskCache, build_cache, pack, triplets, unpack
 def write_dataset(root, n_traj=2, frames=9, size=224):
     """A tiny GNM-format dataset rendered from the synthetic world (written here so this test does
     not depend on the world's dataset writer)."""
-    scene = pytest.importorskip("drnwm.world.scene")
+    scene = pytest.importorskip("drnwm.synthetic.scene")
     world, cam = scene.World.from_seed(0), scene.default_camera(size)
     names = []
     for k in range(n_traj):

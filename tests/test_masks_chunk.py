@@ -18,7 +18,7 @@ SIZE, GRID = 64, 16
 @pytest.fixture(scope="module")
 def arcs(tmp_path_factory):
     from drnwm.data.gnm import GNMDataset
-    from drnwm.world import generate_dataset
+    from drnwm.synthetic import generate_dataset
 
     root = tmp_path_factory.mktemp("arcs") / "data"
     generate_dataset(root, trajectories=1, frames=24, size=SIZE, seed=0, test_fraction=0.0, progress=False,
@@ -100,7 +100,7 @@ def test_klt_matches_are_geometrically_right(arcs):
     from drnwm.geometry.camera import backproject, project_points
     from drnwm.geometry.epipolar import epipolar_distance, fundamental_from_se2
     from drnwm.matching import KLTMatcher, SiftMatcher
-    from drnwm.world import World
+    from drnwm.synthetic import World
 
     root, ds = arcs
     world, cam = World.load(root), ds.camera
@@ -144,7 +144,7 @@ def test_geometry_frames_render_the_dataset_view_at_scale(arcs):
     """GeometryFrames(scale 4) shows the same view as the dataset frame: box-downsampled to 64 px it
     is close to the stored frame, and its camera is the dataset camera resized."""
     from drnwm.matching import to_uint8_image
-    from drnwm.world.geometry import GeometryFrames
+    from drnwm.synthetic.geometry import GeometryFrames
 
     root, ds = arcs
     geo = GeometryFrames(root, 4)

@@ -35,7 +35,7 @@ def test_gate_stats_note_and_warning():
 
 @pytest.fixture(scope="module")
 def world64(tmp_path_factory):
-    from drnwm.world import generate_dataset
+    from drnwm.synthetic import generate_dataset
 
     root = tmp_path_factory.mktemp("gating") / "data"
     generate_dataset(root, trajectories=3, frames=72, size=64, seed=0, test_fraction=0.67, progress=False,

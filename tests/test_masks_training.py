@@ -17,7 +17,7 @@ ACDIT_CFG = REPO / "configs" / "synthetic-tiny-acdit.yaml"
 
 @pytest.fixture(scope="module")
 def arcs64(tmp_path_factory):
-    from drnwm.world import generate_dataset
+    from drnwm.synthetic import generate_dataset
 
     root = tmp_path_factory.mktemp("arcs64") / "data"
     generate_dataset(root, trajectories=2, frames=24, size=64, seed=0, test_fraction=0.0, progress=False,

@@ -20,7 +20,7 @@ from drnwm.matching import (
 
 @pytest.fixture(scope="module")
 def pair():
-    scene = pytest.importorskip("drnwm.world.scene")
+    scene = pytest.importorskip("drnwm.synthetic.scene")
     world, cam = scene.World.from_seed(0), scene.default_camera(224)
     a = world.render(np.array([0.0, 0.0, 0.0]), cam, supersample=1)[0]
     b = world.render(np.array([0.4, 0.1, 0.15]), cam, supersample=1)[0]
@@ -102,7 +102,7 @@ def test_loftr_wiring_random_weights(tmp_path, pair):
 def test_sift_upscale_finds_more_correct_matches_on_small_images():
     """64 px frames: detecting on a 4x enlarged image gives more matches, returned in the original
     pixel grid and consistent with the true epipolar geometry of the two poses."""
-    scene = pytest.importorskip("drnwm.world.scene")
+    scene = pytest.importorskip("drnwm.synthetic.scene")
     from drnwm.geometry.epipolar import epipolar_distance, fundamental_from_se2
 
     world, cam = scene.World.from_seed(0), scene.default_camera(64)

@@ -17,7 +17,7 @@ WRONG = torch.tensor([0.5, -0.25, -0.15], dtype=torch.float64)  # rendered from 
 
 @pytest.fixture(scope="module")
 def views():
-    scene = pytest.importorskip("drnwm.world.scene")
+    scene = pytest.importorskip("drnwm.synthetic.scene")
     world, cam = scene.World.from_seed(0), scene.default_camera(224)
     r = lambda p: world.render(p.numpy(), cam, supersample=1)[0]  # noqa: E731
     return cam, r(CTX), r(TARGET), r(WRONG)

@@ -17,7 +17,7 @@ STARTS = [10 * i for i in range(N_SAMPLES)]  # well-separated samples along one 
 
 @pytest.fixture(scope="module")
 def world_frames():
-    world_mod = pytest.importorskip("drnwm.world")
+    world_mod = pytest.importorskip("drnwm.synthetic")
     world = world_mod.World.from_seed(0)
     poses = world.sample_trajectory(4 + 10 * N_SAMPLES, np.random.default_rng(0))
     rgb, _ = world.render_many(poses, world_mod.default_camera(S))

@@ -10,7 +10,7 @@ import torch
 
 from drnwm import models
 from drnwm.diffusion import make_sampler
-from drnwm.inference import FastModel
+from drnwm.fastpath import FastModel
 from drnwm.rollout.model import ModelWorldModel
 from drnwm.rollout.rollout import rollout
 from drnwm.tokenizers import build_tokenizer

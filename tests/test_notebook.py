@@ -16,7 +16,7 @@ def test_interactive_notebook_runs_headless(tmp_path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
     pytest.importorskip("ipykernel")
-    pytest.importorskip("drnwm.world")
+    pytest.importorskip("drnwm.synthetic")
     monkeypatch.setenv("DRNWM_NOTEBOOK_STEPS", "2")  # the kernel inherits it: 2 sampler steps per frame
     monkeypatch.setenv("MPLBACKEND", "Agg")
     nb = nbformat.read(NOTEBOOK, as_version=4)

@@ -15,7 +15,7 @@ import torch
 
 from drnwm.models import CDiT, cdit_config, from_pretrained
 
-world = pytest.importorskip("drnwm.world")
+world = pytest.importorskip("drnwm.synthetic")
 
 SIZE = 16  # frames; the small VAE downsamples by 2 -> 4 x 8 x 8 latents, as SD-VAE's 224 -> 4 x 28 x 28
 NWM_KEYS = {"model", "ema", "opt", "args", "epoch", "train_steps"}

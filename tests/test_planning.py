@@ -39,7 +39,7 @@ def test_actions_to_poses_inverts_the_action_parametrisation():
 
 @pytest.fixture(scope="module")
 def world_setup():
-    world_mod = pytest.importorskip("drnwm.world")
+    world_mod = pytest.importorskip("drnwm.synthetic")
     from drnwm.rollout.oracle import OracleWorldModel
 
     world = world_mod.World.from_seed(0)

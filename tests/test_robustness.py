@@ -638,7 +638,7 @@ def test_dataset_without_splits_says_so(tmp_path):
 
 
 def test_rollout_cli_with_a_missing_split_exits_2(tmp_path, monkeypatch, capsys):
-    world = pytest.importorskip("drnwm.world")
+    world = pytest.importorskip("drnwm.synthetic")
     root = tmp_path / "synth"
     world.generate_dataset(root, trajectories=2, frames=24, size=8, seed=0, test_fraction=0.5, progress=False)
     code, err = _main(monkeypatch, capsys, "rollout", "--oracle", "--data", str(root), "--split", "nosuch",
@@ -678,7 +678,7 @@ def _assert_latents_match_frames(cache_dir: Path, root: Path) -> None:
 
 def test_regenerated_dataset_is_reencoded_not_reused(tmp_path, monkeypatch, capsys):
     """The issue's reproduction: world generate --seed 1; data encode; world generate --seed 2; data encode."""
-    pytest.importorskip("drnwm.world")
+    pytest.importorskip("drnwm.synthetic")
     d, lat = tmp_path / "D", tmp_path / "lat"
     gen = ["world", "generate", "--out", str(d), "--trajectories", "2", "--frames", "6", "--size", "16",
            "--no-progress", "--test-fraction", "0.5"]
@@ -1181,7 +1181,7 @@ def test_cli_errors_escape_control_characters(monkeypatch, capsys):
 
 
 def test_regenerating_a_synthetic_dataset_with_fewer_trajectories(tmp_path):
-    world = pytest.importorskip("drnwm.world")
+    world = pytest.importorskip("drnwm.synthetic")
     root = tmp_path / "synth"
     world.generate_dataset(root, trajectories=3, frames=6, size=8, seed=0, progress=False)
     (root / ".traj_0001.k1ll3d.tmp").mkdir()  # what a killed generate leaves
@@ -1289,7 +1289,7 @@ def test_broken_checkpoint_on_resume_is_a_clear_error(trained_run, tmp_path, cas
                                          (["--horizon", "0s"], "at least one frame"),
                                          (["--horizon", "8", "--mode", "ar", "--step", "100"], "longer than the horizon")])
 def test_rollout_options_that_generate_nothing_exit_2(tmp_path, monkeypatch, capsys, args, match):
-    world = pytest.importorskip("drnwm.world")
+    world = pytest.importorskip("drnwm.synthetic")
     root = tmp_path / "synth"
     world.generate_dataset(root, trajectories=2, frames=24, size=8, seed=0, test_fraction=0.5, progress=False)
     code, _, err = _main_out(monkeypatch, capsys, "rollout", "--oracle", "--data", str(root),
@@ -1299,7 +1299,7 @@ def test_rollout_options_that_generate_nothing_exit_2(tmp_path, monkeypatch, cap
 
 
 def test_checkpoint_and_dataset_image_size_mismatch_exits_2(tmp_path, monkeypatch, capsys):
-    world = pytest.importorskip("drnwm.world")
+    world = pytest.importorskip("drnwm.synthetic")
     ckpt = Path(__file__).parents[1] / "src" / "drnwm" / "assets" / "checkpoints" / "synthetic-base-cdit"  # 64 px
     if not (ckpt / "model.safetensors").is_file():
         pytest.skip("shipped checkpoint not present")

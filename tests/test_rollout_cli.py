@@ -6,7 +6,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-world = pytest.importorskip("drnwm.world")
+world = pytest.importorskip("drnwm.synthetic")
 
 from drnwm.cli import build_app  # noqa: E402
 

@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_anchor_use_script_runs(tmp_path, monkeypatch, capsys):
-    world = pytest.importorskip("drnwm.world")
+    world = pytest.importorskip("drnwm.synthetic")
     from drnwm.models import ACDiT, ACDiTConfig, CDiT, cdit_config, save_pretrained
 
     data = tmp_path / "world"

@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from drnwm.geometry.camera import backproject
-from drnwm.world import BOX, CYLINDER, GROUND, SKY, WALL, World, default_camera, generate_dataset, project
-from drnwm.world.trajectory import A_MAX, DT, MARGIN, ROBOT_RADIUS, V_MAX, W_MAX
+from drnwm.synthetic import BOX, CYLINDER, GROUND, SKY, WALL, World, default_camera, generate_dataset, project
+from drnwm.synthetic.trajectory import A_MAX, DT, MARGIN, ROBOT_RADIUS, V_MAX, W_MAX
 
 
 @pytest.fixture(scope="module")
@@ -156,3 +156,14 @@ def test_generate_dataset_layout_and_determinism(tmp_path):
     rgb, _ = w.render(pose, w.camera)
     jpg = np.asarray(Image.open(root / "traj_0000" / "2.jpg").convert("RGB")).astype(int)
     assert np.abs(jpg - rgb.astype(int)).mean() < 12
+
+
+def test_old_world_name_is_the_same_package():
+    """`drnwm.world` (kept for old imports) and its submodules name drnwm.synthetic's objects."""
+    import drnwm.synthetic.scene
+    import drnwm.world.scene
+    from drnwm.world import World as OldWorld
+    from drnwm.world.dataset import generate_dataset as old_generate
+
+    assert drnwm.world.scene is drnwm.synthetic.scene
+    assert OldWorld is World and old_generate is generate_dataset

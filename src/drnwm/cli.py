@@ -16,7 +16,7 @@ from drnwm.errors import DrnwmError
 
 # (group name or None for top-level commands, module exposing `register(app: typer.Typer)`)
 _REGISTRY: list[tuple[str | None, str, str]] = [
-    ("world", "drnwm.world.cli", "Synthetic 3-D world: generate datasets with exact geometry."),
+    ("world", "drnwm.synthetic.cli", "Synthetic 3-D world: generate datasets with exact geometry."),
     ("data", "drnwm.data.cli", "Datasets in the GNM format: check, encode latents, split, make-index, import raw "
                                "recordings."),
     ("data", "drnwm.data.ingest.cli", ""),

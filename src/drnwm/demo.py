@@ -75,7 +75,7 @@ def run_demo(out: str | Path, *, cases: int = 4, seeds=(0, 1), steps: int = 8, h
     """Run the demo into `out`; returns {"report": html path, "markdown": md path, "runs": [...], ...}."""
     from drnwm.eval.report import build_report, inference_ablation_table
     from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
-    from drnwm.world import generate_dataset
+    from drnwm.synthetic import generate_dataset
 
     t0 = time.perf_counter()
     out = Path(out)

@@ -8,7 +8,7 @@ the one validation of test index files (docs/architecture.md, "On-disk dataset l
     DIR/splits/<split>/{time,rollout,navigation_eval}.pkl   NWM test indices:
                                             [(trajectory, current_time, min_offset, max_offset)]
 
-Writers: the importers (`drnwm.data.ingest`), the synthetic world (`drnwm.world.dataset`) and the
+Writers: the importers (`drnwm.data.ingest`), the synthetic world (`drnwm.synthetic.dataset`) and the
 test fixture (`drnwm.data.testing`) write through `write_trajectory`, `write_camera_json`,
 `write_traj_names` and `write_index`. Readers: `GNMDataset`, `data check`, `data.index` read
 through `read_poses` (restricted unpickler + `parse_traj_data`), `read_traj_names`, `load_index`.

@@ -70,7 +70,7 @@ class EvalConfig:
     bootstrap: int = N_RESAMPLES  # resamples of the paired bootstrap CIs
     device: str = "cpu"
     max_batch: int | None = None
-    fast: bool = False     # bf16 fast inference path (drnwm.inference)
+    fast: bool = False     # bf16 fast inference path (drnwm.fastpath)
     compile: bool = False  # fast path + torch.compile
     vae_path: str | None = None  # local SD-VAE folder for an sd-vae checkpoint (overrides its config's path)
     # AC-DiT component switches at inference (Table 6); None = as trained.
@@ -194,7 +194,7 @@ class _GroundTruthGeometry:
         self.reason = "ground-truth geometry needs a synthetic-world dataset (world.json + camera)"
         if camera is not None and (root / "world.json").is_file():
             try:
-                from drnwm.world import World
+                from drnwm.synthetic import World
 
                 self.world = World.load(root)
                 self.reason = ""

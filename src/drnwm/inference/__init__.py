@@ -1,8 +1,11 @@
-"""Fast inference for CDiT / AC-DiT: bf16, step-invariant caching, batched memory-aware sampling."""
+"""Kept for old imports: the bf16 / torch.compile fast path lives in `drnwm.fastpath` (inference
+proper is `drnwm.rollout`). `drnwm.inference.<submodule>` names the same module objects."""
 
-from drnwm.inference.batching import FastSampler, activation_bytes_per_sample, available_memory_bytes, plan_batches
-from drnwm.inference.fast import FastModel, additive_mask, cast_for_inference
-from drnwm.inference.flops import step_flops
+import sys
 
-__all__ = ["FastModel", "FastSampler", "activation_bytes_per_sample", "additive_mask", "available_memory_bytes",
-           "cast_for_inference", "plan_batches", "step_flops"]
+from drnwm.fastpath import *  # noqa: F401,F403
+from drnwm.fastpath import __all__, batching, fast, flops, kernels  # noqa: F401
+
+# `import drnwm.inference.fast` / `from drnwm.inference.kernels import ...` find these, not second copies.
+for _module in (batching, fast, flops, kernels):
+    sys.modules[f"{__name__}.{_module.__name__.rsplit('.', 1)[1]}"] = _module

@@ -172,7 +172,7 @@ def sdpa_mask(mask: torch.Tensor) -> torch.Tensor:
     """Attention mask for SDPA, per head broadcast.
 
     mask: (B, Lq, Lk) bool (True = may attend; all-False rows are opened, no NaN), or an additive
-    float mask already prepared once per sample (0 / -inf, `drnwm.inference.additive_mask`), of
+    float mask already prepared once per sample (0 / -inf, `drnwm.fastpath.additive_mask`), of
     shape (B, Lq, Lk) or (B, 1, Lq, Lk), used as is -> (B, 1, Lq, Lk).
     """
     if mask.dtype == torch.bool:

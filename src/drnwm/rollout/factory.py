@@ -41,7 +41,7 @@ MODE_HELP = ("ar (NWM's autoregressive rollout; the default everywhere because e
              "the anchors)")
 CHUNK_CONTEXT_HELP = ("anchor mode: rolling (the paper: a chunk's past context is the frames ending at the previous "
                       "anchor; one call per chunk) | anchors (observations + earlier anchors; all chunks in one call)")
-FAST_HELP = ("bf16 fast inference path (drnwm.inference; 2-3x faster CDiT-S/2 steps on CPUs with bf16 units, "
+FAST_HELP = ("bf16 fast inference path (drnwm.fastpath; 2-3x faster CDiT-S/2 steps on CPUs with bf16 units, "
              "several times SLOWER on CPUs without them: a warning says so)")
 COMPILE_HELP = "fast path + torch.compile (first call compiles for ~20-60 s; pays off on long runs)"
 VAE_HELP = ("local SD-VAE folder (diffusers AutoencoderKL: config.json + weights) for a checkpoint whose "

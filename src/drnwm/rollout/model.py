@@ -53,8 +53,8 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
         self.notes: list[str] = []
         self.is_acdit = isinstance(model, ACDiT)
         self.rel_t_scale = float(getattr(getattr(model, "cfg", None), "rel_t_scale", REL_T_SCALE))
-        if fast or compile:  # opt-in fast path (drnwm.inference): bf16, step-invariant work cached
-            from drnwm.inference import FastModel
+        if fast or compile:  # opt-in fast path (drnwm.fastpath): bf16, step-invariant work cached
+            from drnwm.fastpath import FastModel
 
             self.model = FastModel(self.model, compile=compile)
             self.notes.append("fast inference path: bf16" + (" + torch.compile" if compile else ""))

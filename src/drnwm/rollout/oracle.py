@@ -53,9 +53,9 @@ class OracleWorldModel(InteractiveMixin, WorldModel):
     def from_dir(cls, root: str | os.PathLike, image_size: int | None = None) -> "OracleWorldModel":
         """A synthetic-world dataset folder (world.json + camera.json)."""
         try:
-            from drnwm.world import World
+            from drnwm.synthetic import World
         except ImportError as e:
-            raise ConfigError("the oracle needs drnwm.world (not installed in this checkout)") from e
+            raise ConfigError("the oracle needs drnwm.synthetic (not installed in this checkout)") from e
         from drnwm.data.config import DatasetConfig
 
         cfg = DatasetConfig.from_dir(root)

@@ -1,17 +1,11 @@
-"""Synthetic 3-D world with exact geometry: scene, renderer, trajectories, dataset writer.
+"""Kept for old imports: the synthetic scene renderer lives in `drnwm.synthetic` (renamed so it does
+not read as "world model"). `drnwm.world.<submodule>` names the same module objects."""
 
-    from drnwm.world import World, default_camera, project, generate_dataset
-    world = World.from_seed(0)
-    cam = default_camera(224)
-    rgb, depth = world.render(pose, cam)            # uint8 (H, W, 3), float32 (H, W) camera z
-    poses = world.sample_trajectory(80, rng)        # float64 (T, 3) at 4 Hz
-    uv, z = project(points_world, pose, cam)        # = drnwm.geometry.camera.project_points
-"""
+import sys
 
-from drnwm.geometry.camera import project_points as project
-from drnwm.world.dataset import METRIC_WAYPOINT_SPACING, generate_dataset
-from drnwm.world.scene import BOX, CYLINDER, GROUND, SKY, WALL, Hits, World, WorldParams, default_camera
-from drnwm.world.trajectory import sample_trajectory
+from drnwm.synthetic import *  # noqa: F401,F403
+from drnwm.synthetic import __all__, cli, dataset, geometry, scene, textures, trajectory  # noqa: F401
 
-__all__ = ["World", "WorldParams", "Hits", "default_camera", "project", "generate_dataset", "sample_trajectory",
-           "METRIC_WAYPOINT_SPACING", "SKY", "GROUND", "WALL", "BOX", "CYLINDER"]
+# `import drnwm.world.scene` / `from drnwm.world.dataset import ...` find these, not second copies.
+for _module in (cli, dataset, geometry, scene, textures, trajectory):
+    sys.modules[f"{__name__}.{_module.__name__.rsplit('.', 1)[1]}"] = _module

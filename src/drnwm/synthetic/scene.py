@@ -26,8 +26,8 @@ import torch
 
 from drnwm.errors import DataError
 from drnwm.geometry.camera import Camera, camera_to_world
+from drnwm.synthetic import textures as tx
 from drnwm.utils.config import check_fields
-from drnwm.world import textures as tx
 
 # Surface kinds stored in Hits.kind.
 SKY, GROUND, WALL, BOX, CYLINDER = 0, 1, 2, 3, 4
@@ -415,6 +415,6 @@ class World:
 
     def sample_trajectory(self, n_frames: int = 80, rng: np.random.Generator | None = None, **kw) -> np.ndarray:
         """A smooth collision-free trajectory at 4 Hz: float64 (n_frames, 3). See trajectory.py."""
-        from drnwm.world.trajectory import sample_trajectory
+        from drnwm.synthetic.trajectory import sample_trajectory
 
         return sample_trajectory(self, n_frames, rng if rng is not None else np.random.default_rng(0), **kw)

@@ -38,7 +38,7 @@ import warnings
 import torch
 import torch.nn as nn
 
-from drnwm.inference.kernels import install_fast_kernels, split_bias_mask
+from drnwm.fastpath.kernels import install_fast_kernels, split_bias_mask
 from drnwm.models.attention_masks import ensure_nonempty_rows
 from drnwm.utils.hardware import cpu_has_native_bf16, slow_bf16_warning
 
@@ -96,7 +96,7 @@ class FastModel:
             weights let inductor pre-pack them for oneDNN matmuls with the bias fused in);
             falls back to eager with a warning when compilation fails or is unavailable.
         skip_zero_gates: skip AC-DiT branches whose gate is exactly zero (exact: they add 0).
-        fast_kernels: use `drnwm.inference.kernels` (TA without SDPA; when compiled also the bias key
+        fast_kernels: use `drnwm.fastpath.kernels` (TA without SDPA; when compiled also the bias key
             folded in by log-sum-exp and the exp-form GELU); False keeps the model's own code.
         compiled_kernels: force the compile-only kernels on or off (default: on when compiling,
             where their elementwise work fuses; in eager the separate passes cost more than they save).

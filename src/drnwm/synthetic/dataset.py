@@ -21,9 +21,9 @@ from tqdm import tqdm
 
 from drnwm.data import layout
 from drnwm.errors import DataError
+from drnwm.synthetic.scene import World, default_camera
+from drnwm.synthetic.trajectory import DT
 from drnwm.utils.io import atomic_write_json
-from drnwm.world.scene import World, default_camera
-from drnwm.world.trajectory import DT
 
 FPS = 4
 JPEG_QUALITY = 95

@@ -15,7 +15,7 @@ import torch
 from tqdm.auto import tqdm
 
 from drnwm.diffusion.samplers import Sampler, make_sampler
-from drnwm.inference.fast import FastModel
+from drnwm.fastpath.fast import FastModel
 from drnwm.models.cdit import CDiTConfig
 
 

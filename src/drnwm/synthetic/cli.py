@@ -22,7 +22,7 @@ def register(app: typer.Typer) -> None:
         progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
     ) -> None:
         """Render a synthetic-world dataset: <traj>/{i}.jpg, traj_data.pkl, camera.json, world.json, splits."""
-        from drnwm.world.dataset import generate_dataset
+        from drnwm.synthetic.dataset import generate_dataset
 
         s = generate_dataset(out, trajectories, frames, size, seed, test_fraction=test_fraction,
                              world_seed=world_seed, progress=progress, profile=profile)

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from drnwm.errors import ConfigError, DataError
-from drnwm.world.scene import World
+from drnwm.synthetic.scene import World
 
 
 class GeometryFrames:
