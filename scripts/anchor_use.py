@@ -19,12 +19,12 @@ import argparse
 import torch
 
 from drnwm.data.gnm import GNMDataset
-from drnwm.data.samples import ChunkSamples
+from drnwm.data.samples import ChunkSamples, collate_dicts
 from drnwm.diffusion import GaussianDiffusion
 from drnwm.masks.epipolar import MaskConfig
 from drnwm.models import from_pretrained
 from drnwm.rollout.model import checkpoint_tokenizer
-from drnwm.train.recipes import MaskedChunks, collate_dicts
+from drnwm.train.recipes import MaskedChunks
 
 
 def main() -> None:

@@ -19,6 +19,7 @@ _REGISTRY: list[tuple[str | None, str, str]] = [
     ("world", "drnwm.synthetic.cli", "Synthetic 3-D world: generate datasets with exact geometry."),
     ("data", "drnwm.data.cli", "Datasets in the GNM format: check, encode latents, split, make-index, import raw "
                                "recordings."),
+    ("data", "drnwm.tokenizers.encode_cli", ""),
     ("data", "drnwm.data.ingest.cli", ""),
     ("tokenizer", "drnwm.tokenizers.cli", "Tokenizers: train the small autoencoder of a dataset."),
     ("masks", "drnwm.masks.cli", "Bidirectional epipolar masks: build the cache, draw a triplet."),

@@ -8,7 +8,7 @@ Indices (T frames, context N, all within [0, T-1]):
   future anchor c+(K+1)s (interval I = (K+1)s); forward actions in the frame of c, inverse actions
   in the frame of the future anchor.
 Randomness comes from a per-item generator seeded by (seed, epoch, index), so DDP ranks and
-resumed runs draw the same samples; call `set_epoch(e)` each epoch.
+resumed runs draw the same samples; call `set_epoch(e)` each epoch. `collate_dicts` batches them.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from typing import Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, default_collate
 
 from drnwm.data.actions import REL_T_SCALE, model_inputs
 from drnwm.data.gnm import GNMDataset
@@ -216,3 +216,12 @@ class ChunkSamples(_SampleBase):
             "pose_future": poses[fut].clone(),
             "traj": traj,
         }
+
+
+def collate_dicts(items: list[dict]) -> dict:
+    """default_collate for tensors; strings (trajectory names) stay lists."""
+    out = {}
+    for k in items[0]:
+        vals = [it[k] for it in items]
+        out[k] = vals if isinstance(vals[0], str) else default_collate(vals)
+    return out

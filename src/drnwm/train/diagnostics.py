@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from drnwm.data.samples import collate_dicts
 from drnwm.train.sampler import per_sample_randint, per_sample_randn
 
 _SALT_PROBE = 777
@@ -38,8 +39,6 @@ class _HeldOutProbe:
             it = samples[int(i)]
             it["sample_key"] = torch.tensor(int(k), dtype=torch.int64)
             items.append(it)
-        from drnwm.train.recipes import collate_dicts
-
         self.batch = collate_dicts(items)
         self.diffusion, self.device = diffusion, torch.device(device)
         self.t_range, self.seed, self.n = t_range, seed, n

@@ -27,8 +27,9 @@ from typing import Callable
 import numpy as np
 import torch
 import torch.nn as nn
-from torch.utils.data import Dataset, default_collate
+from torch.utils.data import Dataset
 
+from drnwm.data.samples import collate_dicts
 from drnwm.errors import CheckpointError, ConfigError
 from drnwm.train.config import ACDIT_SWITCHES, CDIT_PRESET_FIELDS, CDIT_RUN_FIELDS, MASK_RUN_FIELDS, Config
 from drnwm.train.sampler import per_sample_randint, per_sample_randn
@@ -349,15 +350,6 @@ class MixtureSamples(Dataset):
         if u < self.p:
             return {**self.chunks[i % len(self.chunks)], "kind": "chunk"}
         return {**self.anchors[i % len(self.anchors)], "kind": "anchor"}
-
-
-def collate_dicts(items: list[dict]) -> dict:
-    """default_collate for tensors; strings (trajectory names) stay lists."""
-    out = {}
-    for k in items[0]:
-        vals = [it[k] for it in items]
-        out[k] = vals if isinstance(vals[0], str) else default_collate(vals)
-    return out
 
 
 def collate_mixture(items: list[dict]) -> dict:
