@@ -11,8 +11,11 @@ import importlib
 import sys
 
 import typer
+from typer.core import TyperOption
 
+from drnwm import __version__
 from drnwm.errors import DrnwmError
+from drnwm.utils.text import printable
 
 # (group name or None for top-level commands, module exposing `register(app: typer.Typer)`)
 _REGISTRY: list[tuple[str | None, str, str]] = [
@@ -36,8 +39,6 @@ _REGISTRY: list[tuple[str | None, str, str]] = [
 def _hide_flag_types() -> None:
     """typer prints `<bool>` beside every on/off flag in --help; a flag takes no value, so show
     none (patched once, on typer's option class, for every command)."""
-    from typer.core import TyperOption
-
     if getattr(TyperOption.display_type_rich, "_drnwm", False):
         return
     original = TyperOption.display_type_rich
@@ -51,8 +52,6 @@ def _hide_flag_types() -> None:
 
 def _print_version(value: bool) -> None:
     if value:
-        from drnwm import __version__
-
         typer.echo(__version__)
         raise typer.Exit()
 
@@ -77,8 +76,6 @@ def build_app() -> typer.Typer:
     @app.command()
     def version() -> None:
         """Print the drnwm version."""
-        from drnwm import __version__
-
         typer.echo(__version__)
 
     groups: dict[str, typer.Typer] = {}
@@ -104,8 +101,6 @@ _USER_OS_ERRNOS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.E
 
 
 def main() -> None:
-    from drnwm.utils.text import printable
-
     try:
         build_app()()
     except DrnwmError as e:

@@ -16,13 +16,17 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Optional
 
+import torch
 import typer
 
 from drnwm.errors import ConfigError
+from drnwm.models import ACDiT, ACDiTConfig, CDiT, cdit_config, save_pretrained
+from drnwm.synthetic import generate_dataset
 
 CHECKPOINTS = Path(__file__).resolve().parent / "assets" / "checkpoints"
 BASELINE = "synthetic-ae-cdit"  # the AC-DiT's equal-compute CDiT continuation (docs/training.md)
@@ -31,8 +35,6 @@ OURS = "synthetic-ae-acdit"  # used when shipped; else the base CDiT runs the an
 
 def _checkpoint_world(ckpt: Path) -> dict:
     """World settings recorded with a shipped checkpoint (data section), if any."""
-    import json
-
     try:
         cfg = json.loads((ckpt / "config.json").read_text())
     except (OSError, ValueError):
@@ -52,10 +54,6 @@ def _checkpoint_world(ckpt: Path) -> dict:
 
 def make_random_checkpoints(out: Path, image_size: int = 64, space_to_depth: int = 4) -> tuple[Path, Path]:
     """Random-weight tiny CDiT and AC-DiT folders (pipeline checks when no trained weights exist)."""
-    import torch
-
-    from drnwm.models import ACDiT, ACDiTConfig, CDiT, cdit_config, save_pretrained
-
     torch.manual_seed(0)
     latent = image_size // space_to_depth
     cfg = cdit_config("CDiT-tiny", input_size=latent, in_channels=3 * space_to_depth ** 2)
@@ -73,9 +71,9 @@ def run_demo(out: str | Path, *, cases: int = 4, seeds=(0, 1), steps: int = 8, h
              frames: int = 72, image_size: int | None = None, world_seed: int = 0, random_weights: bool = False,
              ablation: bool = False, progress: bool = True) -> dict:
     """Run the demo into `out`; returns {"report": html path, "markdown": md path, "runs": [...], ...}."""
+    # lazy (here and in demo_cmd): `drnwm --help` imports this module; only the demo needs the evaluation stack
     from drnwm.eval.report import build_report, inference_ablation_table
     from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
-    from drnwm.synthetic import generate_dataset
 
     t0 = time.perf_counter()
     out = Path(out)

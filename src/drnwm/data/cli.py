@@ -7,6 +7,11 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from rich.console import Console
+from rich.table import Table
+
+from drnwm.data.check import check_dataset
+from drnwm.utils.text import rich_literal
 
 
 def register(app: typer.Typer) -> None:
@@ -20,12 +25,6 @@ def register(app: typer.Typer) -> None:
         max_step: float = typer.Option(100.0, "--max-step", help="Longest plausible frame-to-frame move (metres)."),
     ) -> None:
         """Validate a dataset and list every problem; exit code 1 when any is found."""
-        from rich.console import Console
-        from rich.table import Table
-
-        from drnwm.data.check import check_dataset
-        from drnwm.utils.text import rich_literal
-
         problems = check_dataset(root, context, horizon, splits_dir, decode=decode, progress=True, max_step=max_step)
         console = Console()
         if not problems:

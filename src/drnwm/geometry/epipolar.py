@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import torch
 
@@ -82,8 +83,6 @@ def estimate_fundamental(
     estimator finds no model. `method`: "ransac" (cv2.FM_RANSAC) or "magsac" (cv2.USAC_MAGSAC).
     OpenCV's RNG is seeded so that the result is deterministic.
     """
-    import cv2
-
     p1 = np.ascontiguousarray(torch.as_tensor(x1).detach().cpu().numpy(), dtype=np.float64).reshape(-1, 2)
     p2 = np.ascontiguousarray(torch.as_tensor(x2).detach().cpu().numpy(), dtype=np.float64).reshape(-1, 2)
     n = len(p1)
@@ -124,8 +123,6 @@ def homography_inlier_ratio(
     of a whole family of F that pass through it, with many inliers (docs/masks.md has the
     measured ratios). Hand-written because OpenCV exposes DEGENSAC's test only inside USAC.
     """
-    import cv2
-
     p1 = np.ascontiguousarray(torch.as_tensor(x1).detach().cpu().numpy(), dtype=np.float64).reshape(-1, 2)
     p2 = np.ascontiguousarray(torch.as_tensor(x2).detach().cpu().numpy(), dtype=np.float64).reshape(-1, 2)
     inl = torch.as_tensor(inliers).detach().cpu().numpy().astype(bool).reshape(-1)
@@ -178,6 +175,7 @@ def sampson_error(F: torch.Tensor, x1: torch.Tensor, x2: torch.Tensor) -> torch.
     two squared point-to-line distances instead of using one first-order denominator. A
     correspondence whose lines are both undefined (F = 0) is +inf, never NaN.
     """
+    # lazy: kornia takes ~0.2 s to import; only the Sampson error needs it
     from kornia.geometry.epipolar import sampson_epipolar_distance
 
     dtype = torch.promote_types(F.dtype, torch.float32)

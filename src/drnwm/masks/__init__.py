@@ -3,6 +3,7 @@
 `drnwm.models.attention_masks` turns the L x L masks into SDPA masks (re-exported as `drnwm.masks.attention`).
 """
 
+from drnwm.masks.cache import MaskCache, build_cache
 from drnwm.masks.epipolar import (
     MaskConfig,
     MaskResult,
@@ -18,11 +19,3 @@ __all__ = [
     "MaskConfig", "MaskResult", "TripletMasks", "build_triplet_masks", "full_masks",
     "masks_from_correspondences", "reliability", "smooth_chunk_masks", "MaskCache", "build_cache",
 ]
-
-
-def __getattr__(name):  # the cache pulls in the data package; import it lazily
-    if name in ("MaskCache", "build_cache"):
-        from drnwm.masks import cache
-
-        return getattr(cache, name)
-    raise AttributeError(name)

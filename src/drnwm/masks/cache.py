@@ -26,10 +26,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.numpy import load_file
+from tqdm import tqdm
 
 from drnwm.data.fingerprint import files_fingerprint, trajectory_fingerprint
+from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError, DataError
 from drnwm.masks.epipolar import MaskConfig, build_triplet_masks
+from drnwm.matching import build_matcher
 from drnwm.utils.io import atomic_save_safetensors, atomic_write_json
 
 CONTEXT_SIZE = 4
@@ -68,8 +73,6 @@ def cache_key(cfg: MaskConfig, source: str, matcher_spec: dict, image_size: int,
 
 def _shard_inputs(path: Path) -> str | None:
     """The input fingerprint stored in a shard's metadata (None: unreadable or none recorded)."""
-    from safetensors import SafetensorError, safe_open
-
     try:
         with safe_open(str(path), framework="np") as f:
             return (f.metadata() or {}).get("inputs")
@@ -99,9 +102,6 @@ def _build_traj(data: str, traj: str, cfg_dict: dict, source: str, matcher_spec:
                 out_file: str, image_size: int | None) -> tuple[str, int]:
     """Worker: every triplet of one trajectory -> one shard. Returns (traj, number of masks)."""
     torch.set_num_threads(1)
-    from drnwm.data.gnm import GNMDataset
-    from drnwm.matching import build_matcher
-
     cfg = MaskConfig.from_dict(cfg_dict)
     ds = GNMDataset(data, image_size=image_size)
     inputs = trajectory_fingerprint(ds.root, traj)  # before reading: a later change is seen as stale
@@ -144,10 +144,6 @@ def build_cache(data: str | os.PathLike, out: str | os.PathLike | None = None, s
                 matcher_spec: dict | None = None, cfg: MaskConfig | None = None, chunk: int = 3,
                 workers: int = 2, split: str = "train", progress: bool = True) -> Path:
     """Precompute the masks of every training triplet; returns the keyed cache folder."""
-    from tqdm import tqdm
-
-    from drnwm.data.gnm import GNMDataset
-
     cfg = cfg or MaskConfig()
     matcher_spec = matcher_spec or {"name": "sift"}
     check_build_options(source, matcher_spec, chunk, workers)
@@ -237,8 +233,6 @@ class MaskCache:
 
     def _shard(self, traj: str) -> dict:
         if traj not in self._shards:
-            from safetensors.numpy import load_file
-
             f = self.path / shard_name(traj)
             if not f.is_file():
                 raise DataError(f"mask cache {self.path}: no shard for trajectory {traj!r}")
@@ -264,8 +258,6 @@ class MaskCache:
             return False
 
     def __len__(self) -> int:
-        from safetensors import safe_open
-
         n = 0
         for f in self.path.glob("*.safetensors"):
             with safe_open(str(f), "np") as h:

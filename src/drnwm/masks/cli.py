@@ -7,6 +7,12 @@ from typing import Optional
 
 import typer
 
+from drnwm.data.gnm import GNMDataset
+from drnwm.masks.cache import MaskCache, build_cache
+from drnwm.masks.epipolar import MaskConfig, build_triplet_masks
+from drnwm.masks.viz import draw_triplet
+from drnwm.matching import build_matcher
+
 
 def register(app: typer.Typer) -> None:
     @app.command("build")
@@ -24,9 +30,6 @@ def register(app: typer.Typer) -> None:
                                            help="SIFT on images enlarged this much (small images: e.g. 4 for 64 px)"),
     ) -> None:
         """Precompute the masks of every training triplet (resumable, atomic shards)."""
-        from drnwm.masks.cache import MaskCache, build_cache
-        from drnwm.masks.epipolar import MaskConfig
-
         spec = {"name": matcher}
         if matcher == "sift" and sift_upscale != 1:
             spec["upscale"] = sift_upscale
@@ -49,11 +52,6 @@ def register(app: typer.Typer) -> None:
         sift_upscale: float = typer.Option(1.0, "--sift-upscale", help="SIFT on images enlarged this much"),
     ) -> None:
         """Draw a triplet: matches, both epipolar lines, their intersection, and the mask."""
-        from drnwm.data.gnm import GNMDataset
-        from drnwm.masks.epipolar import MaskConfig, build_triplet_masks
-        from drnwm.masks.viz import draw_triplet
-        from drnwm.matching import build_matcher
-
         cfg = MaskConfig(variant=variant)
         ds = GNMDataset(data, image_size=cfg.image_size[0])
         imgs = [ds.frame(traj, i) for i in (past, goal, future)]

@@ -27,6 +27,7 @@ from drnwm.geometry.epipolar import (
     lines_through_cells,
     pixel_to_token,
 )
+from drnwm.matching import SiftMatcher
 
 
 MASK_MATCHERS = ("sift", "klt")
@@ -282,8 +283,6 @@ def build_triplet_masks(
     """
     cfg = cfg or MaskConfig()
     if matcher is None:
-        from drnwm.matching import SiftMatcher
-
         matcher = SiftMatcher()
     image_size = _image_size(img_p)
     L = cfg.grid[0] * cfg.grid[1]

@@ -7,6 +7,7 @@ import torch
 
 from drnwm.geometry.epipolar import epipolar_lines
 from drnwm.matching.base import to_uint8_image
+from drnwm.utils.io import atomic_open
 
 
 def _draw_line(ax, line, W, H, **kw):
@@ -25,12 +26,11 @@ def _draw_line(ax, line, W, H, **kw):
 def draw_triplet(img_p, img_g, img_f, triplet, out_path, max_lines: int = 12, title: str = "") -> None:
     """Save a PNG: past / future with the used correspondences, goal with the lines l_p (red),
     l_f (blue) and the intersections (yellow), and M_past (goal-token counts per valid pair)."""
+    # lazy: matplotlib takes ~0.5 s to import, and its backend must be set before pyplot
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from drnwm.utils.io import atomic_open
 
     imgs = [to_uint8_image(x) for x in (img_p, img_g, img_f)]
     H, W = imgs[0].shape[:2]

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+import cv2
 import numpy as np
 
 
@@ -41,8 +42,6 @@ class BorderFilter:
         self.dark_threshold, self.margin = dark_threshold, margin
 
     def valid_mask(self, img: np.ndarray) -> np.ndarray:
-        import cv2
-
         dark = (img.max(-1) <= self.dark_threshold).astype(np.uint8)
         if self.margin > 0:
             k = np.ones((2 * self.margin + 1, 2 * self.margin + 1), np.uint8)
@@ -65,8 +64,6 @@ class SkyFilter:
         self.blue_hue, self.min_blue_saturation = blue_hue, min_blue_saturation
 
     def sky_mask(self, img: np.ndarray) -> np.ndarray:
-        import cv2
-
         hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)  # OpenCV hue in [0, 180)
         h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
         bright = v >= self.min_value

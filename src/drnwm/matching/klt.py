@@ -9,6 +9,7 @@ driving robot are a small-baseline pair, the case LK is made for.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from drnwm.matching.base import Matcher
@@ -43,15 +44,11 @@ class KLTMatcher(Matcher):
                 "fb_threshold": self.fb_threshold}
 
     def _gray(self, img: np.ndarray) -> np.ndarray:
-        import cv2
-
         g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
         s = self.upscale
         return g if s == 1 else cv2.resize(g, None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
 
     def _match_raw(self, img_a, img_b):
-        import cv2
-
         empty = (np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32))
         s = self.upscale
         ga, gb = self._gray(img_a), self._gray(img_b)

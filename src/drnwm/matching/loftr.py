@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as Fnn
 
 from drnwm.errors import MissingWeightsError
 from drnwm.matching.base import Matcher
@@ -31,6 +32,7 @@ class LoFTRMatcher(Matcher):
     def __init__(self, weights_path: str | Path, threshold: float = 0.8, device: str | None = None,
                  filters=()):
         super().__init__([ConfidenceFilter(threshold), *filters])
+        # lazy: kornia takes ~0.2 s to import; only LoFTR needs it
         from kornia.feature import LoFTR
 
         self.weights_path, self.threshold = Path(weights_path), threshold
@@ -51,8 +53,6 @@ class LoFTRMatcher(Matcher):
         return {"name": self.name, "weights_path": str(self.weights_path), "threshold": self.threshold}
 
     def _prep(self, img: np.ndarray) -> tuple[torch.Tensor, float, float]:
-        import torch.nn.functional as Fnn
-
         H, W = img.shape[:2]
         gray = torch.from_numpy(img).float().mean(-1)[None, None] / 255.0
         H8, W8 = max(8, round(H / 8) * 8), max(8, round(W / 8) * 8)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 from collections import OrderedDict
 
+import cv2
 import numpy as np
 
 from drnwm.matching.base import Matcher
@@ -57,8 +58,6 @@ class SiftMatcher(Matcher):
         return out
 
     def _detect_uncached(self, img: np.ndarray):
-        import cv2
-
         sift = cv2.SIFT_create(nfeatures=self.max_features, contrastThreshold=self.contrast_threshold)
         gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
         s = self.upscale
@@ -71,8 +70,6 @@ class SiftMatcher(Matcher):
         return pts, desc
 
     def _match_raw(self, img_a, img_b):
-        import cv2
-
         empty = (np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32))
         pa, da = self._detect(img_a)
         pb, db = self._detect(img_b)

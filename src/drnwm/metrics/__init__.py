@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from drnwm.errors import ConfigError
 from drnwm.metrics import perceptual
 from drnwm.utils.images import as_images
 
@@ -26,8 +27,6 @@ def _pair(pred, target):
     single = p.ndim == 3 and t.ndim == 3
     p, t = (p[None] if p.ndim == 3 else p), (t[None] if t.ndim == 3 else t)
     if p.shape[-2:] != t.shape[-2:]:
-        from drnwm.errors import ConfigError
-
         raise ConfigError(f"pred frames are {tuple(p.shape[-2:])} (H, W) but target frames {tuple(t.shape[-2:])}")
     return p, t.expand_as(p), single
 

@@ -6,6 +6,7 @@ names and shapes), so NWM's own scripts load it."""
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 from typing import Optional
 
@@ -13,13 +14,17 @@ import torch
 import typer
 
 from drnwm.errors import ConfigError
+from drnwm.models import ACDiT, CDIT_CONFIGS, from_pretrained
+from drnwm.models.cdit import count_parameters
+from drnwm.models.checkpoint import load_nwm_checkpoint, save_pretrained
+from drnwm.tokenizers import build_tokenizer
+from drnwm.utils.io import atomic_torch_save
+from drnwm.utils.model_card import write_model_card
 
 
 def _vae_latent_check(vae_path: Path, cfg, image_size: int | None) -> int:
     """Load the SD-VAE folder; its latent of an image_size frame must be the model's input.
     -> the image size (inferred from the VAE's downsampling when not given)."""
-    from drnwm.tokenizers import build_tokenizer
-
     tok = build_tokenizer({"name": "sd-vae", "path": str(vae_path)})
     if image_size is None:
         image_size = int(cfg.input_size) * int(tok._factor)
@@ -41,9 +46,6 @@ def export_nwm_checkpoint(model_dir: str | Path, out_path: str | Path) -> Path:
     `args` an argparse.Namespace naming the size preset. An AC-DiT, or a CDiT with settings NWM's
     model does not have (concatenated context, other rel_t / action scales, no learned sigma), is
     a ConfigError naming them."""
-    from drnwm.models import ACDiT, CDIT_CONFIGS, from_pretrained
-    from drnwm.utils.io import atomic_torch_save
-
     model, config = from_pretrained(model_dir)
     if isinstance(model, ACDiT):
         raise ConfigError(f"{model_dir} holds an AC-DiT; NWM's checkpoint layout holds a CDiT only")
@@ -89,10 +91,6 @@ def register(app: typer.Typer) -> None:
         to_nwm: bool = typer.Option(False, "--to-nwm", help="the other way: a drnwm CDiT folder -> NWM's .pth.tar"),
     ) -> None:
         """Convert an NWM checkpoint (read safely, weights only) to drnwm's model folder, or back with --to-nwm."""
-        from drnwm.models.cdit import count_parameters
-        from drnwm.models.checkpoint import load_nwm_checkpoint, save_pretrained
-        from drnwm.utils.model_card import write_model_card
-
         if to_nwm:
             out = export_nwm_checkpoint(checkpoint, out_dir)
             typer.echo(f"wrote {out} (NWM layout: model, ema, opt, args, epoch, train_steps)")
@@ -107,8 +105,6 @@ def register(app: typer.Typer) -> None:
             extra["image_size"] = int(image_size)
             extra["dataset"] = {"image_size": int(image_size), "context_size": int(model.cfg.context_size)}
         save_pretrained(model, out_dir, extra_config=extra)
-        import json
-
         write_model_card(out_dir, json.loads((Path(out_dir) / "config.json").read_text()), count_parameters(model),
                          title=f"NWM CDiT converted from {Path(checkpoint).name}")
         typer.echo(f"wrote {out_dir} ({count_parameters(model) / 1e6:.1f}M parameters, "

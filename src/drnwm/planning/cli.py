@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import sys
@@ -10,8 +11,14 @@ from typing import List, Optional
 
 import typer
 
+from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError
+from drnwm.planning.cem import PRESETS, get_prior
+from drnwm.planning.costs import make_cost
+from drnwm.planning.evaluate import PLANNERS, evaluate_planning, summarize
 from drnwm.rollout import factory as F
+from drnwm.rollout.cases import load_cases
+from drnwm.utils.io import atomic_write_bytes, atomic_write_json
 
 DEFAULT_CASES = 5  # cases planned when neither --case nor --cases is given
 
@@ -52,12 +59,11 @@ def select_cases(case: list[int] | None, cases: str | None) -> list[int] | int |
 
 
 def plot_plans(path: Path, rows: list[dict]) -> None:
+    # lazy: matplotlib takes ~0.5 s to import, and its backend must be set before pyplot
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from drnwm.utils.io import atomic_write_bytes
 
     n = len(rows)
     fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.2), squeeze=False)
@@ -106,15 +112,6 @@ def register(app: typer.Typer) -> None:
         compile: bool = typer.Option(False, "--compile", help=F.COMPILE_HELP),
     ) -> None:
         """Plan towards each case's goal image (the true frame at the horizon) and score the plans."""
-        import dataclasses
-
-        from drnwm.data.gnm import GNMDataset
-        from drnwm.planning.cem import PRESETS, get_prior
-        from drnwm.planning.costs import make_cost
-        from drnwm.planning.evaluate import PLANNERS, evaluate_planning, summarize
-        from drnwm.rollout.cases import load_cases
-        from drnwm.utils.io import atomic_write_json
-
         spec = F.world_model_spec(checkpoint, oracle)
         if rollout_mode is not None:
             print("note: --rollout is deprecated; use --mode", file=sys.stderr)

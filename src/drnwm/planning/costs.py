@@ -14,6 +14,8 @@ from typing import Callable
 import torch
 
 from drnwm.errors import ConfigError
+from drnwm.metrics.perceptual import DreamSimMetric, LPIPSMetric
+from drnwm.tokenizers import build_tokenizer
 
 Cost = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -40,18 +42,12 @@ def make_cost(name: str, *, lpips_backbone: str | None = None, dreamsim_dir: str
         return pixel_mse
     if name in ("latent", "latent_mse"):
         if tokenizer is None:
-            from drnwm.tokenizers import build_tokenizer
-
             tokenizer = build_tokenizer({"name": "pixel", "space_to_depth": 1})
         return LatentMSE(tokenizer)
     if name == "lpips":
-        from drnwm.metrics.perceptual import LPIPSMetric
-
         metric = LPIPSMetric(lpips_backbone, device=device)
         return lambda p, g: metric(p, g.expand_as(p))
     if name == "dreamsim":
-        from drnwm.metrics.perceptual import DreamSimMetric
-
         kwargs = {"weights_dir": dreamsim_dir} if dreamsim_dir else {}
         metric = DreamSimMetric(**kwargs, device=device)
         return lambda p, g: metric(p, g.expand_as(p))

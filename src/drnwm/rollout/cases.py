@@ -15,6 +15,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
+from drnwm.data.splits import check_split_name, load_index, validate_index
 from drnwm.errors import DataError
 from drnwm.rollout.api import RolloutCase
 
@@ -22,8 +23,6 @@ from drnwm.rollout.api import RolloutCase
 def index_rows(dataset, horizon: int, num_context: int = 4, split: str = "test", index: str = "rollout",
                max_cases: int | None = None) -> list[tuple[str, int]]:
     """(traj, time) of usable cases, in the order of the index (or of the fallback windows)."""
-    from drnwm.data.splits import check_split_name
-
     check_split_name(split)  # `--split ../x` must not read outside the dataset's splits
     candidates = [dataset.root / "splits" / split / f"{index}.pkl"]
     if getattr(dataset, "splits_dir", None) is not None:
@@ -31,8 +30,6 @@ def index_rows(dataset, horizon: int, num_context: int = 4, split: str = "test",
     rows: list[tuple[str, int]] = []
     path = next((p for p in candidates if p.is_file()), None)
     if path is not None:
-        from drnwm.data.splits import load_index, validate_index
-
         entries = load_index(path)
         present, missing = [], []
         for row in entries:  # a missing folder is "not in this copy"; a broken one still raises below

@@ -7,7 +7,13 @@ from typing import Optional
 
 import typer
 
+from drnwm.data.gnm import GNMDataset
 from drnwm.rollout import factory as F
+from drnwm.rollout.cases import load_cases
+from drnwm.rollout.inference_masks import mask_gating
+from drnwm.rollout.outputs import write_rollout
+from drnwm.rollout.rollout import build_schedule, rollout_batch
+from drnwm.rollout.schedule import parse_horizon
 
 
 def register(app: typer.Typer) -> None:
@@ -35,12 +41,6 @@ def register(app: typer.Typer) -> None:
         compile: bool = typer.Option(False, "--compile", help=F.COMPILE_HELP),
     ) -> None:
         """Roll a world model out on one case; writes frames, a GIF, a labelled strip PNG and the schedule."""
-        from drnwm.data.gnm import GNMDataset
-        from drnwm.rollout.cases import load_cases
-        from drnwm.rollout.outputs import write_rollout
-        from drnwm.rollout.rollout import build_schedule, rollout_batch
-        from drnwm.rollout.schedule import parse_horizon
-
         spec = F.world_model_spec(checkpoint, oracle)
         F.check_mode(mode)
         ds = GNMDataset(data)
@@ -51,8 +51,6 @@ def register(app: typer.Typer) -> None:
         sched = build_schedule(mode, n_frames, ds.config.context_size, step=step, interval=interval,
                                chunk_context=chunk_context)
         (res,) = rollout_batch(wm, [c], sched, seed=seed, progress=True)
-        from drnwm.rollout.inference_masks import mask_gating
-
         summary = write_rollout(res, out, ds.config.fps, schedule_out,
                                 extra={"notes": list(wm.notes), "mask_gating": mask_gating(wm)})
         for note in wm.notes:

@@ -18,9 +18,13 @@ from typing import Sequence
 
 import torch
 
+from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError
 from drnwm.rollout.api import GenerationRequest, WorldModel
 from drnwm.rollout.interactive import InteractiveMixin
+from drnwm.rollout.model import ModelWorldModel
+from drnwm.rollout.oracle import OracleWorldModel
+from drnwm.utils.images import to_uint8
 
 ORACLE, COPY_LAST = "oracle", "copy-last"
 SPECIAL = (ORACLE, COPY_LAST)
@@ -109,14 +113,10 @@ def load_world_model(spec: str | os.PathLike, dataset=None, *, sampler: str = "d
         wm: WorldModel = CopyLastWorldModel(
             (dataset.image_size, dataset.image_size) if dataset is not None else None)
     elif spec == ORACLE:
-        from drnwm.rollout.oracle import OracleWorldModel
-
         if dataset is None:
             raise ConfigError("the oracle renders a synthetic-world dataset: give its folder (data=)")
         wm = OracleWorldModel.from_dir(dataset.root, dataset.image_size)
     else:
-        from drnwm.rollout.model import ModelWorldModel
-
         return ModelWorldModel.from_pretrained(
             spec, sampler=sampler, steps=steps, device=device,
             spacing=dataset.config.metric_waypoint_spacing if dataset is not None else None,
@@ -154,8 +154,6 @@ def load(spec: str | os.PathLike, data: str | os.PathLike | None = None, *, samp
         spec = shipped_checkpoints()[spec]
     dataset = None
     if data is not None:
-        from drnwm.data.gnm import GNMDataset
-
         dataset = GNMDataset(data)
     wm = load_world_model(spec, dataset, sampler=sampler, steps=steps, device=device, **kwargs)
     if not hasattr(wm, "spacing"):  # oracle / copy-last: the dataset's spacing converts NWM actions
@@ -165,9 +163,6 @@ def load(spec: str | os.PathLike, data: str | os.PathLike | None = None, *, samp
 
 def dataset_frames(data: str | os.PathLike, traj: str, indices):
     """Frames and world poses of one trajectory: (uint8 (N, H, W, 3), float64 (N, 3) numpy)."""
-    from drnwm.data.gnm import GNMDataset
-    from drnwm.utils.images import to_uint8
-
     ds = GNMDataset(data)
     idx = list(indices)
     return to_uint8(ds.frames(traj, idx)), ds.poses(traj)[idx].numpy()

@@ -15,12 +15,12 @@ import dataclasses
 
 import torch
 
+from drnwm.masks import MaskConfig
+from drnwm.masks.chunk import GateStats, chunk_masks, matcher_for
+
 
 def chunk_masks_from_poses(world_model, reqs) -> tuple[torch.Tensor, torch.Tensor]:
     """-> (mask_past, mask_future), each (B, K, L, L) bool, rows = source tokens, cols = goal."""
-    from drnwm.masks import MaskConfig
-    from drnwm.masks.chunk import chunk_masks, matcher_for
-
     model = world_model.model
     grid = model.cfg.input_size // model.cfg.patch_size
     H, W = world_model.image_size
@@ -45,8 +45,6 @@ def chunk_masks_from_poses(world_model, reqs) -> tuple[torch.Tensor, torch.Tenso
 
 def gate_stats(world_model):
     """The world model's running `drnwm.masks.chunk.GateStats` (created on first use)."""
-    from drnwm.masks.chunk import GateStats
-
     stats = getattr(world_model, "mask_stats", None)
     if stats is None:
         stats = GateStats()
@@ -64,8 +62,6 @@ def _update_note(world_model, stats) -> None:
 
 def reset_gate_stats(world_model) -> None:
     """Start counting afresh (a new evaluation run on the same world model)."""
-    from drnwm.masks.chunk import GateStats
-
     if getattr(world_model, "mask_stats", None) is not None:
         world_model.mask_stats = GateStats()
     notes = getattr(world_model, "notes", None)
@@ -76,8 +72,6 @@ def reset_gate_stats(world_model) -> None:
 def mask_gating(world_model) -> dict | None:
     """The run's gated share for results.json / reports: None when the world model does not use
     masks; else `GateStats.to_dict()` (requested, triplets, gated, gated_share, restricting, warn, note)."""
-    from drnwm.masks.chunk import GateStats
-
     if not getattr(world_model, "use_masks", False) and getattr(world_model, "mask_stats", None) is None:
         return None
     return (getattr(world_model, "mask_stats", None) or GateStats()).to_dict()

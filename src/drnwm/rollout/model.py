@@ -25,11 +25,18 @@ from typing import Sequence
 import torch
 
 from drnwm.data.actions import REL_T_SCALE, model_inputs
+from drnwm.diffusion import make_sampler
 from drnwm.errors import CheckpointError, ConfigError
+from drnwm.fastpath import FastModel
+from drnwm.geometry.camera import Camera
+from drnwm.masks import MaskConfig
+from drnwm.models import from_pretrained
 from drnwm.models.acdit import ACDiT
 from drnwm.models.checkpoint import config_value
+from drnwm.rollout import inference_masks
 from drnwm.rollout.api import GenerationRequest, WorldModel
 from drnwm.rollout.interactive import InteractiveMixin
+from drnwm.tokenizers import build_tokenizer
 from drnwm.utils.hardware import slow_bf16_warning
 
 
@@ -54,8 +61,6 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
         self.is_acdit = isinstance(model, ACDiT)
         self.rel_t_scale = float(getattr(getattr(model, "cfg", None), "rel_t_scale", REL_T_SCALE))
         if fast or compile:  # opt-in fast path (drnwm.fastpath): bf16, step-invariant work cached
-            from drnwm.fastpath import FastModel
-
             self.model = FastModel(self.model, compile=compile)
             self.notes.append("fast inference path: bf16" + (" + torch.compile" if compile else ""))
             if self.model.slow_bf16:
@@ -79,12 +84,6 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
         if self.use_masks and camera is None:
             self.use_masks = False
             self.notes.append("no epipolar masks at inference: no camera for this dataset")
-        if self.use_masks:
-            try:
-                from drnwm.masks import build_triplet_masks  # noqa: F401
-            except ImportError:
-                self.use_masks = False
-                self.notes.append("no epipolar masks at inference: drnwm.masks.build_triplet_masks is unavailable")
         if self.is_acdit:
             ac = self.model.ac_cfg
             for flag, label in ((ac.use_future, "future anchor"), (ac.use_mask, "epipolar masks"),
@@ -123,9 +122,6 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
         path = Path(path)
         if not path.is_dir():
             raise CheckpointError(f"{path}: not a checkpoint folder (expected model.safetensors + config.json)")
-        from drnwm.diffusion import make_sampler
-        from drnwm.models import from_pretrained
-
         model, config = from_pretrained(path)
         config = config or {}
         notes = []
@@ -159,8 +155,6 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
         check_fit(path, config, model, tokenizer, int(image_size), camera if check_camera else None)
         recorded = (config.get("dataset") or {}).get("camera") if isinstance(config.get("dataset"), dict) else None
         if camera is None and isinstance(recorded, dict):  # no dataset given: the training camera
-            from drnwm.geometry.camera import Camera
-
             camera = Camera.from_dict(recorded)
             notes.append("camera: the one recorded in config.json (the training data's)")
         bound = getattr(tokenizer, "latent_bound", None)
@@ -274,10 +268,8 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
 
     def _masks(self, reqs: list[GenerationRequest]):
         """(mask_past, mask_future) (B, K, L, L) bool from the commanded poses, or None."""
-        from drnwm.rollout.inference_masks import chunk_masks_from_poses
-
         try:
-            return chunk_masks_from_poses(self, reqs)
+            return inference_masks.chunk_masks_from_poses(self, reqs)
         except NotImplementedError as e:
             if str(e) not in self.notes:
                 self.notes.append(str(e))
@@ -288,8 +280,6 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
 def checkpoint_tokenizer(path: Path, config: dict):
     """The tokenizer a checkpoint folder's config.json names (default: pixel); a relative path is
     the folder's own copy (an export carries its autoencoder in `tokenizer/`)."""
-    from drnwm.tokenizers import build_tokenizer
-
     tok_cfg = config_value(config, "tokenizer") or {"name": "pixel"}
     if isinstance(tok_cfg, dict):
         tok_cfg = {k: v for k, v in tok_cfg.items() if k in ("name", "path", "space_to_depth")}
@@ -301,8 +291,6 @@ def checkpoint_tokenizer(path: Path, config: dict):
 def _vae_tokenizer(path: Path, config: dict, vae_path):
     """The checkpoint's VAE tokenizer loaded from `vae_path` (its recorded settings kept), or an
     SD-VAE when config.json names no tokenizer (a converted NWM checkpoint)."""
-    from drnwm.tokenizers import build_tokenizer
-
     tok_cfg = config.get("tokenizer") if isinstance(config.get("tokenizer"), dict) else {"name": "sd-vae"}
     if tok_cfg.get("name") == "pixel":
         raise ConfigError(f"{path} uses the pixel tokenizer (config.json tokenizer.name = pixel): --vae-path "
@@ -360,9 +348,6 @@ def _mask_config(section, notes: list):
     (defaults) when the checkpoint has none or they do not parse (a note says so)."""
     if not isinstance(section, dict):
         return None
-    from drnwm.errors import ConfigError
-    from drnwm.masks import MaskConfig
-
     fields = {k: v for k, v in section.items() if k != "source"}
     try:
         return MaskConfig.from_dict(fields)

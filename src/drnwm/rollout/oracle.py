@@ -14,9 +14,11 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from drnwm.data.config import DatasetConfig
 from drnwm.errors import ConfigError, DataError
 from drnwm.rollout.api import GenerationRequest, WorldModel
 from drnwm.rollout.interactive import InteractiveMixin
+from drnwm.synthetic import World
 
 RenderFn = Callable[[torch.Tensor], torch.Tensor]  # poses (K, 3) -> images (K, 3, H, W) in [-1, 1]
 
@@ -52,12 +54,6 @@ class OracleWorldModel(InteractiveMixin, WorldModel):
     @classmethod
     def from_dir(cls, root: str | os.PathLike, image_size: int | None = None) -> "OracleWorldModel":
         """A synthetic-world dataset folder (world.json + camera.json)."""
-        try:
-            from drnwm.synthetic import World
-        except ImportError as e:
-            raise ConfigError("the oracle needs drnwm.synthetic (not installed in this checkout)") from e
-        from drnwm.data.config import DatasetConfig
-
         cfg = DatasetConfig.from_dir(root)
         if cfg.camera is None:
             raise DataError(f"{root}: camera.json has no camera; the oracle needs one")

@@ -5,8 +5,10 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
+import imageio.v3 as iio
 import numpy as np
 import torch
+from PIL import Image, ImageDraw
 
 from drnwm.rollout.api import RolloutResult
 from drnwm.utils.io import atomic_write_bytes, atomic_write_json
@@ -20,8 +22,6 @@ def to_uint8(img: torch.Tensor) -> np.ndarray:
 
 
 def _png_bytes(arr: np.ndarray) -> bytes:
-    import imageio.v3 as iio
-
     return iio.imwrite("<bytes>", arr, extension=".png")
 
 
@@ -51,8 +51,6 @@ def strip_image(result: RolloutResult, fps: int = 4, seconds=STRIP_SECONDS, gap:
             out[y:y + h, x:x + w] = im
     if not labels:
         return out
-    from PIL import Image, ImageDraw
-
     img = Image.fromarray(out)
     draw = ImageDraw.Draw(img)
     for c, i in enumerate(idx):
@@ -66,8 +64,6 @@ def write_rollout(result: RolloutResult, out_dir: str | Path, fps: int = 4, sche
                   extra: dict | None = None) -> dict:
     """Writes frames/<index>.png, rollout.gif (context then prediction), strip.png,
     schedule.json (and `schedule_out` when given) and summary.json. Returns the summary."""
-    import imageio.v3 as iio
-
     out = Path(out_dir)
     (out / "frames").mkdir(parents=True, exist_ok=True)
     for i, img in zip(result.indices, result.frames):

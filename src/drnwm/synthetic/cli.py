@@ -4,7 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import typer
+from PIL import Image
+
+from drnwm.errors import DataError
+from drnwm.synthetic.dataset import generate_dataset
+from drnwm.utils.io import atomic_open
 
 
 def register(app: typer.Typer) -> None:
@@ -22,8 +28,6 @@ def register(app: typer.Typer) -> None:
         progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
     ) -> None:
         """Render a synthetic-world dataset: <traj>/{i}.jpg, traj_data.pkl, camera.json, world.json, splits."""
-        from drnwm.synthetic.dataset import generate_dataset
-
         s = generate_dataset(out, trajectories, frames, size, seed, test_fraction=test_fraction,
                              world_seed=world_seed, progress=progress, profile=profile)
         typer.echo(f"wrote {s['out']}: {s['trajectories']} trajectories ({s['train']} train / {s['test']} test), "
@@ -38,12 +42,6 @@ def register(app: typer.Typer) -> None:
         cols: int = typer.Option(8, "--cols", help="frames per row"),
     ) -> None:
         """Write a contact sheet of one trajectory's frames (every n-th frame, row-major)."""
-        import numpy as np
-        from PIL import Image
-
-        from drnwm.errors import DataError
-        from drnwm.utils.io import atomic_open
-
         folder = data / traj
         if not folder.is_dir():
             raise DataError(f"{folder}: no such trajectory")

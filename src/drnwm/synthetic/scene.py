@@ -14,6 +14,7 @@ surface; RGB is averaged over `supersample`^2 sub-pixel rays (anti-aliasing).
 
 from __future__ import annotations
 
+import colorsys
 import json
 import math
 import os
@@ -27,6 +28,7 @@ import torch
 from drnwm.errors import DataError
 from drnwm.geometry.camera import Camera, camera_to_world
 from drnwm.synthetic import textures as tx
+from drnwm.synthetic.trajectory import sample_trajectory
 from drnwm.utils.config import check_fields
 
 # Surface kinds stored in Hits.kind.
@@ -118,8 +120,6 @@ class World:
                      + [tx.random_material(rng, "box") for _ in boxes]
                      + [tx.random_material(rng, "cylinder") for _ in cylinders])
         hue = rng.uniform(0.52, 0.66)
-        import colorsys
-
         sky = {"horizon": list(colorsys.hsv_to_rgb(hue, rng.uniform(0.1, 0.3), 0.95)),
                "zenith": list(colorsys.hsv_to_rgb(hue, rng.uniform(0.5, 0.8), rng.uniform(0.6, 0.85)))}
         world = cls(int(seed), p, np.asarray(boxes, np.float64).reshape(-1, 5),
@@ -415,6 +415,4 @@ class World:
 
     def sample_trajectory(self, n_frames: int = 80, rng: np.random.Generator | None = None, **kw) -> np.ndarray:
         """A smooth collision-free trajectory at 4 Hz: float64 (n_frames, 3). See trajectory.py."""
-        from drnwm.synthetic.trajectory import sample_trajectory
-
         return sample_trajectory(self, n_frames, rng if rng is not None else np.random.default_rng(0), **kw)

@@ -16,6 +16,8 @@ Texture maths runs in float32 (geometry stays float64 in the renderer).
 
 from __future__ import annotations
 
+import colorsys
+
 import numpy as np
 
 F32 = np.float32
@@ -92,8 +94,6 @@ def random_material(rng: np.random.Generator, kind: str) -> dict:
     """A material of a kind ('ground', 'wall', 'box', 'cylinder') with random palette and pattern."""
 
     def colour(sat_lo=0.25, sat_hi=0.75, val_lo=0.35, val_hi=0.9):
-        import colorsys
-
         return list(colorsys.hsv_to_rgb(rng.random(), rng.uniform(sat_lo, sat_hi), rng.uniform(val_lo, val_hi)))
 
     pattern = {

@@ -42,6 +42,7 @@ class AutoencoderTokenizer(Tokenizer):
     name = "autoencoder"
 
     def __init__(self, path: str | Path | None = None, vae=None, space_to_depth: int | None = None, device=None):
+        # lazy: importing diffusers takes seconds; the pixel tokenizer never needs it
         from diffusers import AutoencoderKL
 
         self.path = None if path is None else str(path)

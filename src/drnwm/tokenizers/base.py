@@ -38,6 +38,7 @@ def quiet_from_pretrained(cls, folder):
     """cls.from_pretrained(folder) from local files, without diffusers' "install accelerate"
     warning: noise for a user, and its handler may write to a stream that is gone (a closed
     capture stream under pytest), which printed a traceback into a one-line error."""
+    # lazy: importing diffusers takes seconds; only the VAE tokenizers load with it
     from diffusers.utils import logging as diffusers_logging
 
     level = diffusers_logging.get_verbosity()

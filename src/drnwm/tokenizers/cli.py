@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from drnwm.tokenizers.train import train_autoencoder
+
 
 def register(app: typer.Typer) -> None:
     @app.command("train")
@@ -21,7 +23,5 @@ def register(app: typer.Typer) -> None:
         progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
     ) -> None:
         """Train the autoencoder tokenizer on DATA's train split; prints its held-out PSNR."""
-        from drnwm.tokenizers.train import train_autoencoder
-
         train_autoencoder(data, out, steps=steps, batch_size=batch_size, lr=lr, latent_channels=latent_channels,
                           seed=seed, threads=threads, progress=progress, log=typer.echo)

@@ -8,6 +8,9 @@ from typing import Optional
 
 import typer
 
+from drnwm import tokenizers
+from drnwm.data.gnm import GNMDataset
+from drnwm.data.latent_cache import check_encode_options, encode_dataset
 from drnwm.errors import ConfigError
 
 
@@ -27,10 +30,6 @@ def register(app: typer.Typer) -> None:
         device: str = typer.Option("cpu", help="torch device for the encoder."),
     ) -> None:
         """Pre-encode every frame into sharded safetensors latents (resumable)."""
-        from drnwm.data.gnm import GNMDataset
-        from drnwm.data.latent_cache import check_encode_options, encode_dataset
-        from drnwm.tokenizers import build_tokenizer
-
         check_encode_options(shard_size, batch_size, dtype)  # before loading a tokenizer
         if image_size is not None and image_size < 8:
             raise ConfigError(f"--image-size must be >= 8, got {image_size}")
@@ -46,7 +45,7 @@ def register(app: typer.Typer) -> None:
             cfg = {"name": "autoencoder", "path": str(vae_path)}
         else:
             raise ConfigError(f"unknown tokenizer {tokenizer!r}; choose pixel, sd-vae or autoencoder")
-        tok = build_tokenizer(cfg)
+        tok = tokenizers.build_tokenizer(cfg)
         if hasattr(tok, "to"):
             tok = tok.to(device) or tok
         ds = GNMDataset(root, image_size=image_size)

@@ -25,6 +25,7 @@ class SDVAETokenizer(Tokenizer):
 
     def __init__(self, path: str | Path | None = None, device: str | torch.device | None = None,
                  dtype: torch.dtype | None = None, vae=None):
+        # lazy: importing diffusers takes seconds; the pixel tokenizer never needs it
         from diffusers import AutoencoderKL
 
         self.path = None if path is None else str(path)
@@ -44,6 +45,7 @@ class SDVAETokenizer(Tokenizer):
     @classmethod
     def from_config(cls, config: dict | None = None) -> "SDVAETokenizer":
         """A randomly initialised AutoencoderKL from a (small) diffusers config, for tests."""
+        # lazy: importing diffusers takes seconds; the pixel tokenizer never needs it
         from diffusers import AutoencoderKL
 
         config = config or dict(block_out_channels=(8, 8), down_block_types=("DownEncoderBlock2D",) * 2,

@@ -22,15 +22,16 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
+from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError
+from drnwm.tokenizers.autoencoder import AutoencoderTokenizer, small_autoencoder_config
 from drnwm.utils.io import _umask, atomic_torch_save, atomic_write_json, atomic_write_text
 
 
 def _load_split(ds, split: str, max_trajectories: int | None = None, progress: bool = True) -> torch.Tensor:
     """Every frame of a split as uint8 (N, 3, H, W) (19,200 frames at 64 px: 236 MB)."""
-    from tqdm import tqdm
-
     trajs = ds.trajectories(split)[: max_trajectories or None]
     if not trajs:
         raise ConfigError(f"split {split!r} of {ds.root} has no trajectories")
@@ -90,11 +91,8 @@ def train_autoencoder(data: str | Path, out: str | Path, steps: int = 3000, batc
 
     `stop_after`: leave after this many steps of this call (the run stays resumable, returns None).
     Returns the metadata written to OUT/tokenizer.json (held-out PSNR, latent stats, steps)."""
+    # lazy: importing diffusers takes seconds; nothing else in this module needs it
     from diffusers import AutoencoderKL
-    from tqdm import tqdm
-
-    from drnwm.data.gnm import GNMDataset
-    from drnwm.tokenizers.autoencoder import AutoencoderTokenizer, small_autoencoder_config
 
     if steps < 1 or batch_size < 1:
         raise ConfigError(f"steps and batch_size must be >= 1, got {steps} and {batch_size}")

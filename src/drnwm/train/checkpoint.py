@@ -12,14 +12,17 @@ The data position is the step itself: the batch of step s is a pure function of 
 
 from __future__ import annotations
 
+import contextlib
+import os
 import random
+import shutil
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from drnwm.errors import CheckpointError
-from drnwm.utils.io import atomic_torch_save
+from drnwm.utils.io import atomic_torch_save, atomic_write_text
 
 CHECKPOINT_NAME = "checkpoint.pt"
 FORMAT_VERSION = 1
@@ -148,12 +151,6 @@ def save_numbered(out_dir: str | Path, step: int, keep_last: int, state: dict) -
     its name) and `out_dir/checkpoint.pt` (a hard link, or a copy where links are not supported) at
     it, then remove numbered checkpoints beyond the newest `keep_last` (0 = keep all). Each file
     is replaced atomically, so `checkpoint.pt` is always a complete checkpoint."""
-    import contextlib
-    import os
-    import shutil
-
-    from drnwm.utils.io import atomic_write_text
-
     out_dir = Path(out_dir)
     folder = out_dir / NUMBERED_DIR
     path = folder / numbered_name(step)

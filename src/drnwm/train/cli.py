@@ -19,6 +19,9 @@ import typer
 from typer.core import TyperGroup
 
 from drnwm.errors import ConfigError
+from drnwm.train.config import load_config, validate_paths
+from drnwm.train.export import export_checkpoint
+from drnwm.train.trainer import train
 
 
 class DefaultRunGroup(TyperGroup):
@@ -66,8 +69,6 @@ def register(app: typer.Typer) -> None:
         args = list(overrides or [])
         if args and args[0] == "export":
             raise ConfigError("`export` goes first: drnwm train export CKPT OUT_DIR")
-        from drnwm.train.config import load_config, validate_paths
-
         cfg = load_config(config, args)
         validate_paths(cfg)
         if check:
@@ -75,8 +76,6 @@ def register(app: typer.Typer) -> None:
             return
         if keep_last < 0:
             raise ConfigError(f"--keep-last must be >= 0, got {keep_last}")
-        from drnwm.train.trainer import train
-
         result = train(cfg, resume=resume, allow_changes=allow_changes, keep_last=keep_last)
         if int(os.environ.get("RANK", "0")) == 0:
             h = result["history"]
@@ -98,7 +97,5 @@ def register(app: typer.Typer) -> None:
         weights: str = typer.Option("ema", "--weights", help="ema (inference) | model (the raw weights)"),
     ) -> None:
         """Export a training checkpoint's EMA (or raw) weights as an inference folder with a model card."""
-        from drnwm.train.export import export_checkpoint
-
         out = export_checkpoint(checkpoint, out_dir, dtype=dtype, which=weights)
         typer.echo(f"exported {checkpoint} ({weights}, {dtype}) -> {out}")

@@ -10,12 +10,16 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import torch
 
 from drnwm.errors import CheckpointError, ConfigError
+from drnwm.models import ACDiT, ACDiTConfig, CDiT, CDiTConfig, count_parameters, save_pretrained
 from drnwm.train import checkpoint as ckpt_io
+from drnwm.utils.io import atomic_write_bytes
+from drnwm.utils.model_card import write_model_card
 
 DTYPES = {"fp16": torch.float16, "bf16": torch.bfloat16, "fp32": torch.float32}
 
@@ -24,8 +28,6 @@ def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path, dtype: str = "
     """Write the EMA (or `which="model"`) weights of a drnwm training checkpoint to `out_dir`, with a
     model card (README.md). `ckpt_path` may be a run folder (its newest checkpoint). `out_dir` may
     not be a run folder: an export never writes into a run's files (a subfolder is fine)."""
-    from drnwm.models import ACDiT, ACDiTConfig, CDiT, CDiTConfig, save_pretrained
-
     ckpt_path, out_dir = Path(ckpt_path), Path(out_dir)
     if ckpt_path.is_dir():
         ckpt_path = ckpt_io.latest_checkpoint(ckpt_path)
@@ -73,11 +75,6 @@ def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path, dtype: str = "
     if tok.get("name") == "autoencoder":
         extra["tokenizer"] = {**tok, "path": copy_tokenizer_folder(tok.get("path"), Path(out_dir) / "tokenizer", ckpt_path)}
     out = save_pretrained(model, out_dir, extra_config=extra)
-    import json
-
-    from drnwm.models import count_parameters
-    from drnwm.utils.model_card import write_model_card
-
     write_model_card(out, json.loads((out / "config.json").read_text()), count_parameters(model),
                      title=f"{cls_name} exported from {ckpt_path} (step {int(ck['step'])})")
     return out
@@ -85,8 +82,6 @@ def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path, dtype: str = "
 
 def copy_tokenizer_folder(src: str | None, dst: Path, ckpt_path) -> str:
     """Copy an autoencoder tokenizer's files into `dst` atomically; returns the relative path."""
-    from drnwm.utils.io import atomic_write_bytes
-
     if not src or not (Path(src) / "config.json").is_file():
         raise CheckpointError(f"{ckpt_path} was trained with the autoencoder tokenizer in {src}, which is gone: "
                               "the exported folder would not be usable (restore it, or retrain)")

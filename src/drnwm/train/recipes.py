@@ -29,9 +29,22 @@ import torch
 import torch.nn as nn
 from torch.utils.data import Dataset
 
-from drnwm.data.samples import collate_dicts
+from drnwm.data.config import get_dataset_config
+from drnwm.data.gnm import GNMDataset
+from drnwm.data.latent_cache import LatentCache
+from drnwm.data.samples import AnchorSamples, ChunkSamples, OneShotSamples, collate_dicts
+from drnwm.diffusion import GaussianDiffusion
 from drnwm.errors import CheckpointError, ConfigError
+from drnwm.masks.cache import MaskCache
+from drnwm.masks.chunk import chunk_masks, matcher_for, smooth_chunk
+from drnwm.masks.epipolar import MaskConfig
+from drnwm.models import from_pretrained, load_nwm_checkpoint
+from drnwm.models.acdit import ACDiT
+from drnwm.models.cdit import CDiT, CDiTConfig, cdit_config
+from drnwm.tokenizers import build_tokenizer
+from drnwm.train import checkpoint as ckpt_io
 from drnwm.train.config import ACDIT_SWITCHES, CDIT_PRESET_FIELDS, CDIT_RUN_FIELDS, MASK_RUN_FIELDS, Config
+from drnwm.train.diagnostics import AnchorProbe, ConditioningProbe
 from drnwm.train.sampler import per_sample_randint, per_sample_randn
 
 _SALT_T, _SALT_NOISE, _SALT_VAE, _SALT_KIND = 1, 2, 3, 4
@@ -56,8 +69,6 @@ class Recipe:
 # shared pieces
 
 def build_tokenizer_from(cfg: Config):
-    from drnwm.tokenizers import build_tokenizer
-
     t = cfg.tokenizer
     spec = {"name": t.name}
     if t.name == "pixel":
@@ -68,9 +79,6 @@ def build_tokenizer_from(cfg: Config):
 
 
 def open_dataset(cfg: Config):
-    from drnwm.data.config import get_dataset_config
-    from drnwm.data.gnm import GNMDataset
-
     d = cfg.data
     ds_cfg = get_dataset_config(d.name, root=d.root) if d.name else None
     return GNMDataset(d.root, config=ds_cfg, splits_dir=d.splits_dir, image_size=d.image_size)
@@ -79,8 +87,6 @@ def open_dataset(cfg: Config):
 def open_latents(cfg: Config, tokenizer, dataset):
     if cfg.data.latent_cache is None:
         return None
-    from drnwm.data.latent_cache import LatentCache
-
     cache = LatentCache(cfg.data.latent_cache)
     if cache.tokenizer_config != tokenizer.config():
         raise ConfigError(f"data.latent_cache {cfg.data.latent_cache} was encoded with tokenizer "
@@ -108,8 +114,6 @@ def dataset_meta(cfg: Config, dataset, tokenizer) -> dict:
 def _world_settings(root: Path) -> dict | None:
     """A synthetic world's seed and motion profile (world.json / camera.json), so that new
     trajectories can be rendered in a model's training world (`drnwm world generate --world-seed`)."""
-    import json
-
     try:
         world = json.loads((root / "world.json").read_text())
         camera = json.loads((root / "camera.json").read_text())
@@ -119,8 +123,6 @@ def _world_settings(root: Path) -> dict | None:
 
 
 def cdit_config_for(cfg: Config, tokenizer, image_size: int):
-    from drnwm.models.cdit import CDiTConfig, cdit_config
-
     C, h, w = tokenizer.latent_shape(image_size)
     if h != w:
         raise ConfigError(f"the tokenizer gives a non-square latent {C}x{h}x{w}")
@@ -136,8 +138,6 @@ def cdit_config_for(cfg: Config, tokenizer, image_size: int):
 
 
 def build_diffusion(cfg: Config):
-    from drnwm.diffusion import GaussianDiffusion
-
     d = cfg.diffusion
     return GaussianDiffusion(num_timesteps=d.num_timesteps, prediction=d.prediction, loss_weighting=d.loss_weighting)
 
@@ -229,8 +229,6 @@ def open_data(cfg: Config, device):
 
 def oneshot_samples(cfg: Config, ds, split: str, latents, seed: int):
     """The cdit recipe's samples of `split` (training, and the held-out diagnostics)."""
-    from drnwm.data.samples import OneShotSamples
-
     r = cfg.recipe
     return OneShotSamples(ds, split=split, context_size=cfg.data.context_size, seed=seed, latents=latents,
                           num_goals=r.goals_per_sample, max_offset=r.goal_range,
@@ -241,8 +239,6 @@ def oneshot_samples(cfg: Config, ds, split: str, latents, seed: int):
 
 
 def build_cdit(cfg: Config, device) -> Recipe:
-    from drnwm.models.cdit import CDiT
-
     tok, ds, latents = open_data(cfg, device)
     r = cfg.recipe
     samples = oneshot_samples(cfg, ds, cfg.data.split, latents, cfg.train.seed)
@@ -255,8 +251,6 @@ def build_cdit(cfg: Config, device) -> Recipe:
     meta = {**dataset_meta(cfg, ds, tok), "model": {"class": "CDiT", "config": model.cfg.to_dict()}}
     diag = None
     if cfg.train.diag_every:
-        from drnwm.train.diagnostics import ConditioningProbe
-
         # the same source as training (the latent cache when there is one: step.flatten encodes
         # images only when the run reads images)
         held_out = oneshot_samples(cfg, ds, cfg.data.diag_split, latents, seed=12345)
@@ -290,22 +284,19 @@ class MaskedChunks(Dataset):
         self.chunks.set_epoch(epoch)
 
     def __getitem__(self, index: int) -> dict:
-        from dataclasses import replace
-
-        from drnwm.masks.chunk import chunk_masks, matcher_for, smooth_chunk
-
         item = self.chunks[index]
         traj, c = item["traj"], int(item["context_idx"][-1])
         goals, fut = item["target_idx"].tolist(), int(item["future_idx"])
         alpha, thr = self.smooth
         cfg = self.mask_cfg if (self.mask_cfg.alpha, self.mask_cfg.tau_temp) == (alpha, thr) else \
-            replace(self.mask_cfg, alpha=alpha, tau_temp=thr)
+            dataclasses.replace(self.mask_cfg, alpha=alpha, tau_temp=thr)
         if self.source == "cache":
             past_list, fut_list, rel = [], [], []
             for g in goals:
                 mp, mf, r = self.cache.get(traj, c, g)
                 past_list.append(mp), fut_list.append(mf), rel.append(r)
-            cm = smooth_chunk(past_list, fut_list, rel, replace(cfg, tau_rel=self.cache.mask_config.tau_rel))
+            cfg = dataclasses.replace(cfg, tau_rel=self.cache.mask_config.tau_rel)
+            cm = smooth_chunk(past_list, fut_list, rel, cfg)
         else:
             if self._matcher is None:
                 self._matcher = matcher_for(self.mask_cfg)
@@ -430,14 +421,9 @@ class ACDiTStep(nn.Module):
 def load_init_cdit(cfg: Config, expect=None):
     """The CDiT that `recipe.init` points at: a drnwm training checkpoint (its EMA or model), a
     from_pretrained folder, or an NWM .pth.tar (via models.load_nwm_checkpoint)."""
-    from drnwm.models.cdit import CDiT, CDiTConfig
-    from drnwm.train import checkpoint as ckpt_io
-
     path = Path(cfg.recipe.init)
     which = cfg.recipe.init_which
     if path.is_dir():
-        from drnwm.models import from_pretrained
-
         model, _ = from_pretrained(path)
     elif ckpt_io.is_training_checkpoint(path):
         ck = ckpt_io.load_checkpoint(path)
@@ -447,8 +433,6 @@ def load_init_cdit(cfg: Config, expect=None):
         model = CDiT(CDiTConfig.from_dict(mcfg["config"]))
         model.load_state_dict(ck[which])
     else:
-        from drnwm.models import load_nwm_checkpoint
-
         model = load_nwm_checkpoint(path, which=which, arch=expect)  # shapes checked against `expect`
     if expect is not None:
         got = {k: v for k, v in model.cfg.to_dict().items() if k != "grad_checkpointing"}
@@ -466,11 +450,6 @@ def load_init_acdit(cfg: Config, expect, **switches):
     (use_mask / use_future / use_chunk_attn change no parameter; a continuation with masks on is
     the use); the architecture (CDiT config, chunk size, concat_future) must match, else a
     CheckpointError names what differs."""
-    from dataclasses import replace
-
-    from drnwm.models import from_pretrained
-    from drnwm.models.acdit import ACDiT
-
     path = Path(cfg.recipe.init)
     if not (path.is_dir() and (path / "config.json").is_file()):
         return None
@@ -490,16 +469,13 @@ def load_init_acdit(cfg: Config, expect, **switches):
     if diff:
         raise CheckpointError(f"recipe.init {path}: its AC-DiT differs from the configured one (checkpoint, config): "
                               f"{diff}")
-    model = ACDiT(replace(old.ac_cfg, use_future=switches["use_future"], use_mask=switches["use_mask"],
-                          use_chunk_attn=switches["use_chunk_attn"]))
+    model = ACDiT(dataclasses.replace(old.ac_cfg, use_future=switches["use_future"], use_mask=switches["use_mask"],
+                                      use_chunk_attn=switches["use_chunk_attn"]))
     model.load_state_dict(old.state_dict())
     return model
 
 
 def build_acdit(cfg: Config, device) -> Recipe:
-    from drnwm.data.samples import AnchorSamples, ChunkSamples
-    from drnwm.models.acdit import ACDiT
-
     tok, ds, latents = open_data(cfg, device)
     r, m = cfg.recipe, cfg.model
     common = dict(split=cfg.data.split, context_size=cfg.data.context_size, seed=cfg.train.seed, latents=latents,
@@ -516,9 +492,7 @@ def build_acdit(cfg: Config, device) -> Recipe:
     else:
         model = ACDiT.from_cdit(load_init_cdit(cfg, expect=mcfg), **switches)
     if cfg.train.grad_checkpointing:
-        from dataclasses import replace
-
-        model.cfg = replace(model.cfg, grad_checkpointing=True)
+        model.cfg = dataclasses.replace(model.cfg, grad_checkpointing=True)
     use_mask = m.use_mask and cfg.masks.source != "none"
     if use_mask:
         cache = open_mask_cache(cfg)
@@ -538,8 +512,6 @@ def build_acdit(cfg: Config, device) -> Recipe:
             "masks": {"source": cfg.masks.source, **(mask_config_for(cfg, ds.image_size, mcfg.grid_size).to_dict())}}
     diag = None
     if cfg.train.diag_every and m.use_future:
-        from drnwm.train.diagnostics import AnchorProbe
-
         held_out = ChunkSamples(ds, chunk_size=r.chunk_size, **{**common, "split": cfg.data.diag_split, "seed": 12345})
         if use_mask and cfg.masks.source == "poses":
             held_out = MaskedChunks(held_out, mask_config_for(cfg, ds.image_size, mcfg.grid_size), "poses",
@@ -550,8 +522,6 @@ def build_acdit(cfg: Config, device) -> Recipe:
 
 
 def mask_config_for(cfg: Config, image_size: int, grid: int):
-    from drnwm.masks.epipolar import MaskConfig
-
     fields = {f.name: getattr(cfg.masks, f.name) for f in dataclasses.fields(MaskConfig)
               if f.name not in MASK_RUN_FIELDS}
     return MaskConfig(image_size=(image_size, image_size), grid=(grid, grid), seed=cfg.train.seed, **fields)
@@ -560,8 +530,6 @@ def mask_config_for(cfg: Config, image_size: int, grid: int):
 def open_mask_cache(cfg: Config):
     if cfg.masks.source != "cache":
         return None
-    from drnwm.masks.cache import MaskCache
-
     return MaskCache(cfg.masks.cache)
 
 

@@ -13,6 +13,7 @@ order of floating-point reductions.
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import math
 import os
@@ -27,13 +28,16 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
+from PIL import Image
 from torch.nn.parallel import DistributedDataParallel as DDP
 from torch.utils.data import DataLoader
+from tqdm import tqdm
 
 from drnwm.errors import CheckpointError, ConfigError, TrainingError
 from drnwm.train import checkpoint as ckpt_io
 from drnwm.train.config import Config, validate_paths
 from drnwm.train.diagnostics import describe
+from drnwm.train.recipes import build_recipe
 from drnwm.train.sampler import KeyedSamples, ResumableBatchSampler
 from drnwm.utils.hardware import cpu_has_native_bf16, slow_bf16_warning
 from drnwm.utils.io import atomic_open, atomic_write_text
@@ -211,8 +215,6 @@ def train(cfg: Config, resume: bool = False, *, allow_changes: bool = False, kee
     from the checkpoint's is a ConfigError unless `allow_changes`. `out_dir/config.json` is the
     config the run started with (never rewritten); every start and resume appends its header and
     any accepted changes to `out_dir/runs.jsonl`."""
-    from drnwm.train.recipes import build_recipe  # heavy imports only when training
-
     validate_paths(cfg)
     tc, oc = cfg.train, cfg.optim
     out_dir = Path(tc.out_dir)
@@ -230,12 +232,12 @@ def train(cfg: Config, resume: bool = False, *, allow_changes: bool = False, kee
             raise ConfigError(f"train.batch_size {tc.batch_size} is not divisible by world_size ({env.world_size}) "
                               f"* grad_accum ({tc.grad_accum})")
         with StopRequest() as stop:
-            return _train(cfg, env, resume, ckpt_path, build_recipe, allow_changes, keep_last, stop)
+            return _train(cfg, env, resume, ckpt_path, allow_changes, keep_last, stop)
     finally:
         env.close()
 
 
-def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, allow_changes: bool = False,
+def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes: bool = False,
            keep_last: int = KEEP_LAST, stop: StopRequest | None = None) -> dict:
     tc, oc = cfg.train, cfg.optim
     out_dir = ckpt_path.parent
@@ -320,6 +322,7 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, 
         print(format_header(header), flush=True)
         _append_jsonl(out_dir / "runs.jsonl", {**header, "changes": {k: list(v) for k, v in changes.items()}})
         if tc.tensorboard:
+            # lazy: tensorboard is imported only when train.tensorboard is on
             from torch.utils.tensorboard import SummaryWriter
 
             writer = SummaryWriter(str(out_dir / "tb"), purge_step=step or None)
@@ -339,8 +342,6 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, 
                 "dataset_meta": recipe.export_meta,
             })
         env.barrier()
-
-    from tqdm import tqdm
 
     bar = tqdm(total=tc.steps, initial=step, disable=not env.main, dynamic_ncols=True, desc=cfg.recipe.name)
     last_diag, stopped = None, False
@@ -435,8 +436,6 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, build_recipe, 
 
 def _write_replica_check(out_dir: Path, env: Dist, model: torch.nn.Module) -> None:
     """DDP keeps the replicas identical; record each rank's weight digest in ddp_replicas.json."""
-    import hashlib
-
     h = hashlib.sha256()
     for p in model.state_dict().values():
         h.update(p.detach().cpu().contiguous().numpy().tobytes())
@@ -496,6 +495,7 @@ def format_header(h: dict) -> str:
 @torch.no_grad()
 def _write_preview(path: Path, recipe, ema, batch: dict, autocast) -> None:
     """One PNG: top row the true target frames, bottom row the EMA model's predicted x0."""
+    # lazy: torchvision takes ~1 s to import; only the preview needs it
     from torchvision.utils import make_grid
 
     with autocast():
@@ -503,8 +503,6 @@ def _write_preview(path: Path, recipe, ema, batch: dict, autocast) -> None:
     n = min(8, len(true))
     grid = make_grid(torch.cat([true[:n], pred[:n]]).float().cpu().clamp(-1, 1) * 0.5 + 0.5, nrow=n, padding=1)
     img = (grid.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-    from PIL import Image
-
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_open(path, "wb") as f:
         Image.fromarray(img).save(f, format="PNG")

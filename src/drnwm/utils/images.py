@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from PIL import Image
 
 from drnwm.errors import ConfigError
 
@@ -28,11 +29,7 @@ def _one(x: Any) -> torch.Tensor:
             raise ConfigError(f"a float image tensor must hold values in [-1, 1], got [{float(t.min()):.3g}, "
                               f"{float(t.max()):.3g}] (pass uint8 arrays for 0..255 images)")
         return t
-    try:
-        from PIL import Image
-    except ImportError:  # pragma: no cover - pillow is a dependency
-        Image = None
-    if Image is not None and isinstance(x, Image.Image):
+    if isinstance(x, Image.Image):
         return _from_uint8(np.asarray(x.convert("RGB")))
     a = np.asarray(x)
     if a.dtype == object:

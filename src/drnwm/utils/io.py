@@ -13,6 +13,8 @@ import tempfile
 from pathlib import Path
 from typing import IO, Any, Iterator
 
+from drnwm.errors import OutputError
+
 
 def _umask() -> int:
     """The process umask (read by setting and restoring it: os has no getter)."""
@@ -34,8 +36,6 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as e:  # read-only folder, a file where a folder should be, disk full
-        from drnwm.errors import OutputError
-
         raise OutputError(f"cannot write {path}: {e.strerror or e}") from None
     try:
         # mkstemp creates the file 0600: give it the mode a plain open() would (0666 & ~umask)
@@ -66,6 +66,7 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int = 2) -> Non
 
 
 def atomic_torch_save(path: str | os.PathLike, obj: Any) -> None:
+    # lazy (here and below): writing text or JSON through this module must not import torch
     import torch
 
     with atomic_open(path, "wb") as f:

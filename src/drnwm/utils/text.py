@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import unicodedata
 
+from rich.markup import escape
+
 
 def printable(text: object, keep_newlines: bool = True) -> str:
     """`text` with every control / format character written as an escape (\\x1b, \\r, \\u202e...)."""
@@ -27,6 +29,4 @@ def printable(text: object, keep_newlines: bool = True) -> str:
 
 def rich_literal(text: object) -> str:
     """`text` to embed in a rich markup string: control characters escaped, markup escaped."""
-    from rich.markup import escape
-
     return escape(printable(text))

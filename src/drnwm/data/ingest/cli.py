@@ -7,6 +7,10 @@ from typing import Optional
 
 import typer
 
+from drnwm.data.index import default_index_path, make_index, protocol_problems, write_index
+from drnwm.data.ingest.split import make_split
+from drnwm.errors import ConfigError, DataError
+
 
 def register(app: typer.Typer) -> None:
     import_app = typer.Typer(no_args_is_help=True, help="Import raw RECON HDF5 files or ROS1 bags into the GNM format.")
@@ -21,6 +25,7 @@ def register(app: typer.Typer) -> None:
         min_frames: int = typer.Option(8, help="Skip files with fewer frames."),
     ) -> None:
         """RECON HDF5 files -> one trajectory per file. Resumable; unreadable files are skipped."""
+        # lazy (both import commands): the importers load h5py or rosbags, which no other command needs
         from drnwm.data.ingest.common import format_summary, parse_size
         from drnwm.data.ingest.recon import import_recon
 
@@ -44,7 +49,6 @@ def register(app: typer.Typer) -> None:
         """ROS1 bags -> 4 Hz trajectories cut at backward motion. Resumable; bad bags are skipped."""
         from drnwm.data.ingest.common import format_summary, parse_size
         from drnwm.data.ingest.rosbag import import_rosbags
-        from drnwm.errors import ConfigError
 
         if len(paths) < 2:
             raise ConfigError("give at least one bag (or folder) and the output folder: BAG... OUT_DIR")
@@ -60,8 +64,6 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, help="Shuffle seed."),
     ) -> None:
         """Write DIR/splits/{train,test}/traj_names.txt."""
-        from drnwm.data.ingest.split import make_split
-
         train, test = make_split(root, test_fraction, seed)
         typer.echo(f"{len(train)} train / {len(test)} test trajectories -> {root / 'splits'}")
 
@@ -75,9 +77,6 @@ def register(app: typer.Typer) -> None:
         out: Optional[Path] = typer.Option(None, help="Output file (default DIR/splits/<split>/<protocol file>)."),
     ) -> None:
         """Write an NWM-format test index (list of (trajectory, time, min_offset, max_offset))."""
-        from drnwm.data.index import default_index_path, make_index, protocol_problems, write_index
-        from drnwm.errors import DataError
-
         cases = make_index(root, protocol, n, seed, split)
         problems = protocol_problems(root, cases, protocol, split=split)
         if problems:  # cannot happen unless the data changed underneath; never write a bad index
