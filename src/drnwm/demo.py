@@ -25,6 +25,9 @@ import torch
 import typer
 
 from drnwm.errors import ConfigError
+from drnwm.eval.cli import parse_list
+from drnwm.eval.report import build_report, inference_ablation_table
+from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
 from drnwm.models import ACDiT, ACDiTConfig, CDiT, cdit_config, save_pretrained
 from drnwm.synthetic import generate_dataset
 
@@ -71,10 +74,6 @@ def run_demo(out: str | Path, *, cases: int = 4, seeds=(0, 1), steps: int = 8, h
              frames: int = 72, image_size: int | None = None, world_seed: int = 0, random_weights: bool = False,
              ablation: bool = False, progress: bool = True) -> dict:
     """Run the demo into `out`; returns {"report": html path, "markdown": md path, "runs": [...], ...}."""
-    # lazy (here and in demo_cmd): `drnwm --help` imports this module; only the demo needs the evaluation stack
-    from drnwm.eval.report import build_report, inference_ablation_table
-    from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
-
     t0 = time.perf_counter()
     out = Path(out)
     base, ours = CHECKPOINTS / BASELINE, CHECKPOINTS / OURS
@@ -144,8 +143,6 @@ def register(app: typer.Typer) -> None:
                                       help="also Table 5 (AC-DiT with AR rollout; adds a third run)"),
     ) -> None:
         """Generate a held-out synthetic split, run NWM vs DR-NWM, write an HTML + Markdown report."""
-        from drnwm.eval.cli import parse_list
-
         s = parse_list(seeds, int)
         if not s:
             raise ConfigError("--seeds needs at least one seed")

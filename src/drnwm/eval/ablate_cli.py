@@ -7,6 +7,8 @@ from typing import Optional
 
 import typer
 
+from drnwm.eval.ablate import run_ablation
+from drnwm.eval.cli import parse_list
 from drnwm.rollout import factory as F
 
 
@@ -28,9 +30,6 @@ def register(app: typer.Typer) -> None:
         device: str = typer.Option("cpu", "--device", help=F.DEVICE_HELP),
     ) -> None:
         """Table 5 (AR vs anchor inference, same model) and Table 6 (future / mask / chunk on-off)."""
-        from drnwm.eval.ablate import run_ablation
-        from drnwm.eval.cli import parse_list
-
         res = run_ablation(checkpoint, str(data), out, tables=tuple(parse_list(tables, str)), cases=cases,
                            seeds=parse_list(seeds, int), steps=steps, sampler=sampler,
                            horizons=parse_list(horizons), intervals=tuple(parse_list(intervals, int)),

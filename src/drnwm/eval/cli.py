@@ -8,6 +8,9 @@ from typing import List, Optional
 import typer
 
 from drnwm.errors import ConfigError
+from drnwm.eval.report import build_report, inference_ablation_table
+from drnwm.eval.results import load_results
+from drnwm.eval.runner import EvalConfig, run_eval
 from drnwm.rollout import factory as F
 
 
@@ -68,9 +71,6 @@ def register(app: typer.Typer) -> None:
             return
         if not checkpoint or data is None or out is None:
             raise ConfigError("drnwm eval needs --checkpoint, --data and --out (or use `drnwm eval compare`)")
-        from drnwm.eval.report import build_report
-        from drnwm.eval.runner import EvalConfig, run_eval
-
         cfg = EvalConfig(checkpoint=checkpoint, data=str(data), out=str(out), protocols=parse_protocols(protocol),
                          mode=mode, cases=cases, seeds=parse_list(seeds, int), steps=steps, sampler=sampler,
                          horizons=parse_list(horizons), interval=interval, chunk_context=chunk_context, name=name,
@@ -92,9 +92,6 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Side-by-side tables (Gain (%) = last run vs the first; paired 95% CI and win rate when both were
         scored on the same cases), each run's table vs copy-last, plots and strips from saved runs."""
-        from drnwm.eval.report import build_report, inference_ablation_table
-        from drnwm.eval.results import load_results
-
         loaded = [load_results(r) for r in runs]
         if names:
             new = parse_list(names, str)

@@ -28,13 +28,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from drnwm.eval.geometric import pair_geometry
 from drnwm.geometry.camera import Camera, backproject, project_points
 from drnwm.geometry.epipolar import fundamental_from_se2
+from drnwm.matching.sift import SiftMatcher
 
 
 def _default_matcher():
-    from drnwm.matching.sift import SiftMatcher
-
     return SiftMatcher(ratio=0.8, mutual=True)
 
 
@@ -67,8 +67,6 @@ def epipolar_errors(ref_image: torch.Tensor, gen_image: torch.Tensor, ref_pose: 
     for (H, W); matches: precomputed `match_upscaled(ref_image, gen_image)` to reuse.
     Returns {"ed": px, "se": px^2, "n_matches": M}; ed/se are NaN when M < min_matches.
     """
-    from drnwm.eval.geometric import pair_geometry
-
     ka, kb = matches if matches is not None else match_upscaled(matcher or _default_matcher(), ref_image, gen_image)
     Fm = fundamental_from_se2(ref_pose.double(), gen_pose.double(), camera)
     g = pair_geometry(Fm, ka, kb, min_matches)

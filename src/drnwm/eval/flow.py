@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import torch
 
@@ -71,8 +72,6 @@ def exact_flow(ref_depth: torch.Tensor | np.ndarray, ref_pose: torch.Tensor, gen
 
 def _grey_u8(img: torch.Tensor | np.ndarray) -> np.ndarray:
     """(3, H, W) float in [-1, 1] (or (H, W, 3) uint8) -> (H, W) uint8 grey."""
-    import cv2
-
     if isinstance(img, torch.Tensor):
         img = ((img.detach().float().clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).movedim(0, -1).cpu().numpy()
     return cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
@@ -84,8 +83,6 @@ def farneback_flow(ref_image, gen_image, min_side: int = MIN_SIDE, params: dict 
     ref_image, gen_image: (3, H, W) float in [-1, 1] or (H, W, 3) uint8. Frames smaller than
     `min_side` are upscaled bicubically first; the flow is resampled back (area) and rescaled.
     """
-    import cv2
-
     a, b = _grey_u8(ref_image), _grey_u8(gen_image)
     h, w = a.shape
     s = max(1.0, min_side / min(h, w))

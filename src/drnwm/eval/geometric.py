@@ -28,6 +28,7 @@ from drnwm.geometry.epipolar import (
     fundamental_is_degenerate,
     sampson_error as _sampson_error,
 )
+from drnwm.matching import SiftMatcher
 
 
 @dataclass
@@ -77,8 +78,6 @@ def frame_geometry(context_frame, generated_frame, matcher=None, camera=None, co
                    ransac_threshold: float = 3.0) -> PairGeometry:
     """ED/SE of one generated frame against the real context frame (protocol in the module doc)."""
     if matcher is None:
-        from drnwm.matching import SiftMatcher
-
         matcher = SiftMatcher()
     x_ctx, x_gen, _ = matcher.match(context_frame, generated_frame)
     if f_source == "pose":
@@ -108,8 +107,6 @@ def geometric_metrics(context_frames, generated_frames, matcher=None, camera=Non
         "n_insufficient", "f_source", "pairs": [PairGeometry.to_dict(), ...]}.
     """
     if matcher is None:
-        from drnwm.matching import SiftMatcher
-
         matcher = SiftMatcher()
     pairs = []
     for i in range(len(generated_frames)):

@@ -364,6 +364,7 @@ def component_ablation_table(variants: list[dict], se_horizon=None) -> Table:
 
 def plot_metric(runs: list[dict], protocol: str, section: str, metric: str, path: str | os.PathLike) -> bool:
     """One metric against horizon, one line per run (error bars = sample std over seeds). False if no data."""
+    # lazy: matplotlib takes ~0.5 s to import, and its backend must be set before pyplot
     import matplotlib
 
     matplotlib.use("Agg")
@@ -414,6 +415,7 @@ def load_strips(run: dict) -> dict | None:
 
 def plot_strip(runs: list[dict], strips: list[dict], case: int, path: str | os.PathLike) -> bool:
     """Qualitative strip for one case: rows = ground truth, then each run; columns = horizons."""
+    # lazy: matplotlib takes ~0.5 s to import, and its backend must be set before pyplot
     import matplotlib
 
     matplotlib.use("Agg")

@@ -21,6 +21,9 @@ exact flow from true depth and the commanded pose (`drnwm.eval.flow`).
 
 from __future__ import annotations
 
+import dataclasses
+import importlib.util
+import io
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -30,16 +33,29 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from drnwm.data.gnm import GNMDataset
+from drnwm.data.index import default_index_path, get_protocol, make_index, write_index
 from drnwm.errors import ConfigError, DataError
 from drnwm.eval import drift
+from drnwm.eval.flow import flow_error
+from drnwm.eval.results import METRICS, SCHEMA, aggregate, save_results, unavailable
+from drnwm.eval.stats import N_RESAMPLES, paired_difference
+from drnwm.matching.sift import SiftMatcher
 from drnwm.metrics.perceptual import (FID_MIN_SAMPLES, PSNR_CAP_DB, DreamSimMetric, InceptionFeatures, LPIPSMetric,
                                    Unavailable, feature_distance, frechet_distance, kernel_inception_distance,
                                    map_distance, psnr, ssim, try_build)
-from drnwm.eval.results import METRICS, SCHEMA, aggregate, save_results, unavailable
-from drnwm.eval.stats import N_RESAMPLES, paired_difference
-from drnwm.rollout.inference_masks import mask_gating, reset_gate_stats
+from drnwm.planning.cem import PRESETS, get_prior
+from drnwm.planning.costs import pixel_mse
+from drnwm.planning.evaluate import evaluate_planning
+from drnwm.rollout.cases import load_cases
 from drnwm.rollout.factory import DEFAULT_MODE, CopyLastWorldModel  # noqa: F401 - CopyLastWorldModel: old imports
 from drnwm.rollout.factory import load_world_model as load_any
+from drnwm.rollout.inference_masks import mask_gating, reset_gate_stats
+from drnwm.rollout.oracle import OracleWorldModel
+from drnwm.rollout.rollout import build_schedule, rollout_batch
+from drnwm.rollout.schedule import ModelCall, RequestSpec, Schedule
+from drnwm.synthetic import World
+from drnwm.utils.io import atomic_write_bytes
 
 PROTOCOL_INDEX = {"rollout": "rollout", "time": "time", "planning": "navigation_eval"}
 
@@ -143,8 +159,6 @@ class MetricSet:
 
 
 def _met3r_reason() -> str:
-    import importlib.util
-
     if importlib.util.find_spec("met3r") is None:
         return ("MEt3R needs the `met3r` package and DUSt3R weights (pip install met3r per its README, "
                 "weights from a local folder); not installed here")
@@ -156,8 +170,6 @@ def _met3r_reason() -> str:
 
 def ensure_index(root: Path, protocol: str, n: int | None, seed: int = 0) -> Path:
     """splits/test/<protocol>.pkl; generated for a synthetic-world folder when missing."""
-    from drnwm.data.index import default_index_path, get_protocol, make_index, write_index
-
     proto = "navigation" if protocol == "planning" else protocol
     path = default_index_path(root, proto)
     if path.is_file():
@@ -194,8 +206,6 @@ class _GroundTruthGeometry:
         self.reason = "ground-truth geometry needs a synthetic-world dataset (world.json + camera)"
         if camera is not None and (root / "world.json").is_file():
             try:
-                from drnwm.synthetic import World
-
                 self.world = World.load(root)
                 self.reason = ""
             except Exception as e:  # noqa: BLE001 - reported, never fatal
@@ -213,8 +223,6 @@ class _GroundTruthGeometry:
 
 
 def _time_schedule(horizons: list[int], num_context: int):
-    from drnwm.rollout.schedule import ModelCall, RequestSpec, Schedule
-
     obs = list(range(-num_context + 1, 1))
     sched = Schedule("time", max(horizons), num_context,
                      [ModelCall("anchor", [RequestSpec([h], list(obs), None) for h in horizons])])
@@ -267,8 +275,6 @@ def _score_predictions(preds_per_seed: list[dict], cases, h_frames, h_secs, metr
                 extra.setdefault("kid_subset_size", []).append(sets["kid_subset_size"])
             if cfg.geometric and camera is not None:
                 if matcher is None:
-                    from drnwm.matching.sift import SiftMatcher
-
                     matcher = SiftMatcher()
                 eds, ses, res = [], [], []
                 for c, p in tqdm(list(zip(cases, pred)), desc=f"{tag} {hs:g} s: geometric metrics", unit="case",
@@ -286,8 +292,6 @@ def _score_predictions(preds_per_seed: list[dict], cases, h_frames, h_secs, metr
                 if gtg.world is not None:
                     put("gt_reproj", seed_i, res)
             if cfg.flow and camera is not None and gtg.world is not None:
-                from drnwm.eval.flow import flow_error
-
                 put("flow_epe", seed_i, [flow_error(c.context[-1], p, gtg.depth(c.pose_at(0)), c.pose_at(0),
                                                     c.pose_at(hf), camera, gtg.depth(c.pose_at(hf)))["flow_epe"]
                                          for c, p in zip(cases, pred)])
@@ -349,8 +353,6 @@ def reference_predictions(wm, cases, h_frames, root: Path, image_size: int) -> d
                         "note": f"copy-last: the last context frame {how}, for every horizon"}
     if (Path(root) / "world.json").is_file():
         try:
-            from drnwm.rollout.oracle import OracleWorldModel
-
             oracle = OracleWorldModel.from_dir(root, image_size)
         except Exception as e:  # noqa: BLE001 - the oracle row is optional; say why it is missing
             out["oracle_unavailable"] = str(e)
@@ -388,10 +390,6 @@ def _strips(results, cases, h_frames, h_secs, n) -> dict:
 
 def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None) -> dict:
     """Run cfg.protocols and write `cfg.out/results.json` (+ strips.npz). Returns the results dict."""
-    from drnwm.data.gnm import GNMDataset
-    from drnwm.rollout.cases import load_cases
-    from drnwm.rollout.rollout import build_schedule, rollout_batch
-
     t_start = time.perf_counter()
     if cfg.mode not in ("ar", "anchor"):
         raise ConfigError(f"--mode must be ar or anchor, got {cfg.mode!r}")
@@ -480,12 +478,8 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
     results["psnr_cap_db"] = PSNR_CAP_DB
     results["wall_s"] = time.perf_counter() - t_start
     if strips:
-        import io
-
         buf = io.BytesIO()
         np.savez_compressed(buf, **strips)
-        from drnwm.utils.io import atomic_write_bytes
-
         atomic_write_bytes(out / "strips.npz", buf.getvalue())
     save_results(out / "results.json", results)
     results["_path"] = str(out / "results.json")
@@ -498,13 +492,6 @@ def _run_planning(cfg: EvalConfig, dataset, wm, metrics: MetricSet) -> dict:
     runs); ATE / FDE / RPE in metres against the recorded path, and LPIPS between the plan's
     predicted final frame and the goal. Cost: LPIPS when its backbone is available, else pixel
     MSE (noted)."""
-    import dataclasses
-
-    from drnwm.planning.cem import PRESETS, get_prior
-    from drnwm.planning.costs import pixel_mse
-    from drnwm.planning.evaluate import evaluate_planning
-    from drnwm.rollout.cases import load_cases
-
     ensure_index(dataset.root, "planning", cfg.cases)
     base = dataclasses.replace(PRESETS["paper"], rollout=cfg.mode)
     spacing = dataset.config.metric_waypoint_spacing

@@ -59,6 +59,7 @@ def bootstrap_ci(diffs, n_resamples: int = N_RESAMPLES, confidence: float = CONF
         return math.nan, math.nan
     if np.all(d == d[0]):
         return float(d[0]), float(d[0])
+    # lazy: scipy.stats takes about a second to import; only the bootstrap needs it
     from scipy.stats import bootstrap
 
     res = bootstrap((d,), np.mean, n_resamples=n_resamples, confidence_level=confidence, method="percentile",
