@@ -245,7 +245,7 @@ def build_cdit(cfg: Config, device) -> Recipe:
     _need_samples(samples, cfg)
     model = CDiT(cdit_config_for(cfg, tok, ds.image_size))
     if r.init is not None:
-        model.load_state_dict(load_init_cdit(cfg, expect=model.cfg).state_dict())
+        model.load_state_dict(load_init_model(cfg, expect=model.cfg).state_dict())
     diffusion = build_diffusion(cfg)
     step = CDiTStep(model, diffusion, tok, cfg.train.seed, cfg.tokenizer.sample, latents is not None)
     meta = {**dataset_meta(cfg, ds, tok), "model": {"class": "CDiT", "config": model.cfg.to_dict()}}
@@ -418,9 +418,11 @@ class ACDiTStep(nn.Module):
         return tok.decode(pred[:, 0].float()), tok.decode(x0[:, 0].float())
 
 
-def load_init_cdit(cfg: Config, expect=None):
-    """The CDiT that `recipe.init` points at: a drnwm training checkpoint (its EMA or model), a
-    from_pretrained folder, or an NWM .pth.tar (via models.load_nwm_checkpoint)."""
+def load_init_model(cfg: Config, expect=None):
+    """The model that `recipe.init` points at: a drnwm training checkpoint's CDiT (its EMA or model),
+    a from_pretrained folder (a CDiT, or an AC-DiT for the acdit recipe to continue), or an NWM
+    .pth.tar (via models.load_nwm_checkpoint). Its CDiT config (an AC-DiT's backbone's) must equal
+    `expect` when given."""
     path = Path(cfg.recipe.init)
     which = cfg.recipe.init_which
     if path.is_dir():
@@ -444,28 +446,13 @@ def load_init_cdit(cfg: Config, expect=None):
     return model
 
 
-def load_init_acdit(cfg: Config, expect, **switches):
-    """The AC-DiT that `recipe.init` names when it is a from_pretrained folder of an AC-DiT (else
-    None): its weights in an AC-DiT built with this config's switches. Only the switches may differ
+def continue_acdit(old: ACDiT, path, **switches) -> ACDiT:
+    """`old`'s weights in an AC-DiT built with this config's switches. Only the switches may differ
     (use_mask / use_future / use_chunk_attn change no parameter; a continuation with masks on is
-    the use); the architecture (CDiT config, chunk size, concat_future) must match, else a
-    CheckpointError names what differs."""
-    path = Path(cfg.recipe.init)
-    if not (path.is_dir() and (path / "config.json").is_file()):
-        return None
-    try:
-        arch = json.loads((path / "config.json").read_text()).get("arch")
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError, AttributeError):
-        return None  # from_pretrained in load_init_cdit reports it
-    if arch != "ACDiT":
-        return None
-    old, _ = from_pretrained(path)
-    got = {k: v for k, v in old.ac_cfg.cdit.to_dict().items() if k != "grad_checkpointing"}
-    want = {k: v for k, v in expect.to_dict().items() if k != "grad_checkpointing"}
-    diff = {k: (got.get(k), want.get(k)) for k in want if got.get(k) != want.get(k)}
-    for k in ("chunk_size", "concat_future"):
-        if getattr(old.ac_cfg, k) != switches[k]:
-            diff[k] = (getattr(old.ac_cfg, k), switches[k])
+    the use); chunk_size and concat_future must match, else a CheckpointError names what differs
+    (the CDiT config was checked by load_init_model)."""
+    diff = {k: (getattr(old.ac_cfg, k), switches[k]) for k in ("chunk_size", "concat_future")
+            if getattr(old.ac_cfg, k) != switches[k]}
     if diff:
         raise CheckpointError(f"recipe.init {path}: its AC-DiT differs from the configured one (checkpoint, config): "
                               f"{diff}")
@@ -486,11 +473,11 @@ def build_acdit(cfg: Config, device) -> Recipe:
     _need_samples(chunks, cfg)
     mcfg = cdit_config_for(cfg, tok, ds.image_size)
     switches = dict(chunk_size=r.chunk_size, **{k: getattr(m, k) for k in ACDIT_SWITCHES})
-    init_acdit = load_init_acdit(cfg, expect=mcfg, **switches)
-    if init_acdit is not None:  # continue an AC-DiT (e.g. with its masks switched on)
-        model = init_acdit
+    init = load_init_model(cfg, expect=mcfg)
+    if isinstance(init, ACDiT):  # continue an AC-DiT (e.g. with its masks switched on)
+        model = continue_acdit(init, cfg.recipe.init, **switches)
     else:
-        model = ACDiT.from_cdit(load_init_cdit(cfg, expect=mcfg), **switches)
+        model = ACDiT.from_cdit(init, **switches)
     if cfg.train.grad_checkpointing:
         model.cfg = dataclasses.replace(model.cfg, grad_checkpointing=True)
     use_mask = m.use_mask and cfg.masks.source != "none"
