@@ -346,7 +346,7 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
     bar = tqdm(total=tc.steps, initial=step, disable=not env.main, dynamic_ncols=True, desc=cfg.recipe.name)
     last_diag, stopped = None, False
     t_last, n_last = time.perf_counter(), 0
-    stat_sums: dict[str, tuple[float, float]] = {}  # recipe.batch_stats over the log interval (this rank)
+    stat_sums: dict[str, tuple[float, float]] = {}  # recipe.batch_stats over the log interval (main rank's batches)
     model.train()
     while step < tc.steps:
         loss_sum = torch.zeros((), device=env.device)
@@ -354,7 +354,7 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
         for micro_step in range(tc.grad_accum):
             batch = to_device(next(batches), env.device)
             step_trajs += _batch_trajs(batch)
-            if recipe.batch_stats is not None:
+            if recipe.batch_stats is not None and env.main:  # only the main rank logs
                 for k, (num, den) in recipe.batch_stats(batch).items():
                     prev = stat_sums.get(k, (0.0, 0.0))
                     stat_sums[k] = (prev[0] + num, prev[1] + den)
