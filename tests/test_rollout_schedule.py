@@ -87,3 +87,18 @@ def test_parse_horizon():
     assert parse_horizon("16s") == 64 and parse_horizon("8") == 8 and parse_horizon(3) == 3
     with pytest.raises(ConfigError):
         parse_horizon("abc")
+
+
+def test_pruned_keeps_what_the_needed_frames_depend_on():
+    # anchor mode: the last frame is an anchor made from the observations: one request is left
+    full = anchor_schedule(8, 4, 4, "anchors")
+    last = full.pruned({8})
+    assert [(c.kind, [r.targets for r in c.requests]) for c in last.calls] == [("anchor", [[8]])]
+    assert last.calls[0].requests[0].context == [-3, -2, -1, 0]
+    # a rolling chunk frame needs its chunk, the anchors it sees and every earlier chunk it rolls on
+    rolling = anchor_schedule(12, 4, 4, "rolling")
+    mid = rolling.pruned({6})
+    assert sorted(mid.targets()) == [1, 2, 3, 4, 5, 6, 7, 8]
+    assert mid.conditioning()[6] == rolling.conditioning()[6]
+    # AR: every step feeds the next; nothing is dropped
+    assert ar_schedule(8, 4).pruned({8}).targets() == list(range(1, 9))

@@ -9,7 +9,8 @@ import typer
 
 from drnwm.errors import ConfigError
 from drnwm.eval.report import build_report, inference_ablation_table
-from drnwm.eval.results import load_results
+from drnwm.eval.merge import copy_strips, merge_seed_runs
+from drnwm.eval.results import load_results, save_results
 from drnwm.eval.runner import EvalConfig, run_eval
 from drnwm.rollout import factory as F
 
@@ -102,3 +103,19 @@ def register(app: typer.Typer) -> None:
         extra = [inference_ablation_table(loaded)] if table5 else []
         rep = build_report(loaded, out, title=title, extra_tables=extra)
         typer.echo(f"report: {rep['html']}\n        {rep['markdown']}")
+
+    @app.command("merge")
+    def merge_cmd(
+        runs: List[Path] = typer.Argument(..., help="run folders (or results.json files) that differ only in their seeds"),
+        out: Path = typer.Option(..., "--out", help="output folder (results.json, strips, report)"),
+    ) -> None:
+        """Merge runs on other sampling seeds of the same evaluation into one (e.g. seed 0 + seeds 1,2)."""
+        loaded = [load_results(r) for r in runs]
+        merged = merge_seed_runs(loaded)
+        out.mkdir(parents=True, exist_ok=True)
+        merged["config"]["out"] = str(out)
+        save_results(out / "results.json", merged)
+        copy_strips(loaded, out)
+        merged["_path"] = str(out / "results.json")
+        rep = build_report([merged], out / "report", title=f"drnwm eval: {merged['name']} (merged seeds)")
+        typer.echo(f"results: {out / 'results.json'} (seeds {merged['config']['seeds']})\nreport:  {rep['html']}")

@@ -111,9 +111,12 @@ def final_frame_schedule(horizon: int, num_context: int = 4) -> Schedule:
 
 
 def candidate_schedule(mode: str, horizon: int, num_context: int) -> Schedule:
+    """How a candidate is rolled out before its last frame is scored: only the calls that frame
+    depends on (`Schedule.pruned`). In anchor mode that is the one anchor call for the horizon (the
+    horizon is always an anchor), the same frame as `final`; AR keeps every step."""
     if mode == "final":
         return final_frame_schedule(horizon, num_context)
-    return build_schedule(mode, horizon, num_context, chunk_context="anchors")
+    return build_schedule(mode, horizon, num_context, chunk_context="anchors").pruned({horizon})
 
 
 def score_trajectories(world_model: WorldModel, case: RolloutCase, poses: torch.Tensor, goal: torch.Tensor, cost,

@@ -18,6 +18,7 @@ from drnwm.planning.costs import make_cost
 from drnwm.planning.evaluate import PLANNERS, evaluate_planning, summarize
 from drnwm.rollout import factory as F
 from drnwm.rollout.cases import load_cases
+from drnwm.rollout.schedule import parse_horizon
 from drnwm.utils.io import atomic_write_bytes, atomic_write_json
 
 DEFAULT_CASES = 5  # cases planned when neither --case nor --cases is given
@@ -95,6 +96,9 @@ def register(app: typer.Typer) -> None:
         planner: str = typer.Option("cem", "--planner", help="cem | rank"),
         preset: str = typer.Option("paper", "--preset", help="paper (32 samples, 4 s) | nwm (120, top-5, 2 s)"),
         iterations: Optional[int] = typer.Option(None, "--iterations", help="CEM iterations (default preset's)"),
+        horizon: Optional[str] = typer.Option(None, "--horizon",
+                                              help="planning horizon, frames (8) or seconds (2s); the goal is the true "
+                                                   "frame there (default preset's: paper 4 s, nwm 2 s)"),
         cost: str = typer.Option("lpips", "--cost", help="lpips | dreamsim | pixel | latent"),
         lpips_backbone: Optional[str] = typer.Option(None, "--lpips-backbone", help="AlexNet backbone file"),
         candidates: Optional[Path] = typer.Option(None, "--candidates",
@@ -126,6 +130,12 @@ def register(app: typer.Typer) -> None:
         if iterations:
             cfg = dataclasses.replace(cfg, iterations=iterations)
         ds = GNMDataset(data)
+        if horizon is not None:
+            frames = parse_horizon(horizon, ds.config.fps)
+            if frames % cfg.num_segments:
+                raise ConfigError(f"--horizon {horizon} = {frames} frames is not a multiple of the preset's "
+                                  f"{cfg.num_segments} action segments")
+            cfg = dataclasses.replace(cfg, horizon=frames)
         spacing = ds.config.metric_waypoint_spacing
         wm = F.load_world_model(spec, ds, sampler=sampler, steps=steps, device=device, fast=fast, compile=compile,
                                 vae_path=vae_path)

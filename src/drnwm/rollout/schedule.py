@@ -82,6 +82,27 @@ class Schedule:
                 seen.update(r.targets)
             available.update(call.targets)
 
+    def pruned(self, needed) -> "Schedule":
+        """Only the requests that the frames `needed` depend on (themselves, their context and
+        future anchors, transitively), in the same order. A planner that scores the last frame only
+        keeps, in anchor mode, the one anchor call for it: the chunk frames would change nothing.
+        Each kept request keeps its targets, so its noise seed (`request_seed`) and frames are the
+        full schedule's."""
+        need = set(needed)
+        kept = []
+        for call in reversed(self.calls):
+            reqs = [r for r in call.requests if need.intersection(r.targets)]
+            for r in reqs:
+                need.update(r.context)
+                if r.future is not None:
+                    need.add(r.future)
+            if reqs:
+                kept.append(ModelCall(call.kind, reqs))
+        out = Schedule(self.mode, self.horizon, self.num_context, kept[::-1], self.chunk_context, self.step,
+                       self.interval)
+        out.validate()
+        return out
+
     # --- serialisation -------------------------------------------------------------------
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -1,0 +1,122 @@
+"""Merge evaluation runs that differ only in their sampling seeds (`drnwm eval merge`).
+
+A 3-seed decision run on this CPU takes hours; run seed 0 once, seeds 1,2 later (or on another
+machine), and merge: the merged results.json is what one run with all the seeds would have
+written (per-case values side by side, means / spreads over all seeds, the paired statistics
+against copy-last recomputed). Refused, with the reason, unless the runs share everything that
+makes their numbers comparable: the config apart from seeds / out / name, the protocols, the
+horizons, the cases in the same order; and their seeds must be disjoint. The reference rows
+(copy-last, oracle) are deterministic and are taken from the first run.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from drnwm.errors import ConfigError
+from drnwm.eval.results import SCHEMA, aggregate
+from drnwm.eval.runner import paired_vs
+from drnwm.eval.stats import N_RESAMPLES
+from drnwm.masks.chunk import GateStats
+from drnwm.utils.io import atomic_write_bytes
+
+# config keys that may differ between runs that are merged
+FREE_KEYS = ("seeds", "out", "name")
+
+
+def _check_compatible(runs: list[dict]) -> None:
+    first = runs[0]
+    base = {k: v for k, v in first["config"].items() if k not in FREE_KEYS}
+    seen = set()
+    for r in runs:
+        where = r.get("_path", r.get("name"))
+        cfg = {k: v for k, v in r["config"].items() if k not in FREE_KEYS}
+        diff = sorted(k for k in set(base) | set(cfg) if base.get(k) != cfg.get(k))
+        if diff:
+            raise ConfigError(f"{where}: its config differs from {first.get('_path')} in {', '.join(diff)}; "
+                              "only runs that differ in their seeds can be merged")
+        seeds = set(r["config"]["seeds"])
+        if seeds & seen:
+            raise ConfigError(f"{where}: seeds {sorted(seeds & seen)} are in two runs; merge disjoint seeds")
+        seen |= seeds
+        if r["horizons"] != first["horizons"] or sorted(r["protocols"]) != sorted(first["protocols"]):
+            raise ConfigError(f"{where}: other horizons or protocols than {first.get('_path')}")
+        if "planning" in r["protocols"]:
+            raise ConfigError(f"{where}: has a planning section; planning runs keep no per-case values to merge")
+        for p, sec in r["protocols"].items():
+            if sec["cases"] != first["protocols"][p]["cases"]:
+                raise ConfigError(f"{where}: {p} was scored on other cases than {first.get('_path')}")
+
+
+def _merge_metric(ms: list[dict]) -> dict:
+    """One metric's M over runs (module results): per_seed concatenated, mean / std recomputed."""
+    if any("per_seed" not in m for m in ms):
+        return ms[0]  # {"unavailable": ...}
+    out = dict(ms[0])
+    out.update(aggregate([v for m in ms for v in m["per_seed"]], ms[0]["n"]))
+    if "subset_std" in ms[0]:
+        out["subset_std"] = [v for m in ms for v in (m.get("subset_std") or [])]
+    return out
+
+
+def _merge_cells(groups: list[dict]) -> dict:
+    """{h: {metric: M}} of several runs -> merged."""
+    return {h: {k: _merge_metric([g[h][k] for g in groups]) for k in groups[0][h]} for h in groups[0]}
+
+
+def _merge_gating(runs: list[dict]) -> dict | None:
+    gs = [r.get("mask_gating") for r in runs]
+    if all(g is None for g in gs):
+        return None
+    if any(g is None for g in gs):
+        raise ConfigError("some runs used epipolar masks and some did not")
+    stats = GateStats(triplets=sum(g["triplets"] for g in gs), gated=sum(g["gated"] for g in gs),
+                      restricting=sum(g["restricting"] for g in gs))
+    return stats.to_dict()
+
+
+def merge_seed_runs(runs: list[dict], n_resamples: int | None = None) -> dict:
+    """Loaded results (`load_results`) of runs on other seeds -> one results dict (module doc)."""
+    if len(runs) < 2:
+        raise ConfigError("merge needs at least two runs")
+    _check_compatible(runs)
+    first = runs[0]
+    order = sorted(range(len(runs)), key=lambda i: min(runs[i]["config"]["seeds"]))
+    runs = [runs[i] for i in order]
+    n_resamples = n_resamples or first["config"].get("bootstrap", N_RESAMPLES)
+    merged = {"schema": SCHEMA, "name": first["name"], "horizons": first["horizons"], "protocols": {}}
+    merged["config"] = dict(first["config"], seeds=[s for r in runs for s in r["config"]["seeds"]])
+    merged["merged_from"] = [r.get("_path") for r in runs]
+    for p in first["protocols"]:
+        secs = [r["protocols"][p] for r in runs]
+        sec = {k: v for k, v in secs[0].items() if k not in ("paired",)}
+        sec["perceptual"] = _merge_cells([s["perceptual"] for s in secs])
+        sec["geometric"] = _merge_cells([s["geometric"] for s in secs])
+        sec["per_case"] = {h: {m: [[v for s in secs for v in s["per_case"][h][m][i]]
+                                   for i in range(len(secs[0]["per_case"][h][m]))]
+                               for m in secs[0]["per_case"][h]} for h in secs[0]["per_case"]}
+        sec["model_wall_s"] = float(sum(s.get("model_wall_s", 0.0) for s in secs))
+        refs = sec.get("references") or {}
+        if "copy_last" in refs:
+            sec["paired"] = {"copy_last": paired_vs(sec, refs["copy_last"], n_resamples)}
+        merged["protocols"][p] = sec
+    gating = _merge_gating(runs)
+    notes = [n for r in runs for n in r.get("notes", []) if not n.startswith("masks requested")]
+    merged["notes"] = list(dict.fromkeys(notes)) + ([gating["note"]] if gating else [])
+    if gating:
+        merged["mask_gating"] = gating
+    merged["notes"].append(f"merged from {len(runs)} runs with seeds "
+                           + " + ".join(",".join(map(str, r["config"]["seeds"])) for r in runs))
+    for k in ("unavailable", "psnr_cap_db"):
+        if k in first:
+            merged[k] = first[k]
+    merged["wall_s"] = float(sum(r.get("wall_s", 0.0) for r in runs))
+    return merged
+
+
+def copy_strips(runs: list[dict], out: Path) -> None:
+    """The strips of the run with the lowest seed (strips show seed 0's samples)."""
+    best = min(runs, key=lambda r: min(r["config"]["seeds"]))
+    src = Path(best["_path"]).parent / "strips.npz"
+    if src.is_file():
+        atomic_write_bytes(out / "strips.npz", src.read_bytes())

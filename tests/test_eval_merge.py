@@ -1,0 +1,81 @@
+"""`drnwm eval merge`: runs on other seeds merge into what one run with all the seeds writes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from drnwm.cli import build_app
+from drnwm.errors import ConfigError
+from drnwm.eval.merge import merge_seed_runs
+from drnwm.eval.results import load_results
+from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
+from drnwm.rollout.oracle import OracleWorldModel
+
+
+@pytest.fixture(scope="module")
+def world_dir(tmp_path_factory):
+    from drnwm.synthetic import generate_dataset
+
+    root = tmp_path_factory.mktemp("mergeworld") / "data"
+    generate_dataset(root, trajectories=3, frames=72, size=32, seed=0, test_fraction=0.67, progress=False)
+    return root
+
+
+class NoisyOracle(OracleWorldModel):
+    """The oracle plus noise drawn from the rollout's generator: every seed scores differently."""
+
+    def generate(self, requests, generator=None):
+        return [(f + 0.1 * torch.randn(f.shape, generator=generator)).clamp(0, 1) for f in super().generate(requests)]
+
+
+def _run(root, out, seeds):
+    base = OracleWorldModel.from_dir(root)
+    wm = NoisyOracle(base.render_fn, base.image_size, base.camera)
+    cfg = EvalConfig(checkpoint="noisy-oracle", data=str(root), out=str(out), seeds=seeds, horizons=[1, 2],
+                     protocols=["rollout"], fid=False, geometric=False, progress=False, bootstrap=200)
+    run_eval(cfg, MetricSet(fid=False), world_model=wm)  # PSNR / SSIM only: fast
+    return load_results(out)
+
+
+def test_merged_seeds_equal_one_run_with_all_seeds(world_dir, tmp_path):
+    both = _run(world_dir, tmp_path / "both", [0, 1])
+    s1, s0 = _run(world_dir, tmp_path / "s1", [1]), _run(world_dir, tmp_path / "s0", [0])
+    merged = merge_seed_runs([s1, s0])  # any order: seeds come out sorted by run
+    assert merged["config"]["seeds"] == [0, 1]
+    a, b = merged["protocols"]["rollout"], both["protocols"]["rollout"]
+    for h in ("1", "2"):
+        np.testing.assert_allclose(a["per_case"][h]["psnr"], b["per_case"][h]["psnr"])
+        assert a["perceptual"][h]["psnr"]["mean"] == pytest.approx(b["perceptual"][h]["psnr"]["mean"])
+        assert a["perceptual"][h]["psnr"]["std"] == pytest.approx(b["perceptual"][h]["psnr"]["std"])
+        assert a["paired"]["copy_last"][h]["psnr"]["diff"] == pytest.approx(b["paired"]["copy_last"][h]["psnr"]["diff"])
+        assert a["paired"]["copy_last"][h]["psnr"]["ci_low"] == pytest.approx(b["paired"]["copy_last"][h]["psnr"]["ci_low"])
+    # the seeds really differ, so a merge that dropped one would be caught
+    p0 = s0["protocols"]["rollout"]["perceptual"]["1"]["psnr"]["mean"]
+    p1 = s1["protocols"]["rollout"]["perceptual"]["1"]["psnr"]["mean"]
+    assert p0 != p1
+
+    out = tmp_path / "merged"
+    res = CliRunner().invoke(build_app(), ["eval", "merge", str(tmp_path / "s0"), str(tmp_path / "s1"), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["config"]["seeds"] == [0, 1] and (out / "report" / "report.md").is_file()
+    assert any(n.startswith("merged from 2 runs") for n in saved["notes"])
+
+
+def test_merge_refuses_runs_that_are_not_the_same_evaluation(world_dir, tmp_path):
+    s0 = _run(world_dir, tmp_path / "s0", [0])
+    with pytest.raises(ConfigError, match="seeds \\[0\\] are in two runs"):
+        merge_seed_runs([s0, _run(world_dir, tmp_path / "again", [0])])
+    other = _run(world_dir, tmp_path / "s1", [1])
+    other["config"]["steps"] = 7
+    with pytest.raises(ConfigError, match="differs .* in steps"):
+        merge_seed_runs([s0, other])
+    other["config"]["steps"] = s0["config"]["steps"]
+    other["protocols"]["rollout"]["cases"] = other["protocols"]["rollout"]["cases"][::-1]
+    with pytest.raises(ConfigError, match="other cases"):
+        merge_seed_runs([s0, other])
