@@ -91,5 +91,5 @@ def test_cli_help_lists_commands():
     # own name is skipped silently, so a renamed module would otherwise just vanish from --help).
     panel = result.output[result.output.index("Commands"):]
     listed = set(re.findall(r"^\W (\w[\w-]*)\s", panel, flags=re.M))
-    assert listed == {"version", "convert-nwm", "train", "rollout", "plan", "ablate", "demo", "world", "data",
+    assert listed == {"version", "convert-nwm", "train", "rollout", "plan", "plan-compare", "ablate", "demo", "world", "data",
                       "masks", "eval", "tokenizer"}, result.output

@@ -137,3 +137,27 @@ def test_rollout_strip_is_labelled_and_readable(dataset, tmp_path):
     # the label margins hold dark text pixels (the row names, the "+1 s" column titles)
     assert (labelled[:14].min(-1) < 128).any() and (labelled[:, :64].min(-1) < 128).any()
     assert json.loads((out / "summary.json").read_text())["frames"] == 64
+
+
+def test_plan_horizon_and_plan_compare(dataset, tmp_path):
+    common = ["plan", "--checkpoint", "oracle", "--data", str(dataset), "--case", "0", "--case", "1", "--cost", "pixel",
+              "--iterations", "1", "--horizon", "2s"]
+    _run(common + ["--out", str(tmp_path / "a")])
+    _run(common + ["--seed", "1", "--out", str(tmp_path / "b")])
+    row = json.loads((tmp_path / "a" / "case_0000.json").read_text())
+    assert len(row["trajectories"]["planned"]) == 1 + 8  # start + 2 s at 4 fps
+    res = _run(["plan-compare", str(tmp_path / "a"), str(tmp_path / "b"), "--names", "seed0,seed1",
+                "--out", str(tmp_path / "t4")])
+    table = json.loads((tmp_path / "t4" / "table4_planning.json").read_text())
+    assert table["n_cases"] == 2 and [r["name"] for r in table["rows"]] == ["seed0", "seed1"]
+    a = [json.loads((tmp_path / "a" / f"case_000{i}.json").read_text())["planned"]["fde_m"] for i in (0, 1)]
+    b = [json.loads((tmp_path / "b" / f"case_000{i}.json").read_text())["planned"]["fde_m"] for i in (0, 1)]
+    assert table["rows"][1]["paired"]["fde_m"]["diff"] == pytest.approx(sum(b) / 2 - sum(a) / 2)
+    assert "| seed1 |" in res.output
+    # other cases than the baseline's: refused, not averaged
+    _run(common[:7] + common[9:] + ["--out", str(tmp_path / "c")])  # case 0 only
+    res = CliRunner().invoke(build_app(), ["plan-compare", str(tmp_path / "a"), str(tmp_path / "c"), "--out",
+                                           str(tmp_path / "t4c")])
+    assert res.exit_code != 0 and "other cases" in str(res.exception)
+    res = CliRunner().invoke(build_app(), common + ["--horizon", "3", "--out", str(tmp_path / "d")])
+    assert res.exit_code != 0 and "multiple" in str(res.exception) + res.output

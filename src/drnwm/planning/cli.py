@@ -14,6 +14,7 @@ import typer
 from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError
 from drnwm.planning.cem import PRESETS, get_prior
+from drnwm.planning.compare import compare_plans
 from drnwm.planning.costs import make_cost
 from drnwm.planning.evaluate import PLANNERS, evaluate_planning, summarize
 from drnwm.rollout import factory as F
@@ -156,3 +157,19 @@ def register(app: typer.Typer) -> None:
         plot_plans(out / "trajectories.png", rows[:8])
         typer.echo(f"planned: ATE {summary['planned']['ate_m']:.3f} m, FDE {summary['planned']['fde_m']:.3f} m | "
                    f"random: ATE {summary['random']['ate_m']:.3f} m, FDE {summary['random']['fde_m']:.3f} m -> {out}")
+
+    @app.command("plan-compare")
+    def plan_compare_cmd(
+        runs: List[Path] = typer.Argument(..., help="`drnwm plan` output folders; the first is the baseline"),
+        out: Path = typer.Option(..., "--out", help="folder for table4_planning.md / .json"),
+        names: Optional[str] = typer.Option(None, "--names", help="comma-separated row names (default: folder names)"),
+    ) -> None:
+        """Table 4 from saved plans: means and paired 95% CIs over the cases the runs share."""
+        new = [n.strip() for n in names.split(",")] if names else None
+        if new is not None and len(new) != len(runs):
+            raise ConfigError(f"--names has {len(new)} names for {len(runs)} runs")
+        res = compare_plans(runs, new)
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(out / "table4_planning.md", res["markdown"].encode())
+        atomic_write_json(out / "table4_planning.json", {k: v for k, v in res.items() if k != "markdown"})
+        typer.echo(res["markdown"] + f"-> {out}")
