@@ -12,6 +12,7 @@ from drnwm.geometry.camera import backproject, project_points
 from drnwm.geometry.epipolar import fundamental_from_se2, pixel_to_token
 from drnwm.masks import MaskConfig, build_triplet_masks, masks_from_correspondences, reliability, smooth_chunk_masks
 from drnwm.matching import SiftMatcher
+from drnwm.errors import ConfigError
 
 SIZE, GRID = (224, 224), (14, 14)
 P = torch.tensor([[0.0, 0.0, 0.0], [0.45, 0.08, 0.18], [0.9, 0.3, 0.36]], dtype=torch.float64)
@@ -206,3 +207,10 @@ def test_matches_gates_turning_in_place_but_not_real_motion(world, frames, turn)
     normal = build_triplet_masks(*frames[0], source="matches", matcher=SiftMatcher(), cfg=cfg)
     print("homography ratios: rotation", t.homography_ratio, "forward+turn", normal.homography_ratio)
     assert not normal.gated and max(normal.homography_ratio.values()) < cfg.max_homography_ratio
+
+
+@pytest.mark.parametrize("bad, field", [({"tau_rel": 1.5}, "tau_rel"), ({"tau_temp": 1.0}, "tau_temp"),
+                                        ({"n_min": -1}, "n_min"), ({"alpha": 1.0}, "alpha")])
+def test_mask_config_refuses_values_outside_the_papers_ranges(bad, field):
+    with pytest.raises(ConfigError, match=rf"MaskConfig\.{field}"):
+        MaskConfig(**bad)

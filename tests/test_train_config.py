@@ -47,6 +47,8 @@ def test_overrides_are_typed_and_dotted():
     ({"train": {"batch_size": 6, "grad_accum": 4}}, ["divisible"]),
     ({"recipe": {"name": "gan"}}, ["recipe.name"]),
     ({"masks": {"source": "magic"}}, ["masks.source"]),
+    ({"masks": {"tau_temp": 0.0}}, ["masks.tau_temp", "(0, 1)"]),
+    ({"masks": {"n_min": 64, "n_sat": 16}}, ["masks.n_min", "n_min < n_sat"]),
     ({"recipe": {"chunk_fraction": 2.0}}, ["chunk_fraction"]),
     ({"model": {"concat_future": True}}, ["model.concat_future", "acdit"]),
 ])
@@ -144,5 +146,5 @@ def test_model_and_mask_sections_are_the_models_and_masks_own_fields():
     mk = mask_config_for(cfg, 16, 4)
     assert (mk.min_angle_deg, mk.ransac_threshold, mk.max_homography_ratio, mk.tau_temp) == (9.0, 2.5, None, 0.3)
     assert (mk.image_size, mk.grid) == ((16, 16), (4, 4))
-    with pytest.raises(ConfigError, match="masks: .*max_homography_ratio"):
+    with pytest.raises(ConfigError, match=r"masks\.max_homography_ratio must be in \(0, 1\]"):
         load_config(None, ["masks.max_homography_ratio=1.5"])

@@ -69,19 +69,23 @@ class MaskConfig:
     match_upscale: float = 1.0
 
     def __post_init__(self):
-        if self.variant not in ("point", "line"):
-            raise ConfigError(f"MaskConfig.variant must be 'point' or 'line', got {self.variant!r}")
-        if self.n_sat <= self.n_min:
-            raise ConfigError(f"MaskConfig needs n_sat > n_min, got {self.n_sat} <= {self.n_min}")
-        if self.max_homography_ratio is not None and not 0 < self.max_homography_ratio <= 1:
-            raise ConfigError(f"MaskConfig.max_homography_ratio must be in (0, 1] or None, got {self.max_homography_ratio}")
-        if not 0 <= self.alpha < 1:
-            raise ConfigError(f"MaskConfig.alpha must be in [0, 1), got {self.alpha}")
-        if self.matcher not in MASK_MATCHERS:
-            raise ConfigError(f"MaskConfig.matcher must be one of {', '.join(MASK_MATCHERS)}, got {self.matcher!r}")
-        if isinstance(self.match_upscale, bool) or not isinstance(self.match_upscale, (int, float)) \
-                or not 1 <= self.match_upscale <= 16:
-            raise ConfigError(f"MaskConfig.match_upscale must be a number in [1, 16], got {self.match_upscale!r}")
+        # Messages name the field ("MaskConfig.alpha ..."); the training config re-labels them with
+        # its key ("masks.alpha ..."), so these are the one copy of the mask-value checks.
+        checks = (
+            (self.variant in ("point", "line"), f"variant must be 'point' or 'line', got {self.variant!r}"),
+            (0 <= self.n_min < self.n_sat, f"n_min / n_sat need 0 <= n_min < n_sat, got {self.n_min}, {self.n_sat}"),
+            (0 <= self.tau_rel <= 1, f"tau_rel must be in [0, 1], got {self.tau_rel}"),
+            (0 <= self.alpha < 1, f"alpha must be in [0, 1), got {self.alpha}"),
+            (0 < self.tau_temp < 1, f"tau_temp must be in (0, 1), got {self.tau_temp}"),
+            (self.max_homography_ratio is None or 0 < self.max_homography_ratio <= 1,
+             f"max_homography_ratio must be in (0, 1] or None, got {self.max_homography_ratio}"),
+            (self.matcher in MASK_MATCHERS, f"matcher must be one of {', '.join(MASK_MATCHERS)}, got {self.matcher!r}"),
+            (not isinstance(self.match_upscale, bool) and isinstance(self.match_upscale, (int, float))
+             and 1 <= self.match_upscale <= 16, f"match_upscale must be a number in [1, 16], got {self.match_upscale!r}"),
+        )
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(f"MaskConfig.{message}")
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         object.__setattr__(self, "grid", tuple(int(v) for v in self.grid))
 

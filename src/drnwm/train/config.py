@@ -384,17 +384,10 @@ def check_values(cfg: Config) -> None:
           f"{r.short_goal_share}, {r.anchor_goal_share}")
     _need(cfg.model.rel_t_scale > 0, f"model.rel_t_scale must be > 0, got {cfg.model.rel_t_scale}")
     _need(m.source in ("poses", "cache", "none"), f"masks.source must be poses, cache or none, got {m.source!r}")
-    _need(m.variant in ("point", "line"), f"masks.variant must be point or line, got {m.variant!r}")
-    _need(0.0 <= m.alpha < 1.0, f"masks.alpha must be in [0, 1), got {m.alpha}")
-    _need(0.0 < m.tau_temp < 1.0, f"masks.tau_temp must be in (0, 1), got {m.tau_temp}")
-    _need(0 <= m.n_min < m.n_sat, f"masks need 0 <= n_min < n_sat, got {m.n_min}, {m.n_sat}")
-    _need(0.0 <= m.tau_rel <= 1.0, f"masks.tau_rel must be in [0, 1], got {m.tau_rel}")
-    _need(m.matcher in ("sift", "klt"), f"masks.matcher must be sift or klt, got {m.matcher!r}")
-    _need(1.0 <= m.match_upscale <= 16.0, f"masks.match_upscale must be in [1, 16], got {m.match_upscale}")
-    try:  # MaskConfig's own checks (the fields are its fields), before any work starts
+    try:  # the mask values are MaskConfig's fields: its own checks, named by this config's key
         MaskConfig(**{f.name: getattr(m, f.name) for f in dataclasses.fields(MaskConfig) if f.name not in MASK_RUN_FIELDS})
     except ConfigError as e:
-        raise ConfigError(f"masks: {e}") from None
+        raise ConfigError(str(e).replace("MaskConfig.", "masks.", 1)) from None
     for k in ("depth", "hidden_size", "num_heads", "patch_size"):
         v = getattr(cfg.model, k)
         _need(v is None or v >= 1, f"model.{k} must be >= 1, got {v}")
