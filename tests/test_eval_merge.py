@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -79,3 +80,13 @@ def test_merge_refuses_runs_that_are_not_the_same_evaluation(world_dir, tmp_path
     other["protocols"]["rollout"]["cases"] = other["protocols"]["rollout"]["cases"][::-1]
     with pytest.raises(ConfigError, match="other cases"):
         merge_seed_runs([s0, other])
+
+
+def test_a_nan_seed_read_back_from_results_json_is_dropped_not_an_error():
+    """results.json stores a NaN seed as null (e.g. GT-RE with no valid case at one horizon for one
+    seed); merging such a run must drop it from the mean like the run itself did."""
+    from drnwm.eval.results import aggregate
+
+    m = aggregate([2.0, None, 4.0], n=5)
+    assert m["mean"] == 3.0 and math.isnan(m["per_seed"][1]) and m["n"] == 5
+    assert math.isnan(aggregate([None, None], n=5)["mean"])

@@ -60,7 +60,8 @@ def aggregate(per_seed: list[float], n: int) -> dict:
     "std" is the SAMPLE standard deviation (ddof = 1): with 3 seeds the population std (ddof 0)
     is sqrt(2/3) = 0.82 of it, i.e. 18 % smaller. It is NaN with fewer than two finite seeds.
     """
-    vals = [float(v) for v in per_seed]
+    # None is how results.json stores a NaN seed (`_clean`): a merged / re-read run passes it back
+    vals = [math.nan if v is None else float(v) for v in per_seed]
     finite = [v for v in vals if math.isfinite(v)]
     if not finite:
         return {"mean": math.nan, "std": math.nan, "per_seed": vals, "n": int(n)}
