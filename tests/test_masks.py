@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
+from drnwm.errors import ConfigError
 from drnwm.geometry.camera import backproject, project_points
 from drnwm.geometry.epipolar import fundamental_from_se2, pixel_to_token
 from drnwm.masks import MaskConfig, build_triplet_masks, masks_from_correspondences, reliability, smooth_chunk_masks
 from drnwm.matching import SiftMatcher
-from drnwm.errors import ConfigError
 
 SIZE, GRID = (224, 224), (14, 14)
 P = torch.tensor([[0.0, 0.0, 0.0], [0.45, 0.08, 0.18], [0.9, 0.3, 0.36]], dtype=torch.float64)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from drnwm.errors import DataError
 from drnwm.eval.stats import paired_difference
+from drnwm.planning.evaluate import summarize
 
 METRICS = (("ate_m", "ATE (m)"), ("fde_m", "FDE (m)"), ("rpe_m", "RPE (m)"))
 
@@ -46,33 +47,36 @@ def compare_plans(folders: list[str | Path], names: list[str] | None = None, n_r
         if sorted(r) != keys:
             raise DataError(f"{f}: planned other cases than {folders[0]} ({len(r)} vs {len(keys)}); "
                             "plan the same cases (same --data, --cases/--case) to compare")
+    rows_of = [[run[k] for k in keys] for run in runs]
+    means = [summarize(rows) for rows in rows_of]  # the means `drnwm plan` writes to summary.json
+
+    def values(rows, which, m):
+        return [r[which][m] for r in rows]
+
+    def delta(p):
+        return f"Δ {p['diff']:+.3f} [{p['ci_low']:+.3f}, {p['ci_high']:+.3f}]"
+
     out_rows = []
-    for name, run in zip(names, runs):
+    for i, (name, rows) in enumerate(zip(names, rows_of)):
         row = {"name": name, "paired": {}}
         for m, _ in METRICS:
-            vals = [run[k]["planned"].get(m) for k in keys]
-            row[m] = sum(vals) / len(vals)
-            if out_rows:
-                base = [runs[0][k]["planned"].get(m) for k in keys]
-                row["paired"][m] = paired_difference(vals, base, True, n_resamples=n_resamples)
+            row[m] = means[i]["planned"][m]
+            if i:
+                row["paired"][m] = paired_difference(values(rows, "planned", m), values(rows_of[0], "planned", m),
+                                                     True, n_resamples=n_resamples)
         out_rows.append(row)
-    random = {m: sum(runs[0][k]["random"][m] for k in keys) / len(keys) for m, _ in METRICS}
-    rnd_paired = {m: paired_difference([runs[0][k]["random"][m] for k in keys],
-                                       [runs[0][k]["planned"][m] for k in keys], True, n_resamples=n_resamples)
-                  for m, _ in METRICS}
+    random = {m: means[0]["random"][m] for m, _ in METRICS}
+    rnd_paired = {m: paired_difference(values(rows_of[0], "random", m), values(rows_of[0], "planned", m), True,
+                                       n_resamples=n_resamples) for m, _ in METRICS}
     lines = [f"Table 4 (planning), {len(keys)} cases; Δ = row − {names[0]}, paired bootstrap 95% CI over cases, "
              "win = share of cases where the row is better (lower).", "",
              "| method | " + " | ".join(label for _, label in METRICS) + " |",
              "|---|" + "---|" * len(METRICS)]
     for row in out_rows:
-        cells = []
-        for m, _ in METRICS:
-            p = row["paired"].get(m)
-            cells.append(f"{row[m]:.3f}" + ("" if p is None else
-                         f" (Δ {p['diff']:+.3f} [{p['ci_low']:+.3f}, {p['ci_high']:+.3f}], win {100 * p['win_rate']:.0f}%)"))
+        cells = [f"{row[m]:.3f}" + (f" ({delta(p)}, win {100 * p['win_rate']:.0f}%)" if (p := row["paired"].get(m)) else "")
+                 for m, _ in METRICS]
         lines.append(f"| {row['name']} | " + " | ".join(cells) + " |")
-    lines.append(f"| random actions (prior; Δ vs {names[0]}) | " + " | ".join(
-        f"{random[m]:.3f} (Δ {rnd_paired[m]['diff']:+.3f} [{rnd_paired[m]['ci_low']:+.3f}, {rnd_paired[m]['ci_high']:+.3f}])"
-        for m, _ in METRICS) + " |")
+    lines.append(f"| random actions (prior; Δ vs {names[0]}) | "
+                 + " | ".join(f"{random[m]:.3f} ({delta(rnd_paired[m])})" for m, _ in METRICS) + " |")
     return {"names": names, "n_cases": len(keys), "cases": [list(k) for k in keys], "rows": out_rows,
             "random": random, "random_paired": rnd_paired, "markdown": "\n".join(lines) + "\n"}
