@@ -15,7 +15,7 @@ at the paper's thresholds (n_min 16, n_sat 64, tau_rel 0.1) on a 16 x 16 token g
 - with --oracle also "oracle geometry": exact p-f correspondences from the world's depth, with
   F from the poses (privileged 3-D information: an upper bound, never a paper-like row).
 
-Matching: --matcher (sift | klt) on the frames enlarged --upscale times (`matcher_for`), or, with
+Matching: --matcher (sift | klt | dense) on the frames enlarged --upscale times (`matcher_for`), or, with
 --geometry-scale S, on the same views rendered at S x the resolution (`drnwm.synthetic.geometry`).
 Prints, per split and source: triplets, share not gated, share with a restricting mask (not gated
 and at least one valid intersection, so some row is not all True), the median p-f match count and
@@ -69,6 +69,26 @@ def oracle_masks(world, camera, poses, c, goals, f, cfg):
     return smooth_chunk(past, fut, rel, cfg), len(xp)
 
 
+def exact_match_error(world, camera, pose_p, pose_f, kp, kf, threshold):
+    """Pixel error of the p-f matches within `threshold` px of the pose line F_{p->f} (the ones the
+    masks keep) against the exact correspondence of the true poses and the world's depth at p."""
+    import torch
+
+    from drnwm.geometry.camera import backproject, project_points
+    from drnwm.geometry.epipolar import epipolar_distance, fundamental_from_se2
+
+    if len(kp) == 0:
+        return np.zeros(0)
+    H, W = camera.height, camera.width
+    _, depth = world.render(pose_p.numpy(), camera, supersample=1)
+    u, v = kp[:, 0].round().long().clamp(0, W - 1), kp[:, 1].round().long().clamp(0, H - 1)
+    d = torch.from_numpy(depth)[v, u].double()
+    near = epipolar_distance(fundamental_from_se2(pose_p, pose_f, camera), kp.double(), kf.double()) <= threshold
+    sel = near & torch.isfinite(d)
+    xf, _ = project_points(backproject(kp[sel].double(), d[sel], pose_p, camera), pose_f, camera)
+    return (xf - kf[sel].double()).norm(dim=-1).numpy()
+
+
 def generated_anchor(wm, ds, traj, poses, c, f, seed):
     """The frame at f generated one-shot by world model `wm` from the context frames c-3..c."""
     import torch
@@ -90,7 +110,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--profile", default="classic")
     ap.add_argument("--test-fraction", type=float, default=0.0)
-    ap.add_argument("--matcher", default="sift", help="sift | klt (drnwm.masks.chunk.matcher_for)")
+    ap.add_argument("--matcher", default="sift", help="sift | klt | dense (drnwm.masks.chunk.matcher_for)")
     ap.add_argument("--upscale", type=float, default=1.0, help="the matcher works on the frames enlarged this much")
     ap.add_argument("--geometry-scale", type=int, default=1, help="SIFT on the views rendered at this multiple")
     ap.add_argument("--sources", default="poses,matches")
@@ -109,6 +129,9 @@ def main() -> None:
     ap.add_argument("--n-min", type=int, default=None,
                     help="gating threshold n_min (default the paper's 16; any other value is a labelled deviation)")
     ap.add_argument("--n-sat", type=int, default=None, help="gating saturation n_sat (default the paper's 64)")
+    ap.add_argument("--match-error", action="store_true",
+                    help="also the error of the pose-consistent p-f matches (the ones the masks use) against the "
+                         "exact correspondence of the true poses and the world's depth (a check of the matcher)")
     ap.add_argument("--json", default=None, help="write the numbers here")
     a = ap.parse_args()
 
@@ -139,7 +162,7 @@ def main() -> None:
             print(f"DEVIATION from the paper's thresholds: {thresholds}")
         cfg = MaskConfig(image_size=(gsize, gsize), grid=(a.grid, a.grid), **thresholds)
         matcher = matcher_for(MaskConfig(matcher=a.matcher, match_upscale=a.upscale))
-        world = World.load(root) if a.oracle else None
+        world = World.load(root) if a.oracle or a.match_error else None
         sources = [s for s in a.sources.split(",") if s] + (["oracle"] if a.oracle else [])
         anchor_wm = None
         if a.anchor_model is not None:
@@ -157,7 +180,7 @@ def main() -> None:
             if not trajs:
                 continue
             stats = {s: {"n": 0, "open": 0, "restrict": 0, "valid": []} for s in sources}
-            n_matches = []
+            n_matches, match_errors = [], []
             for traj in trajs:
                 poses = ds.poses(traj)
 
@@ -176,6 +199,9 @@ def main() -> None:
                         img_p = generated_anchor(anchor_wm, ds, traj, poses, c - 4, c, seed=10_000 + len(n_matches))
                     pf = matcher.match(img_p, img_f)[:2]
                     n_matches.append(len(pf[0]))
+                    if a.match_error:
+                        match_errors.append(exact_match_error(world, ds.camera, poses[c], poses[f], *pf,
+                                                              cfg.ransac_threshold))
                     for source in sources:
                         if source == "poses":
                             cm = chunk_masks(img_p, img_f, cam, poses[c], poses[goals], poses[f], cfg, matcher)
@@ -201,6 +227,12 @@ def main() -> None:
                   f"{a.geometry_scale}{', anchor generated by ' + a.anchor_model if a.anchor_model else ''}: "
                   f"p-f matches median {q[1]:.0f} (p10 {q[0]:.0f}, p90 {q[2]:.0f})")
             res = {"trajectories": len(trajs), "pf_matches_p10_p50_p90": [float(v) for v in q], "sources": {}}
+            if a.match_error:
+                e = np.concatenate(match_errors) if match_errors else np.zeros(0)
+                res["match_error_px"] = {"median": float(np.median(e)) if len(e) else None,
+                                         "within_1_5px": float((e < 1.5).mean()) if len(e) else None, "n": int(len(e))}
+                print(f"  pose-consistent p-f matches vs the exact correspondence: {len(e)} matches, median error "
+                      f"{res['match_error_px']['median']} px, within 1.5 px {res['match_error_px']['within_1_5px']}")
             for source, st in stats.items():
                 n = max(st["n"], 1)
                 rows = float(np.median(st["valid"])) if st["valid"] else 0.0

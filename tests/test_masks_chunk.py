@@ -99,14 +99,15 @@ def test_klt_matches_are_geometrically_right(arcs):
     times as many (the measured values: docs/masks.md, "Small images")."""
     from drnwm.geometry.camera import backproject, project_points
     from drnwm.geometry.epipolar import epipolar_distance, fundamental_from_se2
-    from drnwm.matching import KLTMatcher, SiftMatcher
+    from drnwm.matching import DenseFlowMatcher, KLTMatcher, SiftMatcher
     from drnwm.synthetic import World
 
     root, ds = arcs
     world, cam = World.load(root), ds.camera
     P = ds.poses("traj_0000")
     out = {}
-    for name, m in (("klt", KLTMatcher(upscale=4)), ("sift", SiftMatcher(upscale=4))):
+    for name, m in (("klt", KLTMatcher(upscale=4)), ("sift", SiftMatcher(upscale=4)),
+                    ("dense", DenseFlowMatcher(upscale=4))):
         errs, counts = [], []
         for c in range(3, 20, 2):
             f = c + 4
@@ -125,6 +126,28 @@ def test_klt_matches_are_geometrically_right(arcs):
     print("median error px, share within 1.5 px, median pose-consistent matches per chunk:", out)
     assert out["klt"][0] < 1.2 and out["klt"][1] > 0.5, out
     assert out["klt"][2] >= 2 * out["sift"][2], out
+    # the dense (DIS flow) matcher: as accurate as KLT where it keeps a match, more of them on true frames
+    assert out["dense"][0] < 1.2 and out["dense"][1] > 0.5 and out["dense"][2] >= out["klt"][2], out
+
+
+def test_dense_matcher_spec_determinism_and_flat_images(arcs):
+    """build_matcher rebuilds the dense matcher from its spec; matching is deterministic; an image with no
+    texture gives no matches (any flow agrees with itself there); bad settings are errors."""
+    from drnwm.matching import DenseFlowMatcher, build_matcher
+
+    root, ds = arcs
+    m = DenseFlowMatcher(upscale=4)
+    a, b = ds.frame("traj_0000", 3), ds.frame("traj_0000", 6)
+    first = m.match(a, b)
+    again = m.match(a, b)
+    assert len(first[0]) > 20 and all(torch.equal(x, y) for x, y in zip(first, again))
+    assert build_matcher(m.spec()).spec() == m.spec()
+    flat = np.full((SIZE, SIZE, 3), 120, np.uint8)
+    assert len(m.match(flat, flat)[0]) == 0
+    for bad in ({"upscale": 0.5}, {"stride": 0}, {"fb_threshold": 0}, {"preset": "slow"}):
+        with pytest.raises(ValueError):
+            DenseFlowMatcher(**bad)
+    assert MaskConfig(matcher="dense", match_upscale=4.0).matcher == "dense"
 
 
 def test_matcher_config_validation_and_cache_key():

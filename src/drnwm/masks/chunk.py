@@ -17,13 +17,15 @@ from dataclasses import dataclass
 import torch
 
 from drnwm.masks.epipolar import MaskConfig, build_triplet_masks, smooth_chunk_masks
-from drnwm.matching import KLTMatcher, Matcher, SiftMatcher
+from drnwm.matching import DenseFlowMatcher, KLTMatcher, Matcher, SiftMatcher
 
 
 def matcher_for(cfg: MaskConfig) -> Matcher:
     """The matcher of `cfg.matcher` at `cfg.match_upscale` (no extra filters, as training always used)."""
     if cfg.matcher == "klt":
         return KLTMatcher(upscale=cfg.match_upscale)
+    if cfg.matcher == "dense":
+        return DenseFlowMatcher(upscale=cfg.match_upscale)
     return SiftMatcher(upscale=cfg.match_upscale)
 
 

@@ -22,7 +22,7 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(2, "--workers", help="worker processes"),
         chunk: int = typer.Option(3, "--chunk", help="chunk length K"),
         out: Optional[Path] = typer.Option(None, "--out", help="cache root (default DATA/mask_cache)"),
-        matcher: str = typer.Option("sift", "--matcher", help="sift | loftr"),
+        matcher: str = typer.Option("sift", "--matcher", help="sift | klt | dense (both at 4x by default) | loftr"),
         loftr_weights: Optional[Path] = typer.Option(None, "--loftr-weights", help="local LoFTR state dict"),
         variant: str = typer.Option("point", "--variant", help="point | line"),
         split: str = typer.Option("train", "--split", help="dataset split whose triplets are cached"),

@@ -30,7 +30,7 @@ from drnwm.geometry.epipolar import (
 from drnwm.matching import SiftMatcher
 
 
-MASK_MATCHERS = ("sift", "klt")
+MASK_MATCHERS = ("sift", "klt", "dense")
 _KEY_OPTIONAL = ("matcher", "match_upscale")
 # A field that was validated but never used (the matchers' own ratio tests decide), removed; its old
 # default stays in the hash and is dropped from old dicts, so caches built before keep their key.
@@ -64,7 +64,8 @@ class MaskConfig:
     # Ours: the matcher the mask builders (`drnwm.masks.chunk`) use for the correspondences, and the
     # factor its images are enlarged by. "sift" at 1 x is the default; at 64 px it finds too few
     # matches and every triplet is gated off, "klt" at 4 x is the measured small-image setting
-    # (docs/masks.md, "Small images"). A mask cache records its own matcher spec instead.
+    # (docs/masks.md, "Small images"); "dense" (DIS flow, detector-free) was measured and not chosen.
+    # A mask cache records its own matcher spec instead.
     matcher: str = "sift"
     match_upscale: float = 1.0
 

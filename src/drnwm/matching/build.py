@@ -7,12 +7,13 @@ matchers, with no import circle.
 from __future__ import annotations
 
 from drnwm.matching.base import Matcher
+from drnwm.matching.dense import DenseFlowMatcher
 from drnwm.matching.filters import BorderFilter, SkyFilter
 from drnwm.matching.klt import KLTMatcher
 from drnwm.matching.loftr import LoFTRMatcher
 from drnwm.matching.sift import SiftMatcher
 
-MATCHERS = {"sift": SiftMatcher, "loftr": LoFTRMatcher, "klt": KLTMatcher}
+MATCHERS = {"sift": SiftMatcher, "loftr": LoFTRMatcher, "klt": KLTMatcher, "dense": DenseFlowMatcher}
 
 
 def build_matcher(spec: dict | str) -> Matcher:
