@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Callable, Sequence
 
+import cv2
 import numpy as np
 import torch
 
@@ -29,6 +30,17 @@ def to_uint8_image(img) -> np.ndarray:
     if img.ndim != 3 or img.shape[-1] != 3:
         raise ValueError(f"expected an image (H, W, 3) uint8 or (3, H, W) float, got shape {img.shape}")
     return np.ascontiguousarray(img)
+
+
+def no_matches() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The empty result of `Matcher._match_raw`: kpts_a (0, 2), kpts_b (0, 2), confidence (0,)."""
+    return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
+
+
+def upscaled_gray(img: np.ndarray, scale: float) -> np.ndarray:
+    """uint8 (H, W, 3) RGB -> uint8 grey, enlarged `scale` times (bicubic) when scale != 1."""
+    g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    return g if scale == 1 else cv2.resize(g, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
 
 
 class Matcher:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from drnwm.matching.base import Matcher
+from drnwm.matching.base import Matcher, no_matches, upscaled_gray
 
 _PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
             "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
@@ -51,15 +51,9 @@ class DenseFlowMatcher(Matcher):
         return {"name": self.name, "upscale": self.upscale, "stride": self.stride, "fb_threshold": self.fb_threshold,
                 "min_texture": self.min_texture, "preset": self.preset}
 
-    def _gray(self, img: np.ndarray) -> np.ndarray:
-        g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-        s = self.upscale
-        return g if s == 1 else cv2.resize(g, None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
-
     def _match_raw(self, img_a, img_b):
-        empty = (np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32))
         s = self.upscale
-        ga, gb = self._gray(img_a), self._gray(img_b)
+        ga, gb = upscaled_gray(img_a, s), upscaled_gray(img_b, s)
         Hs, Ws = ga.shape
         dis = cv2.DISOpticalFlow_create(_PRESETS[self.preset])
         fwd = dis.calc(ga, gb, None)
@@ -77,14 +71,14 @@ class DenseFlowMatcher(Matcher):
         pb_up = pa_up + fwd[vi, ui]
         inside = (pb_up[:, 0] >= 0) & (pb_up[:, 0] <= Ws - 1) & (pb_up[:, 1] >= 0) & (pb_up[:, 1] <= Hs - 1)
         if not inside.any():
-            return empty
+            return no_matches()
         back = cv2.remap(bwd, pb_up[:, 0].reshape(1, -1), pb_up[:, 1].reshape(1, -1), cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE)[0]
         fb = np.linalg.norm(pb_up + back - pa_up, axis=-1) / s
         texture = cv2.cornerMinEigenVal(ga.astype(np.float32) / 255.0, 3)[vi, ui]
         ok = inside & (fb < self.fb_threshold) & (texture >= self.min_texture)
         if not ok.any():
-            return empty
+            return no_matches()
         ka = pa[ok]
         kb = (pb_up[ok] + 0.5) / s - 0.5
         return ka, kb, (1.0 - fb[ok] / self.fb_threshold).astype(np.float32)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from drnwm.matching.base import Matcher
+from drnwm.matching.base import Matcher, no_matches, upscaled_gray
 
 
 class KLTMatcher(Matcher):
@@ -43,18 +43,12 @@ class KLTMatcher(Matcher):
                 "min_distance": self.min_distance, "win": self.win, "levels": self.levels,
                 "fb_threshold": self.fb_threshold}
 
-    def _gray(self, img: np.ndarray) -> np.ndarray:
-        g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-        s = self.upscale
-        return g if s == 1 else cv2.resize(g, None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
-
     def _match_raw(self, img_a, img_b):
-        empty = (np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32))
         s = self.upscale
-        ga, gb = self._gray(img_a), self._gray(img_b)
+        ga, gb = upscaled_gray(img_a, s), upscaled_gray(img_b, s)
         p0 = cv2.goodFeaturesToTrack(ga, self.max_corners, self.quality, self.min_distance * s)
         if p0 is None or len(p0) == 0:
-            return empty
+            return no_matches()
         lk = dict(winSize=(self.win, self.win), maxLevel=self.levels,
                   criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
         p1, st, _ = cv2.calcOpticalFlowPyrLK(ga, gb, p0, None, **lk)
@@ -62,7 +56,7 @@ class KLTMatcher(Matcher):
         fb = np.linalg.norm(back - p0, axis=-1)[:, 0] / s
         ok = (st[:, 0] == 1) & (st_b[:, 0] == 1) & (fb < self.fb_threshold)
         if not ok.any():
-            return empty
+            return no_matches()
         # pixel centres: x_orig + 0.5 = (x_up + 0.5) / s
         ka = (p0[ok, 0] + 0.5) / s - 0.5
         kb = (p1[ok, 0] + 0.5) / s - 0.5
