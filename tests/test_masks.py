@@ -212,5 +212,10 @@ def test_matches_gates_turning_in_place_but_not_real_motion(world, frames, turn)
 @pytest.mark.parametrize("bad, field", [({"tau_rel": 1.5}, "tau_rel"), ({"tau_temp": 1.0}, "tau_temp"),
                                         ({"n_min": -1}, "n_min"), ({"alpha": 1.0}, "alpha")])
 def test_mask_config_refuses_values_outside_the_papers_ranges(bad, field):
-    with pytest.raises(ConfigError, match=rf"MaskConfig\.{field}"):
+    from drnwm.errors import ConfigFieldError
+
+    with pytest.raises(ConfigFieldError, match=rf"MaskConfig\.{field}") as err:
         MaskConfig(**bad)
+    # the field is data, so the training config re-labels the error without parsing its message
+    assert err.value.field.startswith(field)
+    assert str(err.value.relabeled("masks")) == str(err.value).replace("MaskConfig.", "masks.", 1)

@@ -17,6 +17,19 @@ class ConfigError(DrnwmError):
     """A config value is missing, of the wrong type or out of range."""
 
 
+class ConfigFieldError(ConfigError):
+    """A bad value of one field of a config object: "<owner>.<field> <detail>". A caller that holds
+    that object under another key re-labels it (`relabeled("masks")` -> "masks.<field> <detail>")
+    instead of repeating the check."""
+
+    def __init__(self, owner: str, field: str, detail: str):
+        self.owner, self.field, self.detail = owner, field, detail
+        super().__init__(f"{owner}.{field} {detail}")
+
+    def relabeled(self, owner: str) -> "ConfigFieldError":
+        return ConfigFieldError(owner, self.field, self.detail)
+
+
 class CheckpointError(DrnwmError):
     """A checkpoint is missing, unreadable, or does not match the model (keys or shapes)."""
 

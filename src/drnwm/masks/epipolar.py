@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from drnwm.errors import ConfigError
+from drnwm.errors import ConfigError, ConfigFieldError
 from drnwm.geometry.epipolar import (
     epipolar_distance,
     epipolar_lines,
@@ -70,23 +70,23 @@ class MaskConfig:
     match_upscale: float = 1.0
 
     def __post_init__(self):
-        # Messages name the field ("MaskConfig.alpha ..."); the training config re-labels them with
-        # its key ("masks.alpha ..."), so these are the one copy of the mask-value checks.
+        # (field, ok, detail): the error names the field ("MaskConfig.alpha ..."); the training config
+        # re-labels it with its key ("masks.alpha ..."), so these are the one copy of the mask-value checks.
         checks = (
-            (self.variant in ("point", "line"), f"variant must be 'point' or 'line', got {self.variant!r}"),
-            (0 <= self.n_min < self.n_sat, f"n_min / n_sat need 0 <= n_min < n_sat, got {self.n_min}, {self.n_sat}"),
-            (0 <= self.tau_rel <= 1, f"tau_rel must be in [0, 1], got {self.tau_rel}"),
-            (0 <= self.alpha < 1, f"alpha must be in [0, 1), got {self.alpha}"),
-            (0 < self.tau_temp < 1, f"tau_temp must be in (0, 1), got {self.tau_temp}"),
-            (self.max_homography_ratio is None or 0 < self.max_homography_ratio <= 1,
-             f"max_homography_ratio must be in (0, 1] or None, got {self.max_homography_ratio}"),
-            (self.matcher in MASK_MATCHERS, f"matcher must be one of {', '.join(MASK_MATCHERS)}, got {self.matcher!r}"),
-            (not isinstance(self.match_upscale, bool) and isinstance(self.match_upscale, (int, float))
-             and 1 <= self.match_upscale <= 16, f"match_upscale must be a number in [1, 16], got {self.match_upscale!r}"),
+            ("variant", self.variant in ("point", "line"), f"must be 'point' or 'line', got {self.variant!r}"),
+            ("n_min / n_sat", 0 <= self.n_min < self.n_sat, f"need 0 <= n_min < n_sat, got {self.n_min}, {self.n_sat}"),
+            ("tau_rel", 0 <= self.tau_rel <= 1, f"must be in [0, 1], got {self.tau_rel}"),
+            ("alpha", 0 <= self.alpha < 1, f"must be in [0, 1), got {self.alpha}"),
+            ("tau_temp", 0 < self.tau_temp < 1, f"must be in (0, 1), got {self.tau_temp}"),
+            ("max_homography_ratio", self.max_homography_ratio is None or 0 < self.max_homography_ratio <= 1,
+             f"must be in (0, 1] or None, got {self.max_homography_ratio}"),
+            ("matcher", self.matcher in MASK_MATCHERS, f"must be one of {', '.join(MASK_MATCHERS)}, got {self.matcher!r}"),
+            ("match_upscale", not isinstance(self.match_upscale, bool) and isinstance(self.match_upscale, (int, float))
+             and 1 <= self.match_upscale <= 16, f"must be a number in [1, 16], got {self.match_upscale!r}"),
         )
-        for ok, message in checks:
+        for field_name, ok, detail in checks:
             if not ok:
-                raise ConfigError(f"MaskConfig.{message}")
+                raise ConfigFieldError("MaskConfig", field_name, detail)
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         object.__setattr__(self, "grid", tuple(int(v) for v in self.grid))
 

@@ -20,7 +20,7 @@ from typing import Any
 
 import yaml
 
-from drnwm.errors import ConfigError
+from drnwm.errors import ConfigError, ConfigFieldError
 from drnwm.masks.epipolar import MaskConfig
 from drnwm.models.acdit import ACDiTConfig
 from drnwm.models.cdit import CDiTConfig
@@ -386,8 +386,8 @@ def check_values(cfg: Config) -> None:
     _need(m.source in ("poses", "cache", "none"), f"masks.source must be poses, cache or none, got {m.source!r}")
     try:  # the mask values are MaskConfig's fields: its own checks, named by this config's key
         MaskConfig(**{f.name: getattr(m, f.name) for f in dataclasses.fields(MaskConfig) if f.name not in MASK_RUN_FIELDS})
-    except ConfigError as e:
-        raise ConfigError(str(e).replace("MaskConfig.", "masks.", 1)) from None
+    except ConfigFieldError as e:
+        raise e.relabeled("masks") from None
     for k in ("depth", "hidden_size", "num_heads", "patch_size"):
         v = getattr(cfg.model, k)
         _need(v is None or v >= 1, f"model.{k} must be >= 1, got {v}")
