@@ -23,7 +23,7 @@ def world_dir(tmp_path_factory):
     from drnwm.synthetic import generate_dataset
 
     root = tmp_path_factory.mktemp("mergeworld") / "data"
-    generate_dataset(root, trajectories=3, frames=72, size=32, seed=0, test_fraction=0.67, progress=False)
+    generate_dataset(root, trajectories=12, frames=72, size=32, seed=0, test_fraction=0.9, progress=False)
     return root
 
 
@@ -38,7 +38,7 @@ def _run(root, out, seeds):
     base = OracleWorldModel.from_dir(root)
     wm = NoisyOracle(base.render_fn, base.image_size, base.camera)
     cfg = EvalConfig(checkpoint="noisy-oracle", data=str(root), out=str(out), seeds=seeds, horizons=[1, 2],
-                     protocols=["rollout"], fid=False, geometric=False, progress=False, bootstrap=200)
+                     protocols=["time"], cases=10, fid=False, geometric=False, progress=False, bootstrap=200)
     run_eval(cfg, MetricSet(fid=False), world_model=wm)  # PSNR / SSIM only: fast
     return load_results(out)
 
@@ -48,16 +48,17 @@ def test_merged_seeds_equal_one_run_with_all_seeds(world_dir, tmp_path):
     s1, s0 = _run(world_dir, tmp_path / "s1", [1]), _run(world_dir, tmp_path / "s0", [0])
     merged = merge_seed_runs([s1, s0])  # any order: seeds come out sorted by run
     assert merged["config"]["seeds"] == [0, 1]
-    a, b = merged["protocols"]["rollout"], both["protocols"]["rollout"]
+    a, b = merged["protocols"]["time"], both["protocols"]["time"]
     for h in ("1", "2"):
         np.testing.assert_allclose(a["per_case"][h]["psnr"], b["per_case"][h]["psnr"])
         assert a["perceptual"][h]["psnr"]["mean"] == pytest.approx(b["perceptual"][h]["psnr"]["mean"])
         assert a["perceptual"][h]["psnr"]["std"] == pytest.approx(b["perceptual"][h]["psnr"]["std"])
         assert a["paired"]["copy_last"][h]["psnr"]["diff"] == pytest.approx(b["paired"]["copy_last"][h]["psnr"]["diff"])
+        assert math.isfinite(a["paired"]["copy_last"][h]["psnr"]["ci_low"])  # 10 cases: a CI exists
         assert a["paired"]["copy_last"][h]["psnr"]["ci_low"] == pytest.approx(b["paired"]["copy_last"][h]["psnr"]["ci_low"])
     # the seeds really differ, so a merge that dropped one would be caught
-    p0 = s0["protocols"]["rollout"]["perceptual"]["1"]["psnr"]["mean"]
-    p1 = s1["protocols"]["rollout"]["perceptual"]["1"]["psnr"]["mean"]
+    p0 = s0["protocols"]["time"]["perceptual"]["1"]["psnr"]["mean"]
+    p1 = s1["protocols"]["time"]["perceptual"]["1"]["psnr"]["mean"]
     assert p0 != p1
 
     out = tmp_path / "merged"
@@ -77,7 +78,7 @@ def test_merge_refuses_runs_that_are_not_the_same_evaluation(world_dir, tmp_path
     with pytest.raises(ConfigError, match="differs .* in steps"):
         merge_seed_runs([s0, other])
     other["config"]["steps"] = s0["config"]["steps"]
-    other["protocols"]["rollout"]["cases"] = other["protocols"]["rollout"]["cases"][::-1]
+    other["protocols"]["time"]["cases"] = other["protocols"]["time"]["cases"][::-1]
     with pytest.raises(ConfigError, match="other cases"):
         merge_seed_runs([s0, other])
 

@@ -44,8 +44,23 @@ def test_win_rate_and_seed_averaging_on_hand_made_numbers():
     assert pd["n_cases"] == 3 and pd["diff"] == pytest.approx(7 / 3)  # the NaN case is dropped
     with pytest.raises(ValueError, match="same cases"):
         paired_difference([1.0, 2.0], [1.0, 2.0, 3.0], False)
-    const = paired_difference([2.0, 2.0, 2.0], [1.0, 1.0, 1.0], False)
+    const = paired_difference([2.0] * 10, [1.0] * 10, False)
     assert const["ci_low"] == const["ci_high"] == 1.0
+
+
+def test_no_ci_over_too_few_cases():
+    """Under MIN_CI_CASES usable cases (e.g. GT-RE defined on 2 of 50) the difference and the win rate
+    are given but no CI, and the table says why instead of starring an interval over 2 cases."""
+    from drnwm.eval.report import fmt_paired
+    from drnwm.eval.stats import MIN_CI_CASES
+
+    few = paired_difference([5.0, 6.0] + [np.nan] * 48, [1.0, 1.5] + [2.0] * 48, lower_is_better=True)
+    assert few["n_cases"] == 2 and few["diff"] == pytest.approx(4.25)
+    assert math.isnan(few["ci_low"]) and math.isnan(few["ci_high"]) and not ci_excludes_zero(few)
+    assert fmt_paired(few, 2) == ("+4.25 (no CI: 2 cases)", "0% (0/2)")
+    rng = np.random.default_rng(0)
+    enough = paired_difference(rng.normal(1, 0.1, MIN_CI_CASES), np.zeros(MIN_CI_CASES), False)
+    assert ci_excludes_zero(enough) and fmt_paired(enough, 2)[0].endswith("]*")
 
 
 # --------------------------------------------------------------------------- KID / Inception
@@ -167,7 +182,8 @@ def world_dir(tmp_path_factory):
     from drnwm.synthetic import generate_dataset
 
     root = tmp_path_factory.mktemp("pairedworld") / "data"
-    generate_dataset(root, trajectories=4, frames=80, size=48, seed=0, test_fraction=0.67, progress=False)
+    generate_dataset(root, trajectories=8, frames=80, size=48, seed=0, test_fraction=0.75, progress=False,
+                     profile="arcs")  # the estimator works on arcs (docs/eval.md); in-place turns defeat it
     return root
 
 
@@ -190,11 +206,11 @@ def test_eval_time_protocol_scores_copy_last_and_oracle_with_paired_cis(world_di
     from drnwm.rollout.oracle import OracleWorldModel
 
     metrics = MetricSet()
-    common = dict(data=str(world_dir), seeds=[0, 1], horizons=[1], protocols=["time"], cases=4, geometric=False,
+    common = dict(data=str(world_dir), seeds=[0, 1], horizons=[1], protocols=["time"], cases=10, geometric=False,
                   progress=False, bootstrap=500)
     res = run_eval(EvalConfig(checkpoint="oracle", out=str(tmp_path / "o"), name="oracle", **common), metrics)
     sec = res["protocols"]["time"]
-    assert len(sec["cases"]) == 4 and len(sec["per_case"]["1"]["psnr"]) == 4
+    assert len(sec["cases"]) == 10 and len(sec["per_case"]["1"]["psnr"]) == 10
     assert len(sec["per_case"]["1"]["psnr"][0]) == 2  # cases x seeds
     refs = sec["references"]
     assert set(refs) == {"copy_last", "oracle"}
@@ -216,7 +232,7 @@ def test_eval_time_protocol_scores_copy_last_and_oracle_with_paired_cis(world_di
     from drnwm.data.gnm import GNMDataset
     from drnwm.rollout.cases import load_cases
 
-    cases = load_cases(GNMDataset(world_dir), 4, num_context=4, index="time")[:4]
+    cases = load_cases(GNMDataset(world_dir), 4, num_context=4, index="time")[:10]
     want = psnr(torch.stack([c.context[-1] for c in cases]) / 2, torch.stack([c.gt_frames[3] for c in cases]))
     got = dark["protocols"]["time"]["references"]["copy_last"]["per_case"]["1"]["psnr"]
     np.testing.assert_allclose([v[0] for v in got], want.numpy(), rtol=1e-5)
@@ -230,5 +246,5 @@ def test_eval_time_protocol_scores_copy_last_and_oracle_with_paired_cis(world_di
     t1 = (tmp_path / "rep" / "tables" / "table1_time.md").read_text()
     assert "Δ oracle − copy [95% CI]" in t1 and "Win (oracle)" in t1
     row = next(r for r in t1.splitlines() if "PSNR" in r)
-    assert "*" in row.split("|")[-3] and "100% (4/4)" in row
+    assert "*" in row.split("|")[-3] and "100% (10/10)" in row
     assert "capped at 50 dB" in md and "not LPIPS" in md

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from drnwm.eval.results import METRICS, is_number
-from drnwm.eval.stats import ci_excludes_zero, paired_difference
+from drnwm.eval.stats import MIN_CI_CASES, ci_excludes_zero, paired_difference
 from drnwm.utils.io import atomic_write_bytes, atomic_write_text
 
 PERCEPTUAL = ["lpips", "dreamsim", "incep_pool", "incep_mixed", "fid", "kid", "psnr", "ssim"]
@@ -108,8 +108,11 @@ def fmt_paired(pd: dict | None, digits: int = 3) -> tuple[str, str]:
     if not pd or pd.get("diff") is None or not math.isfinite(pd["diff"]):
         return "-", "-"
     lo, hi = pd.get("ci_low"), pd.get("ci_high")
-    ci = (f" [{lo:+.{digits}f}, {hi:+.{digits}f}]" if lo is not None and hi is not None and math.isfinite(lo)
-          and math.isfinite(hi) else "")
+    if lo is not None and hi is not None and math.isfinite(lo) and math.isfinite(hi):
+        ci = f" [{lo:+.{digits}f}, {hi:+.{digits}f}]"
+    else:
+        n = pd.get("n_cases", 0)
+        ci = f" (no CI: {n} case{'s' if n != 1 else ''})" if n < MIN_CI_CASES else ""
     star = "*" if ci_excludes_zero(pd) else ""
     wr = pd.get("win_rate")
     win = "-" if wr is None or not math.isfinite(wr) else \
@@ -119,8 +122,8 @@ def fmt_paired(pd: dict | None, digits: int = 3) -> tuple[str, str]:
 
 
 PAIRED_NOTE = ("Δ = paired difference of the per-case means (seeds averaged within a case), with its 95 % "
-               "percentile-bootstrap CI over cases; * = the CI excludes 0. Win = share of cases where the first-named "
-               "side is better (ties count 1/2).")
+               f"percentile-bootstrap CI over cases (none with fewer than {MIN_CI_CASES} usable cases); * = the CI "
+               "excludes 0. Win = share of cases where the first-named side is better (ties count 1/2).")
 PSNR_NOTE = "PSNR is capped at 50 dB per frame (identical frames would make the mean infinite)."
 FID_NOTE = ("† FID over fewer than 2048 frames per set: biased upwards (rank-deficient 2048-d covariances); "
             "compare FIDs only at equal N and read KID (unbiased) instead.")

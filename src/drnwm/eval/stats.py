@@ -8,7 +8,10 @@ same ground truth). The unit of resampling is the CASE, not the frame or the see
    a side with one value per case, e.g. a deterministic baseline, is used as is);
 2. d_i = a_i - b_i per case; cases where either side is NaN are dropped (counted in `n_cases`);
 3. the 95 % CI of mean(d) is scipy's percentile bootstrap over cases (`scipy.stats.bootstrap`,
-   2000 resamples, seeded: the same inputs give the same interval);
+   2000 resamples, seeded: the same inputs give the same interval), given only with at least
+   `MIN_CI_CASES` usable cases: over a handful of cases a percentile bootstrap covers far less
+   than 95 % (2 cases have 3 distinct resample means), and a metric that is often undefined
+   (GT-RE on generated frames) would otherwise print a starred CI over 2 cases;
 4. the win rate is the fraction of cases where `a` is better than `b` (direction given by the
    metric), ties counting one half; wins / ties / losses are also returned.
 
@@ -24,6 +27,7 @@ import numpy as np
 
 N_RESAMPLES = 2000
 CONFIDENCE = 0.95
+MIN_CI_CASES = 10
 
 
 def case_means(values) -> np.ndarray:
@@ -82,7 +86,7 @@ def win_rate(a, b, lower_is_better: bool) -> dict:
 
 
 def paired_difference(a, b, lower_is_better: bool, n_resamples: int = N_RESAMPLES,
-                      confidence: float = CONFIDENCE, seed: int = 0) -> dict:
+                      confidence: float = CONFIDENCE, seed: int = 0, min_cases: int = MIN_CI_CASES) -> dict:
     """Paired comparison of `a` against `b` over cases (module doc).
 
     a, b: per-case values (cases,) or (cases, seeds), the same cases in the same order.
@@ -90,10 +94,11 @@ def paired_difference(a, b, lower_is_better: bool, n_resamples: int = N_RESAMPLE
     "losses", "n_cases", "a_mean", "b_mean", "ratio": a_mean / b_mean, "lower_is_better",
     "confidence", "n_resamples", "method"}. `diff` keeps the metric's sign (for PSNR a positive diff
     is better, for an error a negative one); `win_rate` already accounts for the direction.
+    With fewer than `min_cases` usable cases the CI bounds are NaN (module doc, step 3).
     """
     ma, mb = _paired(a, b)
     d = ma - mb
-    lo, hi = bootstrap_ci(d, n_resamples, confidence, seed)
+    lo, hi = bootstrap_ci(d, n_resamples, confidence, seed) if d.size >= min_cases else (math.nan, math.nan)
     out = {"diff": float(d.mean()) if d.size else math.nan, "ci_low": lo, "ci_high": hi}
     out.update(win_rate(ma, mb, lower_is_better))
     a_mean = float(ma.mean()) if ma.size else math.nan

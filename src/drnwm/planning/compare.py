@@ -15,6 +15,7 @@ import json
 from pathlib import Path
 
 from drnwm.errors import DataError
+from drnwm.eval.report import fmt_paired
 from drnwm.eval.stats import paired_difference
 from drnwm.planning.evaluate import summarize
 
@@ -53,8 +54,8 @@ def compare_plans(folders: list[str | Path], names: list[str] | None = None, n_r
     def values(rows, which, m):
         return [r[which][m] for r in rows]
 
-    def delta(p):
-        return f"Δ {p['diff']:+.3f} [{p['ci_low']:+.3f}, {p['ci_high']:+.3f}]"
+    def delta(p):  # the eval tables' formatter (no CI under MIN_CI_CASES cases), without their star
+        return "Δ " + fmt_paired(p, 3)[0].rstrip("*")
 
     out_rows = []
     for i, (name, rows) in enumerate(zip(names, rows_of)):
