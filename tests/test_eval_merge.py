@@ -34,11 +34,12 @@ class NoisyOracle(OracleWorldModel):
         return [(f + 0.1 * torch.randn(f.shape, generator=generator)).clamp(0, 1) for f in super().generate(requests)]
 
 
-def _run(root, out, seeds):
+def _run(root, out, seeds, baselines=True):
     base = OracleWorldModel.from_dir(root)
     wm = NoisyOracle(base.render_fn, base.image_size, base.camera)
     cfg = EvalConfig(checkpoint="noisy-oracle", data=str(root), out=str(out), seeds=seeds, horizons=[1, 2],
-                     protocols=["time"], cases=10, fid=False, geometric=False, progress=False, bootstrap=200)
+                     protocols=["time"], cases=10, fid=False, geometric=False, progress=False, bootstrap=200,
+                     baselines=baselines)
     run_eval(cfg, MetricSet(fid=False), world_model=wm)  # PSNR / SSIM only: fast
     return load_results(out)
 
@@ -67,6 +68,17 @@ def test_merged_seeds_equal_one_run_with_all_seeds(world_dir, tmp_path):
     saved = json.loads((out / "results.json").read_text())
     assert saved["config"]["seeds"] == [0, 1] and (out / "report" / "report.md").is_file()
     assert any(n.startswith("merged from 2 runs") for n in saved["notes"])
+
+    # the reference rows are seed-independent: a later seed run without them merges to the same result
+    bare = _run(world_dir, tmp_path / "s1-bare", [1], baselines=False)
+    assert "references" not in bare["protocols"]["time"]
+    for order in ([bare, s0], [s0, bare]):
+        m = merge_seed_runs(order)
+        a = m["protocols"]["time"]
+        assert m["config"]["baselines"] is True and set(a["references"]) == set(b["references"])
+        for h in ("1", "2"):
+            got, want = a["paired"]["copy_last"][h]["psnr"], b["paired"]["copy_last"][h]["psnr"]
+            assert (got["diff"], got["ci_low"], got["ci_high"]) == pytest.approx((want["diff"], want["ci_low"], want["ci_high"]))
 
 
 def test_merge_refuses_runs_that_are_not_the_same_evaluation(world_dir, tmp_path):

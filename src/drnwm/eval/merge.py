@@ -6,7 +6,8 @@ written (per-case values side by side, means / spreads over all seeds, the paire
 against copy-last recomputed). Refused, with the reason, unless the runs share everything that
 makes their numbers comparable: the config apart from seeds / out / name, the protocols, the
 horizons, the cases in the same order; and their seeds must be disjoint. The reference rows
-(copy-last, oracle) are deterministic and are taken from the first run.
+(copy-last, oracle) do not depend on the seed: they are taken from the lowest-seed run that has
+them, so the later seeds may run with `--no-baselines` (saves their rendering and scoring).
 """
 
 from __future__ import annotations
@@ -20,8 +21,9 @@ from drnwm.eval.stats import N_RESAMPLES
 from drnwm.masks.chunk import GateStats
 from drnwm.utils.io import atomic_write_bytes
 
-# config keys that may differ between runs that are merged
-FREE_KEYS = ("seeds", "out", "name")
+# config keys that may differ between runs that are merged ("baselines": the reference rows are
+# seed-independent, one run with them is enough)
+FREE_KEYS = ("seeds", "out", "name", "baselines")
 
 
 def _check_compatible(runs: list[dict]) -> None:
@@ -85,11 +87,15 @@ def merge_seed_runs(runs: list[dict], n_resamples: int | None = None) -> dict:
     runs = [runs[i] for i in order]
     n_resamples = n_resamples or first["config"].get("bootstrap", N_RESAMPLES)
     merged = {"schema": SCHEMA, "name": first["name"], "horizons": first["horizons"], "protocols": {}}
-    merged["config"] = dict(first["config"], seeds=[s for r in runs for s in r["config"]["seeds"]])
+    merged["config"] = dict(first["config"], seeds=[s for r in runs for s in r["config"]["seeds"]],
+                            baselines=any(r["config"].get("baselines", True) for r in runs))
     merged["merged_from"] = [r.get("_path") for r in runs]
     for p in first["protocols"]:
         secs = [r["protocols"][p] for r in runs]
-        sec = {k: v for k, v in secs[0].items() if k not in ("paired",)}
+        sec = {k: v for k, v in secs[0].items() if k not in ("paired", "references")}
+        with_refs = [s["references"] for s in secs if s.get("references")]
+        if with_refs:
+            sec["references"] = with_refs[0]
         sec["perceptual"] = _merge_cells([s["perceptual"] for s in secs])
         sec["geometric"] = _merge_cells([s["geometric"] for s in secs])
         sec["per_case"] = {h: {m: [[v for s in secs for v in s["per_case"][h][m][i]]
