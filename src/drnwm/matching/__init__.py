@@ -1,6 +1,7 @@
 """Feature matching between two images: one `Matcher` interface, SIFT (weight-free default), KLT
-(corner tracking, for small images), dense DIS flow (detector-free, for small and generated images) and LoFTR (the paper's matcher, local weights), match filters
-(confidence, dark borders, sky, semantic hook), and `build_matcher` (spec -> matcher)."""
+(corner tracking, for small images), dense DIS flow (detector-free; measured, not chosen) and LoFTR
+(the paper's matcher, local weights), match filters (confidence, dark borders, sky, semantic hook),
+and `build_matcher` (spec -> matcher)."""
 
 from drnwm.matching.base import Matcher, to_uint8_image
 from drnwm.matching.build import build_matcher

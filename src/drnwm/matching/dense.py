@@ -4,13 +4,16 @@ kept where the two flows agree (forward-backward check).
 Ours, not the paper's, but in the role of its LoFTR: LoFTR is detector-free and matches on a coarse
 grid (1/8 of its input) with a confidence per cell; this matcher matches on a grid of the same
 density (`stride` original pixels: 2 px at 64 px enlarged 4x = 1/8 of the 256 px it works on) and
-its confidence is the forward-backward agreement. Why not KLT alone: on generated (smoother) frames
-KLT's corner detector and its per-track checks lose about three quarters of the tracks (65 -> 15-20
-past-future matches; docs/masks.md, "Small images"), and the reliability gate closes; a dense flow
-keeps a match wherever the two directions agree. Points on flat image areas, where any flow agrees
+its confidence is the forward-backward agreement. Points on flat image areas, where any flow agrees
 with itself, are dropped by a minimum-texture test (`min_texture`, the smaller eigenvalue of the
-local structure tensor, as Shi-Tomasi's corner measure but with a low bar). Weight-free and
-deterministic (DIS on one thread is deterministic for the same input).
+local structure tensor, as Shi-Tomasi's corner measure but with a low bar). Weight-free; the same
+input gives the same matches (tested).
+
+Tried because KLT loses about three quarters of its tracks on generated frames (65 -> 15-20
+past-future matches) and the reliability gate closes. Measured (docs/masks.md, "Are the matches on
+generated frames right?"): as accurate as KLT on true frames with more matches, but fewer ungated
+triplets (its flow fails on fast turns where KLT's pyramid still tracks corners) and worse on
+generated frames. A measured option (`masks.matcher: dense`), not the chosen matcher.
 """
 
 from __future__ import annotations
