@@ -34,10 +34,10 @@ class NoisyOracle(OracleWorldModel):
         return [(f + 0.1 * torch.randn(f.shape, generator=generator)).clamp(0, 1) for f in super().generate(requests)]
 
 
-def _run(root, out, seeds, baselines=True):
+def _run(root, out, seeds, baselines=True, checkpoint="noisy-oracle"):
     base = OracleWorldModel.from_dir(root)
     wm = NoisyOracle(base.render_fn, base.image_size, base.camera)
-    cfg = EvalConfig(checkpoint="noisy-oracle", data=str(root), out=str(out), seeds=seeds, horizons=[1, 2],
+    cfg = EvalConfig(checkpoint=str(checkpoint), data=str(root), out=str(out), seeds=seeds, horizons=[1, 2],
                      protocols=["time"], cases=10, fid=False, geometric=False, progress=False, bootstrap=200,
                      baselines=baselines)
     run_eval(cfg, MetricSet(fid=False), world_model=wm)  # PSNR / SSIM only: fast
@@ -103,3 +103,25 @@ def test_a_nan_seed_read_back_from_results_json_is_dropped_not_an_error():
     m = aggregate([2.0, None, 4.0], n=5)
     assert m["mean"] == 3.0 and math.isnan(m["per_seed"][1]) and m["n"] == 5
     assert math.isnan(aggregate([None, None], n=5)["mean"])
+
+
+def test_merge_compares_checkpoints_by_content(world_dir, tmp_path):
+    """Seed runs of the same weights from two copies of the checkpoint merge; other weights do not."""
+    copies = {}
+    for name, data in (("a", b"weights-1"), ("b", b"weights-1"), ("c", b"weights-2")):
+        d = tmp_path / f"ckpt-{name}"
+        (d / "tokenizer").mkdir(parents=True)
+        (d / "model.safetensors").write_bytes(data)
+        (d / "tokenizer" / "config.json").write_text("{}")
+        copies[name] = d
+    s0 = _run(world_dir, tmp_path / "s0", [0], checkpoint=copies["a"])
+    s1 = _run(world_dir, tmp_path / "s1", [1], checkpoint=copies["b"])
+    assert s0["config"]["checkpoint_sha256"] == s1["config"]["checkpoint_sha256"] is not None
+    assert merge_seed_runs([s0, s1])["config"]["seeds"] == [0, 1]
+    other = _run(world_dir, tmp_path / "s1c", [1], checkpoint=copies["c"])
+    with pytest.raises(ConfigError, match="another checkpoint"):
+        merge_seed_runs([s0, other])
+    # runs written before the fingerprint existed are compared by path
+    old = dict(s1, config={k: v for k, v in s1["config"].items() if k != "checkpoint_sha256"})
+    with pytest.raises(ConfigError, match="another checkpoint"):
+        merge_seed_runs([s0, old])

@@ -63,3 +63,25 @@ def files_fingerprint(path: str | os.PathLike | None) -> str | None:
     for line in sorted(lines):
         h.update(line.encode("utf-8", "surrogateescape"))
     return h.hexdigest()[:32]
+
+
+def content_fingerprint(path: str | os.PathLike | None) -> str | None:
+    """sha256 (hex, 32 chars) of the CONTENTS of a file, or of every regular file under a folder with
+    its relative path (e.g. a checkpoint folder: config, weights, tokenizer), so the same weights
+    give the same value wherever they are copied; None when `path` is None or is not on disk (the
+    `oracle` / `copy-last` pseudo-checkpoints)."""
+    if path is None:
+        return None
+    path = Path(path)
+    if not path.exists():
+        return None
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file() and not p.is_symlink())
+    h = hashlib.sha256()
+    for p in files:
+        rel = p.name if p == path else p.relative_to(path).as_posix()
+        h.update(rel.encode("utf-8", "surrogateescape") + b"\0")
+        with open(p, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        h.update(b"\0")
+    return h.hexdigest()[:32]

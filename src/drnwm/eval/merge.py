@@ -24,15 +24,30 @@ from drnwm.utils.io import atomic_write_bytes
 # config keys that may differ between runs that are merged ("baselines": the reference rows are
 # seed-independent, one run with them is enough)
 FREE_KEYS = ("seeds", "out", "name", "baselines")
+# the checkpoint is compared by its content fingerprint when both runs recorded one (older runs did
+# not: then by its path)
+CHECKPOINT_KEYS = ("checkpoint", "checkpoint_sha256")
+
+
+def _same_checkpoint(a: dict, b: dict) -> bool:
+    ha, hb = a.get("checkpoint_sha256"), b.get("checkpoint_sha256")
+    if ha and hb:
+        return ha == hb
+    return a.get("checkpoint") == b.get("checkpoint")
 
 
 def _check_compatible(runs: list[dict]) -> None:
     first = runs[0]
-    base = {k: v for k, v in first["config"].items() if k not in FREE_KEYS}
+    free = FREE_KEYS + CHECKPOINT_KEYS
+    base = {k: v for k, v in first["config"].items() if k not in free}
     seen = set()
     for r in runs:
         where = r.get("_path", r.get("name"))
-        cfg = {k: v for k, v in r["config"].items() if k not in FREE_KEYS}
+        if not _same_checkpoint(first["config"], r["config"]):
+            raise ConfigError(f"{where}: another checkpoint than {first.get('_path')} "
+                              f"({r['config'].get('checkpoint')} vs {first['config'].get('checkpoint')}; "
+                              "compared by content where both runs recorded checkpoint_sha256, else by path)")
+        cfg = {k: v for k, v in r["config"].items() if k not in free}
         diff = sorted(k for k in set(base) | set(cfg) if base.get(k) != cfg.get(k))
         if diff:
             raise ConfigError(f"{where}: its config differs from {first.get('_path')} in {', '.join(diff)}; "

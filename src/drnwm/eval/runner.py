@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from drnwm.data.fingerprint import content_fingerprint
 from drnwm.data.gnm import GNMDataset
 from drnwm.data.index import default_index_path, get_protocol, make_index, write_index
 from drnwm.errors import ConfigError, DataError
@@ -422,6 +423,9 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
                "config": {k: v for k, v in asdict(cfg).items() if k not in ("progress",)},
                "notes": list(getattr(wm, "notes", []))}
     results["config"]["protocol"] = ",".join(cfg.protocols)
+    # the weights' identity apart from their path: `eval merge` accepts seed runs of the same weights
+    # made from another copy of the checkpoint
+    results["config"]["checkpoint_sha256"] = content_fingerprint(cfg.checkpoint)
     strips = {}
     n_ctx = dataset.config.context_size
     for protocol in cfg.protocols:
