@@ -95,6 +95,32 @@ def test_merge_refuses_runs_that_are_not_the_same_evaluation(world_dir, tmp_path
         merge_seed_runs([s0, other])
 
 
+def test_merge_refuses_malformed_results_with_a_clear_error(world_dir, tmp_path):
+    """A hand-edited or truncated results.json is a DataError naming what is wrong, never a traceback
+    or a silently partial merge."""
+    import copy
+
+    from drnwm.errors import DataError
+
+    s0, s1 = _run(world_dir, tmp_path / "s0", [0]), _run(world_dir, tmp_path / "s1", [1])
+    assert merge_seed_runs([s0, s1])
+    short = copy.deepcopy(s1)
+    short["protocols"]["time"]["per_case"]["1"]["psnr"] = short["protocols"]["time"]["per_case"]["1"]["psnr"][:3]
+    with pytest.raises(DataError, match="per_case.*is not 10 cases x 1 seeds"):
+        merge_seed_runs([s0, short])
+    gone = copy.deepcopy(s1)
+    del gone["protocols"]["time"]["perceptual"]["1"]["ssim"]
+    with pytest.raises(ConfigError, match="other horizons or metrics"):
+        merge_seed_runs([s0, gone])
+    half = copy.deepcopy(s1)
+    half["protocols"]["time"]["perceptual"]["1"]["psnr"] = {"unavailable": "edited"}
+    with pytest.raises(DataError, match="'psnr' at 1 s: scored in some runs"):
+        merge_seed_runs([s0, half])
+    for broken in ({"config": {}}, {"protocols": None}):
+        with pytest.raises(DataError, match="malformed results.json"):
+            merge_seed_runs([s0, {**copy.deepcopy(s1), **broken}])
+
+
 def test_a_nan_seed_read_back_from_results_json_is_dropped_not_an_error():
     """results.json stores a NaN seed as null (e.g. GT-RE with no valid case at one horizon for one
     seed); merging such a run must drop it from the mean like the run itself did."""

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from drnwm.errors import ConfigError
+from drnwm.errors import ConfigError, DataError
 from drnwm.eval.results import SCHEMA, aggregate
 from drnwm.eval.runner import paired_vs
 from drnwm.eval.stats import N_RESAMPLES
@@ -36,7 +36,47 @@ def _same_checkpoint(a: dict, b: dict) -> bool:
     return a.get("checkpoint") == b.get("checkpoint")
 
 
+def _layout(cells: dict) -> dict:
+    """{h: {metric: ...}} -> {h: sorted metric names} (a malformed horizon entry -> None)."""
+    return {h: sorted(ms) if isinstance(ms, dict) else None for h, ms in cells.items()}
+
+
+def _check_structure(r: dict) -> None:
+    """The parts of a results.json a merge reads, checked up front: a hand-edited or truncated file is
+    a DataError that names what is wrong, not a traceback (per-case lists of other lengths than the
+    cases and seeds would otherwise be zipped silently or crash)."""
+    where = r.get("_path", r.get("name"))
+
+    def bad(what):
+        raise DataError(f"{where}: malformed results.json: {what}")
+
+    cfg = r.get("config")
+    if not isinstance(cfg, dict) or not isinstance(cfg.get("seeds"), list) or not cfg["seeds"]:
+        bad("config.seeds missing or empty")
+    if not isinstance(r.get("protocols"), dict) or not isinstance(r.get("horizons"), list):
+        bad("protocols / horizons missing")
+    n_seeds = len(cfg["seeds"])
+    for p, sec in r["protocols"].items():
+        if p == "planning":
+            continue
+        if not isinstance(sec, dict) or not isinstance(sec.get("cases"), list) or not isinstance(sec.get("per_case"), dict):
+            bad(f"protocol {p!r} has no cases / per_case")
+        for key in ("perceptual", "geometric"):
+            if not isinstance(sec.get(key), dict):
+                bad(f"protocol {p!r} has no {key} section")
+        n_cases = len(sec["cases"])
+        for h, mets in sec["per_case"].items():
+            if not isinstance(mets, dict):
+                bad(f"{p} per_case[{h!r}] is not a mapping")
+            for m, vals in mets.items():
+                if (not isinstance(vals, list) or len(vals) != n_cases
+                        or any(not isinstance(v, list) or len(v) != n_seeds for v in vals)):
+                    bad(f"{p} per_case[{h!r}][{m!r}] is not {n_cases} cases x {n_seeds} seeds")
+
+
 def _check_compatible(runs: list[dict]) -> None:
+    for r in runs:
+        _check_structure(r)
     first = runs[0]
     free = FREE_KEYS + CHECKPOINT_KEYS
     base = {k: v for k, v in first["config"].items() if k not in free}
@@ -63,12 +103,20 @@ def _check_compatible(runs: list[dict]) -> None:
         for p, sec in r["protocols"].items():
             if sec["cases"] != first["protocols"][p]["cases"]:
                 raise ConfigError(f"{where}: {p} was scored on other cases than {first.get('_path')}")
+            ref = first["protocols"][p]
+            if any(_layout(sec[k]) != _layout(ref[k]) for k in ("per_case", "perceptual", "geometric")):
+                raise ConfigError(f"{where}: {p} has other horizons or metrics than {first.get('_path')}")
 
 
-def _merge_metric(ms: list[dict]) -> dict:
-    """One metric's M over runs (module results): per_seed concatenated, mean / std recomputed."""
-    if any("per_seed" not in m for m in ms):
-        return ms[0]  # {"unavailable": ...}
+def _merge_metric(ms: list[dict], where: str = "") -> dict:
+    """One metric's M over runs (module results): per_seed concatenated, mean / std recomputed.
+    Unavailable in every run -> the first run's {"unavailable": ...}; scored in only some -> error
+    (keeping one run's value would silently drop the others' seeds)."""
+    scored = [isinstance(m, dict) and isinstance(m.get("per_seed"), list) and "n" in m for m in ms]
+    if not any(scored):
+        return ms[0]
+    if not all(scored):
+        raise DataError(f"{where}: scored in some runs and not in others (or malformed); cannot merge")
     out = dict(ms[0])
     out.update(aggregate([v for m in ms for v in m["per_seed"]], ms[0]["n"]))
     if "subset_std" in ms[0]:
@@ -78,7 +126,8 @@ def _merge_metric(ms: list[dict]) -> dict:
 
 def _merge_cells(groups: list[dict]) -> dict:
     """{h: {metric: M}} of several runs -> merged."""
-    return {h: {k: _merge_metric([g[h][k] for g in groups]) for k in groups[0][h]} for h in groups[0]}
+    return {h: {k: _merge_metric([g[h][k] for g in groups], f"metric {k!r} at {h} s") for k in groups[0][h]}
+            for h in groups[0]}
 
 
 def _merge_gating(runs: list[dict]) -> dict | None:
