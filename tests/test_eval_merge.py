@@ -119,6 +119,16 @@ def test_merge_refuses_malformed_results_with_a_clear_error(world_dir, tmp_path)
     for broken in ({"config": {}}, {"protocols": None}):
         with pytest.raises(DataError, match="malformed results.json"):
             merge_seed_runs([s0, {**copy.deepcopy(s1), **broken}])
+    # every reader (compare, merge, report) goes through load_results, which checks the same
+    edited = json.loads((tmp_path / "s1" / "results.json").read_text())
+    edited["protocols"]["time"]["perceptual"]["1"]["psnr"]["mean"] = "abc"
+    (tmp_path / "s1" / "results.json").write_text(json.dumps(edited))
+    with pytest.raises(DataError, match=r"perceptual\['1'\]\['psnr'\] is not a metric cell of numbers"):
+        load_results(tmp_path / "s1")
+    res = CliRunner().invoke(build_app(), ["eval", "compare", str(tmp_path / "s0"), str(tmp_path / "s1"),
+                                           "--out", str(tmp_path / "cmp")])
+    # (the console entry point prints a DrnwmError as one "error: ..." line)
+    assert res.exit_code != 0 and isinstance(res.exception, DataError) and "malformed" in str(res.exception)
 
 
 def test_a_nan_seed_read_back_from_results_json_is_dropped_not_an_error():

@@ -15,7 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from drnwm.errors import ConfigError, DataError
-from drnwm.eval.results import SCHEMA, aggregate
+from drnwm.eval.results import SCHEMA, aggregate, check_structure
 from drnwm.eval.runner import paired_vs
 from drnwm.eval.stats import N_RESAMPLES
 from drnwm.masks.chunk import GateStats
@@ -41,42 +41,9 @@ def _layout(cells: dict) -> dict:
     return {h: sorted(ms) if isinstance(ms, dict) else None for h, ms in cells.items()}
 
 
-def _check_structure(r: dict) -> None:
-    """The parts of a results.json a merge reads, checked up front: a hand-edited or truncated file is
-    a DataError that names what is wrong, not a traceback (per-case lists of other lengths than the
-    cases and seeds would otherwise be zipped silently or crash)."""
-    where = r.get("_path", r.get("name"))
-
-    def bad(what):
-        raise DataError(f"{where}: malformed results.json: {what}")
-
-    cfg = r.get("config")
-    if not isinstance(cfg, dict) or not isinstance(cfg.get("seeds"), list) or not cfg["seeds"]:
-        bad("config.seeds missing or empty")
-    if not isinstance(r.get("protocols"), dict) or not isinstance(r.get("horizons"), list):
-        bad("protocols / horizons missing")
-    n_seeds = len(cfg["seeds"])
-    for p, sec in r["protocols"].items():
-        if p == "planning":
-            continue
-        if not isinstance(sec, dict) or not isinstance(sec.get("cases"), list) or not isinstance(sec.get("per_case"), dict):
-            bad(f"protocol {p!r} has no cases / per_case")
-        for key in ("perceptual", "geometric"):
-            if not isinstance(sec.get(key), dict):
-                bad(f"protocol {p!r} has no {key} section")
-        n_cases = len(sec["cases"])
-        for h, mets in sec["per_case"].items():
-            if not isinstance(mets, dict):
-                bad(f"{p} per_case[{h!r}] is not a mapping")
-            for m, vals in mets.items():
-                if (not isinstance(vals, list) or len(vals) != n_cases
-                        or any(not isinstance(v, list) or len(v) != n_seeds for v in vals)):
-                    bad(f"{p} per_case[{h!r}][{m!r}] is not {n_cases} cases x {n_seeds} seeds")
-
-
 def _check_compatible(runs: list[dict]) -> None:
     for r in runs:
-        _check_structure(r)
+        check_structure(r, r.get("_path", r.get("name")), strict=True)
     first = runs[0]
     free = FREE_KEYS + CHECKPOINT_KEYS
     base = {k: v for k, v in first["config"].items() if k not in free}

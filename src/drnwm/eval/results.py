@@ -96,6 +96,61 @@ def save_results(path: str | os.PathLike, results: dict) -> None:
     atomic_write_json(path, _clean(results))
 
 
+def _is_value(v) -> bool:
+    return v is None or (isinstance(v, (int, float)) and not isinstance(v, bool))
+
+
+def check_structure(r: dict, where, strict: bool = False) -> None:
+    """The parts of a results.json that merge / compare / report read, checked once: a hand-edited or
+    truncated file is a DataError naming what is wrong, never a traceback deep in a table or a
+    silently partial merge (per-case lists of other lengths than the cases x seeds, a metric cell
+    whose mean is a string). `strict` (merge) also requires config.seeds and every section's cases
+    and per_case. Planning sections have their own layout and are not checked here."""
+
+    def bad(what):
+        raise DataError(f"{where}: malformed results.json: {what}")
+
+    cfg = r.get("config", {})
+    seeds = cfg.get("seeds") if isinstance(cfg, dict) else None
+    if not isinstance(cfg, dict) or (seeds is not None and not isinstance(seeds, list)) or (strict and not seeds):
+        bad("config.seeds missing or not a list")
+    if not isinstance(r.get("protocols"), dict) or not isinstance(r.get("horizons"), list):
+        bad("protocols / horizons missing")
+    for p, sec in r["protocols"].items():
+        if p == "planning":
+            continue
+        if not isinstance(sec, dict):
+            bad(f"protocol {p!r} is not a mapping")
+        cases, per_case = sec.get("cases"), sec.get("per_case")
+        if (cases is not None and not isinstance(cases, list)) or (per_case is not None and not isinstance(per_case, dict)) \
+                or (strict and (cases is None or per_case is None)):
+            bad(f"protocol {p!r} has no cases / per_case")
+        for h, mets in (per_case or {}).items():
+            if not isinstance(mets, dict):
+                bad(f"{p} per_case[{h!r}] is not a mapping")
+            for m, vals in mets.items():
+                if (not isinstance(vals, list) or (cases is not None and len(vals) != len(cases))
+                        or any(not isinstance(v, list) or (seeds is not None and len(v) != len(seeds))
+                               or not all(map(_is_value, v)) for v in vals)):
+                    bad(f"{p} per_case[{h!r}][{m!r}] is not {len(cases or [])} cases x {len(seeds or [])} seeds "
+                        "of numbers")
+        refs = sec.get("references") or {}
+        if not isinstance(refs, dict):
+            bad(f"{p} references is not a mapping")
+        for prefix, row in [("", sec)] + [(f"references.{k}.", v) for k, v in refs.items()]:
+            for key in ("perceptual", "geometric"):
+                cells = row.get(key, {}) if isinstance(row, dict) else None
+                if not isinstance(cells, dict) or not all(isinstance(ms, dict) for ms in cells.values()):
+                    bad(f"{p} {prefix}{key} is not a mapping of horizons to metrics")
+                for h, ms in cells.items():
+                    for m, cell in ms.items():
+                        if not isinstance(cell, dict) or not all(
+                                _is_value(cell[k]) for k in ("mean", "std") if k in cell) or (
+                                "per_seed" in cell and not (isinstance(cell["per_seed"], list)
+                                                            and all(map(_is_value, cell["per_seed"])))):
+                            bad(f"{p} {prefix}{key}[{h!r}][{m!r}] is not a metric cell of numbers")
+
+
 def load_results(path: str | os.PathLike) -> dict:
     """A results.json file, or a run folder holding one."""
     p = Path(path)
@@ -110,4 +165,5 @@ def load_results(path: str | os.PathLike) -> dict:
     if not isinstance(data, dict) or data.get("schema") != SCHEMA:
         raise DataError(f"{p}: not a drnwm eval results file (schema {data.get('schema') if isinstance(data, dict) else None!r})")
     data["_path"] = str(p)
+    check_structure(data, p)
     return data
