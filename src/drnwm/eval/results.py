@@ -100,6 +100,18 @@ def _is_value(v) -> bool:
     return v is None or (isinstance(v, (int, float)) and not isinstance(v, bool))
 
 
+def _is_case_grid(vals, n_cases: int | None, n_seeds: int | None) -> bool:
+    """per_case[h][m]: a list of n_cases lists of n_seeds numbers (a None count is not checked)."""
+    return isinstance(vals, list) and (n_cases is None or len(vals) == n_cases) and all(
+        isinstance(v, list) and (n_seeds is None or len(v) == n_seeds) and all(map(_is_value, v)) for v in vals)
+
+
+def _is_metric_cell(cell) -> bool:
+    """A metric cell (`aggregate` / `unavailable`): a mapping whose mean / std / per_seed are numbers."""
+    return isinstance(cell, dict) and all(_is_value(cell[k]) for k in ("mean", "std") if k in cell) and (
+        "per_seed" not in cell or (isinstance(cell["per_seed"], list) and all(map(_is_value, cell["per_seed"]))))
+
+
 def check_structure(r: dict, where, strict: bool = False) -> None:
     """The parts of a results.json that merge / compare / report read, checked once: a hand-edited or
     truncated file is a DataError naming what is wrong, never a traceback deep in a table or a
@@ -129,9 +141,7 @@ def check_structure(r: dict, where, strict: bool = False) -> None:
             if not isinstance(mets, dict):
                 bad(f"{p} per_case[{h!r}] is not a mapping")
             for m, vals in mets.items():
-                if (not isinstance(vals, list) or (cases is not None and len(vals) != len(cases))
-                        or any(not isinstance(v, list) or (seeds is not None and len(v) != len(seeds))
-                               or not all(map(_is_value, v)) for v in vals)):
+                if not _is_case_grid(vals, None if cases is None else len(cases), None if seeds is None else len(seeds)):
                     bad(f"{p} per_case[{h!r}][{m!r}] is not {len(cases or [])} cases x {len(seeds or [])} seeds "
                         "of numbers")
         refs = sec.get("references") or {}
@@ -144,10 +154,7 @@ def check_structure(r: dict, where, strict: bool = False) -> None:
                     bad(f"{p} {prefix}{key} is not a mapping of horizons to metrics")
                 for h, ms in cells.items():
                     for m, cell in ms.items():
-                        if not isinstance(cell, dict) or not all(
-                                _is_value(cell[k]) for k in ("mean", "std") if k in cell) or (
-                                "per_seed" in cell and not (isinstance(cell["per_seed"], list)
-                                                            and all(map(_is_value, cell["per_seed"])))):
+                        if not _is_metric_cell(cell):
                             bad(f"{p} {prefix}{key}[{h!r}][{m!r}] is not a metric cell of numbers")
 
 
