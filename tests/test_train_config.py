@@ -44,6 +44,8 @@ def test_overrides_are_typed_and_dotted():
     ({"model": {"use_mask": "yes"}}, ["model.use_mask", "true/false"]),
     ({"optim": {"lr": -1.0}}, ["optim.lr", "> 0"]),
     ({"optim": {"ema_decay": 1.0}}, ["optim.ema_decay"]),
+    ({"optim": {"decay_steps": 50}, "train": {"steps": 10}}, ["optim.decay_steps", "train.steps"]),
+    ({"optim": {"min_lr_ratio": 1.5}}, ["optim.min_lr_ratio"]),
     ({"train": {"batch_size": 6, "grad_accum": 4}}, ["divisible"]),
     ({"recipe": {"name": "gan"}}, ["recipe.name"]),
     ({"masks": {"source": "magic"}}, ["masks.source"]),

@@ -99,3 +99,36 @@ def test_sigterm_stops_after_the_step_with_a_checkpoint_and_resume_is_bit_exact(
     a, b = load_checkpoint(ref / "checkpoint.pt"), load_checkpoint(run / "checkpoint.pt")
     assert a["step"] == b["step"] == steps and a["history"] == b["history"]
     _assert_same_state(a, b)
+
+
+def test_lr_factor_warms_up_holds_then_decays_to_the_floor():
+    from drnwm.train.trainer import lr_factor
+    f = [lr_factor(s, 2, 10, 4, 0.1) for s in range(10)]
+    assert f[:2] == [0.5, 1.0] and f[2:6] == [1.0] * 4           # warm-up, then stable
+    assert all(a > b for a, b in zip(f[5:], f[6:]))              # strictly decreasing in the decay
+    assert abs(f[-1] - 0.1) < 1e-12                              # the last step is at the floor
+    assert [lr_factor(s, 2, 10) for s in range(10)] == [0.5] + [1.0] * 9   # no decay: constant
+
+
+def test_a_constant_run_resumed_into_a_decay_phase_keeps_its_past_and_decays(tmp_path):
+    """The WSD branch: resume a constant-lr run with train.steps and optim.decay_steps set
+    (--allow-changes); the steps before the branch are the constant run's, the lr then decays."""
+    import json
+    data = tiny_dataset(tmp_path / "ds", n_traj=2)
+    run = tmp_path / "run"
+    base = {"train.steps": 4, "train.ckpt_every": 4, "recipe.name": "cdit"}
+    first = train(load_config(CFG, tiny_overrides(data, run, **base)))
+    branch = {**base, "train.steps": 8, "optim.decay_steps": 4}
+    out = train(load_config(CFG, tiny_overrides(data, run, **branch)), resume=True, allow_changes=True)
+    assert out["history"][:4] == first["history"]
+    lrs = [json.loads(line)["lr"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    # the logged lr is the one each step used: 1, 1, 1, 1, then 0.75, 0.5, 0.25, 0 of optim.lr
+    assert [round(x / lrs[0], 9) for x in lrs] == [1, 1, 1, 1, 0.75, 0.5, 0.25, 0.0]
+
+
+def test_train_steps_is_a_change_once_a_decay_phase_depends_on_it():
+    from drnwm.train.trainer import config_changes
+    const = {"train": {"steps": 100}, "optim": {"decay_steps": 0}}
+    assert config_changes(const, {"train": {"steps": 200}, "optim": {"decay_steps": 0}}) == {}
+    wsd = {"train": {"steps": 100}, "optim": {"decay_steps": 50}}
+    assert "train.steps" in config_changes(wsd, {"train": {"steps": 200}, "optim": {"decay_steps": 50}})

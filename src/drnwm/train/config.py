@@ -104,6 +104,8 @@ class OptimConfig:
     beta2: float = 0.999
     eps: float = 1e-8
     warmup_steps: int = 0             # linear warm-up from 0 to lr, then constant
+    decay_steps: int = 0              # > 0: linear decay to lr x min_lr_ratio over the last decay_steps of train.steps
+    min_lr_ratio: float = 0.0         # the lr at train.steps, as a fraction of lr (with decay_steps > 0)
     grad_clip: float = 0.0            # max global grad norm; 0 = off
     ema_decay: float = 0.9999
     new_params_lr_mult: float = 1.0   # acdit: lr multiplier of the new AC-DiT modules (1 = the paper)
@@ -356,6 +358,10 @@ def check_values(cfg: Config) -> None:
     _need(0 <= o.beta1 < 1 and 0 <= o.beta2 < 1, "optim.beta1 and optim.beta2 must be in [0, 1)")
     _need(o.eps > 0, f"optim.eps must be > 0, got {o.eps}")
     _need(o.warmup_steps >= 0, f"optim.warmup_steps must be >= 0, got {o.warmup_steps}")
+    _need(o.decay_steps >= 0, f"optim.decay_steps must be >= 0 (0 = no decay), got {o.decay_steps}")
+    _need(o.decay_steps <= t.steps, f"optim.decay_steps ({o.decay_steps}) must be <= train.steps ({t.steps}): "
+          "the decay ends at train.steps")
+    _need(0.0 <= o.min_lr_ratio <= 1.0, f"optim.min_lr_ratio must be in [0, 1], got {o.min_lr_ratio}")
     _need(o.grad_clip >= 0, f"optim.grad_clip must be >= 0 (0 = off), got {o.grad_clip}")
     _need(0.0 <= o.ema_decay < 1.0, f"optim.ema_decay must be in [0, 1), got {o.ema_decay}")
     _need(o.new_params_lr_mult > 0, f"optim.new_params_lr_mult must be > 0, got {o.new_params_lr_mult}")

@@ -202,8 +202,10 @@ def config_changes(old: dict, new: dict) -> dict[str, tuple]:
     """{key: (checkpoint's value, new value)} for the hyperparameters that differ (keys only one
     side has are ignored: a field added to the code after the run started)."""
     fo, fn = _flat(old or {}), _flat(new)
+    # train.steps only bounds the loop, except that a decay phase ends at it
+    decays = bool(fo.get("optim.decay_steps") or fn.get("optim.decay_steps"))
     return {k: (fo[k], fn[k]) for k in sorted(set(fo) & set(fn))
-            if k not in RESUMABLE_CHANGES and not _same(fo[k], fn[k])}
+            if (k not in RESUMABLE_CHANGES or (k == "train.steps" and decays)) and not _same(fo[k], fn[k])}
 
 
 def train(cfg: Config, resume: bool = False, *, allow_changes: bool = False, keep_last: int = KEEP_LAST) -> dict:
@@ -237,6 +239,23 @@ def train(cfg: Config, resume: bool = False, *, allow_changes: bool = False, kee
         env.close()
 
 
+def lr_factor(step: int, warmup_steps: int, total_steps: int, decay_steps: int = 0,
+              min_ratio: float = 0.0) -> float:
+    """The lr multiplier of optimiser step ``step`` (0-based): warm-up, stable, decay (WSD).
+
+    Linear warm-up over ``warmup_steps``, then constant; with ``decay_steps > 0`` the last
+    ``decay_steps`` of ``total_steps`` decay linearly to ``min_ratio``. A constant-lr run can be
+    continued into its decay phase by resuming with a decay set: the steps before the decay are
+    unchanged, so the resume stays exact up to it.
+    """
+    f = min(1.0, (step + 1) / warmup_steps) if warmup_steps else 1.0
+    start = total_steps - decay_steps
+    if decay_steps and step >= start:
+        frac = min(1.0, (step - start + 1) / decay_steps)
+        f *= 1.0 - (1.0 - min_ratio) * frac
+    return f
+
+
 def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes: bool = False,
            keep_last: int = KEEP_LAST, stop: StopRequest | None = None) -> dict:
     tc, oc = cfg.train, cfg.optim
@@ -255,9 +274,10 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
                   {"params": [p for n, p in named if n in new], "lr": oc.lr * oc.new_params_lr_mult}]
     opt = torch.optim.AdamW(groups, lr=oc.lr, betas=(oc.beta1, oc.beta2), eps=oc.eps,
                             weight_decay=oc.weight_decay, fused=env.device.type == "cuda")
-    warm = oc.warmup_steps
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / warm) if warm else 1.0)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: lr_factor(s, oc.warmup_steps, tc.steps, oc.decay_steps, oc.min_lr_ratio))
 
+    config_lrs = [g["lr"] for g in opt.param_groups]
     step, history = 0, []
     changes: dict = {}
     if resume:
@@ -280,6 +300,12 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
             raise CheckpointError(f"{ckpt_path}: its optimiser / scheduler state does not fit the configured "
                                   f"model's parameter groups ({type(e).__name__}: {e})") from None
         step, history = int(ck["step"]), list(ck["history"])
+        # the lr follows the config being run, not the one saved: with --allow-changes a new optim.lr
+        # or a decay phase takes effect from the next step (unchanged settings give the same floats)
+        sched.base_lrs = list(config_lrs)
+        for g, base in zip(opt.param_groups, config_lrs):
+            g["lr"] = base * sched.lr_lambdas[0](sched.last_epoch)
+        sched._last_lr = [g["lr"] for g in opt.param_groups]
         if ck["world_size"] == env.world_size:
             ckpt_io.restore_rng(ck["rng"][env.rank])
         else:  # the data order and per-sample noise do not depend on the world size; only these do
@@ -376,6 +402,7 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
                 f"{', '.join(names[:10]) or 'unknown'}{' ...' if len(names) > 10 else ''}. The weights were not "
                 f"updated and no checkpoint was written (run `drnwm data check`, lower optim.lr)")
         opt.step()
+        step_lr = sched.get_last_lr()[0]  # the lr this step used (logged), before the schedule moves on
         opt.zero_grad(set_to_none=True)
         sched.step()
         update_ema(ema, model, oc.ema_decay)
@@ -388,7 +415,7 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
             if step % tc.log_every == 0 or step == tc.steps:
                 dt = time.perf_counter() - t_last
                 sps = n_last / max(dt, 1e-9)
-                lr = sched.get_last_lr()[0]
+                lr = step_lr
                 bar.set_postfix(loss=f"{mean_loss:.4f}", samples_s=f"{sps:.1f}")
                 stats = {k: num / den for k, (num, den) in stat_sums.items() if den > 0}
                 _append_metrics(out_dir, {"step": step, "loss": mean_loss, "lr": lr,
