@@ -132,3 +132,15 @@ def test_train_steps_is_a_change_once_a_decay_phase_depends_on_it():
     assert config_changes(const, {"train": {"steps": 200}, "optim": {"decay_steps": 0}}) == {}
     wsd = {"train": {"steps": 100}, "optim": {"decay_steps": 50}}
     assert "train.steps" in config_changes(wsd, {"train": {"steps": 200}, "optim": {"decay_steps": 50}})
+
+
+def test_a_changed_lr_on_resume_takes_effect(tmp_path):
+    import json
+    data = tiny_dataset(tmp_path / "ds", n_traj=2)
+    run = tmp_path / "run"
+    base = {"train.steps": 2, "train.ckpt_every": 2, "recipe.name": "cdit", "optim.lr": "1e-3"}
+    train(load_config(CFG, tiny_overrides(data, run, **base)))
+    train(load_config(CFG, tiny_overrides(data, run, **{**base, "train.steps": 4, "optim.lr": "1e-4"})),
+          resume=True, allow_changes=True)
+    lrs = [json.loads(line)["lr"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert lrs == [1e-3, 1e-3, 1e-4, 1e-4]
