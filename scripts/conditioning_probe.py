@@ -2,9 +2,12 @@
 `drnwm.train.diagnostics` on a training checkpoint (its EMA and its raw weights) or an exported folder.
 
     python scripts/conditioning_probe.py runs/base-A/checkpoint.pt [--data DIR] [--split test] [--n 128]
+    python scripts/conditioning_probe.py runs/base-A/checkpoint.pt --compare runs/base-B/checkpoint.pt
 
 Prints x0-MSE at t in [500, 1000) with the true context / another sample's context / another
 sample's action, and copy-last, on the same held-out samples and noise; gaps = swapped / true.
+With --compare, also each pair's paired difference of the true-context x0-MSE (A - B) over the
+samples, with its 95% bootstrap CI and A's win rate (the samples and noise are the first's).
 """
 
 from __future__ import annotations
@@ -23,10 +26,13 @@ def main() -> None:
     ap.add_argument("--split", default="test")
     ap.add_argument("--n", type=int, default=128)
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--compare", type=Path, default=None,
+                    help="a second checkpoint or folder: paired difference of the true-context x0-MSE")
     a = ap.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
 
+    from drnwm.eval.stats import paired_difference
     from drnwm.models import CDiT, from_pretrained
     from drnwm.models.cdit import CDiTConfig
     from drnwm.train import checkpoint as ckpt_io
@@ -34,23 +40,33 @@ def main() -> None:
     from drnwm.train.diagnostics import ConditioningProbe
     from drnwm.train.recipes import CDiTStep, build_diffusion, build_tokenizer_from, oneshot_samples, open_dataset
 
-    models = {}
-    if a.checkpoint.is_dir():
-        model, cfg_json = from_pretrained(a.checkpoint)
-        train_cfg = (cfg_json.get("training") or {}).get("config")
-        cfg = config_from_dict(train_cfg) if train_cfg else None
-        if cfg is None:
-            raise SystemExit(f"{a.checkpoint}: no training config in config.json; pass a training checkpoint")
-        models["export"] = model.float()
-    else:
-        ck = ckpt_io.load_checkpoint(a.checkpoint)
-        cfg = config_from_dict(ck["config"])
+    def load(path: Path):
+        """({weights name: CDiT}, training config) of a training checkpoint or an exported folder."""
+        if path.is_dir():
+            model, cfg_json = from_pretrained(path)
+            train_cfg = (cfg_json.get("training") or {}).get("config")
+            if not train_cfg:
+                raise SystemExit(f"{path}: no training config in config.json; pass a training checkpoint")
+            return {"export": model.float()}, config_from_dict(train_cfg)
+        ck = ckpt_io.load_checkpoint(path)
         mcfg = CDiTConfig.from_dict(ck["dataset_meta"]["model"]["config"])
+        models = {}
         for which in ("ema", "model"):
-            m = CDiT(mcfg)
-            m.load_state_dict(ck[which])
-            models[which] = m
-        print(f"{a.checkpoint}: step {ck['step']}")
+            models[which] = CDiT(mcfg)
+            models[which].load_state_dict(ck[which])
+        print(f"{path}: step {ck['step']}")
+        return models, config_from_dict(ck["config"])
+
+    models, cfg = load(a.checkpoint)
+    others = {}
+    if a.compare:
+        others, other_cfg = load(a.compare)
+        # (the tokenizer's path may differ between a run and its export; its kind may not)
+        for part, mine, theirs in (("tokenizer", cfg.tokenizer.name, other_cfg.tokenizer.name),
+                                   ("diffusion", cfg.diffusion, other_cfg.diffusion)):
+            if mine != theirs:
+                raise SystemExit(f"{a.compare}: its {part} settings differ from {a.checkpoint}'s; "
+                                 "x0-MSE in different latent spaces or noise schedules does not pair")
     if a.data:
         cfg.data.root = a.data
     tok = build_tokenizer_from(cfg)
@@ -59,8 +75,17 @@ def main() -> None:
     step = CDiTStep(None, diffusion, tok, cfg.train.seed, cfg.tokenizer.sample, False)
     probe = ConditioningProbe(oneshot_samples(cfg, ds, a.split, None, seed=12345), a.n, diffusion,
                               lambda b: step.flatten(b)[1:3])
-    for name, m in models.items():
-        print(name, json.dumps({k: round(v, 4) for k, v in probe(m).items()}))
+    per = {}
+    for tag, group in (("", models), ("other ", others)):
+        for name, m in group.items():
+            print(tag + name, json.dumps({k: round(v, 4) for k, v in probe(m).items()}))
+            per[tag + name] = probe.per_sample(m)["true"].numpy()
+    for name in models:
+        for other in others:
+            d = paired_difference(per[name], per["other " + other], lower_is_better=True)
+            print(f"{name} - other {other}: x0-MSE {d['a_mean']:.4f} - {d['b_mean']:.4f} = {d['diff']:+.4f} "
+                  f"[{d['ci_low']:+.4f}, {d['ci_high']:+.4f}] ({100 * (d['ratio'] - 1):+.1f}%), "
+                  f"{name} better on {d['wins']}/{d['n_cases']} samples")
 
 
 if __name__ == "__main__":

@@ -29,3 +29,25 @@ def test_anchor_use_script_runs(tmp_path, monkeypatch, capsys):
     runpy.run_path(str(ROOT / "scripts" / "anchor_use.py"), run_name="__main__")
     out = capsys.readouterr().out
     assert "acdit (swapped anchor)" in out and "paired: acdit (no future anchor) minus anchor" in out
+
+
+def test_conditioning_probe_compares_two_runs_sample_for_sample(tmp_path, monkeypatch, capsys):
+    """--compare pairs two checkpoints on the same held-out samples and noise: a run compared with
+    itself differs by exactly 0 and wins no sample; a different run gives a non-zero difference."""
+    from test_train_common import tiny_dataset, tiny_overrides
+
+    from drnwm.train import load_config, train
+
+    data = tiny_dataset(tmp_path / "ds")
+    for name, seed in (("a", 0), ("b", 1)):
+        train(load_config(None, tiny_overrides(data, tmp_path / name, **{"train.steps": 2, "train.seed": seed})))
+    a, b = str(tmp_path / "a" / "checkpoint.pt"), str(tmp_path / "b" / "checkpoint.pt")
+    script = str(ROOT / "scripts" / "conditioning_probe.py")
+    monkeypatch.setattr(sys, "argv", ["conditioning_probe.py", a, "--compare", a, "--n", "12"])
+    runpy.run_path(script, run_name="__main__")
+    same = [line for line in capsys.readouterr().out.splitlines() if line.startswith("ema - other ema")]
+    assert len(same) == 1 and "= +0.0000 [+0.0000, +0.0000] (+0.0%), ema better on 0/12" in same[0]
+    monkeypatch.setattr(sys, "argv", ["conditioning_probe.py", a, "--compare", b, "--n", "12"])
+    runpy.run_path(script, run_name="__main__")
+    diff = [line for line in capsys.readouterr().out.splitlines() if line.startswith("model - other model")]
+    assert len(diff) == 1 and "= +0.0000 [" not in diff[0]

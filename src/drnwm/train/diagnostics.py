@@ -67,6 +67,16 @@ class ConditioningProbe(_HeldOutProbe):
 
     @torch.no_grad()
     def __call__(self, model) -> dict[str, float]:
+        per = self.per_sample(model)
+        out = {f"x0_mse_{k}": v.mean().item() for k, v in per.items()}
+        out["ctx_gap"] = out["x0_mse_ctx_swap"] / max(out["x0_mse_true"], 1e-12)
+        out["act_gap"] = out["x0_mse_act_swap"] / max(out["x0_mse_true"], 1e-12)
+        return out
+
+    @torch.no_grad()
+    def per_sample(self, model) -> dict[str, torch.Tensor]:
+        """{"true", "ctx_swap", "act_swap", "copy_last"}: each sample's x0-MSE, (n,) tensors in the
+        probe's fixed sample order (so two models' values pair sample for sample)."""
         was_training = model.training
         model.eval()
         b = self._batch()
@@ -84,11 +94,7 @@ class ConditioningProbe(_HeldOutProbe):
         copy = ((ctx[:, -1].float() - x0) ** 2).flatten(1).mean(1)
         if was_training:
             model.train()
-        out = {"x0_mse_true": true.mean().item(), "x0_mse_ctx_swap": cs.mean().item(),
-               "x0_mse_act_swap": acs.mean().item(), "x0_mse_copy_last": copy.mean().item()}
-        out["ctx_gap"] = out["x0_mse_ctx_swap"] / max(out["x0_mse_true"], 1e-12)
-        out["act_gap"] = out["x0_mse_act_swap"] / max(out["x0_mse_true"], 1e-12)
-        return out
+        return {"true": true, "ctx_swap": cs, "act_swap": acs, "copy_last": copy}
 
 
 class AnchorProbe(_HeldOutProbe):
