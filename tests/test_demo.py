@@ -17,3 +17,6 @@ def test_reduced_demo_writes_a_self_contained_report(tmp_path):
         assert title in md and title in html
     assert "| NWM (CDiT, AR) | DR-NWM (AC-DiT, anchor) | Gain (%) |" in md
     assert (tmp_path / "demo" / "runs" / "nwm-ar" / "results.json").is_file()
+    # where the time went, stage by stage (printed by `drnwm demo`)
+    assert list(res["stages_s"]) == ["world", "NWM AR", "DR-NWM anchor", "AC-DiT AR", "report"]
+    assert 0 < sum(res["stages_s"].values()) <= res["wall_s"]

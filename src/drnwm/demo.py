@@ -95,6 +95,8 @@ def run_demo(out: str | Path, *, cases: int = 4, seeds=(0, 1), steps: int = 8, h
     max_h = max(horizons)
     frames = max(frames, int(round(max_h * 4)) + 5)
     data = out / "data"
+    stages: dict[str, float] = {}  # wall seconds per stage, printed by `drnwm demo` (where the time goes)
+    t_stage = time.perf_counter()
     if not (data / "camera.json").is_file():
         # New trajectories (seed) in the training world (world_seed): a held-out split.
         generate_dataset(data, trajectories=max(cases, 1) + 1, frames=frames, size=size, seed=world_seed + 1000,
@@ -102,17 +104,25 @@ def run_demo(out: str | Path, *, cases: int = 4, seeds=(0, 1), steps: int = 8, h
     metrics = MetricSet()
     common = dict(data=str(data), cases=cases, seeds=list(seeds), steps=steps, horizons=list(horizons),
                   protocols=["rollout"], progress=progress, n_strips=3)
+    stages["world"] = time.perf_counter() - t_stage
+
+    def timed(stage: str, cfg: EvalConfig) -> dict:
+        t = time.perf_counter()
+        res = run_eval(cfg, metrics)
+        stages[stage] = time.perf_counter() - t
+        return res
+
     runs = [
-        run_eval(EvalConfig(checkpoint=str(base), out=str(out / "runs" / "nwm-ar"), mode="ar",
-                            name="NWM (CDiT, AR)", **common), metrics),
-        run_eval(EvalConfig(checkpoint=str(ours), out=str(out / "runs" / "drnwm-anchor"), mode="anchor",
-                            name="DR-NWM (AC-DiT, anchor)" if has_acdit else "anchor-guided (same CDiT)",
-                            **common), metrics),
+        timed("NWM AR", EvalConfig(checkpoint=str(base), out=str(out / "runs" / "nwm-ar"), mode="ar",
+                                   name="NWM (CDiT, AR)", **common)),
+        timed("DR-NWM anchor", EvalConfig(
+            checkpoint=str(ours), out=str(out / "runs" / "drnwm-anchor"), mode="anchor",
+            name="DR-NWM (AC-DiT, anchor)" if has_acdit else "anchor-guided (same CDiT)", **common)),
     ]
     extra = []
     if ablation:
-        same = run_eval(EvalConfig(checkpoint=str(ours), out=str(out / "runs" / "acdit-ar"), mode="ar",
-                                   name="AC-DiT, AR", **common), metrics)
+        same = timed("AC-DiT AR", EvalConfig(checkpoint=str(ours), out=str(out / "runs" / "acdit-ar"), mode="ar",
+                                             name="AC-DiT, AR", **common))
         extra.append(inference_ablation_table([same, runs[1]]))
     kind = ("shipped checkpoints" + ("" if has_acdit else " (no AC-DiT shipped yet: the anchor-guided row runs the "
                                       "same base CDiT, one-shot anchors then chunk frames without a future anchor)"))
@@ -123,11 +133,13 @@ def run_demo(out: str | Path, *, cases: int = 4, seeds=(0, 1), steps: int = 8, h
              f"Gain (%) compares DR-NWM with the NWM baseline.")
     gating = runs[1].get("mask_gating")  # the anchor run's epipolar masks (None: the model uses none)
     intro += f" Epipolar masks: {gating['note'] if gating else 'not used by this model'}."
+    t_stage = time.perf_counter()
     rep = build_report(runs, out / "report", title="drnwm demo: NWM vs DR-NWM on the synthetic world",
                        extra_tables=extra, intro=intro)
+    stages["report"] = time.perf_counter() - t_stage
     return {"report": rep["html"], "markdown": rep["markdown"], "runs": runs, "trained": trained,
             "plots": rep["plots"], "strips": rep["strips"], "tables": rep["tables"],
-            "wall_s": time.perf_counter() - t0}
+            "wall_s": time.perf_counter() - t0, "stages_s": stages}
 
 
 def register(app: typer.Typer) -> None:
@@ -148,7 +160,9 @@ def register(app: typer.Typer) -> None:
             raise ConfigError("--seeds needs at least one seed")
         res = run_demo(out, cases=cases, seeds=s, steps=steps, horizons=parse_list(horizons),
                        random_weights=random_weights, ablation=ablation)
-        typer.echo(f"demo finished in {res['wall_s']:.0f} s ({'trained' if res['trained'] else 'random-weight'} models)")
+        parts = ", ".join(f"{k} {v:.0f} s" for k, v in res["stages_s"].items())
+        typer.echo(f"demo finished in {res['wall_s']:.0f} s ({'trained' if res['trained'] else 'random-weight'} "
+                   f"models; {parts})")
         typer.echo(f"report: {res['report']}\n        {res['markdown']}")
 
 
