@@ -8,6 +8,7 @@ import signal
 import subprocess
 import time
 
+import pytest
 import torch
 from test_train_common import PY, REPO, tiny_dataset, tiny_overrides
 
@@ -116,14 +117,14 @@ def test_a_constant_run_resumed_into_a_decay_phase_keeps_its_past_and_decays(tmp
     import json
     data = tiny_dataset(tmp_path / "ds", n_traj=2)
     run = tmp_path / "run"
-    base = {"train.steps": 4, "train.ckpt_every": 4, "recipe.name": "cdit"}
+    base = {"train.steps": 4, "train.ckpt_every": 4, "recipe.name": "cdit", "optim.warmup_steps": 2}
     first = train(load_config(CFG, tiny_overrides(data, run, **base)))
     branch = {**base, "train.steps": 8, "optim.decay_steps": 4}
     out = train(load_config(CFG, tiny_overrides(data, run, **branch)), resume=True, allow_changes=True)
     assert out["history"][:4] == first["history"]
     lrs = [json.loads(line)["lr"] for line in (run / "metrics.jsonl").read_text().splitlines()]
     # the logged lr is the one each step used: 1, 1, 1, 1, then 0.75, 0.5, 0.25, 0 of optim.lr
-    assert [round(x / lrs[0], 9) for x in lrs] == [1, 1, 1, 1, 0.75, 0.5, 0.25, 0.0]
+    assert [round(x / lrs[1], 9) for x in lrs] == [0.5, 1, 1, 1, 0.75, 0.5, 0.25, 0.0]
 
 
 def test_train_steps_is_a_change_once_a_decay_phase_depends_on_it():
@@ -138,9 +139,10 @@ def test_a_changed_lr_on_resume_takes_effect(tmp_path):
     import json
     data = tiny_dataset(tmp_path / "ds", n_traj=2)
     run = tmp_path / "run"
-    base = {"train.steps": 2, "train.ckpt_every": 2, "recipe.name": "cdit", "optim.lr": "1e-3"}
+    base = {"train.steps": 2, "train.ckpt_every": 2, "recipe.name": "cdit", "optim.lr": "1e-3",
+            "optim.warmup_steps": "2"}
     train(load_config(CFG, tiny_overrides(data, run, **base)))
     train(load_config(CFG, tiny_overrides(data, run, **{**base, "train.steps": 4, "optim.lr": "1e-4"})),
           resume=True, allow_changes=True)
     lrs = [json.loads(line)["lr"] for line in (run / "metrics.jsonl").read_text().splitlines()]
-    assert lrs == [1e-3, 1e-3, 1e-4, 1e-4]
+    assert lrs == pytest.approx([5e-4, 1e-3, 1e-4, 1e-4], rel=1e-12)   # warm-up, then the new lr

@@ -277,7 +277,7 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: lr_factor(s, oc.warmup_steps, tc.steps, oc.decay_steps, oc.min_lr_ratio))
 
-    config_lrs = [g["lr"] for g in opt.param_groups]
+    config_lrs = list(sched.base_lrs)  # each group's configured lr (the groups' "lr" already holds step 0's)
     step, history = 0, []
     changes: dict = {}
     if resume:
