@@ -305,7 +305,6 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
         sched.base_lrs = list(config_lrs)
         for g, base in zip(opt.param_groups, config_lrs):
             g["lr"] = base * sched.lr_lambdas[0](sched.last_epoch)
-        sched._last_lr = [g["lr"] for g in opt.param_groups]
         if ck["world_size"] == env.world_size:
             ckpt_io.restore_rng(ck["rng"][env.rank])
         else:  # the data order and per-sample noise do not depend on the world size; only these do
@@ -402,7 +401,7 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
                 f"{', '.join(names[:10]) or 'unknown'}{' ...' if len(names) > 10 else ''}. The weights were not "
                 f"updated and no checkpoint was written (run `drnwm data check`, lower optim.lr)")
         opt.step()
-        step_lr = sched.get_last_lr()[0]  # the lr this step used (logged), before the schedule moves on
+        step_lr = opt.param_groups[0]["lr"]  # the lr this step used (logged), before the schedule moves on
         opt.zero_grad(set_to_none=True)
         sched.step()
         update_ema(ema, model, oc.ema_decay)
