@@ -2,6 +2,7 @@
 shipped synthetic-base-cdit checkpoint): both modes run to 16 s, outputs are written,
 and per-request seeding makes results independent of batching."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -120,3 +121,22 @@ def test_inference_masks_use_the_checkpoints_mask_settings(tmp_path, monkeypatch
     (path / "config.json").write_text(json.dumps(cfg))
     wm2 = ModelWorldModel.from_pretrained(path, sampler="ddim", steps=2)
     assert wm2.mask_config is None and any("mask settings not used" in n for n in wm2.notes)
+
+
+def _shipped_folders():
+    return sorted(p.name for p in SHIPPED.iterdir() if p.is_dir()) if SHIPPED.is_dir() else []
+
+
+@pytest.mark.parametrize("name", _shipped_folders())
+def test_every_shipped_checkpoint_is_complete_and_listed(name):
+    """Each shipped folder loads, carries its tokenizer and a README with the commands that made
+    it, and is listed in the checkpoints' index README."""
+    path = SHIPPED / name
+    wm = ModelWorldModel.from_pretrained(path, sampler="ddim", steps=1)
+    assert wm.image_size == (64, 64)
+    readme = (path / "README.md").read_text()
+    assert readme.startswith(f"# {name}\n") and "## Commands that produced it" in readme
+    tok = json.loads((path / "config.json").read_text()).get("tokenizer", {})
+    if tok.get("name") == "autoencoder":
+        assert (path / tok["path"] / "diffusion_pytorch_model.safetensors").is_file()
+    assert f"| {name} |" in (SHIPPED / "README.md").read_text()
