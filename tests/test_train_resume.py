@@ -33,7 +33,9 @@ def _assert_same_state(a: dict, b: dict) -> None:
 
 def test_sigkill_then_resume_is_bit_exact(tmp_path):
     data = tiny_dataset(tmp_path / "ds")
-    common = dict(**{"train.steps": STEPS, "train.ckpt_every": EVERY, "recipe.name": "cdit"})
+    # a warm-up and a decay phase, so that the resumed lr schedule is part of what must match
+    common = dict(**{"train.steps": STEPS, "train.ckpt_every": EVERY, "recipe.name": "cdit",
+                     "optim.warmup_steps": 6, "optim.decay_steps": 6})
     ref = tmp_path / "ref"
     train(load_config(CFG, tiny_overrides(data, ref, **common)))  # uninterrupted reference
 
