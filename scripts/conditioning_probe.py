@@ -78,8 +78,9 @@ def main() -> None:
     per = {}
     for tag, group in (("", models), ("other ", others)):
         for name, m in group.items():
-            print(tag + name, json.dumps({k: round(v, 4) for k, v in probe(m).items()}))
-            per[tag + name] = probe.per_sample(m)["true"].numpy()
+            values = probe.per_sample(m)  # one pass: the summary and the pairing share it
+            print(tag + name, json.dumps({k: round(v, 4) for k, v in probe.summary(values).items()}))
+            per[tag + name] = values["true"].numpy()
     for name in models:
         for other in others:
             d = paired_difference(per[name], per["other " + other], lower_is_better=True)

@@ -67,7 +67,11 @@ class ConditioningProbe(_HeldOutProbe):
 
     @torch.no_grad()
     def __call__(self, model) -> dict[str, float]:
-        per = self.per_sample(model)
+        return self.summary(self.per_sample(model))
+
+    @staticmethod
+    def summary(per: dict[str, torch.Tensor]) -> dict[str, float]:
+        """The means and gaps of `per_sample`'s values (what calling the probe returns)."""
         out = {f"x0_mse_{k}": v.mean().item() for k, v in per.items()}
         out["ctx_gap"] = out["x0_mse_ctx_swap"] / max(out["x0_mse_true"], 1e-12)
         out["act_gap"] = out["x0_mse_act_swap"] / max(out["x0_mse_true"], 1e-12)
