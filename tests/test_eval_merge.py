@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from drnwm.cli import build_app
 from drnwm.errors import ConfigError
 from drnwm.eval.merge import merge_seed_runs
-from drnwm.eval.results import load_results
+from drnwm.eval.results import load_results, save_results
 from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
 from drnwm.rollout.oracle import OracleWorldModel
 
@@ -157,7 +157,42 @@ def test_merge_compares_checkpoints_by_content(world_dir, tmp_path):
     other = _run(world_dir, tmp_path / "s1c", [1], checkpoint=copies["c"])
     with pytest.raises(ConfigError, match="another checkpoint"):
         merge_seed_runs([s0, other])
-    # runs written before the fingerprint existed are compared by path
-    old = dict(s1, config={k: v for k, v in s1["config"].items() if k != "checkpoint_sha256"})
+    # runs written before the fingerprints existed are compared by path
+    old = dict(s1, config={k: v for k, v in s1["config"].items()
+                           if k not in ("checkpoint_sha256", "checkpoint_weights_sha256")})
     with pytest.raises(ConfigError, match="another checkpoint"):
         merge_seed_runs([s0, old])
+
+
+def test_merge_ignores_a_readme_edit_but_not_a_weights_edit(world_dir, tmp_path):
+    """Editing a checkpoint folder's README between two seed runs keeps them mergeable (the weights'
+    fingerprint leaves docs out); runs from before that fingerprint merge only if the user vouches."""
+    d = tmp_path / "ckpt"
+    d.mkdir()
+    (d / "model.safetensors").write_bytes(b"weights-1")
+    (d / "config.json").write_text("{}")
+    (d / "README.md").write_text("# a model\n")
+    s0 = _run(world_dir, tmp_path / "s0", [0], checkpoint=d)
+    (d / "README.md").write_text("# a model\n\n## Evaluation\nadded after seed 0\n")
+    s1 = _run(world_dir, tmp_path / "s1", [1], checkpoint=d)
+    assert s0["config"]["checkpoint_sha256"] != s1["config"]["checkpoint_sha256"]
+    assert s0["config"]["checkpoint_weights_sha256"] == s1["config"]["checkpoint_weights_sha256"]
+    assert merge_seed_runs([s0, s1])["config"]["seeds"] == [0, 1]
+    (d / "config.json").write_text('{"changed": 1}')
+    s2 = _run(world_dir, tmp_path / "s2", [2], checkpoint=d)
+    with pytest.raises(ConfigError, match="another checkpoint"):
+        merge_seed_runs([s0, s2])
+    # an older run (whole-folder hash only) after a README edit: refused unless its hash is accepted
+    old = dict(s1, config={k: v for k, v in s1["config"].items() if k != "checkpoint_weights_sha256"})
+    with pytest.raises(ConfigError, match="--accept-checkpoint"):
+        merge_seed_runs([s0, old])
+    merged = merge_seed_runs([s0, old], accept_checkpoints=[s1["config"]["checkpoint_sha256"]])
+    assert merged["config"]["checkpoint_accepted"] == [s1["config"]["checkpoint_sha256"]]
+    assert any("accepted by the user" in n for n in merged["notes"])
+    # the CLI passes it through
+    out = tmp_path / "merged"
+    save_results(tmp_path / "old.json", {k: v for k, v in old.items() if not k.startswith("_")})
+    res = CliRunner().invoke(build_app(), ["eval", "merge", str(tmp_path / "s0"), str(tmp_path / "old.json"),
+                                           "--out", str(out), "--accept-checkpoint", s1["config"]["checkpoint_sha256"]])
+    assert res.exit_code == 0, res.output
+    assert json.load(open(out / "results.json"))["config"]["checkpoint_accepted"] == [s1["config"]["checkpoint_sha256"]]

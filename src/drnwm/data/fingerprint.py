@@ -65,17 +65,24 @@ def files_fingerprint(path: str | os.PathLike | None) -> str | None:
     return h.hexdigest()[:32]
 
 
-def content_fingerprint(path: str | os.PathLike | None) -> str | None:
+# files of a checkpoint folder that document it and cannot change what it computes
+DOC_SUFFIXES = (".md",)
+
+
+def content_fingerprint(path: str | os.PathLike | None, skip_docs: bool = False) -> str | None:
     """sha256 (hex, 32 chars) of the CONTENTS of a file, or of every regular file under a folder with
     its relative path (e.g. a checkpoint folder: config, weights, tokenizer), so the same weights
     give the same value wherever they are copied; None when `path` is None or is not on disk (the
-    `oracle` / `copy-last` pseudo-checkpoints)."""
+    `oracle` / `copy-last` pseudo-checkpoints). ``skip_docs`` leaves out a folder's documentation
+    (`*.md`: README, notes), so editing a checkpoint's README keeps its value."""
     if path is None:
         return None
     path = Path(path)
     if not path.exists():
         return None
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file() and not p.is_symlink())
+    files = [path] if path.is_file() else sorted(
+        p for p in path.rglob("*")
+        if p.is_file() and not p.is_symlink() and not (skip_docs and p.suffix.lower() in DOC_SUFFIXES))
     h = hashlib.sha256()
     for p in files:
         rel = p.name if p == path else p.relative_to(path).as_posix()

@@ -108,10 +108,15 @@ def register(app: typer.Typer) -> None:
     def merge_cmd(
         runs: List[Path] = typer.Argument(..., help="run folders (or results.json files) that differ only in their seeds"),
         out: Path = typer.Option(..., "--out", help="output folder (results.json, strips, report)"),
+        accept_checkpoint: List[str] = typer.Option(
+            [], "--accept-checkpoint",
+            help="a run's checkpoint_sha256 to treat as the first run's weights (repeatable); only after "
+                 "checking that the weights are the same, e.g. the folder changed only in its README; "
+                 "recorded in the merged results"),
     ) -> None:
         """Merge runs on other sampling seeds of the same evaluation into one (e.g. seed 0 + seeds 1,2)."""
         loaded = [load_results(r) for r in runs]
-        merged = merge_seed_runs(loaded)
+        merged = merge_seed_runs(loaded, accept_checkpoints=accept_checkpoint)
         out.mkdir(parents=True, exist_ok=True)
         merged["config"]["out"] = str(out)
         save_results(out / "results.json", merged)

@@ -24,15 +24,21 @@ from drnwm.utils.io import atomic_write_bytes
 # config keys that may differ between runs that are merged ("baselines": the reference rows are
 # seed-independent, one run with them is enough)
 FREE_KEYS = ("seeds", "out", "name", "baselines")
-# the checkpoint is compared by its content fingerprint when both runs recorded one (older runs did
-# not: then by its path)
-CHECKPOINT_KEYS = ("checkpoint", "checkpoint_sha256")
+# the checkpoint is compared by the fingerprint of its weights, config and tokenizer (its docs left
+# out) when both runs recorded one; else by the fingerprint of every file of it (runs before
+# session 12: a README edit changed it); else (older runs) by its path
+CHECKPOINT_KEYS = ("checkpoint", "checkpoint_sha256", "checkpoint_weights_sha256")
 
 
-def _same_checkpoint(a: dict, b: dict) -> bool:
-    ha, hb = a.get("checkpoint_sha256"), b.get("checkpoint_sha256")
-    if ha and hb:
-        return ha == hb
+def _same_checkpoint(a: dict, b: dict, accepted: tuple[str, ...] = ()) -> bool:
+    """Whether two runs' configs name the same weights (`accepted`: fingerprints the user vouches
+    for as the first run's weights, e.g. an older run's whole-folder hash from before a README edit)."""
+    if accepted and (b.get("checkpoint_sha256") in accepted or b.get("checkpoint_weights_sha256") in accepted):
+        return True
+    for key in ("checkpoint_weights_sha256", "checkpoint_sha256"):
+        ha, hb = a.get(key), b.get(key)
+        if ha and hb:
+            return ha == hb
     return a.get("checkpoint") == b.get("checkpoint")
 
 
@@ -41,7 +47,7 @@ def _layout(cells: dict) -> dict:
     return {h: sorted(ms) if isinstance(ms, dict) else None for h, ms in cells.items()}
 
 
-def _check_compatible(runs: list[dict]) -> None:
+def _check_compatible(runs: list[dict], accepted: tuple[str, ...] = ()) -> None:
     for r in runs:
         check_structure(r, r.get("_path", r.get("name")), strict=True)
     first = runs[0]
@@ -50,10 +56,13 @@ def _check_compatible(runs: list[dict]) -> None:
     seen = set()
     for r in runs:
         where = r.get("_path", r.get("name"))
-        if not _same_checkpoint(first["config"], r["config"]):
+        if not _same_checkpoint(first["config"], r["config"], accepted):
             raise ConfigError(f"{where}: another checkpoint than {first.get('_path')} "
-                              f"({r['config'].get('checkpoint')} vs {first['config'].get('checkpoint')}; "
-                              "compared by content where both runs recorded checkpoint_sha256, else by path)")
+                              f"({r['config'].get('checkpoint')} sha256 {r['config'].get('checkpoint_sha256')} vs "
+                              f"{first['config'].get('checkpoint')} sha256 {first['config'].get('checkpoint_sha256')}; "
+                              "compared by the weights' fingerprint where both runs recorded one, else by the "
+                              "whole folder's, else by path; if you checked that the weights are the same (e.g. "
+                              "only the README changed), pass --accept-checkpoint with the run's checkpoint_sha256)")
         cfg = {k: v for k, v in r["config"].items() if k not in free}
         diff = sorted(k for k in set(base) | set(cfg) if base.get(k) != cfg.get(k))
         if diff:
@@ -108,11 +117,15 @@ def _merge_gating(runs: list[dict]) -> dict | None:
     return stats.to_dict()
 
 
-def merge_seed_runs(runs: list[dict], n_resamples: int | None = None) -> dict:
-    """Loaded results (`load_results`) of runs on other seeds -> one results dict (module doc)."""
+def merge_seed_runs(runs: list[dict], n_resamples: int | None = None, accept_checkpoints=()) -> dict:
+    """Loaded results (`load_results`) of runs on other seeds -> one results dict (module doc).
+
+    ``accept_checkpoints``: checkpoint fingerprints the user vouches for as the first run's weights;
+    recorded in the merged config (``checkpoint_accepted``) and its notes."""
     if len(runs) < 2:
         raise ConfigError("merge needs at least two runs")
-    _check_compatible(runs)
+    accepted = tuple(str(a) for a in accept_checkpoints)
+    _check_compatible(runs, accepted)
     first = runs[0]
     order = sorted(range(len(runs)), key=lambda i: min(runs[i]["config"]["seeds"]))
     runs = [runs[i] for i in order]
@@ -121,6 +134,8 @@ def merge_seed_runs(runs: list[dict], n_resamples: int | None = None) -> dict:
     merged["config"] = dict(first["config"], seeds=[s for r in runs for s in r["config"]["seeds"]],
                             baselines=any(r["config"].get("baselines", True) for r in runs))
     merged["merged_from"] = [r.get("_path") for r in runs]
+    if accepted:
+        merged["config"]["checkpoint_accepted"] = list(accepted)
     for p in first["protocols"]:
         secs = [r["protocols"][p] for r in runs]
         sec = {k: v for k, v in secs[0].items() if k not in ("paired", "references")}
@@ -144,6 +159,8 @@ def merge_seed_runs(runs: list[dict], n_resamples: int | None = None) -> dict:
         merged["mask_gating"] = gating
     merged["notes"].append(f"merged from {len(runs)} runs with seeds "
                            + " + ".join(",".join(map(str, r["config"]["seeds"])) for r in runs))
+    if accepted:
+        merged["notes"].append("checkpoint fingerprints accepted by the user as the same weights: " + ", ".join(accepted))
     for k in ("unavailable", "psnr_cap_db"):
         if k in first:
             merged[k] = first[k]

@@ -426,6 +426,8 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
     # the weights' identity apart from their path: `eval merge` accepts seed runs of the same weights
     # made from another copy of the checkpoint
     results["config"]["checkpoint_sha256"] = content_fingerprint(cfg.checkpoint)
+    # the same without the folder's docs (README edits): what `eval merge` compares when both runs have it
+    results["config"]["checkpoint_weights_sha256"] = content_fingerprint(cfg.checkpoint, skip_docs=True)
     strips = {}
     n_ctx = dataset.config.context_size
     for protocol in cfg.protocols:
