@@ -220,6 +220,21 @@ def test_acdit_run_logs_the_anchor_probe(data, base_ckpt, tmp_path):
     assert abs(opened["anchor_gap"] - 1.0) > max(10 * abs(diag["anchor_gap"] - 1.0), 1e-5)
 
 
+def test_cli_summary_of_a_finished_acdit_run_prints_its_anchor_probe(data, base_ckpt, tmp_path):
+    """`drnwm train` on an AC-DiT with diagnostics runs to its last step and prints the anchor probe
+    (it used to crash in the summary, looking for the CDiT probe's keys, after a finished run)."""
+    from typer.testing import CliRunner
+
+    from drnwm.cli import build_app
+
+    over = tiny_overrides(data, tmp_path / "run", **{
+        "train.steps": 2, "train.ckpt_every": 2, "train.diag_every": 2, "train.diag_samples": 4,
+        "data.diag_split": "train", "recipe.init": base_ckpt})
+    res = CliRunner().invoke(build_app(), ["train", "--config", str(ACDIT_CFG), *over])
+    assert res.exit_code == 0, res.output
+    assert "done: step 2" in res.output and "true anchor" in res.output and "swapped anchor" in res.output
+
+
 def test_acdit_continues_an_acdit_folder_with_its_masks_switched_on(data, base_ckpt, tmp_path):
     """recipe.init = an exported AC-DiT folder: the run starts from its weights exactly, with this
     config's switches (masks on here); an architecture that differs is refused by name; a masked

@@ -20,6 +20,7 @@ from typer.core import TyperGroup
 
 from drnwm.errors import ConfigError
 from drnwm.train.config import load_config, validate_paths
+from drnwm.train.diagnostics import describe_final
 from drnwm.train.export import export_checkpoint
 from drnwm.train.trainer import train
 
@@ -83,10 +84,8 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"{word}: step {result['step']}, last loss {h[-1]:.4f} -> {result['out_dir']}" if h else
                        f"{word}: step {result['step']}")
             d = result.get("diagnostics")
-            if d:
-                typer.echo(f"held-out x0-MSE at t in [500, 1000): true context {d['x0_mse_true']:.4f}, swapped context "
-                           f"{d['x0_mse_ctx_swap']:.4f} ({d['ctx_gap']:.2f}x), swapped action {d['x0_mse_act_swap']:.4f} "
-                           f"({d['act_gap']:.2f}x), copy-last {d['x0_mse_copy_last']:.4f}")
+            if d:  # the CDiT's conditioning probe or the AC-DiT's anchor probe (train/diagnostics.py)
+                typer.echo(describe_final(d))
 
     @train_app.command("export")
     def export_cmd(

@@ -167,6 +167,17 @@ class AnchorProbe(_HeldOutProbe):
         return out
 
 
+def describe_final(diag: dict) -> str:
+    """The run summary's line for the last probe result (EMA), of either probe."""
+    if "anchor_gap" in diag:
+        return (f"held-out chunk x0-MSE at t in [500, 1000): true anchor {diag['x0_mse_anchor']:.4f}, swapped anchor "
+                f"{diag['x0_mse_anchor_swap']:.4f} ({diag['anchor_gap']:.3f}x), no anchor {diag['x0_mse_no_anchor']:.4f}, "
+                f"linear blend {diag['x0_mse_blend']:.4f}, copy-last {diag['x0_mse_copy_last']:.4f}")
+    return (f"held-out x0-MSE at t in [500, 1000): true context {diag['x0_mse_true']:.4f}, swapped context "
+            f"{diag['x0_mse_ctx_swap']:.4f} ({diag['ctx_gap']:.2f}x), swapped action {diag['x0_mse_act_swap']:.4f} "
+            f"({diag['act_gap']:.2f}x), copy-last {diag['x0_mse_copy_last']:.4f}")
+
+
 def describe(diag: dict, raw: dict) -> str:
     """One line of the run log for a probe's result (EMA) and the raw weights'."""
     if "anchor_gap" in diag:
