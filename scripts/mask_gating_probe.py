@@ -102,6 +102,18 @@ def generated_anchor(wm, ds, traj, poses, c, f, seed):
     return wm.generate([req])[0][0]
 
 
+def ungated_share_ci(per_traj: list[tuple[int, int]], n_resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """95% CI of the pooled ungated share, resampling whole trajectories (a trajectory's triplets
+    overlap in frames and motion, so they are not independent): [(triplets, ungated), ...] -> (lo, hi)."""
+    if not per_traj:
+        return float("nan"), float("nan")
+    counts = np.asarray(per_traj, dtype=float)
+    idx = np.random.default_rng(seed).integers(0, len(counts), size=(n_resamples, len(counts)))
+    shares = counts[idx, 1].sum(1) / np.maximum(counts[idx, 0].sum(1), 1)
+    lo, hi = np.percentile(shares, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=64)
@@ -179,7 +191,7 @@ def main() -> None:
             trajs = ds.trajectories(split)[: a.max_trajectories] if a.max_trajectories else ds.trajectories(split)
             if not trajs:
                 continue
-            stats = {s: {"n": 0, "open": 0, "restrict": 0, "valid": []} for s in sources}
+            stats = {s: {"n": 0, "open": 0, "restrict": 0, "valid": [], "per_traj": {}} for s in sources}
             n_matches, match_errors = [], []
             for traj in trajs:
                 poses = ds.poses(traj)
@@ -214,13 +226,17 @@ def main() -> None:
                             cm, _ = oracle_masks(world, ds.camera, poses, c, goals, f,
                                                  MaskConfig(image_size=(size, size), grid=(a.grid, a.grid), **thresholds))
                         st = stats[source]
+                        tn, to = st["per_traj"].get(traj, (0, 0))
                         for k in range(len(goals)):
                             st["n"] += 1
+                            tn += 1
                             if not bool(cm.gated[k]):
                                 st["open"] += 1
+                                to += 1
                                 restricted = bool((~cm.mask_past[k]).any())
                                 st["restrict"] += int(restricted)
                                 st["valid"].append(int((~cm.mask_past[k]).any(1).sum()))
+                        st["per_traj"][traj] = (tn, to)
             q = np.percentile(n_matches, [10, 50, 90]) if n_matches else [0, 0, 0]
             name = split or "all"
             print(f"[{name}] {len(trajs)} trajectories at {size} px, {a.matcher} upscale {a.upscale:g}, geometry scale "
@@ -237,9 +253,13 @@ def main() -> None:
                 n = max(st["n"], 1)
                 rows = float(np.median(st["valid"])) if st["valid"] else 0.0
                 label = "oracle geometry (exact depth, upper bound)" if source == "oracle" else source
-                print(f"  {label}: {st['n']} triplets, not gated {100 * st['open'] / n:.1f} %, restricting "
-                      f"{100 * st['restrict'] / n:.1f} %, median restricted source rows (ungated) {rows:.0f}")
+                lo, hi = ungated_share_ci(list(st["per_traj"].values()))
+                print(f"  {label}: {st['n']} triplets, not gated {100 * st['open'] / n:.1f} % "
+                      f"[{100 * lo:.1f}, {100 * hi:.1f}] (95% CI, bootstrap over the {len(st['per_traj'])} trajectories), "
+                      f"restricting {100 * st['restrict'] / n:.1f} %, median restricted source rows (ungated) {rows:.0f}")
                 res["sources"][source] = {"triplets": st["n"], "ungated": st["open"] / n,
+                                          "ungated_ci95_over_trajectories": [lo, hi],
+                                          "per_trajectory_triplets_ungated": {t: list(v) for t, v in st["per_traj"].items()},
                                           "restricting": st["restrict"] / n, "median_restricted_rows": rows}
             out["splits"][name] = res
     out["seconds"] = time.time() - t0

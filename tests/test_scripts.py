@@ -51,3 +51,16 @@ def test_conditioning_probe_compares_two_runs_sample_for_sample(tmp_path, monkey
     runpy.run_path(script, run_name="__main__")
     diff = [line for line in capsys.readouterr().out.splitlines() if line.startswith("model - other model")]
     assert len(diff) == 1 and "= +0.0000 [" not in diff[0]
+
+
+def test_mask_gating_probe_share_ci_resamples_whole_trajectories():
+    """The probe's CI of the ungated share resamples trajectories: identical trajectories give a
+    zero-width interval at their share; trajectories that disagree give an interval around the
+    pooled share that is wider than with the same triplets spread over more trajectories."""
+    probe = runpy.run_path(str(ROOT / "scripts" / "mask_gating_probe.py"))
+    ci = probe["ungated_share_ci"]
+    assert ci([(10, 3)] * 8) == (0.3, 0.3)
+    lo, hi = ci([(10, 0), (10, 10)] * 2)
+    assert 0.0 <= lo < 0.5 < hi <= 1.0
+    lo_many, hi_many = ci([(10, 0), (10, 10)] * 20)
+    assert hi_many - lo_many < hi - lo
