@@ -66,10 +66,10 @@ def test_report_files_and_compare_cli(tmp_path):
     assert "sample standard deviation (ddof = 1)" in html and "sample standard deviation (ddof = 1)" in \
         rep["markdown"].read_text()
     res = CliRunner().invoke(build_app(), ["eval", "compare", str(tmp_path / "a"), str(tmp_path / "b"),
-                                           "--out", str(tmp_path / "cmp"), "--names", "NWM,DR-NWM", "--table5"])
+                                           "--out", str(tmp_path / "cmp"), "--names", "NWM AR, DR-NWM", "--table5"])
     assert res.exit_code == 0, res.output
     md = (tmp_path / "cmp" / "tables" / "table1_rollout.md").read_text()
-    assert "| NWM | DR-NWM | Gain (%) |" in md
+    assert "| NWM AR | DR-NWM | Gain (%) |" in md  # a name keeps its inner space
     assert "Table 5" in (tmp_path / "cmp" / "report.md").read_text()
     (tmp_path / "bad.json").write_text(json.dumps({"schema": "other"}))
     with pytest.raises(DataError, match="not a drnwm eval results"):

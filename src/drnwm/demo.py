@@ -3,9 +3,9 @@
 1. Render a small held-out split of the synthetic world the shipped checkpoints were trained on
    (same world seed, new trajectories).
 2. Load the shipped checkpoints (src/drnwm/assets/checkpoints/): the base world model
-   `synthetic-ae-cdit` (a CDiT with the cdit recipe, autoencoder latents) rolled out
-   autoregressively (NWM's way), and DR-NWM's anchor-guided rollout: with the AC-DiT fine-tuned
-   from it at equal compute (`synthetic-ae-acdit`) when shipped, else with the same CDiT (the paper's Table 5 setting: AR vs anchor
+   `synthetic-ae-cdit-wsd` (a CDiT with the cdit recipe, autoencoder latents, its lr annealed)
+   rolled out autoregressively (NWM's way), and DR-NWM's anchor-guided rollout: with the AC-DiT
+   fine-tuned from the same run at equal compute (`synthetic-ae-acdit-wsd`) when shipped, else with the same CDiT (the paper's Table 5 setting: AR vs anchor
    inference, same model; the report says which). Without a shipped base model (or with
    --random-weights) random-weight tiny models stand in, so the pipeline still runs end to end; the
    report then says so in its title.
@@ -32,8 +32,10 @@ from drnwm.models import ACDiT, ACDiTConfig, CDiT, cdit_config, save_pretrained
 from drnwm.synthetic import generate_dataset
 
 CHECKPOINTS = Path(__file__).resolve().parent / "assets" / "checkpoints"
-BASELINE = "synthetic-ae-cdit"  # the AC-DiT's equal-compute CDiT continuation (docs/training.md)
-OURS = "synthetic-ae-acdit"  # used when shipped; else the base CDiT runs the anchor-guided schedule
+# both branch from the step-3,000 checkpoint of the same run for the same wall time: the CDiT's
+# continuation is the AC-DiT's equal-compute baseline (docs/training.md, "AC-DiT from the annealed run")
+BASELINE = "synthetic-ae-cdit-wsd"
+OURS = "synthetic-ae-acdit-wsd"  # used when shipped; else the base CDiT runs the anchor-guided schedule
 
 
 def _checkpoint_world(ckpt: Path) -> dict:

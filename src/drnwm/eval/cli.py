@@ -95,7 +95,7 @@ def register(app: typer.Typer) -> None:
         scored on the same cases), each run's table vs copy-last, plots and strips from saved runs."""
         loaded = [load_results(r) for r in runs]
         if names:
-            new = parse_list(names, str)
+            new = [n.strip() for n in names.split(",") if n.strip()]  # names keep their inner spaces
             if len(new) != len(loaded):
                 raise ConfigError(f"--names has {len(new)} names for {len(loaded)} runs")
             for r, n in zip(loaded, new):
