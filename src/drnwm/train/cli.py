@@ -20,7 +20,7 @@ from typer.core import TyperGroup
 
 from drnwm.errors import ConfigError
 from drnwm.train.config import load_config, validate_paths
-from drnwm.train.diagnostics import describe_final
+from drnwm.train.diagnostics import describe
 from drnwm.train.export import export_checkpoint
 from drnwm.train.trainer import train
 
@@ -85,7 +85,7 @@ def register(app: typer.Typer) -> None:
                        f"{word}: step {result['step']}")
             d = result.get("diagnostics")
             if d:  # the CDiT's conditioning probe or the AC-DiT's anchor probe (train/diagnostics.py)
-                typer.echo(describe_final(d))
+                typer.echo(describe(d))
 
     @train_app.command("export")
     def export_cmd(

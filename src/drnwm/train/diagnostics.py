@@ -167,26 +167,20 @@ class AnchorProbe(_HeldOutProbe):
         return out
 
 
-def describe_final(diag: dict) -> str:
-    """The run summary's line for the last probe result (EMA), of either probe."""
+def describe(diag: dict, raw: dict | None = None) -> str:
+    """One line for a probe's result (EMA), of either probe: the run summary's (``raw`` None) or,
+    with the raw weights' result, the run log's at each diagnostics step."""
     if "anchor_gap" in diag:
-        return (f"held-out chunk x0-MSE at t in [500, 1000): true anchor {diag['x0_mse_anchor']:.4f}, swapped anchor "
+        line = (f"held-out chunk x0-MSE at t in [500, 1000): true anchor {diag['x0_mse_anchor']:.4f}, swapped anchor "
                 f"{diag['x0_mse_anchor_swap']:.4f} ({diag['anchor_gap']:.3f}x), no anchor {diag['x0_mse_no_anchor']:.4f}, "
                 f"linear blend {diag['x0_mse_blend']:.4f}, copy-last {diag['x0_mse_copy_last']:.4f}")
-    return (f"held-out x0-MSE at t in [500, 1000): true context {diag['x0_mse_true']:.4f}, swapped context "
+        if raw is None:
+            return line
+        return (f"{line}; |gate_fut| {diag['gate_fut']:.2e}, FA entropy {diag['fa_entropy']:.3f} of uniform "
+                f"(EMA; raw weights: {raw['anchor_gap']:.3f}x, |gate_fut| {raw['gate_fut']:.2e})")
+    line = (f"held-out x0-MSE at t in [500, 1000): true context {diag['x0_mse_true']:.4f}, swapped context "
             f"{diag['x0_mse_ctx_swap']:.4f} ({diag['ctx_gap']:.2f}x), swapped action {diag['x0_mse_act_swap']:.4f} "
             f"({diag['act_gap']:.2f}x), copy-last {diag['x0_mse_copy_last']:.4f}")
-
-
-def describe(diag: dict, raw: dict) -> str:
-    """One line of the run log for a probe's result (EMA) and the raw weights'."""
-    if "anchor_gap" in diag:
-        return (f"held-out chunk x0-MSE (t in [500, 1000)) anchor {diag['x0_mse_anchor']:.4f}, swapped "
-                f"{diag['x0_mse_anchor_swap']:.4f} ({diag['anchor_gap']:.3f}x), none {diag['x0_mse_no_anchor']:.4f}, "
-                f"blend {diag['x0_mse_blend']:.4f}, copy-last {diag['x0_mse_copy_last']:.4f}; |gate_fut| "
-                f"{diag['gate_fut']:.2e}, FA entropy {diag['fa_entropy']:.3f} of uniform (EMA; raw weights: "
-                f"{raw['anchor_gap']:.3f}x, |gate_fut| {raw['gate_fut']:.2e})")
-    return (f"held-out x0-MSE (t in [500, 1000)) true {diag['x0_mse_true']:.4f}, "
-            f"context swapped {diag['x0_mse_ctx_swap']:.4f} ({diag['ctx_gap']:.2f}x), action swapped "
-            f"{diag['x0_mse_act_swap']:.4f} ({diag['act_gap']:.2f}x), copy-last {diag['x0_mse_copy_last']:.4f} "
-            f"(EMA; raw weights: gaps {raw['ctx_gap']:.2f}x / {raw['act_gap']:.2f}x)")
+    if raw is None:
+        return line
+    return f"{line} (EMA; raw weights: gaps {raw['ctx_gap']:.2f}x / {raw['act_gap']:.2f}x)"
