@@ -191,7 +191,8 @@ def main() -> None:
             trajs = ds.trajectories(split)[: a.max_trajectories] if a.max_trajectories else ds.trajectories(split)
             if not trajs:
                 continue
-            stats = {s: {"n": 0, "open": 0, "restrict": 0, "valid": [], "per_traj": {}} for s in sources}
+            # per source: {traj: (triplets, ungated)}, restricting count, restricted rows of the ungated
+            stats = {s: {"restrict": 0, "valid": [], "per_traj": {}} for s in sources}
             n_matches, match_errors = [], []
             for traj in trajs:
                 poses = ds.poses(traj)
@@ -228,10 +229,8 @@ def main() -> None:
                         st = stats[source]
                         tn, to = st["per_traj"].get(traj, (0, 0))
                         for k in range(len(goals)):
-                            st["n"] += 1
                             tn += 1
                             if not bool(cm.gated[k]):
-                                st["open"] += 1
                                 to += 1
                                 restricted = bool((~cm.mask_past[k]).any())
                                 st["restrict"] += int(restricted)
@@ -250,14 +249,16 @@ def main() -> None:
                 print(f"  pose-consistent p-f matches vs the exact correspondence: {len(e)} matches, median error "
                       f"{res['match_error_px']['median']} px, within 1.5 px {res['match_error_px']['within_1_5px']}")
             for source, st in stats.items():
-                n = max(st["n"], 1)
+                n_triplets = sum(t for t, _ in st["per_traj"].values())
+                n_open = sum(o for _, o in st["per_traj"].values())
+                n = max(n_triplets, 1)
                 rows = float(np.median(st["valid"])) if st["valid"] else 0.0
                 label = "oracle geometry (exact depth, upper bound)" if source == "oracle" else source
                 lo, hi = ungated_share_ci(list(st["per_traj"].values()))
-                print(f"  {label}: {st['n']} triplets, not gated {100 * st['open'] / n:.1f} % "
+                print(f"  {label}: {n_triplets} triplets, not gated {100 * n_open / n:.1f} % "
                       f"[{100 * lo:.1f}, {100 * hi:.1f}] (95% CI, bootstrap over the {len(st['per_traj'])} trajectories), "
                       f"restricting {100 * st['restrict'] / n:.1f} %, median restricted source rows (ungated) {rows:.0f}")
-                res["sources"][source] = {"triplets": st["n"], "ungated": st["open"] / n,
+                res["sources"][source] = {"triplets": n_triplets, "ungated": n_open / n,
                                           "ungated_ci95_over_trajectories": [lo, hi],
                                           "per_trajectory_triplets_ungated": {t: list(v) for t, v in st["per_traj"].items()},
                                           "restricting": st["restrict"] / n, "median_restricted_rows": rows}
