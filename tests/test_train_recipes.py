@@ -183,6 +183,19 @@ def test_new_params_lr_mult_gives_the_new_modules_their_own_lr(data, base_ckpt, 
     assert len(new["params"]) == len(model.new_parameters()) > 0
 
 
+def test_new_params_decay_false_keeps_the_new_modules_lr_while_the_backbone_decays(data, base_ckpt, tmp_path):
+    lr = 1e-4
+    for decay in (True, False):
+        run = tmp_path / f"run_{decay}"
+        cfg = load_config(ACDIT_CFG, tiny_overrides(data, run, **{
+            "recipe.init": base_ckpt, "train.steps": 2, "optim.lr": lr, "optim.warmup_steps": 0,
+            "optim.decay_steps": 2, "optim.new_params_lr_mult": 10, "optim.new_params_decay": decay}))
+        train(cfg)
+        old, new = load_checkpoint(run / "checkpoint.pt")["optim"]["param_groups"]
+        assert old["lr"] == pytest.approx(0.0, abs=1e-12)  # the backbone decayed to 0 either way
+        assert new["lr"] == (pytest.approx(0.0, abs=1e-12) if decay else pytest.approx(10 * lr))
+
+
 def test_init_new_from_pretrained_reaches_the_model(data, base_ckpt, tmp_path):
     """model.init_new_from_pretrained: FA starts as a copy of the past cross-attention (after one
     step at a negligible lr the two are still equal); the default starts it from scratch."""

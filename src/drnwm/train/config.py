@@ -109,6 +109,7 @@ class OptimConfig:
     grad_clip: float = 0.0            # max global grad norm; 0 = off
     ema_decay: float = 0.9999
     new_params_lr_mult: float = 1.0   # acdit: lr multiplier of the new AC-DiT modules (1 = the paper)
+    new_params_decay: bool = True     # acdit: False keeps the new modules' lr constant through the decay phase
 
 
 @dataclass

@@ -266,16 +266,19 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
     ema = copy.deepcopy(model).eval().requires_grad_(False)
     params = [p for p in model.parameters() if p.requires_grad]
     groups = [{"params": params}]
-    if oc.new_params_lr_mult != 1.0 and hasattr(model, "new_parameters"):
-        # AC-DiT's zero-gated new modules may get a larger lr than the pretrained backbone
+    schedules = [lambda s: lr_factor(s, oc.warmup_steps, tc.steps, oc.decay_steps, oc.min_lr_ratio)]
+    if (oc.new_params_lr_mult != 1.0 or not oc.new_params_decay) and hasattr(model, "new_parameters"):
+        # AC-DiT's zero-gated new modules may get a larger lr than the pretrained backbone, and may
+        # keep it while the backbone decays (a decayed lr grows the zero-initialised paths slowly)
         new = set(model.new_parameters())
         named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
         groups = [{"params": [p for n, p in named if n not in new]},
                   {"params": [p for n, p in named if n in new], "lr": oc.lr * oc.new_params_lr_mult}]
+        schedules.append(schedules[0] if oc.new_params_decay else
+                         (lambda s: lr_factor(s, oc.warmup_steps, tc.steps)))
     opt = torch.optim.AdamW(groups, lr=oc.lr, betas=(oc.beta1, oc.beta2), eps=oc.eps,
                             weight_decay=oc.weight_decay, fused=env.device.type == "cuda")
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: lr_factor(s, oc.warmup_steps, tc.steps, oc.decay_steps, oc.min_lr_ratio))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, schedules)
 
     config_lrs = list(sched.base_lrs)  # each group's configured lr (the groups' "lr" already holds step 0's)
     step, history = 0, []
@@ -303,8 +306,8 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
         # the lr follows the config being run, not the one saved: with --allow-changes a new optim.lr
         # or a decay phase takes effect from the next step (unchanged settings give the same floats)
         sched.base_lrs = list(config_lrs)
-        for g, base in zip(opt.param_groups, config_lrs):
-            g["lr"] = base * sched.lr_lambdas[0](sched.last_epoch)
+        for g, base, schedule in zip(opt.param_groups, config_lrs, sched.lr_lambdas):
+            g["lr"] = base * schedule(sched.last_epoch)
         if ck["world_size"] == env.world_size:
             ckpt_io.restore_rng(ck["rng"][env.rank])
         else:  # the data order and per-sample noise do not depend on the world size; only these do
