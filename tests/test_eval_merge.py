@@ -196,3 +196,41 @@ def test_merge_ignores_a_readme_edit_but_not_a_weights_edit(world_dir, tmp_path)
                                            "--out", str(out), "--accept-checkpoint", s1["config"]["checkpoint_sha256"]])
     assert res.exit_code == 0, res.output
     assert json.load(open(out / "results.json"))["config"]["checkpoint_accepted"] == [s1["config"]["checkpoint_sha256"]]
+
+
+def test_results_record_the_code_that_measured_them(world_dir, tmp_path):
+    """results.json names the package version and a hash of its source; a merge keeps each seed
+    run's and notes when they differ (a seed run measured after the code changed)."""
+    from drnwm import __version__
+    from drnwm.utils.provenance import source_sha256
+
+    s0 = _run(world_dir, tmp_path / "s0", [0])
+    s1 = _run(world_dir, tmp_path / "s1", [1])
+    assert s0["code"]["drnwm"] == __version__ and s0["code"]["source_sha256"] == source_sha256()
+    merged = merge_seed_runs([s0, s1])
+    assert merged["code"] == [s0["code"], s1["code"]]
+    assert not any("different code versions" in n for n in merged["notes"])
+    older = {k: v for k, v in s1.items() if k != "code"}
+    merged = merge_seed_runs([s0, older])
+    assert merged["code"] == [s0["code"], None]
+    assert any("different code versions" in n for n in merged["notes"])
+    from drnwm.eval.report import _run_description
+
+    line = _run_description(merged)
+    assert f"source {s0['code']['source_sha256'][:8]}" in line and "not recorded" in line
+
+
+def test_source_hash_follows_the_source(tmp_path):
+    from drnwm.utils.provenance import git_state, source_sha256
+
+    pkg = tmp_path / "pkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "a.py").write_text("x = 1\n")
+    (pkg / "sub" / "b.py").write_text("y = 2\n")
+    (pkg / "notes.md").write_text("docs are not code\n")
+    before = source_sha256.__wrapped__(pkg)
+    (pkg / "notes.md").write_text("edited\n")
+    assert source_sha256.__wrapped__(pkg) == before
+    (pkg / "sub" / "b.py").write_text("y = 3\n")
+    assert source_sha256.__wrapped__(pkg) != before
+    assert git_state.__wrapped__(pkg) is None  # not in a git work tree

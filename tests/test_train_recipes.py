@@ -196,6 +196,19 @@ def test_new_params_decay_false_keeps_the_new_modules_lr_while_the_backbone_deca
         assert new["lr"] == (pytest.approx(0.0, abs=1e-12) if decay else pytest.approx(10 * lr))
 
 
+def test_a_resumed_decay_branch_keeps_each_groups_own_schedule(data, base_ckpt, tmp_path):
+    """A constant AC-DiT run resumed into a decay phase with new_params_decay false: the backbone
+    decays to 0 and the new modules keep lr x new_params_lr_mult, each group by its own schedule."""
+    lr, run = 1e-4, tmp_path / "run"
+    base = {"recipe.init": base_ckpt, "train.steps": 2, "train.ckpt_every": 2, "optim.lr": lr,
+            "optim.warmup_steps": 0, "optim.new_params_lr_mult": 10, "optim.new_params_decay": False}
+    train(load_config(ACDIT_CFG, tiny_overrides(data, run, **base)))
+    branch = {**base, "train.steps": 4, "optim.decay_steps": 2}
+    train(load_config(ACDIT_CFG, tiny_overrides(data, run, **branch)), resume=True, allow_changes=True)
+    old, new = load_checkpoint(run / "checkpoint.pt")["optim"]["param_groups"]
+    assert old["lr"] == pytest.approx(0.0, abs=1e-12) and new["lr"] == pytest.approx(10 * lr)
+
+
 def test_init_new_from_pretrained_reaches_the_model(data, base_ckpt, tmp_path):
     """model.init_new_from_pretrained: FA starts as a copy of the past cross-attention (after one
     step at a negligible lr the two are still equal); the default starts it from scratch."""

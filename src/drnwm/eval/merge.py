@@ -12,6 +12,8 @@ them, so the later seeds may run with `--no-baselines` (saves their rendering an
 
 from __future__ import annotations
 
+import json
+
 from pathlib import Path
 
 from drnwm.errors import ConfigError, DataError
@@ -161,6 +163,10 @@ def merge_seed_runs(runs: list[dict], n_resamples: int | None = None, accept_che
                            + " + ".join(",".join(map(str, r["config"]["seeds"])) for r in runs))
     if accepted:
         merged["notes"].append("checkpoint fingerprints accepted by the user as the same weights: " + ", ".join(accepted))
+    # each seed run's code (runs made before results.json recorded it: None), in the runs' order
+    merged["code"] = [r.get("code") for r in runs]
+    if len({json.dumps(c, sort_keys=True) for c in merged["code"]}) > 1:
+        merged["notes"].append("the seed runs were measured with different code versions (see `code`)")
     for k in ("unavailable", "psnr_cap_db"):
         if k in first:
             merged[k] = first[k]

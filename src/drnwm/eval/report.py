@@ -455,6 +455,26 @@ def plot_strip(runs: list[dict], strips: list[dict], case: int, path: str | os.P
 # --------------------------------------------------------------------------- whole report
 
 
+def _code_label(code: dict | None) -> str:
+    """'drnwm 0.1.0, source 1a2b3c4d, git 0f1e2d3 (+ local changes)' or 'not recorded' (older runs)."""
+    if not code:
+        return "not recorded"
+    git = code.get("git")
+    at = f", git {git['commit'][:7]}" + (" (+ local changes)" if git.get("dirty") else "") if git else ""
+    return f"drnwm {code.get('drnwm')}, source {str(code.get('source_sha256'))[:8]}{at}"
+
+
+def _run_description(r: dict) -> str:
+    """One run's line in a report: its key settings and the code that measured it (a merged run: each
+    seed run's code, listed once per distinct version)."""
+    cfg = r.get("config", {})
+    parts = [f"{k}={cfg[k]}" for k in ("checkpoint", "mode", "protocol", "cases", "seeds", "sampler", "steps") if k in cfg]
+    code = r.get("code")
+    labels = [_code_label(c) for c in code] if isinstance(code, list) else [_code_label(code)]
+    parts.append("code: " + "; ".join(dict.fromkeys(labels)))
+    return ", ".join(parts)
+
+
 def build_report(runs: list[dict], out: str | os.PathLike, title: str = "drnwm evaluation report",
                  extra_tables: list[Table] | None = None, intro: str = "", n_strips: int = 2) -> dict:
     """Write report.md, report.html, tables/*.{md,csv}, plots/*.png, strips/*.png under `out`.
@@ -507,8 +527,7 @@ def build_report(runs: list[dict], out: str | os.PathLike, title: str = "drnwm e
     md += ["## Runs", ""]
     for r in runs:
         cfg = r.get("config", {})
-        md.append(f"- **{r.get('name')}**: " + ", ".join(f"{k}={cfg[k]}" for k in
-                  ("checkpoint", "mode", "protocol", "cases", "seeds", "sampler", "steps") if k in cfg))
+        md.append(f"- **{r.get('name')}**: " + _run_description(r))
         for n in r.get("notes", []) or []:
             md.append(f"  - {n}")
     md.append("")
@@ -534,8 +553,7 @@ def build_report(runs: list[dict], out: str | os.PathLike, title: str = "drnwm e
     parts.append("<h2>Runs</h2><ul>")
     for r in runs:
         cfg = r.get("config", {})
-        desc = ", ".join(f"{k}={cfg[k]}" for k in ("checkpoint", "mode", "protocol", "cases", "seeds", "sampler", "steps")
-                         if k in cfg)
+        desc = _run_description(r)
         notes = "".join(f"<li>{html.escape(n)}</li>" for n in r.get("notes", []) or [])
         parts.append(f"<li><b>{html.escape(str(r.get('name')))}</b>: {html.escape(desc)}<ul>{notes}</ul></li>")
     parts.append(f"</ul><h2>Tables</h2><p class='notes'>{html.escape(STD_NOTE)}</p>" + "".join(t.html() for _, t in tables))

@@ -57,6 +57,7 @@ from drnwm.rollout.rollout import build_schedule, rollout_batch
 from drnwm.rollout.schedule import ModelCall, RequestSpec, Schedule
 from drnwm.synthetic import World
 from drnwm.utils.io import atomic_write_bytes
+from drnwm.utils.provenance import code_version
 
 PROTOCOL_INDEX = {"rollout": "rollout", "time": "time", "planning": "navigation_eval"}
 
@@ -428,6 +429,7 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
     results["config"]["checkpoint_sha256"] = content_fingerprint(cfg.checkpoint)
     # the same without the folder's docs (README edits): what `eval merge` compares when both runs have it
     results["config"]["checkpoint_weights_sha256"] = content_fingerprint(cfg.checkpoint, skip_docs=True)
+    results["code"] = code_version()  # which code measured this (docs/eval.md)
     strips = {}
     n_ctx = dataset.config.context_size
     for protocol in cfg.protocols:

@@ -40,6 +40,7 @@ from drnwm.train.diagnostics import describe
 from drnwm.train.recipes import build_recipe
 from drnwm.train.sampler import KeyedSamples, ResumableBatchSampler
 from drnwm.utils.hardware import cpu_has_native_bf16, slow_bf16_warning
+from drnwm.utils.provenance import code_version
 from drnwm.utils.io import atomic_open, atomic_write_text
 
 
@@ -511,7 +512,7 @@ def run_header(cfg: Config, env: Dist, model: torch.nn.Module, n_samples: int, s
             "arch": cfg.model.arch, "parameters": n_params, "trainable": n_train,
             "dataset": str(cfg.data.root), "samples": n_samples, "device": str(env.device),
             "threads": torch.get_num_threads(), "world_size": env.world_size, "batch_size": tc.batch_size,
-            "grad_accum": tc.grad_accum, "torch": torch.__version__}
+            "grad_accum": tc.grad_accum, "torch": torch.__version__, "code": code_version()}
 
 
 def format_header(h: dict) -> str:
