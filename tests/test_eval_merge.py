@@ -234,3 +234,32 @@ def test_source_hash_follows_the_source(tmp_path):
     (pkg / "sub" / "b.py").write_text("y = 3\n")
     assert source_sha256.__wrapped__(pkg) != before
     assert git_state.__wrapped__(pkg) is None  # not in a git work tree
+
+
+def test_git_state_names_the_commit_only_of_tracked_source(tmp_path):
+    """A tracked package gets its commit (dirty once edited); a copy in an ignored folder of the same
+    repository (a .venv inside a checkout) gets None, not that checkout's commit."""
+    import shutil
+    import subprocess
+
+    from drnwm.utils.provenance import git_state
+
+    if shutil.which("git") is None:
+        pytest.skip("git not installed")
+    repo = tmp_path / "repo"
+    for d in (repo / "pkg", repo / "venv" / "pkg"):
+        d.mkdir(parents=True)
+        (d / "__init__.py").write_text("x = 1\n")
+    (repo / ".gitignore").write_text("venv/\n")
+
+    def git(*a):
+        subprocess.run(["git", "-C", str(repo), *a], check=True, capture_output=True)
+
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "init")
+    state = git_state.__wrapped__(repo / "pkg")
+    assert state is not None and len(state["commit"]) == 40 and state["dirty"] is False
+    (repo / "pkg" / "__init__.py").write_text("x = 2\n")
+    assert git_state.__wrapped__(repo / "pkg")["dirty"] is True
+    assert git_state.__wrapped__(repo / "venv" / "pkg") is None

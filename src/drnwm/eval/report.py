@@ -526,7 +526,6 @@ def build_report(runs: list[dict], out: str | os.PathLike, title: str = "drnwm e
         md += [intro, ""]
     md += ["## Runs", ""]
     for r in runs:
-        cfg = r.get("config", {})
         md.append(f"- **{r.get('name')}**: " + _run_description(r))
         for n in r.get("notes", []) or []:
             md.append(f"  - {n}")
@@ -552,7 +551,6 @@ def build_report(runs: list[dict], out: str | os.PathLike, title: str = "drnwm e
         parts.append(f"<p>{html.escape(intro)}</p>")
     parts.append("<h2>Runs</h2><ul>")
     for r in runs:
-        cfg = r.get("config", {})
         desc = _run_description(r)
         notes = "".join(f"<li>{html.escape(n)}</li>" for n in r.get("notes", []) or [])
         parts.append(f"<li><b>{html.escape(str(r.get('name')))}</b>: {html.escape(desc)}<ul>{notes}</ul></li>")

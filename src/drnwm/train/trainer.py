@@ -40,8 +40,8 @@ from drnwm.train.diagnostics import describe
 from drnwm.train.recipes import build_recipe
 from drnwm.train.sampler import KeyedSamples, ResumableBatchSampler
 from drnwm.utils.hardware import cpu_has_native_bf16, slow_bf16_warning
-from drnwm.utils.provenance import code_version
 from drnwm.utils.io import atomic_open, atomic_write_text
+from drnwm.utils.provenance import code_version
 
 
 # ---------------------------------------------------------------------------------------------

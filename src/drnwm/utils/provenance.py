@@ -32,6 +32,9 @@ def git_state(package_dir: Path = PACKAGE_DIR) -> dict | None:
         return subprocess.run(["git", "-C", str(package_dir), *args], capture_output=True, text=True,
                               timeout=10, check=True).stdout.strip()
     try:
+        # the package must be tracked there: a copy installed into an ignored .venv inside some
+        # repository would otherwise report that repository's commit
+        git("ls-files", "--error-unmatch", "__init__.py")
         commit = git("rev-parse", "HEAD")
         dirty = bool(git("status", "--porcelain", "--", "."))
     except (OSError, subprocess.SubprocessError):
