@@ -218,6 +218,8 @@ def test_results_record_the_code_that_measured_them(world_dir, tmp_path):
 
     line = _run_description(merged)
     assert f"source {s0['code']['source_sha256'][:8]}" in line and "not recorded" in line
+    # a merged run merged again keeps one flat list
+    assert merge_seed_runs([merged, _run(world_dir, tmp_path / "s2", [2])])["code"] == [s0["code"], None, s0["code"]]
 
 
 def test_source_hash_follows_the_source(tmp_path):

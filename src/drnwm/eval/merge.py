@@ -13,7 +13,6 @@ them, so the later seeds may run with `--no-baselines` (saves their rendering an
 from __future__ import annotations
 
 import json
-
 from pathlib import Path
 
 from drnwm.errors import ConfigError, DataError
@@ -163,8 +162,9 @@ def merge_seed_runs(runs: list[dict], n_resamples: int | None = None, accept_che
                            + " + ".join(",".join(map(str, r["config"]["seeds"])) for r in runs))
     if accepted:
         merged["notes"].append("checkpoint fingerprints accepted by the user as the same weights: " + ", ".join(accepted))
-    # each seed run's code (runs made before results.json recorded it: None), in the runs' order
-    merged["code"] = [r.get("code") for r in runs]
+    # each seed run's code (runs made before results.json recorded it: None), in the runs' order;
+    # a run that is itself a merge contributes its own list
+    merged["code"] = [c for r in runs for c in (r["code"] if isinstance(r.get("code"), list) else [r.get("code")])]
     if len({json.dumps(c, sort_keys=True) for c in merged["code"]}) > 1:
         merged["notes"].append("the seed runs were measured with different code versions (see `code`)")
     for k in ("unavailable", "psnr_cap_db"):
