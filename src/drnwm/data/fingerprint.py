@@ -69,12 +69,14 @@ def files_fingerprint(path: str | os.PathLike | None) -> str | None:
 DOC_SUFFIXES = (".md",)
 
 
-def content_fingerprint(path: str | os.PathLike | None, skip_docs: bool = False) -> str | None:
+def content_fingerprint(path: str | os.PathLike | None, skip_docs: bool = False,
+                        only_suffixes: tuple[str, ...] | None = None) -> str | None:
     """sha256 (hex, 32 chars) of the CONTENTS of a file, or of every regular file under a folder with
     its relative path (e.g. a checkpoint folder: config, weights, tokenizer), so the same weights
     give the same value wherever they are copied; None when `path` is None or is not on disk (the
     `oracle` / `copy-last` pseudo-checkpoints). ``skip_docs`` leaves out a folder's documentation
-    (`*.md`: README, notes), so editing a checkpoint's README keeps its value."""
+    (`*.md`: README, notes), so editing a checkpoint's README keeps its value; ``only_suffixes``
+    keeps a folder's files with those suffixes only (e.g. ``(".py",)``: a package's source)."""
     if path is None:
         return None
     path = Path(path)
@@ -82,7 +84,8 @@ def content_fingerprint(path: str | os.PathLike | None, skip_docs: bool = False)
         return None
     files = [path] if path.is_file() else sorted(
         p for p in path.rglob("*")
-        if p.is_file() and not p.is_symlink() and not (skip_docs and p.suffix.lower() in DOC_SUFFIXES))
+        if p.is_file() and not p.is_symlink() and not (skip_docs and p.suffix.lower() in DOC_SUFFIXES)
+        and (only_suffixes is None or p.suffix in only_suffixes))
     h = hashlib.sha256()
     for p in files:
         rel = p.name if p == path else p.relative_to(path).as_posix()

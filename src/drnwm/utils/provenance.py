@@ -7,9 +7,10 @@ of `src/` via PYTHONPATH, where the commit of the main checkout says nothing).""
 from __future__ import annotations
 
 import functools
-import hashlib
 import subprocess
 from pathlib import Path
+
+from drnwm.data.fingerprint import content_fingerprint
 
 PACKAGE_DIR = Path(__file__).resolve().parents[1]  # src/drnwm (or site-packages/drnwm)
 
@@ -18,10 +19,7 @@ PACKAGE_DIR = Path(__file__).resolve().parents[1]  # src/drnwm (or site-packages
 def source_sha256(package_dir: Path = PACKAGE_DIR) -> str:
     """sha256 (32 hex chars) of every ``*.py`` file of the package with its relative path: the same
     code gives the same value wherever it is installed or copied."""
-    h = hashlib.sha256()
-    for p in sorted(package_dir.rglob("*.py")):
-        h.update(p.relative_to(package_dir).as_posix().encode() + b"\0" + p.read_bytes() + b"\0")
-    return h.hexdigest()[:32]
+    return content_fingerprint(package_dir, only_suffixes=(".py",))
 
 
 @functools.lru_cache(maxsize=1)
