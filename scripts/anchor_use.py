@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
 import torch
 
 from drnwm.data.gnm import GNMDataset
@@ -99,20 +98,16 @@ def main() -> None:
     for name, v in res.items():
         per = " ".join(f"{x:.4f}" for x in v.mean(0).tolist())
         print(f"{name:60s} {v.mean():.4f}  (positions: {per})")
-    from drnwm.eval.stats import N_RESAMPLES, paired_difference
+    from drnwm.eval.stats import paired_difference, relative_reduction_ci
 
     ref = res["acdit (anchor + masks)"].numpy()
-    rng = np.random.default_rng(0)
-    boot = rng.integers(0, len(ref), size=(N_RESAMPLES, len(ref)))  # the same chunk resamples for every row
     for other in ("acdit (no future anchor)", "acdit (swapped anchor)", "linear blend last frame -> anchor", *cdits):
         a, b = res[other].numpy().mean(1), ref.mean(1)
         pd = paired_difference(a, b, lower_is_better=True)
-        # the share of the other's error that the anchored AC-DiT removes, (mean a - mean b) / mean a,
-        # with a bootstrap CI over the same chunk resamples (the issue's "beats by at least 5 %")
-        rel = 1 - b[boot].mean(1) / a[boot].mean(1)
-        lo, hi = np.percentile(rel, [2.5, 97.5])
+        # the share of the other's error that the anchored AC-DiT removes (the issue's "beats by at least 5 %")
+        rel, lo, hi = relative_reduction_ci(a, b)
         print(f"paired: {other} minus anchor: {pd['diff']:+.4f} [{pd['ci_low']:+.4f}, {pd['ci_high']:+.4f}] "
-              f"({pd['diff'] / max(pd['a_mean'], 1e-12):+.1%} [{lo:+.1%}, {hi:+.1%}] of its error; anchor better in "
+              f"({rel:+.1%} [{lo:+.1%}, {hi:+.1%}] of its error; anchor better in "
               f"{1 - pd['win_rate']:.0%} of chunks)")
     return res
 

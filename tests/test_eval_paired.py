@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from drnwm.eval.stats import case_means, ci_excludes_zero, paired_difference, win_rate
+from drnwm.eval.stats import case_means, ci_excludes_zero, paired_difference, relative_reduction_ci, win_rate
 
 
 # --------------------------------------------------------------------------- statistics
@@ -30,6 +30,21 @@ def test_bootstrap_ci_covers_a_known_difference_and_excludes_zero():
     assert paired_difference(a, b, False) == pd  # seeded: the same interval every time
     same = paired_difference(base + rng.normal(0, 0.3, (60, 3)), b, False)
     assert same["ci_low"] < 0 < same["ci_high"] and not ci_excludes_zero(same)
+
+
+def test_relative_reduction_ci_covers_a_known_share_of_the_error():
+    """b removes 5 % of a's error on every case, up to noise: the value is 1 - mean(b) / mean(a), the
+    paired CI covers 5 % and excludes 0; with no reduction the CI includes 0; seeded."""
+    rng = np.random.default_rng(2)
+    a = rng.uniform(0.1, 0.3, size=96)  # per-chunk errors, widely spread
+    b = a * (0.95 + rng.normal(0, 0.02, size=96))
+    value, lo, hi = relative_reduction_ci(a, b)
+    assert value == pytest.approx(1 - b.mean() / a.mean())
+    assert lo < 0.05 < hi and lo > 0 and hi - lo < 0.02  # paired: the spread of a does not widen it
+    assert relative_reduction_ci(a, b) == (value, lo, hi)
+    _, lo0, hi0 = relative_reduction_ci(a, a * (1 + rng.normal(0, 0.02, size=96)))
+    assert lo0 < 0 < hi0
+    assert all(math.isnan(x) for x in relative_reduction_ci([0.2], [0.1])[1:])
 
 
 def test_win_rate_and_seed_averaging_on_hand_made_numbers():

@@ -71,6 +71,26 @@ def bootstrap_ci(diffs, n_resamples: int = N_RESAMPLES, confidence: float = CONF
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
+def relative_reduction_ci(a, b, n_resamples: int = N_RESAMPLES, confidence: float = CONFIDENCE,
+                          seed: int = 0) -> tuple[float, float, float]:
+    """The share of `a`'s mean that `b` removes, 1 - mean(b) / mean(a), with its paired percentile
+    bootstrap CI over cases (scipy.stats.bootstrap, the cases resampled jointly): (value, low, high).
+
+    a, b: per-case values (cases,) of an error metric, the same cases in the same order.
+    NaN bounds with fewer than 2 cases.
+    """
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    value = float(1.0 - b.mean() / a.mean()) if a.size else math.nan
+    if a.size < 2:
+        return value, math.nan, math.nan
+    from scipy.stats import bootstrap
+
+    res = bootstrap((a, b), lambda x, y, axis=-1: 1.0 - y.mean(axis) / x.mean(axis), paired=True,
+                    vectorized=True, n_resamples=n_resamples, confidence_level=confidence, method="percentile",
+                    rng=np.random.default_rng(seed))
+    return value, float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
 def win_rate(a, b, lower_is_better: bool) -> dict:
     """Share of cases where `a` beats `b` (ties = 1/2). a, b: (cases,) or (cases, seeds).
 
