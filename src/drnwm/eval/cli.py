@@ -66,6 +66,10 @@ def register(app: typer.Typer) -> None:
                                             help="AC-DiT: epipolar masks at inference (default: as trained)"),
         chunk_attn: Optional[bool] = typer.Option(None, "--chunk-attn/--no-chunk-attn",
                                                   help="AC-DiT: chunk attention at inference (default: as trained)"),
+        anchor_checkpoint: Optional[str] = typer.Option(
+            None, "--anchor-checkpoint",
+            help="diagnostic: this world model makes the anchors (every request without a future anchor) and "
+                 "--checkpoint fills the chunks, e.g. one AC-DiT given another model's anchors"),
     ) -> None:
         """Evaluate a world model on NWM's protocols; write results.json and a report."""
         if ctx.invoked_subcommand is not None:
@@ -78,7 +82,8 @@ def register(app: typer.Typer) -> None:
                          lpips_backbone=lpips_backbone, dreamsim_dir=dreamsim_dir, fid=fid, geometric=geometric,
                          baselines=baselines, flow=flow, bootstrap=bootstrap, device=device, fast=fast,
                          compile=compile, vae_path=None if vae_path is None else str(vae_path),
-                         use_future=future, use_mask=mask, use_chunk_attn=chunk_attn)
+                         use_future=future, use_mask=mask, use_chunk_attn=chunk_attn,
+                         anchor_checkpoint=anchor_checkpoint)
         res = run_eval(cfg)
         rep = build_report([res], out / "report", title=f"drnwm eval: {res['name']}")
         typer.echo(f"results: {out / 'results.json'}\nreport:  {rep['html']}")

@@ -49,6 +49,7 @@ from drnwm.planning.cem import PRESETS, get_prior
 from drnwm.planning.costs import pixel_mse
 from drnwm.planning.evaluate import evaluate_planning
 from drnwm.rollout.cases import load_cases
+from drnwm.rollout.composite import AnchorSplitWorldModel
 from drnwm.rollout.factory import DEFAULT_MODE, CopyLastWorldModel  # noqa: F401 - CopyLastWorldModel: old imports
 from drnwm.rollout.factory import load_world_model as load_any
 from drnwm.rollout.inference_masks import mask_gating, reset_gate_stats
@@ -95,6 +96,9 @@ class EvalConfig:
     use_future: bool | None = None
     use_mask: bool | None = None
     use_chunk_attn: bool | None = None
+    # diagnostic: another world model makes the anchors (requests without a future anchor), the
+    # checkpoint fills the chunks (drnwm.rollout.composite); None = the checkpoint does both
+    anchor_checkpoint: str | None = None
     progress: bool = True
 
 
@@ -188,10 +192,17 @@ def ensure_index(root: Path, protocol: str, n: int | None, seed: int = 0) -> Pat
 def load_world_model(cfg: EvalConfig, dataset, camera=None):
     """The world model named by cfg.checkpoint ('oracle', 'copy-last' or a checkpoint folder), with
     cfg's AC-DiT switches: `drnwm.rollout.factory.load_world_model` (the one factory).
-    `camera` is the dataset's (kept for old callers)."""
-    return load_any(cfg.checkpoint, dataset, sampler=cfg.sampler, steps=cfg.steps, device=cfg.device,
-                    max_batch=cfg.max_batch, fast=cfg.fast, compile=cfg.compile, vae_path=cfg.vae_path,
-                    use_future=cfg.use_future, use_mask=cfg.use_mask, use_chunk_attn=cfg.use_chunk_attn)
+    `camera` is the dataset's (kept for old callers). With cfg.anchor_checkpoint the anchors come
+    from that world model (the switches apply to the chunk model only)."""
+    wm = load_any(cfg.checkpoint, dataset, sampler=cfg.sampler, steps=cfg.steps, device=cfg.device,
+                  max_batch=cfg.max_batch, fast=cfg.fast, compile=cfg.compile, vae_path=cfg.vae_path,
+                  use_future=cfg.use_future, use_mask=cfg.use_mask, use_chunk_attn=cfg.use_chunk_attn)
+    if not cfg.anchor_checkpoint:
+        return wm
+    anchors = load_any(cfg.anchor_checkpoint, dataset, sampler=cfg.sampler, steps=cfg.steps, device=cfg.device,
+                       max_batch=cfg.max_batch, fast=cfg.fast, compile=cfg.compile, vae_path=cfg.vae_path)
+    return AnchorSplitWorldModel(anchors, wm, anchor_name=Path(cfg.anchor_checkpoint).name,
+                                 chunk_name=Path(cfg.checkpoint).name)
 
 
 def _to_u8(x: torch.Tensor) -> np.ndarray:
@@ -429,6 +440,9 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
     results["config"]["checkpoint_sha256"] = content_fingerprint(cfg.checkpoint)
     # the same without the folder's docs (README edits): what `eval merge` compares when both runs have it
     results["config"]["checkpoint_weights_sha256"] = content_fingerprint(cfg.checkpoint, skip_docs=True)
+    if cfg.anchor_checkpoint:
+        results["config"]["anchor_checkpoint_weights_sha256"] = content_fingerprint(cfg.anchor_checkpoint,
+                                                                                    skip_docs=True)
     results["code"] = code_version()  # which code measured this (docs/eval.md)
     strips = {}
     n_ctx = dataset.config.context_size
