@@ -73,3 +73,12 @@ def test_eval_anchor_checkpoint_takes_the_anchors_from_another_model(tmp_path):
     assert sec["per_case"]["0.75"]["psnr"] == sec["references"]["oracle"]["per_case"]["0.75"]["psnr"]
     assert data["config"]["anchor_checkpoint"] == "copy-last"
     assert any(n.startswith("anchors (requests without a future anchor) from copy-last") for n in data["notes"])
+
+
+def test_names_option_is_parsed_once_for_every_compare_command():
+    from drnwm.rollout.factory import parse_names
+
+    assert parse_names(None, 3) is None
+    assert parse_names("NWM AR, DR-NWM ,", 2) == ["NWM AR", "DR-NWM"]
+    with pytest.raises(ConfigError, match="2 names for 3 runs"):
+        parse_names("a,b", 3)

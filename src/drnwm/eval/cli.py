@@ -99,12 +99,8 @@ def register(app: typer.Typer) -> None:
         """Side-by-side tables (Gain (%) = last run vs the first; paired 95% CI and win rate when both were
         scored on the same cases), each run's table vs copy-last, plots and strips from saved runs."""
         loaded = [load_results(r) for r in runs]
-        if names:
-            new = [n.strip() for n in names.split(",") if n.strip()]  # names keep their inner spaces
-            if len(new) != len(loaded):
-                raise ConfigError(f"--names has {len(new)} names for {len(loaded)} runs")
-            for r, n in zip(loaded, new):
-                r["name"] = n
+        for r, n in zip(loaded, F.parse_names(names, len(loaded)) or []):
+            r["name"] = n
         extra = [inference_ablation_table(loaded)] if table5 else []
         rep = build_report(loaded, out, title=title, extra_tables=extra)
         typer.echo(f"report: {rep['html']}\n        {rep['markdown']}")

@@ -165,10 +165,7 @@ def register(app: typer.Typer) -> None:
         names: Optional[str] = typer.Option(None, "--names", help="comma-separated row names (default: folder names)"),
     ) -> None:
         """Table 4 from saved plans: means and paired 95% CIs over the cases the runs share."""
-        new = [n.strip() for n in names.split(",")] if names else None
-        if new is not None and len(new) != len(runs):
-            raise ConfigError(f"--names has {len(new)} names for {len(runs)} runs")
-        res = compare_plans(runs, new)
+        res = compare_plans(runs, F.parse_names(names, len(runs)))
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(out / "table4_planning.md", res["markdown"].encode())
         atomic_write_json(out / "table4_planning.json", {k: v for k, v in res.items() if k != "markdown"})

@@ -61,6 +61,16 @@ CASE_HELP = "case number: its position in the split's index (0 = the first case)
 CASES_HELP = "how many cases: the first N of the index (default: all)"
 
 
+def parse_names(text: str | None, n: int) -> list[str] | None:
+    """A `--names "a b,c"` option: n comma-separated names (inner spaces kept), or None when not given."""
+    if not text:
+        return None
+    names = [part.strip() for part in text.split(",") if part.strip()]
+    if len(names) != n:
+        raise ConfigError(f"--names has {len(names)} names for {n} runs")
+    return names
+
+
 def world_model_spec(checkpoint: str | os.PathLike | None, oracle: bool = False) -> str:
     """The world model a command names, from `--checkpoint` (and the deprecated `--oracle` flag)."""
     if oracle:
