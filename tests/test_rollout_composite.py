@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -63,7 +64,8 @@ def test_eval_anchor_checkpoint_takes_the_anchors_from_another_model(tmp_path):
     generate_dataset(root, trajectories=3, frames=72, size=32, seed=0, test_fraction=0.67, progress=False)
     common = ["eval", "--checkpoint", "oracle", "--data", str(root), "--seeds", "0", "--horizons", "1,0.75",
               "--no-fid", "--no-geometric", "--no-flow", "--cases", "2", "--mode", "anchor", "--interval", "4"]
-    res = CliRunner().invoke(build_app(), common + ["--out", str(tmp_path / "split"), "--anchor-checkpoint", "copy-last"])
+    res = CliRunner().invoke(build_app(), common + ["--out", str(tmp_path / "split"), "--anchor-checkpoint", "copy-last",
+                                                    "--save-frames"])
     assert res.exit_code == 0, res.output
     data = json.loads((tmp_path / "split" / "results.json").read_text())
     sec = data["protocols"]["rollout"]
@@ -72,6 +74,11 @@ def test_eval_anchor_checkpoint_takes_the_anchors_from_another_model(tmp_path):
     # the chunk frame before it (0.75 s = frame 3) is still the oracle's
     assert sec["per_case"]["0.75"]["psnr"] == sec["references"]["oracle"]["per_case"]["0.75"]["psnr"]
     assert data["config"]["anchor_checkpoint"] == "copy-last"
+    # --save-frames: the frames scored, loadable without pickle; the anchor frame is the last observation
+    saved = np.load(tmp_path / "split" / "frames_rollout.npz", allow_pickle=False)
+    assert saved["pred"].shape == (1, 2, 2, 32, 32, 3) and saved["pred"].dtype == np.uint8
+    assert saved["gt"].shape == (2, 2, 32, 32, 3) and list(saved["horizons"]) == [1.0, 0.75]
+    assert (saved["pred"][0, :, 0] == saved["obs"]).all() and not (saved["pred"][0, :, 1] == saved["obs"]).all()
     assert any(n.startswith("anchors (requests without a future anchor) from copy-last") for n in data["notes"])
 
 

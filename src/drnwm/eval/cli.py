@@ -66,6 +66,9 @@ def register(app: typer.Typer) -> None:
                                             help="AC-DiT: epipolar masks at inference (default: as trained)"),
         chunk_attn: Optional[bool] = typer.Option(None, "--chunk-attn/--no-chunk-attn",
                                                   help="AC-DiT: chunk attention at inference (default: as trained)"),
+        save_frames: bool = typer.Option(False, "--save-frames",
+                                         help="also write every case's predicted, true and last observed frames "
+                                              "(uint8) to frames_<protocol>.npz"),
         anchor_checkpoint: Optional[str] = typer.Option(
             None, "--anchor-checkpoint",
             help="diagnostic: this world model makes the anchors (every request without a future anchor) and "
@@ -83,7 +86,7 @@ def register(app: typer.Typer) -> None:
                          baselines=baselines, flow=flow, bootstrap=bootstrap, device=device, fast=fast,
                          compile=compile, vae_path=None if vae_path is None else str(vae_path),
                          use_future=future, use_mask=mask, use_chunk_attn=chunk_attn,
-                         anchor_checkpoint=anchor_checkpoint)
+                         anchor_checkpoint=anchor_checkpoint, save_frames=save_frames)
         res = run_eval(cfg)
         rep = build_report([res], out / "report", title=f"drnwm eval: {res['name']}")
         typer.echo(f"results: {out / 'results.json'}\nreport:  {rep['html']}")

@@ -84,6 +84,7 @@ class EvalConfig:
     fid: bool = True
     geometric: bool = True
     n_strips: int = 3
+    save_frames: bool = False  # also write every case's predicted frames (frames_<protocol>.npz)
     baselines: bool = True  # copy-last (+ oracle on the synthetic world) rows through the same tokenizer
     flow: bool = True       # dense flow EPE vs the exact flow (synthetic world)
     bootstrap: int = N_RESAMPLES  # resamples of the paired bootstrap CIs
@@ -401,6 +402,22 @@ def _strips(results, cases, h_frames, h_secs, n) -> dict:
             "horizons": np.asarray(h_secs, dtype=np.float64)}
 
 
+def _save_frames(path: Path, preds: list[dict], cases, h_frames, h_secs, seeds) -> None:
+    """Every predicted frame of a protocol as uint8, for looking at them or scoring them offline:
+    pred (seeds, cases, horizons, H, W, 3), gt (cases, horizons, H, W, 3), obs (cases, H, W, 3) (the
+    last observation), horizons (s), seeds, traj + time (the cases). Loads with np.load (no pickle)."""
+    arrays = {
+        "pred": np.stack([np.stack([_to_u8(p[hf]) for hf in h_frames], axis=1) for p in preds]),
+        "gt": np.stack([_to_u8(torch.stack([c.gt_frames[hf - 1] for hf in h_frames])) for c in cases]),
+        "obs": np.stack([_to_u8(c.context[-1]) for c in cases]),
+        "horizons": np.asarray(h_secs, dtype=np.float64), "seeds": np.asarray(seeds, dtype=np.int64),
+        "traj": np.asarray([str(c.traj) for c in cases]), "time": np.asarray([int(c.time) for c in cases]),
+    }
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
 def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None) -> dict:
     """Run cfg.protocols and write `cfg.out/results.json` (+ strips.npz). Returns the results dict."""
     t_start = time.perf_counter()
@@ -466,8 +483,10 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
             torch.manual_seed(seed)
             per_seed.append(rollout_batch(wm, cases, sched, seed=seed, generator=torch.Generator().manual_seed(seed)))
         say(f"{protocol}: scoring {len(cases)} cases x {len(cfg.seeds)} seeds at {len(h_frames)} horizons ...")
-        scored = _score_predictions(_predictions(per_seed, h_frames), cases, h_frames, h_secs, metrics, gtg, camera,
-                                    cfg, protocol)
+        preds = _predictions(per_seed, h_frames)
+        if cfg.save_frames:
+            _save_frames(out / f"frames_{protocol}.npz", preds, cases, h_frames, h_secs, cfg.seeds)
+        scored = _score_predictions(preds, cases, h_frames, h_secs, metrics, gtg, camera, cfg, protocol)
         section = {"perceptual": scored["perceptual"], "geometric": scored["geometric"], "n_cases": len(cases),
                    "model_wall_s": float(sum(r[0].wall_s for r in per_seed if r)),
                    "cases": [[str(c.traj), int(c.time)] for c in cases], "per_case": scored["per_case"]}
