@@ -76,8 +76,12 @@ def test_eval_records_the_gated_share(world64, tmp_path):
     common = dict(data=str(world64), seeds=[0], horizons=[2], protocols=["rollout"], progress=False, mode="anchor",
                   cases=2, baselines=False)
     out = {}
-    for matcher in ("sift", "klt"):
-        wm = _MaskedOracle(world64, matcher)
+    for matcher in ("sift", "klt", "exact"):
+        wm = _MaskedOracle(world64, "klt" if matcher == "exact" else matcher)
+        if matcher == "exact":  # the labelled upper bound: correspondences from the world's depth
+            from drnwm.synthetic.geometry import ExactCorrespondences
+
+            wm.exact_correspondences = ExactCorrespondences(world64)
         res = run_eval(EvalConfig(checkpoint="oracle", out=str(tmp_path / matcher), name=matcher, **common), metrics,
                        world_model=wm)
         saved = json.loads((tmp_path / matcher / "results.json").read_text())
@@ -92,6 +96,7 @@ def test_eval_records_the_gated_share(world64, tmp_path):
     print({k: (v["gated"], v["triplets"]) for k, v in out.items()})
     assert out["sift"]["warn"] and "WARNING" in out["sift"]["note"]  # 64 px, SIFT at 1x: all gated
     assert out["klt"]["gated_share"] < out["sift"]["gated_share"]
+    assert out["exact"]["gated_share"] < out["klt"]["gated_share"]
     md = build_report([res], tmp_path / "rep")["markdown"].read_text()
     assert "masks requested, gated off in" in md
 
@@ -99,3 +104,25 @@ def test_eval_records_the_gated_share(world64, tmp_path):
 def test_no_masks_no_gating_record():
     assert mask_gating(SimpleNamespace(use_masks=False)) is None
     assert mask_gating(SimpleNamespace(use_masks=True))["triplets"] == 0
+
+
+def test_exact_correspondences_follow_the_commanded_geometry(world64):
+    """ExactCorrespondences: every pair lies on its epipolar line (F from the two poses), a pose paired
+    with itself maps every pixel onto itself, and eval refuses the option for a model without masks."""
+    from drnwm.errors import ConfigError
+    from drnwm.eval.runner import EvalConfig, run_eval
+    from drnwm.geometry.epipolar import epipolar_distance, fundamental_from_se2
+    from drnwm.synthetic.geometry import ExactCorrespondences
+
+    exact = ExactCorrespondences(world64, stride=2)
+    p, f = torch.tensor([0.0, 0.0, 0.0], dtype=torch.float64), torch.tensor([0.4, 0.05, 0.12], dtype=torch.float64)
+    xp, xf = exact(p, f)
+    assert xp.shape == xf.shape and 50 < len(xp) <= 32 * 32
+    assert (xp % 2 == 0).all()  # every 2nd pixel centre of p
+    d = epipolar_distance(fundamental_from_se2(p, f, exact.camera), xp.double(), xf.double())
+    assert float(d.abs().max()) < 1e-3
+    xs, ys = exact(p, p)
+    assert torch.allclose(xs, ys, atol=1e-4)
+    with pytest.raises(ConfigError, match="AC-DiT with masks"):
+        run_eval(EvalConfig(checkpoint="oracle", data=str(world64), out="unused", seeds=[0], horizons=[1], cases=1,
+                            progress=False, mask_correspondences="exact"))

@@ -66,6 +66,10 @@ def register(app: typer.Typer) -> None:
                                             help="AC-DiT: epipolar masks at inference (default: as trained)"),
         chunk_attn: Optional[bool] = typer.Option(None, "--chunk-attn/--no-chunk-attn",
                                                   help="AC-DiT: chunk attention at inference (default: as trained)"),
+        mask_correspondences: str = typer.Option(
+            "matcher", "--mask-correspondences",
+            help="AC-DiT with masks: matcher (the checkpoint's matcher on p and the generated anchor; paper-like) | "
+                 "exact (the synthetic world's depth: PRIVILEGED, the masks' upper bound, labelled as such)"),
         save_frames: bool = typer.Option(False, "--save-frames",
                                          help="also write every case's predicted, true and last observed frames "
                                               "(uint8) to frames_<protocol>.npz"),
@@ -86,7 +90,8 @@ def register(app: typer.Typer) -> None:
                          baselines=baselines, flow=flow, bootstrap=bootstrap, device=device, fast=fast,
                          compile=compile, vae_path=None if vae_path is None else str(vae_path),
                          use_future=future, use_mask=mask, use_chunk_attn=chunk_attn,
-                         anchor_checkpoint=anchor_checkpoint, save_frames=save_frames)
+                         anchor_checkpoint=anchor_checkpoint, save_frames=save_frames,
+                         mask_correspondences=mask_correspondences)
         res = run_eval(cfg)
         rep = build_report([res], out / "report", title=f"drnwm eval: {res['name']}")
         typer.echo(f"results: {out / 'results.json'}\nreport:  {rep['html']}")

@@ -57,6 +57,7 @@ from drnwm.rollout.oracle import OracleWorldModel
 from drnwm.rollout.rollout import build_schedule, rollout_batch
 from drnwm.rollout.schedule import ModelCall, RequestSpec, Schedule
 from drnwm.synthetic import World
+from drnwm.synthetic.geometry import ExactCorrespondences
 from drnwm.utils.io import atomic_write_bytes
 from drnwm.utils.provenance import code_version
 
@@ -100,6 +101,9 @@ class EvalConfig:
     # diagnostic: another world model makes the anchors (requests without a future anchor), the
     # checkpoint fills the chunks (drnwm.rollout.composite); None = the checkpoint does both
     anchor_checkpoint: str | None = None
+    # where the epipolar masks' p-f correspondences come from: "matcher" (the checkpoint's matcher on
+    # the frames, paper-like) | "exact" (the synthetic world's depth: privileged, an upper bound)
+    mask_correspondences: str = "matcher"
     progress: bool = True
 
 
@@ -198,6 +202,15 @@ def load_world_model(cfg: EvalConfig, dataset, camera=None):
     wm = load_any(cfg.checkpoint, dataset, sampler=cfg.sampler, steps=cfg.steps, device=cfg.device,
                   max_batch=cfg.max_batch, fast=cfg.fast, compile=cfg.compile, vae_path=cfg.vae_path,
                   use_future=cfg.use_future, use_mask=cfg.use_mask, use_chunk_attn=cfg.use_chunk_attn)
+    if cfg.mask_correspondences == "exact":
+        if not hasattr(wm, "use_exact_correspondences"):
+            raise ConfigError(f"--mask-correspondences exact needs a trained AC-DiT with masks, not {cfg.checkpoint}")
+        if not (Path(cfg.data) / "world.json").is_file():
+            raise ConfigError("--mask-correspondences exact needs a synthetic-world dataset (world.json): it reads "
+                              "the world's depth")
+        wm.use_exact_correspondences(ExactCorrespondences(cfg.data, camera=dataset.camera))
+    elif cfg.mask_correspondences != "matcher":
+        raise ConfigError(f"--mask-correspondences must be matcher or exact, got {cfg.mask_correspondences!r}")
     if not cfg.anchor_checkpoint:
         return wm
     anchors = load_any(cfg.anchor_checkpoint, dataset, sampler=cfg.sampler, steps=cfg.steps, device=cfg.device,

@@ -58,14 +58,16 @@ def smooth_chunk(past: list[torch.Tensor], future: list[torch.Tensor], reliabili
                       smooth_chunk_masks(torch.stack(future), cfg.alpha, cfg.tau_temp), rel, gated)
 
 
-def chunk_masks(img_p, img_f, camera, pose_p, goal_poses, pose_f, cfg: MaskConfig, matcher) -> ChunkMasks:
+def chunk_masks(img_p, img_f, camera, pose_p, goal_poses, pose_f, cfg: MaskConfig, matcher,
+                pf_matches=None) -> ChunkMasks:
     """Masks of one chunk from poses (source "poses", the training default and the inference path).
 
     img_p, img_f: uint8 (H, W, 3) or float (3, H, W) in [-1, 1], at cfg.image_size; camera: the
     camera of those images; pose_p, pose_f (3,), goal_poses (K, 3) SE(2) world poses (x, y, yaw);
-    matcher: a `drnwm.matching.Matcher`. -> ChunkMasks with K = len(goal_poses).
+    matcher: a `drnwm.matching.Matcher`; pf_matches: (x_p, x_f) (N, 2) correspondences to use
+    instead of matching p with f (the exact-correspondence upper bound). -> ChunkMasks, K = len(goal_poses).
     """
-    pf = matcher.match(img_p, img_f)[:2]
+    pf = tuple(pf_matches) if pf_matches is not None else matcher.match(img_p, img_f)[:2]
     past, fut, rel, gated = [], [], [], []
     for pose_g in goal_poses:
         tm = build_triplet_masks(img_p, None, img_f, source="poses", matcher=matcher, camera=camera,

@@ -4,6 +4,10 @@ For a chunk request: p = the last past-context frame, f = the generated future a
 target. `drnwm.masks.chunk.chunk_masks` builds them, the same function training uses: F_{p->g},
 F_{f->g} from the commanded world poses and the camera; correspondences x_p <-> x_f from matching p
 with the generated anchor (once per chunk, shared by its K goals); the K masks smoothed in time.
+With `world_model.exact_correspondences` set (`drnwm.synthetic.geometry.ExactCorrespondences`,
+`drnwm eval --mask-correspondences exact`) the correspondences are the exact ones of the true poses
+and the world's depth instead: privileged 3-D information, the masks' upper bound, never a
+paper-like row.
 The settings (variant, gating thresholds, smoothing, matcher) are the checkpoint's training settings
 when the world model has them (`ModelWorldModel.mask_config`), else MaskConfig's defaults; image
 size and token grid are always the model's.
@@ -33,8 +37,10 @@ def chunk_masks_from_poses(world_model, reqs) -> tuple[torch.Tensor, torch.Tenso
     for r in reqs:
         if r.context_poses is None or r.target_poses is None or r.future_pose is None:
             raise NotImplementedError("no epipolar masks at inference: requests carry no world poses")
+        exact = getattr(world_model, "exact_correspondences", None)  # the labelled upper bound, or None
+        pf = exact(r.context_poses[-1], r.future_pose) if exact is not None else None
         cm = chunk_masks(r.context[-1], r.future, world_model.camera, r.context_poses[-1], r.target_poses,
-                         r.future_pose, cfg, world_model.matcher)
+                         r.future_pose, cfg, world_model.matcher, pf_matches=pf)
         past.append(cm.mask_past)
         fut.append(cm.mask_future)
         stats.add(cm)

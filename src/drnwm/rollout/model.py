@@ -79,6 +79,7 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
         self.use_masks = bool(self.supports_future and self.model.ac_cfg.use_mask)
         self.matcher = matcher
         self.mask_config = mask_config  # a drnwm.masks.MaskConfig (the training run's), or None = defaults
+        self.exact_correspondences = None  # see use_exact_correspondences
         if not self.is_acdit:
             self.notes.append("CDiT: chunk frames are generated one-shot from the past context (no future anchor)")
         if self.use_masks and camera is None:
@@ -92,6 +93,17 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
                     self.notes.append(f"ablation: {label} off")
             self.notes.append(f"AC-DiT at inference: future={ac.use_future}, masks={self.use_masks}, "
                               f"chunk={ac.use_chunk_attn}")
+
+    def use_exact_correspondences(self, correspondences) -> None:
+        """Build the masks from exact correspondences (`drnwm.synthetic.geometry.ExactCorrespondences`,
+        the true poses and the world's depth) instead of matching p with the generated anchor: the
+        masks' upper bound, PRIVILEGED 3-D information (labelled in the notes; never a paper-like row)."""
+        if not self.use_masks:
+            raise ConfigError("exact mask correspondences need a model that uses its epipolar masks at inference "
+                              f"(this one does not: {'; '.join(self.notes) or 'no masks'})")
+        self.exact_correspondences = correspondences
+        self.notes.append("masks from EXACT p-f correspondences of the world's depth (privileged 3-D information: "
+                          "an upper bound, not a paper-like row)")
 
     # ------------------------------------------------------------------------------------------
     @classmethod

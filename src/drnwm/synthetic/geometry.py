@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from drnwm.errors import ConfigError, DataError
+from drnwm.geometry.reprojection import exact_flow
 from drnwm.synthetic.scene import World
 
 
@@ -54,3 +55,51 @@ class GeometryFrames:
             while len(self._cache) > self.cache_size:
                 self._cache.popitem(last=False)
         return rgb
+
+
+class ExactCorrespondences:
+    """`(pose_p, pose_f) -> (x_p, x_f)`: exact pixel correspondences between the views of two poses of
+    a synthetic world, from its depth (PRIVILEGED 3-D information).
+
+    For the epipolar masks' upper bound only (issue 14: "exact correspondences from the world's depth
+    are allowed only as a separately labelled upper bound"): every `stride`-th pixel of p's view
+    with finite depth, projected into f's view, kept where it lands inside the image and is not
+    occluded there (`drnwm.eval.flow.exact_flow`'s test). Coordinates are pixel centres at the
+    camera's resolution, as a `drnwm.matching.Matcher` returns them. `camera` defaults to the world's.
+    """
+
+    def __init__(self, root: str | os.PathLike, camera=None, stride: int = 2, cache_size: int = 16):
+        self.world = World.load(root)
+        self.camera = camera if camera is not None else getattr(self.world, "camera", None)
+        if self.camera is None:
+            raise DataError(f"{root}: no camera.json, cannot compute exact correspondences")
+        if isinstance(stride, bool) or int(stride) != stride or stride < 1:
+            raise ConfigError(f"stride must be an integer >= 1, got {stride!r}")
+        self.stride, self.cache_size = int(stride), int(cache_size)
+        self._depth: OrderedDict = OrderedDict()
+
+    def depth(self, pose) -> np.ndarray:
+        """camera-z (H, W) of the view of `pose` (+inf = sky), cached (a chunk's goals share p and f)."""
+        p = np.asarray(pose.detach().cpu() if isinstance(pose, torch.Tensor) else pose, np.float64).reshape(3)
+        key = p.tobytes()
+        if key not in self._depth:
+            self._depth[key] = self.world.render(p, self.camera, supersample=1)[1]
+            while len(self._depth) > self.cache_size:
+                self._depth.popitem(last=False)
+        self._depth.move_to_end(key)
+        return self._depth[key]
+
+    def __call__(self, pose_p, pose_f) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> x_p, x_f (N, 2) float32 (u, v) pixel coordinates."""
+        pp = torch.as_tensor(np.asarray(pose_p, np.float64) if not isinstance(pose_p, torch.Tensor) else pose_p,
+                             dtype=torch.float64)
+        pf = torch.as_tensor(np.asarray(pose_f, np.float64) if not isinstance(pose_f, torch.Tensor) else pose_f,
+                             dtype=torch.float64)
+        flow, valid = exact_flow(self.depth(pp), pp, pf, self.camera, gen_depth=self.depth(pf))
+        h, w = valid.shape
+        grid = np.zeros_like(valid)
+        grid[::self.stride, ::self.stride] = True
+        v, u = np.nonzero(valid & grid)
+        xp = np.stack([u, v], -1).astype(np.float64)
+        xf = xp + flow[v, u]
+        return torch.from_numpy(xp.astype(np.float32)), torch.from_numpy(xf.astype(np.float32))
