@@ -166,3 +166,12 @@ def test_fast_path_and_component_switches_reach_the_model(world_dir, tmp_path):
     wm = load_world_model(ecfg, ds, ds.camera)
     assert isinstance(wm.model, FastModel) and wm.model.ac_cfg.use_chunk_attn is False
     assert any("fast inference path" in n for n in wm.notes)
+    # the notes tell a component switched off at inference from one the model was trained without
+    assert any("chunk attention switched off at inference" in n for n in wm.notes)
+    assert not any("not in this model" in n for n in wm.notes)  # trained with all three
+    save_pretrained(ACDiT(ACDiTConfig(cdit=cfg, use_mask=False)), tmp_path / "nomask",
+                    extra_config={"tokenizer": {"name": "pixel"}, "image_size": 48})
+    wm = load_world_model(EvalConfig(checkpoint=str(tmp_path / "nomask"), data=str(world_dir), out=str(tmp_path / "o")),
+                          ds, ds.camera)
+    assert "epipolar masks: not in this model (trained without)" in wm.notes
+    assert not any("switched off" in n for n in wm.notes)

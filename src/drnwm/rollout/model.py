@@ -66,8 +66,9 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
             if self.model.slow_bf16:
                 self.notes.append(slow_bf16_warning("the fast path", "--fast"))
         switched = any(v is not None for v in (use_future, use_masks, use_chunk_attn))
+        trained = None
         if self.is_acdit:
-            ac = self.model.ac_cfg  # FastModel keeps its own copy: switch the one that runs
+            ac = trained = self.model.ac_cfg  # FastModel keeps its own copy: switch the one that runs
             ac = dataclasses.replace(
                 ac, use_future=ac.use_future and (use_future is not False),
                 use_mask=ac.use_mask and (use_masks is not False),
@@ -87,10 +88,12 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
             self.notes.append("no epipolar masks at inference: no camera for this dataset")
         if self.is_acdit:
             ac = self.model.ac_cfg
-            for flag, label in ((ac.use_future, "future anchor"), (ac.use_mask, "epipolar masks"),
-                                (ac.use_chunk_attn, "chunk attention")):
-                if not flag:
-                    self.notes.append(f"ablation: {label} off")
+            for name, label in (("use_future", "future anchor"), ("use_mask", "epipolar masks"),
+                                ("use_chunk_attn", "chunk attention")):
+                if not getattr(trained, name):  # not a switch: the model has never used it
+                    self.notes.append(f"{label}: not in this model (trained without)")
+                elif not getattr(ac, name):
+                    self.notes.append(f"ablation: {label} switched off at inference")
             self.notes.append(f"AC-DiT at inference: future={ac.use_future}, masks={self.use_masks}, "
                               f"chunk={ac.use_chunk_attn}")
 
