@@ -7,7 +7,11 @@ sample's anchor, without the anchor (future=None), and each CDiT predicting ever
 the context; plus two model-free references, copying the last context frame and the linear blend
 from it to the anchor. Reported: x0-MSE at t in [500, 1000) per chunk position, and paired
 differences against the anchored AC-DiT with 95% bootstrap CIs over the chunks. Equal numbers with
-the true, swapped and no anchor mean the anchor branch is not used (yet). The x0 estimate follows
+the true, swapped and no anchor mean the anchor branch is not used (yet). With --cross-attention
+two more rows say how much the epipolar masks could change: the AC-DiT with its masks all open
+(full attention), and with its past cross-attention (PA, the branch M_past restricts) switched off in
+every block (its output zeroed by a forward hook); a model whose x0 barely moves without PA cannot
+be steered by masks on PA. The x0 estimate follows
 the checkpoint's prediction target (eps or x0), and the samples are built with the model's
 rel_t_scale (the input contract, drnwm.data.actions.model_inputs).
 """
@@ -15,6 +19,8 @@ rel_t_scale (the input contract, drnwm.data.actions.model_inputs).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 
 import torch
 
@@ -23,8 +29,19 @@ from drnwm.data.samples import ChunkSamples, collate_dicts
 from drnwm.diffusion import GaussianDiffusion
 from drnwm.masks.epipolar import MaskConfig
 from drnwm.models import from_pretrained
-from drnwm.rollout.model import checkpoint_tokenizer
+from drnwm.rollout.model import _mask_config, checkpoint_tokenizer
 from drnwm.train.recipes import MaskedChunks
+
+
+@contextlib.contextmanager
+def past_cross_attention_off(model):
+    """Every block's PA output (`cttn`, CDiT's context cross-attention) zeroed while inside."""
+    hooks = [b.cttn.register_forward_hook(lambda _m, _i, out: torch.zeros_like(out)) for b in model.blocks]
+    try:
+        yield
+    finally:
+        for h in hooks:
+            h.remove()
 
 
 def main() -> None:
@@ -36,6 +53,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--t-range", type=int, nargs=2, default=(500, 1000), metavar=("LO", "HI"),
                     help="diffusion steps drawn in [LO, HI) (default: the high-noise half, where the layout is decided)")
+    ap.add_argument("--cross-attention", action="store_true",
+                    help="also: masks all open, and the past cross-attention (PA) switched off")
     args = ap.parse_args()
 
     acdit, acfg = from_pretrained(args.acdit)
@@ -43,9 +62,16 @@ def main() -> None:
     size = acfg.get("dataset", {}).get("image_size", 64)
     ds = GNMDataset(args.data, image_size=size)
     grid = acdit.cfg.input_size // acdit.cfg.patch_size  # acdit.cfg: the CDiT config; ac_cfg: AC-DiT's
+    # the masks as the checkpoint was trained with them (matcher, upscale, thresholds), like inference
+    notes: list = []
+    mask_config = dataclasses.replace(_mask_config(acfg.get("masks"), notes) or MaskConfig(),
+                                      image_size=(size, size), grid=(grid, grid))
+    print(f"masks: {mask_config.matcher} x{mask_config.match_upscale:g}, n_min {mask_config.n_min}, "
+          f"n_sat {mask_config.n_sat}" + (f" ({'; '.join(notes)})" if notes else "")
+          + ("" if acdit.ac_cfg.use_mask else " (the model was trained without masks: it ignores them)"))
     chunks = MaskedChunks(ChunkSamples(ds, split="test", chunk_size=acdit.ac_cfg.chunk_size, seed=123,
                                        rel_t_scale=acdit.cfg.rel_t_scale),
-                          MaskConfig(image_size=(size, size), grid=(grid, grid)), "poses")
+                          mask_config, "poses")
     tok = checkpoint_tokenizer(args.acdit, acfg)  # an export's own tokenizer/ resolved as rollouts do
     cdits = {path: from_pretrained(path)[0].float().eval() for path in args.cdit}
     for path, m in cdits.items():
@@ -58,7 +84,8 @@ def main() -> None:
           "mean |gate_fut| per block", [round(float(b.gate_fut.abs().mean()), 5) for b in acdit.blocks],
           "mean |gate_chunk| per block", [round(float(b.gate_chunk.abs().mean()), 5) for b in acdit.blocks])
     lo, hi = args.t_range
-    names = ["acdit (anchor + masks)", "acdit (swapped anchor)", "acdit (no future anchor)", *cdits,
+    extra = ["acdit (masks all open)", "acdit (past cross-attention off)"] if args.cross_attention else []
+    names = ["acdit (anchor + masks)", "acdit (swapped anchor)", "acdit (no future anchor)", *extra, *cdits,
              "copy last context frame", "linear blend last frame -> anchor"]
     res: dict[str, list] = {n: [] for n in names}
     enc = lambda x: tok.encode(x.flatten(0, 1)).unflatten(0, x.shape[:2])  # noqa: E731
@@ -83,6 +110,10 @@ def main() -> None:
             res["acdit (anchor + masks)"].append(err(ac(fut, **full)))
             res["acdit (swapped anchor)"].append(err(ac(torch.roll(fut, 1, 0), **full)))  # another sample's
             res["acdit (no future anchor)"].append(err(ac(None)))
+            if args.cross_attention:
+                res["acdit (masks all open)"].append(err(ac(fut, **dict(full, mask_past=None, mask_future=None))))
+                with past_cross_attention_off(acdit):
+                    res["acdit (past cross-attention off)"].append(err(ac(fut, **full)))
             for path, m in cdits.items():
                 flat_t = t.repeat_interleave(K)
                 out = m(x_t.flatten(0, 1), flat_t, b["actions"].flatten(0, 1), ctx.repeat_interleave(K, 0),
@@ -101,7 +132,8 @@ def main() -> None:
     from drnwm.eval.stats import paired_difference, relative_reduction_ci
 
     ref = res["acdit (anchor + masks)"].numpy()
-    for other in ("acdit (no future anchor)", "acdit (swapped anchor)", "linear blend last frame -> anchor", *cdits):
+    for other in ("acdit (no future anchor)", "acdit (swapped anchor)", *extra, "linear blend last frame -> anchor",
+                  *cdits):
         a, b = res[other].numpy().mean(1), ref.mean(1)
         pd = paired_difference(a, b, lower_is_better=True)
         # the share of the other's error that the anchored AC-DiT removes (the issue's "beats by at least 5 %")
