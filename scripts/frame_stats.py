@@ -1,0 +1,69 @@
+"""What separates two sets of predicted frames besides PSNR? Sharpness, contrast, colour and KID.
+
+    python scripts/frame_stats.py runs/A/frames_rollout.npz runs/B/frames_rollout.npz [--names A,B] [--blur 0.5,1,1.5,2]
+
+Reads the frames `drnwm eval --save-frames` writes (the same cases and horizons in both files) and
+prints per horizon, for the true frames, the last observation (copy-last without the tokenizer) and
+each run (first seed): the mean Laplacian variance of
+the grey image (high-frequency energy; a blurred frame has less), the mean per-image grey standard
+deviation (contrast), the mean absolute difference of the per-image mean colour to the true frame's
+(colour shift), and KID (pool3 of the shipped Inception) against the true frames. With --blur it also
+scores the true frames blurred by a Gaussian of each sigma (px) the same way: how much KID a given
+loss of sharpness alone costs at this resolution.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import cv2
+import numpy as np
+import torch
+
+from drnwm.metrics.perceptual import InceptionFeatures, kernel_inception_distance
+
+
+def grey(frames: np.ndarray) -> np.ndarray:
+    return np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]).astype(np.float64)
+
+
+def stats(frames: np.ndarray, gt: np.ndarray, gt_feats: np.ndarray, inception) -> dict:
+    g = grey(frames)
+    lap = np.mean([cv2.Laplacian(x, cv2.CV_64F).var() for x in g])
+    colour = np.abs(frames.reshape(len(frames), -1, 3).mean(1) - gt.reshape(len(gt), -1, 3).mean(1)).mean()
+    feats = inception.extract(torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 127.5 - 1, taps=())["pool"]
+    return {"laplacian_var": lap, "grey_std": g.reshape(len(g), -1).std(1).mean(), "colour_shift": colour,
+            "kid": kernel_inception_distance(feats, gt_feats)["kid"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("frames", nargs="+", help="frames_<protocol>.npz files of `drnwm eval --save-frames`")
+    ap.add_argument("--names", default=None)
+    ap.add_argument("--blur", default="", help="Gaussian sigmas (px) to blur the true frames with, e.g. 0.5,1,2")
+    args = ap.parse_args()
+    runs = [np.load(p, allow_pickle=False) for p in args.frames]
+    names = args.names.split(",") if args.names else args.frames
+    gt, horizons = runs[0]["gt"], runs[0]["horizons"]
+    for r, p in zip(runs[1:], args.frames[1:]):
+        if r["gt"].shape != gt.shape or not (r["gt"] == gt).all():
+            raise SystemExit(f"{p}: other cases or horizons than {args.frames[0]}")
+    inception = InceptionFeatures()
+    sigmas = [float(x) for x in args.blur.split(",") if x]
+    print(f"{len(gt)} cases; KID against the true frames of the same horizon (pool3, unbiased)")
+    for hi, h in enumerate(horizons):
+        true = gt[:, hi]
+        tf = inception.extract(torch.from_numpy(true).permute(0, 3, 1, 2).float() / 127.5 - 1, taps=())["pool"]
+        rows = [("true frames", true), ("last observation (copy-last, raw)", runs[0]["obs"])]
+        rows += [(n, r["pred"][0, :, hi]) for n, r in zip(names, runs)]
+        rows += [(f"true, blurred sigma {s:g} px", np.stack([cv2.GaussianBlur(f, (0, 0), s) for f in true]))
+                 for s in sigmas]
+        print(f"-- {h:g} s")
+        for name, frames in rows:
+            st = stats(frames, true, tf, inception)
+            print(f"  {name:40s} Laplacian var {st['laplacian_var']:8.1f}  grey std {st['grey_std']:5.1f}  "
+                  f"colour shift {st['colour_shift']:5.1f}  KID {st['kid']:.4f}")
+
+
+if __name__ == "__main__":
+    main()
