@@ -74,6 +74,7 @@ def test_eval_anchor_checkpoint_takes_the_anchors_from_another_model(tmp_path):
     # the chunk frame before it (0.75 s = frame 3) is still the oracle's
     assert sec["per_case"]["0.75"]["psnr"] == sec["references"]["oracle"]["per_case"]["0.75"]["psnr"]
     assert data["config"]["anchor_checkpoint"] == "copy-last"
+    assert data["name"] == "oracle (anchor, anchors from copy-last)"
     # --save-frames: the frames scored, loadable without pickle; the anchor frame is the last observation
     saved = np.load(tmp_path / "split" / "frames_rollout.npz", allow_pickle=False)
     assert saved["pred"].shape == (1, 2, 2, 32, 32, 3) and saved["pred"].dtype == np.uint8

@@ -460,7 +460,8 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
     h_frames = [int(round(h * fps)) for h in h_secs]
     if any(h < 1 for h in h_frames):
         raise ConfigError(f"horizons {cfg.horizons} s must each be at least one frame at {fps} fps")
-    name = cfg.name or f"{Path(cfg.checkpoint).name} ({cfg.mode})"
+    name = cfg.name or (f"{Path(cfg.checkpoint).name} ({cfg.mode}"
+                        + (f", anchors from {Path(cfg.anchor_checkpoint).name})" if cfg.anchor_checkpoint else ")"))
     results = {"schema": SCHEMA, "name": name, "horizons": h_secs, "protocols": {},
                "config": {k: v for k, v in asdict(cfg).items() if k not in ("progress",)},
                "notes": list(getattr(wm, "notes", []))}
