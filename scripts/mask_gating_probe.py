@@ -8,7 +8,7 @@ Renders a synthetic world (drnwm.synthetic) into a temporary folder (or reads --
 dataset, taking the first --max-trajectories of each split), then for every chunk of every
 trajectory (p = last context frame c, goals c+1..c+3, future anchor f = c+4: the triplets of
 `drnwm.masks.cache.triplets`, i.e. of training with masks.source poses / cache) builds the masks
-at the paper's thresholds (n_min 16, n_sat 64, tau_rel 0.1) on a 16 x 16 token grid, with
+at the paper's thresholds (n_min 16, n_sat 64, tau_rel 0.1) on a 16 x 16 token grid (--grid; with --anchor-model its own token grid), with
 
 - source "poses" through `drnwm.masks.chunk.chunk_masks` (the training and inference builder);
 - source "matches" (the paper's training path: RANSAC F on p-g, p-f, f-g);
@@ -137,7 +137,9 @@ def main() -> None:
                          "rolling anchor-guided rollout where both frames a mask is matched on are generated")
     ap.add_argument("--anchor-steps", type=int, default=20, help="DDIM steps of --anchor-model")
     ap.add_argument("--chunk-stride", type=int, default=1, help="every n-th chunk start of a trajectory")
-    ap.add_argument("--grid", type=int, default=16)
+    ap.add_argument("--grid", type=int, default=None,
+                    help="token grid side of the masks (default: --anchor-model's token grid, else 16); the gated "
+                         "share does not depend on it, the restricting share does")
     ap.add_argument("--n-min", type=int, default=None,
                     help="gating threshold n_min (default the paper's 16; any other value is a labelled deviation)")
     ap.add_argument("--n-sat", type=int, default=None, help="gating saturation n_sat (default the paper's 64)")
@@ -146,6 +148,12 @@ def main() -> None:
                          "exact correspondence of the true poses and the world's depth (a check of the matcher)")
     ap.add_argument("--json", default=None, help="write the numbers here")
     a = ap.parse_args()
+    if a.grid is None:
+        a.grid = 16
+        if a.anchor_model is not None:  # the grid the model's inference masks are built on
+            model = json.loads((Path(a.anchor_model) / "config.json").read_text())["model"]
+            model = model.get("cdit", model)
+            a.grid = int(model["input_size"]) // int(model["patch_size"])
 
     import torch
 
