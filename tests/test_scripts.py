@@ -25,10 +25,36 @@ def test_anchor_use_script_runs(tmp_path, monkeypatch, capsys):
     save_pretrained(CDiT(cfg), tmp_path / "cdit", extra)
     save_pretrained(ACDiT(ACDiTConfig(cdit=cfg)), tmp_path / "acdit", extra)
     monkeypatch.setattr(sys, "argv", ["anchor_use.py", "--data", str(data), "--acdit", str(tmp_path / "acdit"),
-                                      "--cdit", str(tmp_path / "cdit"), "--samples", "4"])
+                                      "--cdit", str(tmp_path / "cdit"), "--samples", "4", "--cross-attention"])
     runpy.run_path(str(ROOT / "scripts" / "anchor_use.py"), run_name="__main__")
     out = capsys.readouterr().out
     assert "acdit (swapped anchor)" in out and "paired: acdit (no future anchor) minus anchor" in out
+    assert "paired: acdit (past cross-attention off) minus anchor" in out and "acdit (masks all open)" in out
+    # the masks' density script reads the same checkpoint's mask settings and token grid
+    monkeypatch.setattr(sys, "argv", ["mask_density.py", "--data", str(data), "--checkpoint", str(tmp_path / "acdit"),
+                                      "--trajectories", "1", "--chunk-stride", "16"])
+    runpy.run_path(str(ROOT / "scripts" / "mask_density.py"), run_name="__main__")
+    out = capsys.readouterr().out
+    assert "grid 4 x 4" in out and "exact (privileged):" in out and "masked-out entries M_past" in out
+
+
+def test_frame_stats_reads_saved_frames(tmp_path, monkeypatch, capsys):
+    """scripts/frame_stats.py on two frame files in `drnwm eval --save-frames`' layout."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    gt = rng.integers(0, 256, (3, 2, 16, 16, 3), dtype=np.uint8)
+    common = dict(gt=gt, obs=gt[:, 0], horizons=np.array([1.0, 2.0]), seeds=np.array([0]),
+                  traj=np.array(["a", "b", "c"]), time=np.array([0, 1, 2]))
+    np.savez(tmp_path / "a.npz", pred=gt[None].copy(), **common)  # a perfect "model"
+    np.savez(tmp_path / "b.npz", pred=rng.integers(0, 256, (1, 3, 2, 16, 16, 3), dtype=np.uint8), **common)
+    monkeypatch.setattr(sys, "argv", ["frame_stats.py", str(tmp_path / "a.npz"), str(tmp_path / "b.npz"),
+                                      "--names", "perfect,noise", "--blur", "1"])
+    runpy.run_path(str(ROOT / "scripts" / "frame_stats.py"), run_name="__main__")
+    out = capsys.readouterr().out
+    perfect = [ln for ln in out.splitlines() if ln.strip().startswith("perfect")]
+    assert len(perfect) == 2 and all("KID 0.0000" in ln and "colour shift   0.0" in ln for ln in perfect)
+    assert "true, blurred sigma 1 px" in out and "noise" in out
 
 
 def test_conditioning_probe_compares_two_runs_sample_for_sample(tmp_path, monkeypatch, capsys):
