@@ -22,6 +22,30 @@ from drnwm.geometry.reprojection import exact_flow
 from drnwm.synthetic.scene import World
 
 
+class _ViewCache:
+    """The last `size` views (rgb, depth) of a world rendered with one camera, keyed by the pose (a
+    chunk's goals share p and f, so both geometry helpers below ask for the same views repeatedly).
+    size 0 = no caching."""
+
+    def __init__(self, world: World, camera, supersample: int, size: int):
+        self.world, self.camera, self.supersample, self.size = world, camera, int(supersample), int(size)
+        self._views: OrderedDict = OrderedDict()
+
+    def __call__(self, pose) -> tuple[np.ndarray, np.ndarray]:
+        """pose (3,) world (x, y, yaw) -> (uint8 (H, W, 3), camera-z float (H, W), +inf = sky)."""
+        p = np.asarray(pose.detach().cpu() if isinstance(pose, torch.Tensor) else pose, np.float64).reshape(3)
+        key = p.tobytes()
+        if key in self._views:
+            self._views.move_to_end(key)
+            return self._views[key]
+        view = self.world.render(p, self.camera, supersample=self.supersample)
+        if self.size > 0:
+            self._views[key] = view
+            while len(self._views) > self.size:
+                self._views.popitem(last=False)
+        return view
+
+
 class GeometryFrames:
     """`frame(pose) -> uint8 (s H, s W, 3)`: the dataset camera's view of `pose`, rendered at `scale` x.
 
@@ -40,21 +64,11 @@ class GeometryFrames:
         self.scale, self.supersample, self.cache_size = int(scale), int(supersample), int(cache_size)
         self.base_camera = base
         self.camera = base.resized(base.width * self.scale, base.height * self.scale)
-        self._cache: OrderedDict = OrderedDict()
+        self._views = _ViewCache(self.world, self.camera, self.supersample, self.cache_size)
 
     def frame(self, pose) -> np.ndarray:
         """pose (3,) world (x, y, yaw) -> uint8 (H, W, 3) at the geometry resolution."""
-        p = np.asarray(pose.detach().cpu() if isinstance(pose, torch.Tensor) else pose, np.float64).reshape(3)
-        key = p.tobytes()
-        if key in self._cache:
-            self._cache.move_to_end(key)
-            return self._cache[key]
-        rgb, _ = self.world.render(p, self.camera, supersample=self.supersample)
-        if self.cache_size > 0:
-            self._cache[key] = rgb
-            while len(self._cache) > self.cache_size:
-                self._cache.popitem(last=False)
-        return rgb
+        return self._views(pose)[0]
 
 
 class ExactCorrespondences:
@@ -64,42 +78,28 @@ class ExactCorrespondences:
     For the epipolar masks' upper bound only (issue 14: "exact correspondences from the world's depth
     are allowed only as a separately labelled upper bound"): every `stride`-th pixel of p's view
     with finite depth, projected into f's view, kept where it lands inside the image and is not
-    occluded there (`drnwm.eval.flow.exact_flow`'s test). Coordinates are pixel centres at the
-    camera's resolution, as a `drnwm.matching.Matcher` returns them. `camera` defaults to the world's.
+    occluded there (`drnwm.geometry.reprojection.exact_flow`'s test). Coordinates are pixel centres at
+    the camera's resolution, as a `drnwm.matching.Matcher` returns them. `camera` defaults to the world's.
     """
 
     def __init__(self, root: str | os.PathLike, camera=None, stride: int = 2, cache_size: int = 16):
-        self.world = World.load(root)
-        self.camera = camera if camera is not None else getattr(self.world, "camera", None)
+        world = World.load(root)
+        self.camera = camera if camera is not None else getattr(world, "camera", None)
         if self.camera is None:
             raise DataError(f"{root}: no camera.json, cannot compute exact correspondences")
         if isinstance(stride, bool) or int(stride) != stride or stride < 1:
             raise ConfigError(f"stride must be an integer >= 1, got {stride!r}")
-        self.stride, self.cache_size = int(stride), int(cache_size)
-        self._depth: OrderedDict = OrderedDict()
-
-    def depth(self, pose) -> np.ndarray:
-        """camera-z (H, W) of the view of `pose` (+inf = sky), cached (a chunk's goals share p and f)."""
-        p = np.asarray(pose.detach().cpu() if isinstance(pose, torch.Tensor) else pose, np.float64).reshape(3)
-        key = p.tobytes()
-        if key not in self._depth:
-            self._depth[key] = self.world.render(p, self.camera, supersample=1)[1]
-            while len(self._depth) > self.cache_size:
-                self._depth.popitem(last=False)
-        self._depth.move_to_end(key)
-        return self._depth[key]
+        self.stride = int(stride)
+        self._views = _ViewCache(world, self.camera, supersample=1, size=cache_size)
 
     def __call__(self, pose_p, pose_f) -> tuple[torch.Tensor, torch.Tensor]:
         """-> x_p, x_f (N, 2) float32 (u, v) pixel coordinates."""
-        pp = torch.as_tensor(np.asarray(pose_p, np.float64) if not isinstance(pose_p, torch.Tensor) else pose_p,
-                             dtype=torch.float64)
-        pf = torch.as_tensor(np.asarray(pose_f, np.float64) if not isinstance(pose_f, torch.Tensor) else pose_f,
-                             dtype=torch.float64)
-        flow, valid = exact_flow(self.depth(pp), pp, pf, self.camera, gen_depth=self.depth(pf))
-        h, w = valid.shape
-        grid = np.zeros_like(valid)
-        grid[::self.stride, ::self.stride] = True
-        v, u = np.nonzero(valid & grid)
+        flow, valid = exact_flow(self._views(pose_p)[1], torch.as_tensor(pose_p, dtype=torch.float64),
+                                 torch.as_tensor(pose_f, dtype=torch.float64), self.camera,
+                                 gen_depth=self._views(pose_f)[1])
+        on_grid = np.zeros_like(valid)
+        on_grid[::self.stride, ::self.stride] = True
+        v, u = np.nonzero(valid & on_grid)
         xp = np.stack([u, v], -1).astype(np.float64)
         xf = xp + flow[v, u]
         return torch.from_numpy(xp.astype(np.float32)), torch.from_numpy(xf.astype(np.float32))
