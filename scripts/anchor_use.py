@@ -29,7 +29,7 @@ from drnwm.data.samples import ChunkSamples, collate_dicts
 from drnwm.diffusion import GaussianDiffusion
 from drnwm.masks.epipolar import MaskConfig
 from drnwm.models import from_pretrained
-from drnwm.rollout.model import _mask_config, checkpoint_tokenizer
+from drnwm.rollout.model import checkpoint_mask_config, checkpoint_tokenizer
 from drnwm.train.recipes import MaskedChunks
 
 
@@ -64,7 +64,7 @@ def main() -> None:
     grid = acdit.cfg.input_size // acdit.cfg.patch_size  # acdit.cfg: the CDiT config; ac_cfg: AC-DiT's
     # the masks as the checkpoint was trained with them (matcher, upscale, thresholds), like inference
     notes: list = []
-    mask_config = dataclasses.replace(_mask_config(acfg.get("masks"), notes) or MaskConfig(),
+    mask_config = dataclasses.replace(checkpoint_mask_config(acfg.get("masks"), notes) or MaskConfig(),
                                       image_size=(size, size), grid=(grid, grid))
     print(f"masks: {mask_config.matcher} x{mask_config.match_upscale:g}, n_min {mask_config.n_min}, "
           f"n_sat {mask_config.n_sat}" + (f" ({'; '.join(notes)})" if notes else "")

@@ -23,7 +23,8 @@ import numpy as np
 from drnwm.data.gnm import GNMDataset
 from drnwm.masks import MaskConfig
 from drnwm.masks.chunk import chunk_masks, matcher_for
-from drnwm.rollout.model import _mask_config
+from drnwm.models.checkpoint import config_value
+from drnwm.rollout.model import checkpoint_mask_config
 from drnwm.synthetic.geometry import ExactCorrespondences
 
 
@@ -36,9 +37,9 @@ def main() -> None:
     args = ap.parse_args()
     ds = GNMDataset(args.data)
     config = json.loads((Path(args.checkpoint) / "config.json").read_text())
-    model = config["model"].get("cdit", config["model"])  # an AC-DiT's config nests its CDiT's
-    grid = int(model["input_size"]) // int(model["patch_size"])  # the token grid inference builds masks on
-    cfg = dataclasses.replace(_mask_config(config.get("masks"), []) or MaskConfig(),
+    # the token grid inference builds the masks on
+    grid = int(config_value(config, "input_size")) // int(config_value(config, "patch_size"))
+    cfg = dataclasses.replace(checkpoint_mask_config(config.get("masks"), []) or MaskConfig(),
                               image_size=(ds.image_size, ds.image_size), grid=(grid, grid))
     exact, matcher = ExactCorrespondences(args.data, camera=ds.camera), matcher_for(cfg)
     rows: dict[str, list] = {f"{cfg.matcher} x{cfg.match_upscale:g} (true frames)": [], "exact (privileged)": []}

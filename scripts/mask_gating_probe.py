@@ -151,9 +151,10 @@ def main() -> None:
     if a.grid is None:
         a.grid = 16
         if a.anchor_model is not None:  # the grid the model's inference masks are built on
-            model = json.loads((Path(a.anchor_model) / "config.json").read_text())["model"]
-            model = model.get("cdit", model)
-            a.grid = int(model["input_size"]) // int(model["patch_size"])
+            from drnwm.models.checkpoint import config_value
+
+            config = json.loads((Path(a.anchor_model) / "config.json").read_text())
+            a.grid = int(config_value(config, "input_size")) // int(config_value(config, "patch_size"))
 
     import torch
 

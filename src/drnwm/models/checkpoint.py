@@ -241,6 +241,9 @@ CONFIG_PATHS: dict[str, tuple[str, ...]] = {
     "tokenizer": ("tokenizer",),
     "image_size": ("image_size", "dataset.image_size"),
     "metric_waypoint_spacing": ("metric_waypoint_spacing", "dataset.metric_waypoint_spacing"),
+    # the latent side and patch of the backbone (an AC-DiT's config nests its CDiT's)
+    "input_size": ("model.cdit.input_size", "model.input_size"),
+    "patch_size": ("model.cdit.patch_size", "model.patch_size"),
 }
 
 

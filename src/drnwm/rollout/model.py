@@ -177,7 +177,7 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
         smp = make_sampler(sampler, steps, clip_x0=bound, prediction=prediction)
         if bound:
             notes.append(f"x0 estimate clipped to [-{bound:g}, {bound:g}] at every step (bounded {tokenizer.name} latents)")
-        mask_cfg = _mask_config(config.get("masks"), notes)
+        mask_cfg = checkpoint_mask_config(config.get("masks"), notes)
         wm = cls(model, tokenizer, smp, spacing=float(spacing), image_size=(int(image_size), int(image_size)),
                  camera=camera, device=device, max_batch=max_batch,
                  use_masks=use_mask if use_masks is None else use_masks, fast=fast, compile=compile,
@@ -357,7 +357,7 @@ def check_fit(path, config: dict, model, tokenizer, image_size: int, camera=None
                               "(ModelWorldModel.from_pretrained(check_camera=False) to run it anyway)")
 
 
-def _mask_config(section, notes: list):
+def checkpoint_mask_config(section, notes: list):
     """The training run's mask settings (checkpoint config["masks"]: MaskConfig fields + "source"), so
     that inference builds its masks as training did (variant, gating thresholds, smoothing); None
     (defaults) when the checkpoint has none or they do not parse (a note says so)."""
