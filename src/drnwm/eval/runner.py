@@ -409,10 +409,15 @@ def _strips(results, cases, h_frames, h_secs, n) -> dict:
     n = min(n, len(cases))
     if n == 0:
         return {}
-    return {"obs": np.stack([_to_u8(c.context[-1]) for c in cases[:n]]),
-            "gt": np.stack([_to_u8(torch.stack([c.gt_frames[h - 1] for h in h_frames])) for c in cases[:n]]),
+    return {**_observed_u8(cases[:n], h_frames),
             "pred": np.stack([_to_u8(torch.stack([r.frame(h) for h in h_frames])) for r in results[:n]]),
             "horizons": np.asarray(h_secs, dtype=np.float64)}
+
+
+def _observed_u8(cases, h_frames) -> dict:
+    """{"obs": the last observation (N, H, W, 3), "gt": the true frames (N, horizons, H, W, 3)}, uint8."""
+    return {"obs": np.stack([_to_u8(c.context[-1]) for c in cases]),
+            "gt": np.stack([_to_u8(torch.stack([c.gt_frames[h - 1] for h in h_frames])) for c in cases])}
 
 
 def _save_frames(path: Path, preds: list[dict], cases, h_frames, h_secs, seeds) -> None:
@@ -421,8 +426,7 @@ def _save_frames(path: Path, preds: list[dict], cases, h_frames, h_secs, seeds) 
     last observation), horizons (s), seeds, traj + time (the cases). Loads with np.load (no pickle)."""
     arrays = {
         "pred": np.stack([np.stack([_to_u8(p[hf]) for hf in h_frames], axis=1) for p in preds]),
-        "gt": np.stack([_to_u8(torch.stack([c.gt_frames[hf - 1] for hf in h_frames])) for c in cases]),
-        "obs": np.stack([_to_u8(c.context[-1]) for c in cases]),
+        **_observed_u8(cases, h_frames),
         "horizons": np.asarray(h_secs, dtype=np.float64), "seeds": np.asarray(seeds, dtype=np.int64),
         "traj": np.asarray([str(c.traj) for c in cases]), "time": np.asarray([int(c.time) for c in cases]),
     }

@@ -34,10 +34,10 @@ def chunk_masks_from_poses(world_model, reqs) -> tuple[torch.Tensor, torch.Tenso
         world_model.matcher = matcher_for(cfg)
     stats = gate_stats(world_model)
     past, fut = [], []
+    exact = getattr(world_model, "exact_correspondences", None)  # the labelled upper bound, or None
     for r in reqs:
         if r.context_poses is None or r.target_poses is None or r.future_pose is None:
             raise NotImplementedError("no epipolar masks at inference: requests carry no world poses")
-        exact = getattr(world_model, "exact_correspondences", None)  # the labelled upper bound, or None
         pf = exact(r.context_poses[-1], r.future_pose) if exact is not None else None
         cm = chunk_masks(r.context[-1], r.future, world_model.camera, r.context_poses[-1], r.target_poses,
                          r.future_pose, cfg, world_model.matcher, pf_matches=pf)
