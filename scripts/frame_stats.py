@@ -27,11 +27,16 @@ def grey(frames: np.ndarray) -> np.ndarray:
     return np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]).astype(np.float64)
 
 
+def pool3(frames: np.ndarray, inception) -> np.ndarray:
+    """uint8 (N, H, W, 3) -> Inception pool3 features (N, 2048)."""
+    return inception.extract(torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 127.5 - 1, taps=())["pool"]
+
+
 def stats(frames: np.ndarray, gt: np.ndarray, gt_feats: np.ndarray, inception) -> dict:
     g = grey(frames)
     lap = np.mean([cv2.Laplacian(x, cv2.CV_64F).var() for x in g])
     colour = np.abs(frames.reshape(len(frames), -1, 3).mean(1) - gt.reshape(len(gt), -1, 3).mean(1)).mean()
-    feats = inception.extract(torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 127.5 - 1, taps=())["pool"]
+    feats = pool3(frames, inception)
     return {"laplacian_var": lap, "grey_std": g.reshape(len(g), -1).std(1).mean(), "colour_shift": colour,
             "kid": kernel_inception_distance(feats, gt_feats)["kid"]}
 
@@ -53,7 +58,7 @@ def main() -> None:
     print(f"{len(gt)} cases; KID against the true frames of the same horizon (pool3, unbiased)")
     for hi, h in enumerate(horizons):
         true = gt[:, hi]
-        tf = inception.extract(torch.from_numpy(true).permute(0, 3, 1, 2).float() / 127.5 - 1, taps=())["pool"]
+        tf = pool3(true, inception)
         rows = [("true frames", true), ("last observation (copy-last, raw)", runs[0]["obs"])]
         rows += [(n, r["pred"][0, :, hi]) for n, r in zip(names, runs)]
         rows += [(f"true, blurred sigma {s:g} px", np.stack([cv2.GaussianBlur(f, (0, 0), s) for f in true]))
