@@ -2,9 +2,10 @@
 `drnwm.train.diagnostics` on a training checkpoint (its EMA and its raw weights) or an exported folder.
 
     python scripts/conditioning_probe.py runs/base-A/checkpoint.pt [--data DIR] [--split test] [--n 128]
-    python scripts/conditioning_probe.py runs/base-A/checkpoint.pt --compare runs/base-B/checkpoint.pt
+    python scripts/conditioning_probe.py runs/base-A/checkpoint.pt --compare runs/base-B/checkpoint.pt [--t-range 0,250]
 
-Prints x0-MSE at t in [500, 1000) with the true context / another sample's context / another
+Prints x0-MSE at t in [500, 1000) (--t-range: another timestep range, e.g. 0,250 for the low-noise
+steps that add the texture) with the true context / another sample's context / another
 sample's action, and copy-last, on the same held-out samples and noise; gaps = swapped / true.
 With --compare, also each pair's paired difference of the true-context x0-MSE (A - B) over the
 samples, with its 95% bootstrap CI and A's win rate (the samples and noise are the first's).
@@ -28,7 +29,14 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--compare", type=Path, default=None,
                     help="a second checkpoint or folder: paired difference of the true-context x0-MSE")
+    ap.add_argument("--t-range", default="500,1000", help="LO,HI: the timesteps t in [LO, HI) probed")
     a = ap.parse_args()
+    try:
+        t_range = tuple(int(v) for v in a.t_range.split(","))
+    except ValueError:
+        t_range = ()
+    if len(t_range) != 2 or not 0 <= t_range[0] < t_range[1]:
+        raise SystemExit(f"--t-range must be LO,HI with 0 <= LO < HI, got {a.t_range!r}")
     if a.threads:
         torch.set_num_threads(a.threads)
 
@@ -61,9 +69,12 @@ def main() -> None:
     others = {}
     if a.compare:
         others, other_cfg = load(a.compare)
-        # (the tokenizer's path may differ between a run and its export; its kind may not)
+        # (the tokenizer's path may differ between a run and its export; its kind may not; the loss
+        # weighting changes training only, not what an x0 estimate at a given t means)
+        schedule = ("num_timesteps", "prediction")
         for part, mine, theirs in (("tokenizer", cfg.tokenizer.name, other_cfg.tokenizer.name),
-                                   ("diffusion", cfg.diffusion, other_cfg.diffusion)):
+                                   ("diffusion", [getattr(cfg.diffusion, k) for k in schedule],
+                                    [getattr(other_cfg.diffusion, k) for k in schedule])):
             if mine != theirs:
                 raise SystemExit(f"{a.compare}: its {part} settings differ from {a.checkpoint}'s; "
                                  "x0-MSE in different latent spaces or noise schedules does not pair")
@@ -72,9 +83,12 @@ def main() -> None:
     tok = build_tokenizer_from(cfg)
     ds = open_dataset(cfg)
     diffusion = build_diffusion(cfg)
+    if t_range[1] > diffusion.num_timesteps:
+        raise SystemExit(f"--t-range {a.t_range}: the schedule has {diffusion.num_timesteps} timesteps")
     step = CDiTStep(None, diffusion, tok, cfg.train.seed, cfg.tokenizer.sample, False)
     probe = ConditioningProbe(oneshot_samples(cfg, ds, a.split, None, seed=12345), a.n, diffusion,
-                              lambda b: step.flatten(b)[1:3])
+                              lambda b: step.flatten(b)[1:3], t_range=t_range)
+    print(f"x0-MSE at t in [{t_range[0]}, {t_range[1]})")
     per = {}
     for tag, group in (("", models), ("other ", others)):
         for name, m in group.items():

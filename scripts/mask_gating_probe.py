@@ -33,42 +33,6 @@ from pathlib import Path
 import numpy as np
 
 
-def oracle_masks(world, camera, poses, c, goals, f, cfg):
-    """Exact correspondences p <-> f from the world's depth (visible in both), masks from pose F."""
-    import torch
-
-    from drnwm.geometry.camera import backproject, project_points
-    from drnwm.geometry.epipolar import fundamental_from_se2, fundamental_is_degenerate
-    from drnwm.masks import full_masks, masks_from_correspondences, reliability
-    from drnwm.masks.chunk import smooth_chunk
-
-    H, W = camera.height, camera.width
-    _, depth_p = world.render(poses[c].numpy(), camera, supersample=1)
-    _, depth_f = world.render(poses[f].numpy(), camera, supersample=1)
-    v, u = np.mgrid[0:H:2, 0:W:2]
-    d = depth_p[v, u]
-    keep = np.isfinite(d)
-    xp = torch.tensor(np.stack([u[keep], v[keep]], -1), dtype=torch.float64)
-    X = backproject(xp, torch.tensor(d[keep], dtype=torch.float64), poses[c], camera)
-    xf, zf = project_points(X, poses[f], camera)
-    inside = (zf > 0) & (xf[:, 0] >= -0.5) & (xf[:, 0] <= W - 0.5) & (xf[:, 1] >= -0.5) & (xf[:, 1] <= H - 0.5)
-    ui = xf[:, 0].round().clamp(0, W - 1).long().numpy()
-    vi = xf[:, 1].round().clamp(0, H - 1).long().numpy()
-    seen = torch.from_numpy(np.abs(depth_f[vi, ui] - zf.numpy()) <= 0.03 * zf.numpy())
-    ok = inside & seen
-    xp, xf = xp[ok], xf[ok]
-    F_pf = fundamental_from_se2(poses[c], poses[f], camera)
-    past, fut, rel = [], [], []
-    for g in goals:
-        F_pg, F_fg = fundamental_from_se2(poses[c], poses[g], camera), fundamental_from_se2(poses[f], poses[g], camera)
-        F_ok = not any(fundamental_is_degenerate(F) for F in (F_pg, F_fg, F_pf))
-        r = reliability(len(xp), F_ok, cfg.n_min, cfg.n_sat)
-        res = masks_from_correspondences(xp, xf, F_pg, F_fg, cfg.image_size, cfg.grid, cfg.variant, cfg.min_angle_deg)
-        mp, mf = (res.M_past, res.M_fut) if r >= cfg.tau_rel else full_masks(cfg.num_tokens)
-        past.append(mp), fut.append(mf), rel.append(r)
-    return smooth_chunk(past, fut, rel, cfg), len(xp)
-
-
 def exact_match_error(world, camera, pose_p, pose_f, kp, kf, threshold):
     """Pixel error of the p-f matches within `threshold` px of the pose line F_{p->f} (the ones the
     masks keep) against the exact correspondence of the true poses and the world's depth at p."""
@@ -162,7 +126,7 @@ def main() -> None:
     from drnwm.masks import MaskConfig, build_triplet_masks
     from drnwm.masks.chunk import chunk_masks, matcher_for, smooth_chunk
     from drnwm.synthetic import World, generate_dataset
-    from drnwm.synthetic.geometry import GeometryFrames
+    from drnwm.synthetic.geometry import ExactCorrespondences, GeometryFrames
 
     torch.set_num_threads(1)
     t0 = time.time()
@@ -183,7 +147,9 @@ def main() -> None:
             print(f"DEVIATION from the paper's thresholds: {thresholds}")
         cfg = MaskConfig(image_size=(gsize, gsize), grid=(a.grid, a.grid), **thresholds)
         matcher = matcher_for(MaskConfig(matcher=a.matcher, match_upscale=a.upscale))
-        world = World.load(root) if a.oracle or a.match_error else None
+        world = World.load(root) if a.match_error else None
+        exact = ExactCorrespondences(root) if a.oracle else None  # privileged: the upper-bound row only
+        oracle_cfg = MaskConfig(image_size=(size, size), grid=(a.grid, a.grid), **thresholds)
         sources = [s for s in a.sources.split(",") if s] + (["oracle"] if a.oracle else [])
         anchor_wm = None
         if a.anchor_model is not None:
@@ -233,8 +199,8 @@ def main() -> None:
                             cm = smooth_chunk([t.M_past for t in tms], [t.M_fut for t in tms],
                                               [t.reliability for t in tms], cfg, [t.gated for t in tms])
                         else:
-                            cm, _ = oracle_masks(world, ds.camera, poses, c, goals, f,
-                                                 MaskConfig(image_size=(size, size), grid=(a.grid, a.grid), **thresholds))
+                            cm = chunk_masks(ds.frame(traj, c), ds.frame(traj, f), ds.camera, poses[c], poses[goals],
+                                             poses[f], oracle_cfg, matcher, pf_matches=exact(poses[c], poses[f]))
                         st = stats[source]
                         tn, to = st["per_traj"].get(traj, (0, 0))
                         for k in range(len(goals)):

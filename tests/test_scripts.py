@@ -77,6 +77,13 @@ def test_conditioning_probe_compares_two_runs_sample_for_sample(tmp_path, monkey
     runpy.run_path(script, run_name="__main__")
     diff = [line for line in capsys.readouterr().out.splitlines() if line.startswith("model - other model")]
     assert len(diff) == 1 and "= +0.0000 [" not in diff[0]
+    # another timestep range: probed and said; a malformed one is refused before anything loads
+    monkeypatch.setattr(sys, "argv", ["conditioning_probe.py", a, "--n", "12", "--t-range", "0,250"])
+    runpy.run_path(script, run_name="__main__")
+    assert "x0-MSE at t in [0, 250)" in capsys.readouterr().out
+    monkeypatch.setattr(sys, "argv", ["conditioning_probe.py", a, "--t-range", "250,0"])
+    with pytest.raises(SystemExit, match="--t-range"):
+        runpy.run_path(script, run_name="__main__")
 
 
 def test_mask_gating_probe_share_ci_resamples_whole_trajectories():
@@ -90,3 +97,20 @@ def test_mask_gating_probe_share_ci_resamples_whole_trajectories():
     assert 0.0 <= lo < 0.5 < hi <= 1.0
     lo_many, hi_many = ci([(10, 0), (10, 10)] * 20)
     assert hi_many - lo_many < hi - lo
+
+
+def test_mask_gating_probe_oracle_row_opens_the_gate(tmp_path, monkeypatch):
+    """The probe's upper-bound row (exact correspondences from the world's depth, through the same
+    chunk-mask builder as training) runs, and on true geometry opens at least as many triplets as
+    KLT matching does on the same frames."""
+    import json
+
+    monkeypatch.setattr(sys, "argv", ["mask_gating_probe.py", "--trajectories", "2", "--frames", "16", "--size", "32",
+                                      "--profile", "arcs", "--test-fraction", "0.5", "--matcher", "klt",
+                                      "--upscale", "2", "--oracle", "--json", str(tmp_path / "out.json")])
+    runpy.run_path(str(ROOT / "scripts" / "mask_gating_probe.py"), run_name="__main__")
+    out = json.loads((tmp_path / "out.json").read_text())
+    for split in out["splits"].values():
+        poses, oracle = split["sources"]["poses"], split["sources"]["oracle"]
+        assert oracle["triplets"] == poses["triplets"] > 0
+        assert oracle["ungated"] >= poses["ungated"]
