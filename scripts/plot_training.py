@@ -17,6 +17,17 @@ from pathlib import Path
 import numpy as np
 
 
+def loss_label(run: Path) -> str:
+    """The training loss's name from the run's config.json (its target and timestep weighting)."""
+    try:
+        diffusion = json.loads((run / "config.json").read_text()).get("diffusion", {})
+    except (OSError, ValueError):
+        diffusion = {}
+    weighting = {"none": "uniform t", "min_snr": "Min-SNR weighted"}.get(diffusion.get("loss_weighting", "none"),
+                                                                         diffusion.get("loss_weighting"))
+    return f"{diffusion.get('prediction', 'x0')} loss ({weighting})"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path)
@@ -43,7 +54,7 @@ def main() -> None:
     ax1.plot(s, v, lw=0.6, alpha=0.4, label="logged batch loss")
     if len(v) >= 20:
         ax1.plot(s[19:], np.convolve(v, np.ones(20) / 20, mode="valid"), lw=1.5, label="running mean (20 logs)")
-    ax1.set(xlabel="step", ylabel="x0 loss (uniform t)", yscale="log", title="training loss")
+    ax1.set(xlabel="step", ylabel=loss_label(a.run), yscale="log", title="training loss")
     ax1.legend()
     ds = [r["step"] for r in diag]
     for key, label in curves:
