@@ -248,6 +248,28 @@ def test_conditioning_probe_separates_a_model_that_uses_its_context(tiny):
     assert copy["ctx_gap"] > 1.2 and copy["x0_mse_true"] == pytest.approx(copy["x0_mse_copy_last"], rel=1e-5)
 
 
+def test_conditioning_probe_low_noise_range_scores_the_texture_steps(tiny):
+    """With low_t_range the probe also scores the true context at low-noise timesteps: a "model"
+    that returns its noisy input as the x0 estimate is good there and bad at high noise; the
+    high-noise values are the same with and without the extra range (same samples and noise)."""
+    from drnwm.train.diagnostics import ConditioningProbe
+
+    ds, names = tiny
+    samples = OneShotSamples(ds, trajectories=names, num_goals=1, max_offset=2, end_margin=2)
+    d = GaussianDiffusion(prediction="x0")
+    fn = lambda b: (b["context"], b["targets"])  # noqa: E731
+
+    class Identity(torch.nn.Module):
+        def forward(self, x, t, y, ctx, rel_t):
+            return x
+
+    plain = ConditioningProbe(samples, 16, d, fn)(Identity())
+    both = ConditioningProbe(samples, 16, d, fn, low_t_range=(0, 250))(Identity())
+    assert "x0_mse_true_low_t" not in plain
+    assert both["x0_mse_true"] == plain["x0_mse_true"]
+    assert both["x0_mse_true_low_t"] < 0.25 * both["x0_mse_true"]
+
+
 def test_a_trained_concat_model_uses_its_context_on_held_out_windows():
     """Would have caught the shipped models' blindness: a micro x0 CDiT conditioned by concatenation,
     trained 150 steps on windows of one trajectory, has a held-out context-swap gap above 1.2x

@@ -46,10 +46,10 @@ class _HeldOutProbe:
     def _batch(self) -> dict:
         return {k: (v.to(self.device) if isinstance(v, torch.Tensor) else v) for k, v in self.batch.items()}
 
-    def _noised(self, keys: torch.Tensor, x0: torch.Tensor):
-        """(t, x_t) for the samples `keys`: t in t_range, the same noise at every call."""
+    def _noised(self, keys: torch.Tensor, x0: torch.Tensor, t_range: tuple[int, int] | None = None):
+        """(t, x_t) for the samples `keys`: t in t_range (default the probe's), the same noise at every call."""
         keys = keys.cpu()
-        lo, hi = self.t_range
+        lo, hi = t_range or self.t_range
         t = (lo + per_sample_randint(keys, hi - lo, self.seed, _SALT_PROBE)).to(self.device)
         noise = per_sample_randn(keys, tuple(x0.shape[1:]), self.seed, _SALT_PROBE + 1).to(x0)
         return t, self.diffusion.q_sample(x0, t, noise)
@@ -57,13 +57,19 @@ class _HeldOutProbe:
 
 class ConditioningProbe(_HeldOutProbe):
     """probe(model) -> {"x0_mse_true", "x0_mse_ctx_swap", "x0_mse_act_swap", "x0_mse_copy_last",
-    "ctx_gap", "act_gap"} (gaps = swapped / true MSE), all on the same held-out samples and noise."""
+    "ctx_gap", "act_gap"} (gaps = swapped / true MSE), all on the same held-out samples and noise.
+
+    With `low_t_range` (e.g. (0, 250)) also "x0_mse_true_low_t": the true-context x0-MSE at those
+    low-noise timesteps, where the texture is made (t_range's high-noise steps decide the layout; a
+    loss weighting such as Min-SNR moves the budget between the two, so one range alone can show no
+    progress)."""
 
     too_few = "the conditioning probe needs at least 2 held-out samples"
 
-    def __init__(self, samples, n: int, diffusion, to_latents, device="cpu", t_range=(500, 1000), seed: int = 0):
+    def __init__(self, samples, n: int, diffusion, to_latents, device="cpu", t_range=(500, 1000), seed: int = 0,
+                 low_t_range: tuple[int, int] | None = None):
         super().__init__(samples, n, diffusion, device, t_range, seed)
-        self.to_latents = to_latents
+        self.to_latents, self.low_t_range = to_latents, low_t_range
 
     @torch.no_grad()
     def __call__(self, model) -> dict[str, float]:
@@ -86,9 +92,10 @@ class ConditioningProbe(_HeldOutProbe):
         b = self._batch()
         ctx, tgt = self.to_latents(b)                       # (B, N, C, h, w), (B, G, C, h, w)
         x0, y, rel_t = tgt[:, 0].float(), b["actions"][:, 0], b["rel_t"][:, 0]
-        t, x_t = self._noised(b["sample_key"], x0)
+        noised = self._noised(b["sample_key"], x0)
 
-        def mse(context, action):
+        def mse(context, action, noised=noised):
+            t, x_t = noised
             out = model(x_t, t, action, context, rel_t)
             pred = self.diffusion.predict_x0(out.float(), x_t, t)
             return ((pred - x0) ** 2).flatten(1).mean(1)
@@ -96,9 +103,12 @@ class ConditioningProbe(_HeldOutProbe):
         roll = lambda z: torch.roll(z, 1, dims=0)  # noqa: E731  another sample's
         true, cs, acs = mse(ctx, y), mse(roll(ctx), y), mse(ctx, roll(y))
         copy = ((ctx[:, -1].float() - x0) ** 2).flatten(1).mean(1)
+        out = {"true": true, "ctx_swap": cs, "act_swap": acs, "copy_last": copy}
+        if self.low_t_range is not None:
+            out["true_low_t"] = mse(ctx, y, self._noised(b["sample_key"], x0, self.low_t_range))
         if was_training:
             model.train()
-        return {"true": true, "ctx_swap": cs, "act_swap": acs, "copy_last": copy}
+        return out
 
 
 class AnchorProbe(_HeldOutProbe):
@@ -181,6 +191,8 @@ def describe(diag: dict, raw: dict | None = None) -> str:
     line = (f"held-out x0-MSE at t in [500, 1000): true context {diag['x0_mse_true']:.4f}, swapped context "
             f"{diag['x0_mse_ctx_swap']:.4f} ({diag['ctx_gap']:.2f}x), swapped action {diag['x0_mse_act_swap']:.4f} "
             f"({diag['act_gap']:.2f}x), copy-last {diag['x0_mse_copy_last']:.4f}")
+    if "x0_mse_true_low_t" in diag:
+        line += f"; at t in [0, 250): true context {diag['x0_mse_true_low_t']:.4f}"
     if raw is None:
         return line
     return f"{line} (EMA; raw weights: gaps {raw['ctx_gap']:.2f}x / {raw['act_gap']:.2f}x)"

@@ -255,7 +255,7 @@ def build_cdit(cfg: Config, device) -> Recipe:
         # images only when the run reads images)
         held_out = oneshot_samples(cfg, ds, cfg.data.diag_split, latents, seed=12345)
         diag = ConditioningProbe(held_out, cfg.train.diag_samples, diffusion, lambda b: step.flatten(b)[1:3],
-                                 device=device)
+                                 device=device, low_t_range=(0, 250))
     return Recipe(model, step, samples, collate_dicts, step.preview, meta, diagnostics=diag)
 
 
