@@ -21,6 +21,7 @@ from drnwm.data.samples import collate_dicts
 from drnwm.train.sampler import per_sample_randint, per_sample_randn
 
 _SALT_PROBE = 777
+LOW_T_RANGE = (0, 250)  # the low-noise timesteps the training runs' conditioning probe also scores
 
 
 class _HeldOutProbe:
@@ -192,7 +193,7 @@ def describe(diag: dict, raw: dict | None = None) -> str:
             f"{diag['x0_mse_ctx_swap']:.4f} ({diag['ctx_gap']:.2f}x), swapped action {diag['x0_mse_act_swap']:.4f} "
             f"({diag['act_gap']:.2f}x), copy-last {diag['x0_mse_copy_last']:.4f}")
     if "x0_mse_true_low_t" in diag:
-        line += f"; at t in [0, 250): true context {diag['x0_mse_true_low_t']:.4f}"
+        line += f"; at t in [{LOW_T_RANGE[0]}, {LOW_T_RANGE[1]}): true context {diag['x0_mse_true_low_t']:.4f}"
     if raw is None:
         return line
     return f"{line} (EMA; raw weights: gaps {raw['ctx_gap']:.2f}x / {raw['act_gap']:.2f}x)"

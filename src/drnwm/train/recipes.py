@@ -44,7 +44,7 @@ from drnwm.models.cdit import CDiT, CDiTConfig, cdit_config
 from drnwm.tokenizers import build_tokenizer
 from drnwm.train import checkpoint as ckpt_io
 from drnwm.train.config import ACDIT_SWITCHES, CDIT_PRESET_FIELDS, CDIT_RUN_FIELDS, MASK_RUN_FIELDS, Config
-from drnwm.train.diagnostics import AnchorProbe, ConditioningProbe
+from drnwm.train.diagnostics import LOW_T_RANGE, AnchorProbe, ConditioningProbe
 from drnwm.train.sampler import per_sample_randint, per_sample_randn
 
 _SALT_T, _SALT_NOISE, _SALT_VAE, _SALT_KIND = 1, 2, 3, 4
@@ -255,7 +255,7 @@ def build_cdit(cfg: Config, device) -> Recipe:
         # images only when the run reads images)
         held_out = oneshot_samples(cfg, ds, cfg.data.diag_split, latents, seed=12345)
         diag = ConditioningProbe(held_out, cfg.train.diag_samples, diffusion, lambda b: step.flatten(b)[1:3],
-                                 device=device, low_t_range=(0, 250))
+                                 device=device, low_t_range=LOW_T_RANGE)
     return Recipe(model, step, samples, collate_dicts, step.preview, meta, diagnostics=diag)
 
 
