@@ -9,7 +9,11 @@ the grey image (high-frequency energy; a blurred frame has less), the mean per-i
 deviation (contrast), the mean absolute difference of the per-image mean colour to the true frame's
 (colour shift), and KID (pool3 of the shipped Inception) against the true frames. With --blur it also
 scores the true frames blurred by a Gaussian of each sigma (px) the same way: how much KID a given
-loss of sharpness alone costs at this resolution.
+loss of sharpness alone costs at this resolution. With --tokenizer DIR (an autoencoder folder, e.g. a
+checkpoint's tokenizer/) it scores the true frames passed through that tokenizer (decode(encode(x)):
+the evaluation's oracle row), the best a model predicting in that latent space can do. --strip PNG
+draws case --strip-case at every horizon: the true frame, its reconstruction (with --tokenizer) and
+each run's prediction (first seed).
 """
 
 from __future__ import annotations
@@ -41,11 +45,51 @@ def stats(frames: np.ndarray, gt: np.ndarray, gt_feats: np.ndarray, inception) -
             "kid": kernel_inception_distance(feats, gt_feats)["kid"]}
 
 
+@torch.no_grad()
+def reconstructed(frames: np.ndarray, tokenizer) -> np.ndarray:
+    """uint8 (N, H, W, 3) -> decode(encode(x)) as uint8 (N, H, W, 3)."""
+    x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 127.5 - 1
+    y = torch.cat([tokenizer.decode(tokenizer.encode(x[i:i + 64])) for i in range(0, len(x), 64)])
+    return ((y.clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+
+
+def write_strip(path: str, gt: np.ndarray, horizons, runs, names, tokenizer, case: int) -> None:
+    """One case as a grid: rows = true, reconstruction (if a tokenizer), each run; columns = horizons."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [("true", gt[case])]
+    if tokenizer is not None:
+        rows.append(("through the tokenizer", reconstructed(gt[case], tokenizer)))
+    rows += [(n, r["pred"][0, case]) for n, r in zip(names, runs)]
+    fig, axes = plt.subplots(len(rows), len(horizons), figsize=(2.0 * len(horizons), 2.0 * len(rows)), squeeze=False)
+    for i, (label, frames) in enumerate(rows):
+        for j, h in enumerate(horizons):
+            ax = axes[i, j]
+            ax.imshow(frames[j], interpolation="nearest")
+            ax.set_xticks([]), ax.set_yticks([])
+            if i == 0:
+                ax.set_title(f"{h:g} s")
+            if j == 0:
+                ax.set_ylabel(label, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    print(f"wrote {path}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("frames", nargs="+", help="frames_<protocol>.npz files of `drnwm eval --save-frames`")
     ap.add_argument("--names", default=None)
     ap.add_argument("--blur", default="", help="Gaussian sigmas (px) to blur the true frames with, e.g. 0.5,1,2")
+    ap.add_argument("--tokenizer", default=None, help="an autoencoder tokenizer folder: also score its reconstruction "
+                    "of the true frames (the oracle row)")
+    ap.add_argument("--strip", default=None, help="write a PNG of one case: truth, reconstruction, each run")
+    ap.add_argument("--strip-case", type=int, default=0)
+    ap.add_argument("--strip-only", action="store_true", help="write the strip and skip the statistics")
     args = ap.parse_args()
     runs = [np.load(p, allow_pickle=False) for p in args.frames]
     names = args.names.split(",") if args.names else args.frames
@@ -54,7 +98,16 @@ def main() -> None:
         if r["gt"].shape != gt.shape or not (r["gt"] == gt).all():
             raise SystemExit(f"{p}: other cases or horizons than {args.frames[0]}")
     inception = InceptionFeatures()
+    tokenizer = None
+    if args.tokenizer:
+        from drnwm.tokenizers import build_tokenizer
+
+        tokenizer = build_tokenizer({"name": "autoencoder", "path": args.tokenizer})
     sigmas = [float(x) for x in args.blur.split(",") if x]
+    if args.strip:
+        write_strip(args.strip, gt, horizons, runs, names, tokenizer, args.strip_case)
+        if args.strip_only:
+            return
     print(f"{len(gt)} cases; KID against the true frames of the same horizon (pool3, unbiased)")
     for hi, h in enumerate(horizons):
         true = gt[:, hi]
@@ -63,6 +116,8 @@ def main() -> None:
         rows += [(n, r["pred"][0, :, hi]) for n, r in zip(names, runs)]
         rows += [(f"true, blurred sigma {s:g} px", np.stack([cv2.GaussianBlur(f, (0, 0), s) for f in true]))
                  for s in sigmas]
+        if tokenizer is not None:
+            rows.append(("true, through the tokenizer (oracle)", reconstructed(true, tokenizer)))
         print(f"-- {h:g} s")
         for name, frames in rows:
             st = stats(frames, true, tf, inception)

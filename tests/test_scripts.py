@@ -57,6 +57,40 @@ def test_frame_stats_reads_saved_frames(tmp_path, monkeypatch, capsys):
     assert "true, blurred sigma 1 px" in out and "noise" in out
 
 
+def test_frame_stats_scores_the_tokenizer_ceiling_and_draws_a_strip(tmp_path, monkeypatch, capsys):
+    """--tokenizer adds the true frames through an autoencoder (the oracle row) at every horizon;
+    --strip draws one case (truth, reconstruction, each run) and --strip-only stops there."""
+    import numpy as np
+
+    from drnwm.data.testing import make_tiny_dataset
+    from drnwm.tokenizers.train import train_autoencoder
+
+    data = tmp_path / "data"
+    names = make_tiny_dataset(data, n_traj=2, length=6, size=(16, 16))
+    for split, trajs in {"train": names[:1], "test": names[1:]}.items():
+        (data / "splits" / split).mkdir(parents=True)
+        (data / "splits" / split / "traj_names.txt").write_text("\n".join(trajs) + "\n")
+    train_autoencoder(data, tmp_path / "ae", steps=2, batch_size=4, lr=3e-3, latent_channels=4, widths=(16, 16),
+                      space_to_depth=2, progress=False, log=lambda *_: None)
+    rng = np.random.default_rng(0)
+    gt = rng.integers(0, 256, (3, 2, 16, 16, 3), dtype=np.uint8)
+    np.savez(tmp_path / "a.npz", pred=gt[None].copy(), gt=gt, obs=gt[:, 0], horizons=np.array([1.0, 2.0]),
+             seeds=np.array([0]), traj=np.array(["a", "b", "c"]), time=np.array([0, 1, 2]))
+    script = str(ROOT / "scripts" / "frame_stats.py")
+    base = ["frame_stats.py", str(tmp_path / "a.npz"), "--tokenizer", str(tmp_path / "ae")]
+    monkeypatch.setattr(sys, "argv", base + ["--strip", str(tmp_path / "strip.png"), "--strip-case", "2"])
+    runpy.run_path(script, run_name="__main__")
+    out = capsys.readouterr().out
+    oracle = [ln for ln in out.splitlines() if "through the tokenizer (oracle)" in ln]
+    # a 2-step autoencoder does not reproduce random frames: its row is far from the truth's KID 0
+    assert len(oracle) == 2 and all("KID 0.0000" not in ln for ln in oracle)
+    assert (tmp_path / "strip.png").stat().st_size > 0
+    monkeypatch.setattr(sys, "argv", base + ["--strip", str(tmp_path / "s2.png"), "--strip-only"])
+    runpy.run_path(script, run_name="__main__")
+    out = capsys.readouterr().out
+    assert (tmp_path / "s2.png").is_file() and "Laplacian" not in out
+
+
 def test_conditioning_probe_compares_two_runs_sample_for_sample(tmp_path, monkeypatch, capsys):
     """--compare pairs two checkpoints on the same held-out samples and noise: a run compared with
     itself differs by exactly 0 and wins no sample; a different run gives a non-zero difference."""
