@@ -1,5 +1,5 @@
 # The equal-compute CDiT of configs/synthetic-ae-acdit-msnr.yaml (session 16): the shipped
-# synthetic-ae-cdit-msnr (raw weights) continued 1,000 CDiT steps with its loss (Min-SNR-5 weighted x0),
+# synthetic-ae-cdit-msnr (raw weights) continued 1,000 CDiT steps with the AC-DiT's loss (unweighted x0),
 # a 10-step warm-up of the fresh AdamW, lr constant, decayed linearly to 0 over the last 250 steps
 # (the AC-DiT's 60 of 240, scaled); 1,000 CDiT steps take the AC-DiT's 240 steps' wall time on 1 thread
 # (docs: synthetic-ae-acdit-wsd-d60's README). NWM's row of that comparison.
@@ -28,7 +28,7 @@ tokenizer:
 diffusion:
   num_timesteps: 1000
   prediction: x0
-  loss_weighting: min_snr
+  loss_weighting: none
 optim:
   lr: 3.0e-4
   warmup_steps: 10
