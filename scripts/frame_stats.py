@@ -97,17 +97,19 @@ def main() -> None:
     for r, p in zip(runs[1:], args.frames[1:]):
         if r["gt"].shape != gt.shape or not (r["gt"] == gt).all():
             raise SystemExit(f"{p}: other cases or horizons than {args.frames[0]}")
-    inception = InceptionFeatures()
     tokenizer = None
     if args.tokenizer:
         from drnwm.tokenizers import build_tokenizer
 
         tokenizer = build_tokenizer({"name": "autoencoder", "path": args.tokenizer})
-    sigmas = [float(x) for x in args.blur.split(",") if x]
     if args.strip:
+        if not 0 <= args.strip_case < len(gt):
+            raise SystemExit(f"--strip-case {args.strip_case}: the files hold cases 0..{len(gt) - 1}")
         write_strip(args.strip, gt, horizons, runs, names, tokenizer, args.strip_case)
         if args.strip_only:
             return
+    inception = InceptionFeatures()
+    sigmas = [float(x) for x in args.blur.split(",") if x]
     print(f"{len(gt)} cases; KID against the true frames of the same horizon (pool3, unbiased)")
     for hi, h in enumerate(horizons):
         true = gt[:, hi]

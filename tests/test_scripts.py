@@ -89,6 +89,9 @@ def test_frame_stats_scores_the_tokenizer_ceiling_and_draws_a_strip(tmp_path, mo
     runpy.run_path(script, run_name="__main__")
     out = capsys.readouterr().out
     assert (tmp_path / "s2.png").is_file() and "Laplacian" not in out
+    monkeypatch.setattr(sys, "argv", base + ["--strip", str(tmp_path / "s3.png"), "--strip-case", "3"])
+    with pytest.raises(SystemExit, match="cases 0..2"):
+        runpy.run_path(script, run_name="__main__")
 
 
 def test_conditioning_probe_compares_two_runs_sample_for_sample(tmp_path, monkeypatch, capsys):
