@@ -19,12 +19,15 @@ each run's prediction (first seed).
 from __future__ import annotations
 
 import argparse
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import torch
 
+from drnwm.eval.runner import tokenizer_roundtrip
 from drnwm.metrics.perceptual import InceptionFeatures, kernel_inception_distance
+from drnwm.utils.images import as_images, to_uint8
 
 
 def grey(frames: np.ndarray) -> np.ndarray:
@@ -45,12 +48,11 @@ def stats(frames: np.ndarray, gt: np.ndarray, gt_feats: np.ndarray, inception) -
             "kid": kernel_inception_distance(feats, gt_feats)["kid"]}
 
 
-@torch.no_grad()
 def reconstructed(frames: np.ndarray, tokenizer) -> np.ndarray:
-    """uint8 (N, H, W, 3) -> decode(encode(x)) as uint8 (N, H, W, 3)."""
-    x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 127.5 - 1
-    y = torch.cat([tokenizer.decode(tokenizer.encode(x[i:i + 64])) for i in range(0, len(x), 64)])
-    return ((y.clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    """uint8 (N, H, W, 3) -> decode(encode(x)) as uint8 (N, H, W, 3), with the evaluation's own
+    oracle-row round trip (`drnwm.eval.runner.tokenizer_roundtrip`)."""
+    images, _ = tokenizer_roundtrip(SimpleNamespace(tokenizer=tokenizer), as_images(frames))
+    return to_uint8(images)
 
 
 def write_strip(path: str, gt: np.ndarray, horizons, runs, names, tokenizer, case: int) -> None:
