@@ -23,7 +23,6 @@ from types import SimpleNamespace
 
 import cv2
 import numpy as np
-import torch
 
 from drnwm.eval.runner import tokenizer_roundtrip
 from drnwm.metrics.perceptual import InceptionFeatures, kernel_inception_distance
@@ -36,7 +35,7 @@ def grey(frames: np.ndarray) -> np.ndarray:
 
 def pool3(frames: np.ndarray, inception) -> np.ndarray:
     """uint8 (N, H, W, 3) -> Inception pool3 features (N, 2048)."""
-    return inception.extract(torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 127.5 - 1, taps=())["pool"]
+    return inception.extract(as_images(frames), taps=())["pool"]
 
 
 def stats(frames: np.ndarray, gt: np.ndarray, gt_feats: np.ndarray, inception) -> dict:

@@ -270,6 +270,24 @@ def test_conditioning_probe_low_noise_range_scores_the_texture_steps(tiny):
     assert both["x0_mse_true_low_t"] < 0.25 * both["x0_mse_true"]
 
 
+def test_the_diagnostics_line_names_the_probe_s_own_timestep_ranges(tiny):
+    """describe() labels each x0-MSE with the range the probe scored, not a constant."""
+    from drnwm.train.diagnostics import ConditioningProbe, describe
+
+    ds, names = tiny
+    samples = OneShotSamples(ds, trajectories=names, num_goals=1, max_offset=2, end_margin=2)
+    fn = lambda b: (b["context"], b["targets"])  # noqa: E731
+
+    class Identity(torch.nn.Module):
+        def forward(self, x, t, y, ctx, rel_t):
+            return x
+
+    probe = ConditioningProbe(samples, 8, GaussianDiffusion(prediction="x0"), fn, t_range=(600, 900),
+                              low_t_range=(0, 100))
+    line = describe(probe(Identity()), probe=probe)
+    assert "t in [600, 900)" in line and "t in [0, 100)" in line and "[500, 1000)" not in line
+
+
 def test_a_trained_concat_model_uses_its_context_on_held_out_windows():
     """Would have caught the shipped models' blindness: a micro x0 CDiT conditioned by concatenation,
     trained 150 steps on windows of one trajectory, has a held-out context-swap gap above 1.2x

@@ -46,6 +46,19 @@ def _to_float(x: torch.Tensor) -> torch.Tensor:
     return x.float() / 127.5 - 1
 
 
+def random_batch(frames: torch.Tensor, batch_size: int, gen: torch.Generator) -> torch.Tensor:
+    """`batch_size` frames drawn with replacement from uint8 (N, 3, H, W), each flipped left-right
+    with probability 1/2, as float in [-1, 1] (the autoencoder runs' one augmentation)."""
+    x = _to_float(frames[torch.randint(len(frames), (batch_size,), generator=gen)])
+    flip = torch.rand(batch_size, generator=gen) < 0.5
+    return torch.where(flip[:, None, None, None], x.flip(-1), x)
+
+
+def cosine_lr(lr: float, step: int, steps: int) -> float:
+    """Cosine decay from lr to 10% of it: the last steps refine instead of undoing the reconstruction."""
+    return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / steps)))
+
+
 @torch.no_grad()
 def _latent_stats(tok, frames: torch.Tensor, batch: int = 256) -> tuple[float, float]:
     """Mean and std of the posterior means over `frames` (all channels pooled); `tok` unscaled."""
@@ -135,13 +148,9 @@ def train_autoencoder(data: str | Path, out: str | Path, steps: int = 3000, batc
             save_state()
             bar.close()
             return None
-        idx = torch.randint(len(train), (batch_size,), generator=gen)
-        x = _to_float(train[idx])
-        flip = torch.rand(batch_size, generator=gen) < 0.5
-        x = torch.where(flip[:, None, None, None], x.flip(-1), x)
-        # cosine decay to 10% keeps the last steps from undoing the reconstruction
+        x = random_batch(train, batch_size, gen)
         for g in opt.param_groups:
-            g["lr"] = lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / steps)))
+            g["lr"] = cosine_lr(lr, step, steps)
         post = vae.encode(F.pixel_unshuffle(x, s2d) if s2d > 1 else x).latent_dist
         # decode the posterior mean: sampling with the initial unit variance drowned the
         # reconstruction signal (10 dB after 300 steps on the test world vs 26 dB with the mean)

@@ -85,7 +85,7 @@ def register(app: typer.Typer) -> None:
                        f"{word}: step {result['step']}")
             d = result.get("diagnostics")
             if d:  # the CDiT's conditioning probe or the AC-DiT's anchor probe (train/diagnostics.py)
-                typer.echo(describe(d))
+                typer.echo(result.get("diagnostics_line") or describe(d))
 
     @train_app.command("export")
     def export_cmd(

@@ -178,22 +178,25 @@ class AnchorProbe(_HeldOutProbe):
         return out
 
 
-def describe(diag: dict, raw: dict | None = None) -> str:
+def describe(diag: dict, raw: dict | None = None, probe=None) -> str:
     """One line for a probe's result (EMA), of either probe: the run summary's (``raw`` None) or,
-    with the raw weights' result, the run log's at each diagnostics step."""
+    with the raw weights' result, the run log's at each diagnostics step. ``probe``: the probe that
+    made ``diag``, whose timestep ranges the line names (default: the probes' defaults)."""
+    lo, hi = getattr(probe, "t_range", (500, 1000))
+    low = getattr(probe, "low_t_range", None) or LOW_T_RANGE
     if "anchor_gap" in diag:
-        line = (f"held-out chunk x0-MSE at t in [500, 1000): true anchor {diag['x0_mse_anchor']:.4f}, swapped anchor "
+        line = (f"held-out chunk x0-MSE at t in [{lo}, {hi}): true anchor {diag['x0_mse_anchor']:.4f}, swapped anchor "
                 f"{diag['x0_mse_anchor_swap']:.4f} ({diag['anchor_gap']:.3f}x), no anchor {diag['x0_mse_no_anchor']:.4f}, "
                 f"linear blend {diag['x0_mse_blend']:.4f}, copy-last {diag['x0_mse_copy_last']:.4f}")
         if raw is None:
             return line
         return (f"{line}; |gate_fut| {diag['gate_fut']:.2e}, FA entropy {diag['fa_entropy']:.3f} of uniform "
                 f"(EMA; raw weights: {raw['anchor_gap']:.3f}x, |gate_fut| {raw['gate_fut']:.2e})")
-    line = (f"held-out x0-MSE at t in [500, 1000): true context {diag['x0_mse_true']:.4f}, swapped context "
+    line = (f"held-out x0-MSE at t in [{lo}, {hi}): true context {diag['x0_mse_true']:.4f}, swapped context "
             f"{diag['x0_mse_ctx_swap']:.4f} ({diag['ctx_gap']:.2f}x), swapped action {diag['x0_mse_act_swap']:.4f} "
             f"({diag['act_gap']:.2f}x), copy-last {diag['x0_mse_copy_last']:.4f}")
     if "x0_mse_true_low_t" in diag:
-        line += f"; at t in [{LOW_T_RANGE[0]}, {LOW_T_RANGE[1]}): true context {diag['x0_mse_true_low_t']:.4f}"
+        line += f"; at t in [{low[0]}, {low[1]}): true context {diag['x0_mse_true_low_t']:.4f}"
     if raw is None:
         return line
     return f"{line} (EMA; raw weights: gaps {raw['ctx_gap']:.2f}x / {raw['act_gap']:.2f}x)"

@@ -441,7 +441,7 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
                     for k, v in diag.items():
                         writer.add_scalar(f"diag/{k}", v, step)
                         writer.add_scalar(f"diag_raw/{k}", raw[k], step)
-                bar.write(f"step {step}: {describe(diag, raw)}")
+                bar.write(f"step {step}: {describe(diag, raw, probe=recipe.diagnostics)}")
                 last_diag = diag
             if tc.preview_every and step % tc.preview_every == 0 and recipe.preview is not None:
                 _write_preview(out_dir / "previews" / f"step_{step:07d}.png", recipe, ema, batch, autocast)
@@ -461,6 +461,7 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
               flush=True)
     if last_diag is not None:
         result["diagnostics"] = last_diag
+        result["diagnostics_line"] = describe(last_diag, probe=recipe.diagnostics)
     return result
 
 

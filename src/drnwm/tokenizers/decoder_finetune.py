@@ -1,0 +1,237 @@
+"""Fine-tune only the autoencoder's decoder (`drnwm tokenizer finetune-decoder`), encoder frozen.
+
+Why: the autoencoder trained with L1 + MSE alone (`train.py`) reconstructs at 23.5 dB but blurs
+(Laplacian variance 28 % of the true frames', docs/results.md "Where the smear comes from"), and
+every world model trained in its latent space inherits that ceiling. SD's own VAE was improved
+the same way (its ft-EMA / ft-MSE releases retrained the decoder only): with the encoder, its
+`quant_conv` and the latent `scaling_factor` / `shift_factor` unchanged, the latents are
+bit-identical, so every checkpoint trained on them and every latent cache stays valid and a new
+decoder can be swapped in with `--vae-path`. The run checks this (the encoder's weights are
+compared with the source folder's before the folder is written).
+
+Loss: the same L1 + MSE reconstruction, plus optionally
+- a hinge adversarial term from a small PatchGAN discriminator (written here: no maintained library
+  ships one for diffusers' AutoencoderKL; the recipe is taming-transformers' VQGAN loss, with its
+  adaptive weight = ||grad rec|| / ||grad adv|| at the decoder's last layer, from `disc_start` on);
+- Gaussian noise on the latents (`latent_noise`, in the scaled latent units the world models
+  predict in), so the decoder also sees latents a little off the encoder's manifold, as predicted
+  latents are.
+No perceptual term: the only pretrained network here is the FID Inception, and training against
+it would make KID, which the evaluation reports on the same features, a score of the loss.
+
+Resumable: `OUT/finetune_state.pt` (decoder, discriminator, both optimisers, step, RNG) is written
+atomically every `ckpt_every` steps; a new call with the same OUT continues from it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from drnwm.data.gnm import GNMDataset
+from drnwm.errors import ConfigError, MissingWeightsError
+from drnwm.tokenizers.autoencoder import AutoencoderTokenizer
+from drnwm.tokenizers.base import quiet_from_pretrained
+from drnwm.tokenizers.train import _load_split, _save_folder, cosine_lr, random_batch, reconstruction_psnr
+from drnwm.utils.io import atomic_torch_save, atomic_write_text
+
+# parameters of the AutoencoderKL that produce the latents: frozen and checked unchanged
+_ENCODER_PREFIXES = ("encoder.", "quant_conv.")
+
+
+class PatchDiscriminator(nn.Module):
+    """A small PatchGAN (Isola et al. 2017): (B, 3, H, W) in [-1, 1] -> (B, 1, H/4, W/4) logits,
+    each judging a receptive field of about 22 x 22 px. Spectral norm keeps it from overpowering
+    the decoder without batch statistics (batches are small here)."""
+
+    def __init__(self, width: int = 32):
+        super().__init__()
+        sn = nn.utils.parametrizations.spectral_norm
+        w = int(width)
+        self.net = nn.Sequential(
+            sn(nn.Conv2d(3, w, 4, 2, 1)), nn.LeakyReLU(0.2),
+            sn(nn.Conv2d(w, 2 * w, 4, 2, 1)), nn.LeakyReLU(0.2),
+            sn(nn.Conv2d(2 * w, 4 * w, 3, 1, 1)), nn.LeakyReLU(0.2),
+            nn.Conv2d(4 * w, 1, 3, 1, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+def _adaptive_weight(rec: torch.Tensor, adv: torch.Tensor, last: torch.Tensor, cap: float = 1e4) -> torch.Tensor:
+    """VQGAN's balance: the adversarial term's gradient at the decoder's last layer scaled to the
+    reconstruction's."""
+    g_rec = torch.autograd.grad(rec, last, retain_graph=True)[0]
+    g_adv = torch.autograd.grad(adv, last, retain_graph=True)[0]
+    return (g_rec.norm() / (g_adv.norm() + 1e-4)).clamp(0.0, cap).detach()
+
+
+def encoder_sha256(vae) -> str:
+    """SHA-256 of the weights that make the latents (encoder + quant_conv), in state-dict order:
+    two tokenizer folders with the same value give the same latents."""
+    h = hashlib.sha256()
+    for k, v in vae.state_dict().items():
+        if k.startswith(_ENCODER_PREFIXES):
+            h.update(k.encode())
+            h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def load_autoencoder_folder(path: str | Path):
+    """(AutoencoderKL, tokenizer.json dict) of a tokenizer folder; MissingWeightsError if absent."""
+    from diffusers import AutoencoderKL
+
+    folder = Path(path)
+    meta_path = folder / "tokenizer.json"
+    if not (folder / "config.json").is_file() or not meta_path.is_file():
+        raise MissingWeightsError(f"{folder} is not an autoencoder tokenizer folder (config.json and tokenizer.json "
+                                  f"needed): train one with `drnwm tokenizer train`")
+    return quiet_from_pretrained(AutoencoderKL, folder), json.loads(meta_path.read_text())
+
+
+def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, steps: int = 1500, batch_size: int = 32,
+                     lr: float = 2e-4, adv_weight: float = 0.5, disc_start: int = 200, disc_width: int = 32,
+                     latent_noise: float = 0.0, seed: int = 0, threads: int = 0, ckpt_every: int = 250,
+                     max_trajectories: int | None = None, stop_after: int | None = None, progress: bool = True,
+                     log=print) -> dict | None:
+    """Fine-tune TOKENIZER's decoder on DATA's train split and write the tokenizer folder OUT.
+
+    adv_weight 0 trains the reconstruction loss alone (the control at equal budget).
+    `stop_after`: leave after this many steps of this call (resumable, returns None).
+    Returns the tokenizer.json written to OUT."""
+    if steps < 1 or batch_size < 1:
+        raise ConfigError(f"steps and batch_size must be >= 1, got {steps} and {batch_size}")
+    if adv_weight < 0 or latent_noise < 0:
+        raise ConfigError(f"adv_weight and latent_noise must be >= 0, got {adv_weight} and {latent_noise}")
+    src, out = Path(tokenizer), Path(out)
+    if src.resolve() == out.resolve():
+        raise ConfigError(f"--out {out} is the source tokenizer folder: write the fine-tuned decoder elsewhere")
+    if threads:
+        torch.set_num_threads(int(threads))
+    vae, src_meta = load_autoencoder_folder(src)
+    s2d = int(src_meta.get("space_to_depth", 1))
+    scale, shift = float(vae.config.scaling_factor), float(vae.config.shift_factor or 0.0)
+    source_encoder = {k: v.clone() for k, v in vae.state_dict().items() if k.startswith(_ENCODER_PREFIXES)}
+    ds = GNMDataset(data)
+    train = _load_split(ds, "train", max_trajectories, progress)
+    test = _load_split(ds, "test", max_trajectories, progress)
+    if train.shape[-1] != int(src_meta.get("image_size", train.shape[-1])):
+        raise ConfigError(f"{data} has {train.shape[-1]} px frames, the tokenizer {src} was trained at "
+                          f"{src_meta.get('image_size')} px")
+
+    for name, p in vae.named_parameters():
+        p.requires_grad_(not name.startswith(_ENCODER_PREFIXES))
+    dec_params = [p for p in vae.parameters() if p.requires_grad]
+    torch.manual_seed(seed)
+    disc = PatchDiscriminator(disc_width)
+    opt_g = torch.optim.AdamW(dec_params, lr=lr, betas=(0.5, 0.9), weight_decay=0.0)
+    opt_d = torch.optim.AdamW(disc.parameters(), lr=lr, betas=(0.5, 0.9), weight_decay=0.0)
+    gen = torch.Generator().manual_seed(seed)
+    settings = {"source": str(src), "steps": steps, "batch_size": batch_size, "lr": lr, "adv_weight": adv_weight,
+                "disc_start": disc_start, "disc_width": disc_width, "latent_noise": latent_noise, "seed": seed}
+    step, state_path = 0, out / "finetune_state.pt"
+    if state_path.is_file():
+        state = torch.load(state_path, map_location="cpu", weights_only=True)
+        if state["settings"] != settings:
+            raise ConfigError(f"{state_path} was written with other settings ({state['settings']}); use a new --out")
+        vae.load_state_dict(state["vae"])
+        disc.load_state_dict(state["disc"])
+        opt_g.load_state_dict(state["opt_g"])
+        opt_d.load_state_dict(state["opt_d"])
+        gen.set_state(state["gen"])
+        step = int(state["step"])
+        log(f"resuming {out} at step {step}")
+
+    def save_state():
+        atomic_torch_save(state_path, {"vae": vae.state_dict(), "disc": disc.state_dict(), "opt_g": opt_g.state_dict(),
+                                       "opt_d": opt_d.state_dict(), "gen": gen.get_state(), "step": step,
+                                       "settings": settings})
+
+    # the frozen encoder stays in eval mode (its group norms have no running stats, but be explicit)
+    vae.encoder.eval()
+    vae.decoder.train()
+    last = vae.decoder.conv_out.weight
+    t0, first = time.time(), step
+    bar = tqdm(total=steps, initial=step, desc="decoder", unit="step", disable=not progress)
+    while step < steps:
+        if stop_after is not None and step - first >= stop_after:
+            save_state()
+            bar.close()
+            return None
+        x = random_batch(train, batch_size, gen)
+        with torch.no_grad():
+            z = vae.encode(F.pixel_unshuffle(x, s2d) if s2d > 1 else x).latent_dist.mean
+            if latent_noise > 0:
+                z = z + latent_noise / scale * torch.randn(z.shape, generator=gen)
+        for g in (opt_g, opt_d):
+            for group in g.param_groups:
+                group["lr"] = cosine_lr(lr, step, steps)
+        y = vae.decode(z).sample
+        y = F.pixel_shuffle(y, s2d) if s2d > 1 else y
+        rec = F.l1_loss(y, x) + F.mse_loss(y, x)
+        adversarial = adv_weight > 0 and step >= disc_start
+        if adversarial:
+            adv = -disc(y).mean()
+            weight = adv_weight * _adaptive_weight(rec, adv, last)
+            loss = rec + weight * adv
+        else:
+            adv, weight, loss = torch.zeros(()), torch.zeros(()), rec
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"decoder fine-tune loss is {loss.item()} at step {step}")
+        opt_g.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(dec_params, 1.0)
+        opt_g.step()
+        d_loss = torch.zeros(())
+        if adv_weight > 0 and step >= disc_start // 2:
+            # the discriminator starts earlier than its loss term so it is not random when it does
+            d_loss = F.relu(1 - disc(x)).mean() + F.relu(1 + disc(y.detach())).mean()
+            if not torch.isfinite(d_loss):
+                raise FloatingPointError(f"discriminator loss is {d_loss.item()} at step {step}")
+            opt_d.zero_grad(set_to_none=True)
+            d_loss.backward()
+            opt_d.step()
+        step += 1
+        bar.update(1)
+        bar.set_postfix(rec=f"{rec.item():.4f}", adv=f"{adv.item():+.3f}", w=f"{weight.item():.3f}",
+                        d=f"{d_loss.item():.3f}")
+        if step % ckpt_every == 0 or step == steps:
+            save_state()
+    bar.close()
+    vae.eval()
+    for k, v in vae.state_dict().items():
+        if k.startswith(_ENCODER_PREFIXES) and not torch.equal(v, source_encoder[k]):
+            raise RuntimeError(f"the encoder changed during the decoder fine-tune ({k}); nothing written")
+    tok = AutoencoderTokenizer(vae=vae, space_to_depth=s2d)
+    psnr = reconstruction_psnr(tok, test)
+    meta = {**{k: v for k, v in src_meta.items() if k not in ("train_seconds_this_call",)},
+            "heldout_psnr_db": round(psnr, 3), "heldout_frames": len(test),
+            "decoder_finetune": {**settings, "source_heldout_psnr_db": src_meta.get("heldout_psnr_db"),
+                                 "data": str(data), "encoder_sha256": encoder_sha256(vae),
+                                 "train_seconds_this_call": round(time.time() - t0, 1)}}
+    assert (scale, shift) == (float(vae.config.scaling_factor), float(vae.config.shift_factor or 0.0))
+    _save_folder(vae, out, meta)
+    atomic_write_text(out / "README.md", _card(meta))
+    log(f"decoder fine-tune: held-out reconstruction PSNR {psnr:.2f} dB (source {src_meta.get('heldout_psnr_db')}) "
+        f"on {len(test)} test frames -> {out}")
+    return meta
+
+
+def _card(meta: dict) -> str:
+    d = meta["decoder_finetune"]
+    C, h, w = meta["latent_shape"]
+    adv = (f"L1 + MSE + {d['adv_weight']:g} x adaptive-weighted hinge PatchGAN from step {d['disc_start']}"
+           if d["adv_weight"] > 0 else "L1 + MSE only")
+    return (f"# drnwm autoencoder tokenizer, decoder fine-tuned\n\nThe encoder, `quant_conv` and latent "
+            f"scaling of `{d['source']}` (so the same {C} x {h} x {w} latents, and every model trained on them, "
+            f"still apply), with its decoder fine-tuned on `{d['data']}` for {d['steps']} steps of batch "
+            f"{d['batch_size']}: {adv}, latent noise {d['latent_noise']:g}.\n\nHeld-out reconstruction PSNR "
+            f"(test split, {meta['heldout_frames']} frames): **{meta['heldout_psnr_db']:.2f} dB** (source: "
+            f"{d['source_heldout_psnr_db']} dB). Use it in place of the source with `--vae-path <this folder>`.\n")

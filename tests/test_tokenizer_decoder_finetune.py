@@ -1,0 +1,93 @@
+"""The decoder fine-tune: the latents stay bit-identical, the decoder changes, the folder loads and
+records what it did, a killed run resumes to the same weights, bad input fails clearly."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from drnwm.data.gnm import GNMDataset
+from drnwm.data.testing import make_tiny_dataset
+from drnwm.errors import ConfigError, MissingWeightsError
+from drnwm.tokenizers import AutoencoderTokenizer
+from drnwm.tokenizers.decoder_finetune import PatchDiscriminator, encoder_sha256, finetune_decoder
+from drnwm.tokenizers.train import _load_split, _to_float, reconstruction_psnr, train_autoencoder
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory):
+    root = tmp_path_factory.mktemp("dec-data")
+    names = make_tiny_dataset(root, n_traj=3, length=10, size=(16, 16))
+    for split, trajs in {"train": names[:2], "test": names[2:]}.items():
+        (root / "splits" / split).mkdir(parents=True, exist_ok=True)
+        (root / "splits" / split / "traj_names.txt").write_text("\n".join(trajs) + "\n")
+    tok = root / "tok"
+    train_autoencoder(root, tok, steps=40, batch_size=8, lr=3e-3, latent_channels=4, widths=(16, 16),
+                      space_to_depth=2, progress=False, log=lambda *_: None)
+    return root, tok
+
+
+def _finetune(data, src, out, steps=12, stop_after=None, adv_weight=0.5):
+    return finetune_decoder(src, data, out, steps=steps, batch_size=4, lr=1e-3, adv_weight=adv_weight, disc_start=4,
+                            disc_width=8, latent_noise=0.1, ckpt_every=3, stop_after=stop_after, progress=False,
+                            log=lambda *_: None)
+
+
+def test_latents_unchanged_decoder_changed(source, tmp_path):
+    data, src = source
+    out = tmp_path / "ft"
+    meta = _finetune(data, src, out)
+    a, b = AutoencoderTokenizer(src), AutoencoderTokenizer(out)
+    x = torch.rand(3, 3, 16, 16) * 2 - 1
+    # every model trained on the source's latents still applies: the encoder is bit-identical
+    assert torch.equal(a.encode(x), b.encode(x))
+    assert (a.scale, a.shift) == (b.scale, b.shift)
+    z = a.encode(x)
+    assert not torch.allclose(a.decode(z), b.decode(z))
+    # the recorded PSNR is what the folder gives, and the record names its source and loss
+    test = _load_split(GNMDataset(data), "test", progress=False)
+    assert reconstruction_psnr(b, test) == pytest.approx(meta["heldout_psnr_db"], abs=1e-2)
+    written = json.loads((out / "tokenizer.json").read_text())
+    assert written["decoder_finetune"]["adv_weight"] == 0.5
+    assert written["decoder_finetune"]["source"] == str(src)
+    assert written["decoder_finetune"]["encoder_sha256"] == encoder_sha256(a.vae) == encoder_sha256(b.vae)
+    assert written["space_to_depth"] == 2 and "decoder fine-tuned" in (out / "README.md").read_text()
+
+
+def test_reconstruction_only_control_fits_the_training_frames(source, tmp_path):
+    data, src = source
+    out = tmp_path / "ctrl"
+    _finetune(data, src, out, steps=40, adv_weight=0.0)
+    train = _load_split(GNMDataset(data), "train", progress=False)
+    # the source was trained 40 steps; 40 more decoder steps on the same loss fit its frames better
+    assert reconstruction_psnr(AutoencoderTokenizer(out), train) > reconstruction_psnr(AutoencoderTokenizer(src), train)
+
+
+def test_resume_continues_to_the_same_weights(source, tmp_path):
+    data, src = source
+    _finetune(data, src, tmp_path / "whole")
+    assert _finetune(data, src, tmp_path / "split", stop_after=6) is None  # "killed" after step 6 (adversarial on)
+    _finetune(data, src, tmp_path / "split")
+    a = AutoencoderTokenizer(tmp_path / "whole").vae.state_dict()
+    b = AutoencoderTokenizer(tmp_path / "split").vae.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # other settings on the same folder are an error, not a silent mix
+    with pytest.raises(ConfigError, match="other settings"):
+        _finetune(data, src, tmp_path / "split", steps=20)
+
+
+def test_bad_input_is_a_clear_error(source, tmp_path):
+    data, src = source
+    with pytest.raises(MissingWeightsError, match="drnwm tokenizer train"):
+        _finetune(data, tmp_path / "nope", tmp_path / "out")
+    with pytest.raises(ConfigError, match="source tokenizer folder"):
+        _finetune(data, src, src)
+    with pytest.raises(ConfigError, match=">= 0"):
+        finetune_decoder(src, data, tmp_path / "o", adv_weight=-1, progress=False)
+
+
+def test_discriminator_judges_patches():
+    d = PatchDiscriminator(8)
+    assert d(torch.zeros(2, 3, 64, 64)).shape == (2, 1, 16, 16)
