@@ -91,3 +91,25 @@ def test_bad_input_is_a_clear_error(source, tmp_path):
 def test_discriminator_judges_patches():
     d = PatchDiscriminator(8)
     assert d(torch.zeros(2, 3, 64, 64)).shape == (2, 1, 16, 16)
+
+
+def test_a_collapsed_discriminator_is_reported(source, tmp_path, monkeypatch):
+    """A discriminator that says 0 to every frame has hinge loss 2 (no signal): the run warns once
+    and records it, instead of silently letting the adaptive weight grow."""
+    data, src = source
+    monkeypatch.setattr(PatchDiscriminator, "forward", lambda self, x: self.net(x) * 0.0)
+    said = []
+    meta = finetune_decoder(src, data, tmp_path / "collapsed", steps=60, batch_size=2, adv_weight=0.5, disc_start=4,
+                            disc_width=4, progress=False, log=said.append)
+    assert meta["decoder_finetune"]["discriminator_collapsed"] is True
+    assert meta["decoder_finetune"]["discriminator_hinge_last"] == pytest.approx(2.0)
+    assert sum("discriminator has collapsed" in m for m in said) == 1
+
+
+def test_a_discriminator_still_warming_up_is_not_reported(source, tmp_path):
+    """A fresh discriminator also says about 0 to everything (hinge near 2): no warning before
+    COLLAPSE_WINDOW adversarial steps."""
+    data, src = source
+    meta = _finetune(data, src, tmp_path / "ok")
+    assert meta["decoder_finetune"]["discriminator_collapsed"] is False
+    assert meta["decoder_finetune"]["discriminator_hinge_last"] is not None

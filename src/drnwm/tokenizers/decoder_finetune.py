@@ -44,6 +44,11 @@ from drnwm.utils.io import atomic_torch_save, atomic_write_text
 
 # parameters of the AutoencoderKL that produce the latents: frozen and checked unchanged
 _ENCODER_PREFIXES = ("encoder.", "quant_conv.")
+# A hinge loss near 2 means the discriminator says 0 to real and generated frames alike: it has
+# collapsed, and the adaptive weight (||grad rec|| / ||grad adv||) then grows without bound. Seen
+# at --adv-weight 2 and 8 (docs/training.md): checkerboards and shifted colours within 250 steps.
+COLLAPSED_HINGE = 1.95
+COLLAPSE_WINDOW = 50  # adversarial steps the loss's moving average must first cover
 
 
 class PatchDiscriminator(nn.Module):
@@ -137,6 +142,7 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
     settings = {"source": str(src), "steps": steps, "batch_size": batch_size, "lr": lr, "adv_weight": adv_weight,
                 "disc_start": disc_start, "disc_width": disc_width, "latent_noise": latent_noise, "seed": seed}
     step, state_path = 0, out / "finetune_state.pt"
+    hinge_avg, hinge_steps, warned = 0.0, 0, False  # the discriminator's hinge loss, moving average
     if state_path.is_file():
         state = torch.load(state_path, map_location="cpu", weights_only=True)
         if state["settings"] != settings:
@@ -147,12 +153,13 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
         opt_d.load_state_dict(state["opt_d"])
         gen.set_state(state["gen"])
         step = int(state["step"])
+        hinge_avg, hinge_steps, warned = state["hinge"]
         log(f"resuming {out} at step {step}")
 
     def save_state():
         atomic_torch_save(state_path, {"vae": vae.state_dict(), "disc": disc.state_dict(), "opt_g": opt_g.state_dict(),
                                        "opt_d": opt_d.state_dict(), "gen": gen.get_state(), "step": step,
-                                       "settings": settings})
+                                       "settings": settings, "hinge": [hinge_avg, hinge_steps, warned]})
 
     # the frozen encoder stays in eval mode (its group norms have no running stats, but be explicit)
     vae.encoder.eval()
@@ -198,6 +205,14 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
             opt_d.zero_grad(set_to_none=True)
             d_loss.backward()
             opt_d.step()
+            hinge_steps += 1
+            hinge_avg += (d_loss.item() - hinge_avg) / min(hinge_steps, COLLAPSE_WINDOW)
+            if adversarial and hinge_steps >= COLLAPSE_WINDOW and hinge_avg >= COLLAPSED_HINGE and not warned:
+                warned = True
+                bar.clear()
+                log(f"warning: the discriminator has collapsed at step {step} (hinge loss {hinge_avg:.3f} over the "
+                    f"last ~{COLLAPSE_WINDOW} steps; 2 = no signal): the adaptive weight now grows without bound and "
+                    f"the decoder degrades. Stop, and use a lower --adv-weight or a wider --disc-width")
         step += 1
         bar.update(1)
         bar.set_postfix(rec=f"{rec.item():.4f}", adv=f"{adv.item():+.3f}", w=f"{weight.item():.3f}",
@@ -215,6 +230,8 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
             "heldout_psnr_db": round(psnr, 3), "heldout_frames": len(test),
             "decoder_finetune": {**settings, "source_heldout_psnr_db": src_meta.get("heldout_psnr_db"),
                                  "data": str(data), "encoder_sha256": encoder_sha256(vae),
+                                 "discriminator_hinge_last": round(hinge_avg, 4) if hinge_steps else None,
+                                 "discriminator_collapsed": warned,
                                  "train_seconds_this_call": round(time.time() - t0, 1)}}
     assert (scale, shift) == (float(vae.config.scaling_factor), float(vae.config.shift_factor or 0.0))
     _save_folder(vae, out, meta)
