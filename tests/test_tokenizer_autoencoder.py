@@ -16,11 +16,9 @@ from drnwm.data.testing import make_tiny_dataset
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("ae-data")
-    names = make_tiny_dataset(root, n_traj=3, length=10, size=(16, 16))
     # two train trajectories, one test trajectory
-    for split, trajs in {"train": names[:2], "test": names[2:]}.items():
-        (root / "splits" / split).mkdir(parents=True, exist_ok=True)
-        (root / "splits" / split / "traj_names.txt").write_text("\n".join(trajs) + "\n")
+    make_tiny_dataset(root, n_traj=3, length=10, size=(16, 16),
+                      splits={"train": ["traj_0", "traj_1"], "test": ["traj_2"]})
     return root
 
 

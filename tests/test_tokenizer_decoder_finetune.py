@@ -19,10 +19,9 @@ from drnwm.tokenizers.train import _load_split, _to_float, reconstruction_psnr, 
 @pytest.fixture(scope="module")
 def source(tmp_path_factory):
     root = tmp_path_factory.mktemp("dec-data")
-    names = make_tiny_dataset(root, n_traj=3, length=10, size=(16, 16))
-    for split, trajs in {"train": names[:2], "test": names[2:]}.items():
-        (root / "splits" / split).mkdir(parents=True, exist_ok=True)
-        (root / "splits" / split / "traj_names.txt").write_text("\n".join(trajs) + "\n")
+    # two train trajectories, one test trajectory
+    make_tiny_dataset(root, n_traj=3, length=10, size=(16, 16),
+                      splits={"train": ["traj_0", "traj_1"], "test": ["traj_2"]})
     tok = root / "tok"
     train_autoencoder(root, tok, steps=40, batch_size=8, lr=3e-3, latent_channels=4, widths=(16, 16),
                       space_to_depth=2, progress=False, log=lambda *_: None)

@@ -38,7 +38,6 @@ from tqdm import tqdm
 from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError, MissingWeightsError
 from drnwm.tokenizers.autoencoder import AutoencoderTokenizer
-from drnwm.tokenizers.base import quiet_from_pretrained
 from drnwm.tokenizers.train import _load_split, _save_folder, cosine_lr, random_batch, reconstruction_psnr
 from drnwm.utils.io import atomic_torch_save, atomic_write_text
 
@@ -89,16 +88,16 @@ def encoder_sha256(vae) -> str:
     return h.hexdigest()
 
 
-def load_autoencoder_folder(path: str | Path):
-    """(AutoencoderKL, tokenizer.json dict) of a tokenizer folder; MissingWeightsError if absent."""
-    from diffusers import AutoencoderKL
-
+def load_autoencoder_folder(path: str | Path) -> tuple[AutoencoderTokenizer, dict]:
+    """(the tokenizer, its tokenizer.json) of a tokenizer folder; MissingWeightsError if absent.
+    The weights load through `AutoencoderTokenizer` (its checks and messages); the fine-tune also
+    needs the training record, which it extends."""
     folder = Path(path)
     meta_path = folder / "tokenizer.json"
     if not (folder / "config.json").is_file() or not meta_path.is_file():
         raise MissingWeightsError(f"{folder} is not an autoencoder tokenizer folder (config.json and tokenizer.json "
                                   f"needed): train one with `drnwm tokenizer train`")
-    return quiet_from_pretrained(AutoencoderKL, folder), json.loads(meta_path.read_text())
+    return AutoencoderTokenizer(folder), json.loads(meta_path.read_text())
 
 
 def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, steps: int = 1500, batch_size: int = 32,
@@ -120,10 +119,10 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
         raise ConfigError(f"--out {out} is the source tokenizer folder: write the fine-tuned decoder elsewhere")
     if threads:
         torch.set_num_threads(int(threads))
-    vae, src_meta = load_autoencoder_folder(src)
-    s2d = int(src_meta.get("space_to_depth", 1))
+    tok, src_meta = load_autoencoder_folder(src)
+    vae, s2d = tok.vae, tok.space_to_depth
     scale, shift = float(vae.config.scaling_factor), float(vae.config.shift_factor or 0.0)
-    source_encoder = {k: v.clone() for k, v in vae.state_dict().items() if k.startswith(_ENCODER_PREFIXES)}
+    source_encoder = encoder_sha256(vae)
     ds = GNMDataset(data)
     train = _load_split(ds, "train", max_trajectories, progress)
     test = _load_split(ds, "test", max_trajectories, progress)
@@ -221,15 +220,14 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
             save_state()
     bar.close()
     vae.eval()
-    for k, v in vae.state_dict().items():
-        if k.startswith(_ENCODER_PREFIXES) and not torch.equal(v, source_encoder[k]):
-            raise RuntimeError(f"the encoder changed during the decoder fine-tune ({k}); nothing written")
-    tok = AutoencoderTokenizer(vae=vae, space_to_depth=s2d)
+    if encoder_sha256(vae) != source_encoder:
+        raise RuntimeError("the encoder changed during the decoder fine-tune (its weights' SHA-256 differs from the "
+                           "source's); nothing written")
     psnr = reconstruction_psnr(tok, test)
     meta = {**{k: v for k, v in src_meta.items() if k not in ("train_seconds_this_call",)},
             "heldout_psnr_db": round(psnr, 3), "heldout_frames": len(test),
             "decoder_finetune": {**settings, "source_heldout_psnr_db": src_meta.get("heldout_psnr_db"),
-                                 "data": str(data), "encoder_sha256": encoder_sha256(vae),
+                                 "data": str(data), "encoder_sha256": source_encoder,
                                  "discriminator_hinge_last": round(hinge_avg, 4) if hinge_steps else None,
                                  "discriminator_collapsed": warned,
                                  "train_seconds_this_call": round(time.time() - t0, 1)}}
