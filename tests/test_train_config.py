@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 from test_train_common import REPO, cli, tiny_dataset, tiny_overrides
@@ -143,7 +144,7 @@ def test_model_and_mask_sections_are_the_models_and_masks_own_fields():
             "model.concat_context=true", "diffusion.prediction=x0", "masks.min_angle_deg=9.0",
             "masks.ransac_threshold=2.5", "masks.max_homography_ratio=null", "masks.tau_temp=0.3"]
     cfg = load_config(None, over)
-    mc = cdit_config_for(cfg, PixelTokenizer(space_to_depth=2), 16)
+    mc = cdit_config_for(cfg, PixelTokenizer(space_to_depth=2), SimpleNamespace(image_size=16, camera=None))
     assert (mc.mlp_ratio, mc.action_scale, mc.rel_t_scale, mc.concat_context, mc.learn_sigma) == (2.0, 7.0, 3.0, True, False)
     mk = mask_config_for(cfg, 16, 4)
     assert (mk.min_angle_deg, mk.ransac_threshold, mk.max_homography_ratio, mk.tau_temp) == (9.0, 2.5, None, 0.3)

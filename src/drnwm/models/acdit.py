@@ -229,7 +229,9 @@ class ACDiT(CDiT):
             context_tokens = self.embed_context(context)
         out = dict(K=K, ctx=rep(context_tokens), time=self.time_embedder(rel_t.flatten(0, 1)),
                    act=None if actions is None else self.y_embedder(actions.flatten(0, 1)),
-                   concat=rep(self.embed_concat(context)), inverse=None, fut=None, cross_mask=None,
+                   concat=self.add_terms(rep(self.embed_concat(context)),
+                                         self.embed_rays(None if actions is None else actions.flatten(0, 1))),
+                   inverse=None, fut=None, cross_mask=None,
                    fut_mask=None, fa=[use_future and f for f in branches["fa"]],
                    ta=[cfg.use_chunk_attn and a for a in branches["ta"]])
         if use_future:

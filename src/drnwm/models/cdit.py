@@ -55,6 +55,15 @@ class CDiTConfig:
     # sinusoidal features (NWM: 1). At 1, actions of a few hundredths (one frame of motion) move
     # the features by well under 1% (the same problem as rel_t / 128): the model cannot see them.
     action_scale: float = 1.0
+    # Deviation from CDiT (off for NWM checkpoints): every noisy target token gets the embedding of
+    # its own camera ray, as a Plucker line (direction, moment) in the last context frame's camera,
+    # computed from the action, so the commanded viewpoint change reaches each token in the geometry
+    # of the image instead of one adaLN vector for all (the ray maps of CAT3D / LVSM). Needs the
+    # camera of the stored frames and the spacing the actions were normalised with (filled from the
+    # dataset by the training recipe). docs/models.md.
+    ray_embedding: bool = False
+    ray_camera: dict | None = None    # drnwm.geometry.Camera.to_dict() of the frames the model sees
+    ray_spacing: float | None = None  # metric_waypoint_spacing of the actions (m)
 
     @property
     def out_channels(self) -> int:
@@ -80,6 +89,9 @@ class CDiTConfig:
             raise ConfigError(f"input_size {self.input_size} is not a multiple of patch_size {self.patch_size}")
         if self.hidden_size % self.num_heads:
             raise ConfigError(f"hidden_size {self.hidden_size} is not a multiple of num_heads {self.num_heads}")
+        if self.ray_embedding and (self.ray_camera is None or not self.ray_spacing or self.ray_spacing <= 0):
+            raise ConfigError("ray_embedding needs ray_camera (the frames' camera, camera.json) and a positive "
+                              f"ray_spacing; got camera {self.ray_camera!r}, spacing {self.ray_spacing!r}")
 
 
 # NWM's sizes (224 px -> 4x28x28 SD-VAE latents) and tiny CPU sizes (pixel tokenizer).
@@ -155,6 +167,47 @@ class ActionEmbedder(nn.Module):
         if self.scale != 1.0:
             a = a * self.scale
         return torch.cat([self.x_emb(a[..., 0]), self.y_emb(a[..., 1]), self.angle_emb(a[..., 2])], dim=-1)
+
+
+class RayEmbedder(nn.Module):
+    """Per-token camera rays of the target view, from the action: (B, 3) -> (B, L, D).
+
+    The action is turned back into the target's relative pose (metres, radians) with the training
+    spacing; the ray through each token centre of the target camera is expressed in the reference
+    (last context) camera as a Plucker line (unit direction d, moment t x d, t = the target camera
+    centre), and a zero-initialised MLP maps the 6 numbers to the token width (the model starts as
+    its CDiT). Keys: mlp.0, mlp.2.
+    """
+
+    def __init__(self, hidden_size: int, grid_size: int, camera: dict, spacing: float):
+        super().__init__()
+        from drnwm.geometry.camera import Camera  # geometry is only needed by this option
+
+        self.camera = Camera.from_dict(dict(camera))
+        self.spacing = float(spacing)
+        cam = self.camera
+        # token centres in pixels (pixel centres at integers, docs/conventions.md)
+        j = (torch.arange(grid_size, dtype=torch.float64) + 0.5) * cam.width / grid_size - 0.5
+        i = (torch.arange(grid_size, dtype=torch.float64) + 0.5) * cam.height / grid_size - 0.5
+        v, u = torch.meshgrid(i, j, indexing="ij")
+        rays = torch.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, torch.ones_like(u)], -1).reshape(-1, 3)
+        self.register_buffer("rays", F.normalize(rays, dim=-1).float(), persistent=False)  # (L, 3) target camera
+        self.mlp = nn.Sequential(nn.Linear(6, hidden_size), nn.SiLU(), nn.Linear(hidden_size, hidden_size))
+
+    def plucker(self, actions: torch.Tensor) -> torch.Tensor:
+        """actions (B, 3) -> (B, L, 6): (d, t x d) of every token's ray in the reference camera."""
+        from drnwm.data.actions import from_nwm_action
+        from drnwm.geometry.camera import relative_camera_transform
+
+        rel = from_nwm_action(actions.double(), self.spacing)
+        T = relative_camera_transform(rel, torch.zeros_like(rel), self.camera)  # target camera -> reference
+        R, t = T[:, :3, :3].float(), T[:, :3, 3].float()
+        d = torch.einsum("bij,lj->bli", R, self.rays.to(R.device))
+        return torch.cat([d, torch.cross(t.unsqueeze(1).expand_as(d), d, dim=-1)], -1)
+
+    def forward(self, actions: torch.Tensor) -> torch.Tensor:
+        feats = self.plucker(actions)
+        return self.mlp(feats.to(self.mlp[0].weight.dtype))
 
 
 class PatchEmbed(nn.Module):
@@ -384,6 +437,8 @@ class CDiT(nn.Module):
         self.time_embedder = TimestepEmbedder(h)
         if cfg.concat_context:
             self.concat_embedder = PatchEmbed(cfg.patch_size, cfg.in_channels, h)
+        if cfg.ray_embedding:
+            self.ray_embedder = RayEmbedder(h, cfg.grid_size, cfg.ray_camera, cfg.ray_spacing)
         self._add_modules()
         self.initialize_weights()
 
@@ -418,6 +473,9 @@ class CDiT(nn.Module):
         for lin in (self.final_layer.adaLN_modulation[-1], self.final_layer.linear):
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
+        if self.cfg.ray_embedding:  # zero output: a CDiT without rays loads and starts unchanged
+            nn.init.zeros_(self.ray_embedder.mlp[2].weight)
+            nn.init.zeros_(self.ray_embedder.mlp[2].bias)
 
     # -- pieces a sampler can reuse ------------------------------------------------------------
     def embed_target(self, x: torch.Tensor, concat: torch.Tensor | None = None) -> torch.Tensor:
@@ -437,6 +495,21 @@ class CDiT(nn.Module):
             raise ValueError("this model conditions by concatenation: it needs the context frames, not only "
                              "their tokens")
         return self.concat_embedder(x_cond[:, -1])
+
+    def embed_rays(self, y: torch.Tensor | None) -> torch.Tensor | None:
+        """y (B, 3) actions -> (B, L, D) ray embedding of the target tokens (None without
+        `ray_embedding`). Step-invariant: added to the target tokens with `embed_concat`'s term."""
+        if not self.cfg.ray_embedding:
+            return None
+        if y is None:
+            raise ValueError("this model embeds the target's camera rays from the action: pass the action")
+        return self.ray_embedder(y)
+
+    @staticmethod
+    def add_terms(*terms: torch.Tensor | None) -> torch.Tensor | None:
+        """The sum of the terms that are not None (None when all are)."""
+        present = [z for z in terms if z is not None]
+        return None if not present else sum(present[1:], present[0])
 
     def embed_context(self, x_cond: torch.Tensor) -> torch.Tensor:
         """x_cond (B, N, C, H, W) -> (B, N*L, D): patch embedding + pos_embed rows 0..N-1 (oldest
@@ -460,14 +533,15 @@ class CDiT(nn.Module):
         """Everything of `forward` that does not depend on (x_t, t), for `step`; same arguments.
 
         Returns a dict: ctx (B, N*L, D) LayerNorm'd context tokens; time (B, D) = time_embedder(rel_t);
-        act (B, D) = y_embedder(y) or None; concat (B, L, D) last-frame embedding or None (no
-        concatenation); cross_mask as given. forward(x, t, *cond) == step(x, t, prepare(*cond)).
+        act (B, D) = y_embedder(y) or None; concat (B, L, D) the per-token terms added to the target
+        tokens (last-frame embedding, ray embedding) or None (neither); cross_mask as given.
+        forward(x, t, *cond) == step(x, t, prepare(*cond)).
         """
         if context_tokens is None:
             context_tokens = self.embed_context(x_cond)
         return dict(ctx=context_tokens, time=self.time_embedder(rel_t),
-                    act=None if y is None else self.y_embedder(y), concat=self.embed_concat(x_cond),
-                    cross_mask=cross_mask)
+                    act=None if y is None else self.y_embedder(y),
+                    concat=self.add_terms(self.embed_concat(x_cond), self.embed_rays(y)), cross_mask=cross_mask)
 
     def step_condition(self, t: torch.Tensor, prepared: dict) -> torch.Tensor:
         """c = t_embedder(t) + time_embedder(rel_t) [+ y_embedder(y)] [+ AC-DiT's inverse term]
@@ -533,6 +607,8 @@ def cdit_param_count(cfg: CDiTConfig) -> int:
     if cfg.concat_context:
         n += C * p * p * h + h                              # concat_embedder
     n += 2 * emb(h) + 2 * emb(third) + emb(h - 2 * third)   # t, time, action embedders
+    if cfg.ray_embedding:
+        n += lin(6, h) + lin(h, h)                          # ray_embedder
     block = lin(h, 3 * h) + lin(h, h)                       # self-attention
     block += 3 * h * h + 3 * h + 2 * h + lin(h, h)          # cross-attention (+ bias_k/v)
     block += lin(h, 11 * h) + lin(h, f) + lin(f, h)         # adaLN, mlp

@@ -37,7 +37,8 @@ def _vae_latent_check(vae_path: Path, cfg, image_size: int | None) -> int:
 
 
 # NWM-compatible CDiT settings (nwm-reference.md): anything else cannot be loaded by NWM's code.
-NWM_SETTINGS = {"concat_context": False, "rel_t_scale": 128.0, "action_scale": 1.0, "learn_sigma": True}
+NWM_SETTINGS = {"concat_context": False, "ray_embedding": False, "rel_t_scale": 128.0, "action_scale": 1.0,
+                "learn_sigma": True}
 
 
 def export_nwm_checkpoint(model_dir: str | Path, out_path: str | Path) -> Path:

@@ -168,6 +168,8 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
             raise ConfigError(f"{path}: config.json has no image_size; pass image_size= (or convert with "
                               "`drnwm convert-nwm --image-size N`)")
         check_fit(path, config, model, tokenizer, int(image_size), camera if check_camera else None)
+        if not check_camera and getattr(getattr(model, "cfg", None), "ray_embedding", False):
+            notes.append("camera not checked: this model embeds the rays of the camera it was trained with")
         recorded = (config.get("dataset") or {}).get("camera") if isinstance(config.get("dataset"), dict) else None
         if camera is None and isinstance(recorded, dict):  # no dataset given: the training camera
             camera = Camera.from_dict(recorded)

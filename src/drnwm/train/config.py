@@ -70,9 +70,10 @@ def _section(name: str, owners, *, own=(), skip=(), unset=(), doc: str = ""):
 # ACDiTConfig's switches (use_future / use_mask / use_chunk_attn: the ablations;
 # init_new_from_pretrained; concat_future: acdit recipe only). The latent size and channels come
 # from the tokenizer, context_size from data.context_size, grad_checkpointing from
-# train.grad_checkpointing, chunk_size from recipe.chunk_size.
+# train.grad_checkpointing, chunk_size from recipe.chunk_size; with ray_embedding, ray_camera and
+# ray_spacing from the dataset (its camera.json and metric_waypoint_spacing).
 CDIT_PRESET_FIELDS = ("depth", "hidden_size", "num_heads", "patch_size", "mlp_ratio")
-CDIT_RUN_FIELDS = ("input_size", "in_channels", "context_size", "grad_checkpointing")
+CDIT_RUN_FIELDS = ("input_size", "in_channels", "context_size", "grad_checkpointing", "ray_camera", "ray_spacing")
 ACDIT_SWITCHES = ("use_future", "use_mask", "use_chunk_attn", "init_new_from_pretrained", "concat_future")
 ModelConfig = _section(
     "ModelConfig", (CDiTConfig, ACDiTConfig), own=[("arch", str, "CDiT-XL/2")],

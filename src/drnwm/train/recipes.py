@@ -122,8 +122,8 @@ def _world_settings(root: Path) -> dict | None:
     return {"world_seed": world.get("seed"), "motion_profile": camera.get("motion_profile", "classic")}
 
 
-def cdit_config_for(cfg: Config, tokenizer, image_size: int):
-    C, h, w = tokenizer.latent_shape(image_size)
+def cdit_config_for(cfg: Config, tokenizer, dataset):
+    C, h, w = tokenizer.latent_shape(dataset.image_size)
     if h != w:
         raise ConfigError(f"the tokenizer gives a non-square latent {C}x{h}x{w}")
     m = cfg.model
@@ -133,6 +133,11 @@ def cdit_config_for(cfg: Config, tokenizer, image_size: int):
         raise ConfigError(f"model.learn_sigma needs diffusion.prediction=eps (got {cfg.diffusion.prediction!r})")
     passed = {f.name: getattr(m, f.name) for f in dataclasses.fields(CDiTConfig)
               if f.name not in CDIT_PRESET_FIELDS + CDIT_RUN_FIELDS + ("learn_sigma",)}
+    if m.ray_embedding:
+        if dataset.camera is None:
+            raise ConfigError(f"model.ray_embedding needs the dataset's camera: {cfg.data.root} has no camera.json")
+        passed.update(ray_camera=dataset.camera.to_dict(),
+                      ray_spacing=float(dataset.config.metric_waypoint_spacing))
     return cdit_config(m.arch, input_size=h, in_channels=C, context_size=cfg.data.context_size,
                        grad_checkpointing=cfg.train.grad_checkpointing, learn_sigma=learn_sigma, **passed, **over)
 
@@ -243,7 +248,7 @@ def build_cdit(cfg: Config, device) -> Recipe:
     r = cfg.recipe
     samples = oneshot_samples(cfg, ds, cfg.data.split, latents, cfg.train.seed)
     _need_samples(samples, cfg)
-    model = CDiT(cdit_config_for(cfg, tok, ds.image_size))
+    model = CDiT(cdit_config_for(cfg, tok, ds))
     if r.init is not None:
         model.load_state_dict(load_init_model(cfg, expect=model.cfg).state_dict())
     diffusion = build_diffusion(cfg)
@@ -437,13 +442,32 @@ def load_init_model(cfg: Config, expect=None):
     else:
         model = load_nwm_checkpoint(path, which=which, arch=expect)  # shapes checked against `expect`
     if expect is not None:
-        got = {k: v for k, v in model.cfg.to_dict().items() if k != "grad_checkpointing"}
-        want = {k: v for k, v in expect.to_dict().items() if k != "grad_checkpointing"}
+        ignored = {"grad_checkpointing"}
+        if expect.ray_embedding and not model.cfg.ray_embedding:  # rays added to a CDiT: see with_rays
+            ignored |= {"ray_embedding", "ray_camera", "ray_spacing"}
+        got = {k: v for k, v in model.cfg.to_dict().items() if k not in ignored}
+        want = {k: v for k, v in expect.to_dict().items() if k not in ignored}
         if got != want:
             diff = {k: (got.get(k), want.get(k)) for k in want if got.get(k) != want.get(k)}
             raise CheckpointError(f"recipe.init {path}: its CDiT config differs from the configured one "
                                   f"(checkpoint, config): {diff}")
+        if expect.ray_embedding and not model.cfg.ray_embedding:
+            model = with_rays(model, expect)
     return model
+
+
+def with_rays(model: CDiT, cfg: CDiTConfig) -> CDiT:
+    """`model` (a CDiT without ray embedding) as a CDiT of `cfg` (the same with ray_embedding): every
+    weight copied, the ray embedder at its zero-output init, so the result computes what `model` did."""
+    if type(model) is not CDiT:
+        raise CheckpointError(f"ray embedding can only be added to a plain CDiT (got {type(model).__name__}): "
+                              "train its CDiT with model.ray_embedding first")
+    new = CDiT(cfg)
+    missing, unexpected = new.load_state_dict(model.state_dict(), strict=False)
+    bad = [k for k in missing if not k.startswith("ray_embedder.")]
+    if bad or unexpected:
+        raise CheckpointError(f"adding the ray embedding: missing {bad}, unexpected {unexpected}")
+    return new
 
 
 def continue_acdit(old: ACDiT, path, **switches) -> ACDiT:
@@ -471,7 +495,7 @@ def build_acdit(cfg: Config, device) -> Recipe:
     chunks = ChunkSamples(ds, chunk_size=r.chunk_size, **common)
     _need_samples(anchors, cfg)
     _need_samples(chunks, cfg)
-    mcfg = cdit_config_for(cfg, tok, ds.image_size)
+    mcfg = cdit_config_for(cfg, tok, ds)
     switches = dict(chunk_size=r.chunk_size, **{k: getattr(m, k) for k in ACDIT_SWITCHES})
     init = load_init_model(cfg, expect=mcfg)
     if isinstance(init, ACDiT):  # continue an AC-DiT (e.g. with its masks switched on)
