@@ -24,7 +24,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
+from drnwm.data.actions import from_nwm_action
 from drnwm.errors import ConfigError
+from drnwm.geometry.camera import Camera, relative_camera_transform
 from drnwm.models.attention_masks import ensure_nonempty_rows
 from drnwm.utils.config import strict_from_dict
 
@@ -181,8 +183,6 @@ class RayEmbedder(nn.Module):
 
     def __init__(self, hidden_size: int, grid_size: int, camera: dict, spacing: float):
         super().__init__()
-        from drnwm.geometry.camera import Camera  # geometry is only needed by this option
-
         self.camera = Camera.from_dict(dict(camera))
         self.spacing = float(spacing)
         cam = self.camera
@@ -196,9 +196,6 @@ class RayEmbedder(nn.Module):
 
     def plucker(self, actions: torch.Tensor) -> torch.Tensor:
         """actions (B, 3) -> (B, L, 6): (d, t x d) of every token's ray in the reference camera."""
-        from drnwm.data.actions import from_nwm_action
-        from drnwm.geometry.camera import relative_camera_transform
-
         rel = from_nwm_action(actions.double(), self.spacing)
         T = relative_camera_transform(rel, torch.zeros_like(rel), self.camera)  # target camera -> reference
         R, t = T[:, :3, :3].float(), T[:, :3, 3].float()
