@@ -20,7 +20,6 @@ from typer.core import TyperGroup
 
 from drnwm.errors import ConfigError
 from drnwm.train.config import load_config, validate_paths
-from drnwm.train.diagnostics import describe
 from drnwm.train.export import export_checkpoint
 from drnwm.train.trainer import train
 
@@ -83,9 +82,8 @@ def register(app: typer.Typer) -> None:
             word = "stopped" if result.get("stopped") else "done"
             typer.echo(f"{word}: step {result['step']}, last loss {h[-1]:.4f} -> {result['out_dir']}" if h else
                        f"{word}: step {result['step']}")
-            d = result.get("diagnostics")
-            if d:  # the CDiT's conditioning probe or the AC-DiT's anchor probe (train/diagnostics.py)
-                typer.echo(result.get("diagnostics_line") or describe(d))
+            if result.get("diagnostics"):  # the CDiT's conditioning probe or the AC-DiT's anchor probe
+                typer.echo(result["diagnostics_line"])  # (train/diagnostics.py; the trainer sets both)
 
     @train_app.command("export")
     def export_cmd(

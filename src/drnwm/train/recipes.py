@@ -443,7 +443,8 @@ def load_init_model(cfg: Config, expect=None):
         model = load_nwm_checkpoint(path, which=which, arch=expect)  # shapes checked against `expect`
     if expect is not None:
         ignored = {"grad_checkpointing"}
-        if expect.ray_embedding and not model.cfg.ray_embedding:  # rays added to a CDiT: see with_rays
+        adding_rays = expect.ray_embedding and not model.cfg.ray_embedding  # see with_rays
+        if adding_rays:
             ignored |= {"ray_embedding", "ray_camera", "ray_spacing"}
         got = {k: v for k, v in model.cfg.to_dict().items() if k not in ignored}
         want = {k: v for k, v in expect.to_dict().items() if k not in ignored}
@@ -451,7 +452,7 @@ def load_init_model(cfg: Config, expect=None):
             diff = {k: (got.get(k), want.get(k)) for k in want if got.get(k) != want.get(k)}
             raise CheckpointError(f"recipe.init {path}: its CDiT config differs from the configured one "
                                   f"(checkpoint, config): {diff}")
-        if expect.ray_embedding and not model.cfg.ray_embedding:
+        if adding_rays:
             model = with_rays(model, expect)
     return model
 
