@@ -9,6 +9,10 @@ steps that add the texture) with the true context / another sample's context / a
 sample's action, and copy-last, on the same held-out samples and noise; gaps = swapped / true.
 With --compare, also each pair's paired difference of the true-context x0-MSE (A - B) over the
 samples, with its 95% bootstrap CI and A's win rate (the samples and noise are the first's).
+
+The samples are the training recipe's (its goal offsets, up to 64 frames ahead or behind), so long
+offsets dominate the probe. --offsets LO-HI draws one forward goal per sample, uniform in
+[LO, HI] frames ahead instead (e.g. 1-16, the rollouts' 1-4 s): the short-horizon geometry.
 """
 
 from __future__ import annotations
@@ -30,7 +34,17 @@ def main() -> None:
     ap.add_argument("--compare", type=Path, default=None,
                     help="a second checkpoint or folder: paired difference of the true-context x0-MSE")
     ap.add_argument("--t-range", default="500,1000", help="LO,HI: the timesteps t in [LO, HI) probed")
+    ap.add_argument("--offsets", default=None,
+                    help="LO-HI: one goal uniform in [LO, HI] frames ahead (default: the recipe's offsets)")
     a = ap.parse_args()
+    offsets = None
+    if a.offsets is not None:
+        try:
+            offsets = tuple(int(v) for v in a.offsets.split("-"))
+        except ValueError:
+            offsets = ()
+        if len(offsets) != 2 or not 1 <= offsets[0] <= offsets[1]:
+            raise SystemExit(f"--offsets must be LO-HI with 1 <= LO <= HI, got {a.offsets!r}")
     try:
         t_range = tuple(int(v) for v in a.t_range.split(","))
     except ValueError:
@@ -46,6 +60,7 @@ def main() -> None:
     from drnwm.train import checkpoint as ckpt_io
     from drnwm.train.config import config_from_dict
     from drnwm.train.diagnostics import ConditioningProbe
+    from drnwm.data.samples import AnchorSamples
     from drnwm.train.recipes import CDiTStep, build_diffusion, build_tokenizer_from, oneshot_samples, open_dataset
 
     def load(path: Path):
@@ -86,9 +101,14 @@ def main() -> None:
     if t_range[1] > diffusion.num_timesteps:
         raise SystemExit(f"--t-range {a.t_range}: the schedule has {diffusion.num_timesteps} timesteps")
     step = CDiTStep(None, diffusion, tok, cfg.train.seed, cfg.tokenizer.sample, False)
-    probe = ConditioningProbe(oneshot_samples(cfg, ds, a.split, None, seed=12345), a.n, diffusion,
-                              lambda b: step.flatten(b)[1:3], t_range=t_range)
-    print(f"x0-MSE at t in [{t_range[0]}, {t_range[1]})")
+    if offsets is None:
+        samples = oneshot_samples(cfg, ds, a.split, None, seed=12345)
+    else:  # one jump from the context to a goal `offsets` frames ahead: the same model inputs
+        samples = AnchorSamples(ds, split=a.split, context_size=cfg.data.context_size, seed=12345,
+                                jumps=range(offsets[0], offsets[1] + 1), rel_t_scale=cfg.model.rel_t_scale)
+    probe = ConditioningProbe(samples, a.n, diffusion, lambda b: step.flatten(b)[1:3], t_range=t_range)
+    where = "the recipe's goal offsets" if offsets is None else f"goals {offsets[0]}-{offsets[1]} frames ahead"
+    print(f"x0-MSE at t in [{t_range[0]}, {t_range[1]}), {where}")
     per = {}
     for tag, group in (("", models), ("other ", others)):
         for name, m in group.items():

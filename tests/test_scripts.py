@@ -109,7 +109,8 @@ def test_conditioning_probe_compares_two_runs_sample_for_sample(tmp_path, monkey
     assert len(same) == 1 and "= +0.0000 [+0.0000, +0.0000] (+0.0%), ema better on 0/12" in same[0]
     monkeypatch.setattr(sys, "argv", ["conditioning_probe.py", a, "--compare", b, "--n", "12"])
     runpy.run_path(script, run_name="__main__")
-    diff = [line for line in capsys.readouterr().out.splitlines() if line.startswith("model - other model")]
+    diff_out = capsys.readouterr().out.splitlines()
+    diff = [line for line in diff_out if line.startswith("model - other model")]
     assert len(diff) == 1 and "= +0.0000 [" not in diff[0]
     # another timestep range: probed and said; a malformed one is refused before anything loads
     monkeypatch.setattr(sys, "argv", ["conditioning_probe.py", a, "--n", "12", "--t-range", "0,250"])
@@ -117,6 +118,16 @@ def test_conditioning_probe_compares_two_runs_sample_for_sample(tmp_path, monkey
     assert "x0-MSE at t in [0, 250)" in capsys.readouterr().out
     monkeypatch.setattr(sys, "argv", ["conditioning_probe.py", a, "--t-range", "250,0"])
     with pytest.raises(SystemExit, match="--t-range"):
+        runpy.run_path(script, run_name="__main__")
+    # short forward goals only (--offsets): other samples than the recipe's, said in the header
+    recipe_line = [line for line in diff_out if line.startswith("ema ")]
+    monkeypatch.setattr(sys, "argv", ["conditioning_probe.py", a, "--n", "12", "--offsets", "1-4"])
+    runpy.run_path(script, run_name="__main__")
+    out = capsys.readouterr().out
+    assert "goals 1-4 frames ahead" in out
+    assert [line for line in out.splitlines() if line.startswith("ema ")] != recipe_line
+    monkeypatch.setattr(sys, "argv", ["conditioning_probe.py", a, "--offsets", "4-1"])
+    with pytest.raises(SystemExit, match="--offsets"):
         runpy.run_path(script, run_name="__main__")
 
 
