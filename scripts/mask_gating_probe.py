@@ -17,6 +17,10 @@ at the paper's thresholds (n_min 16, n_sat 64, tau_rel 0.1) on a 16 x 16 token g
 
 Matching: --matcher (sift | klt | dense) on the frames enlarged --upscale times (`matcher_for`), or, with
 --geometry-scale S, on the same views rendered at S x the resolution (`drnwm.synthetic.geometry`).
+With --compare A.json B.json (two runs' --json files) it matches nothing: it pairs the two
+runs' ungated shares over their common trajectories, per split and source (B - A, a 95% CI
+resampling whole trajectories, and on how many trajectories B opens more / fewer triplets).
+
 Prints, per split and source: triplets, share not gated, share with a restricting mask (not gated
 and at least one valid intersection, so some row is not all True), the median p-f match count and
 the median valid intersections of the ungated triplets. docs/masks.md quotes its output.
@@ -78,6 +82,50 @@ def ungated_share_ci(per_traj: list[tuple[int, int]], n_resamples: int = 2000, s
     return float(lo), float(hi)
 
 
+def paired_share_difference(a: dict, b: dict, n_resamples: int = 2000, seed: int = 0) -> dict:
+    """B's pooled ungated share minus A's over their common trajectories, {traj: (triplets, ungated)}
+    each, with a 95% CI resampling whole trajectories (both runs' counts of a drawn trajectory move
+    together) and the trajectories where B opens more / fewer triplets."""
+    common = sorted(set(a) & set(b))
+    if not common:
+        raise SystemExit("--compare: the two runs share no trajectory")
+    for t in common:
+        if int(a[t][0]) != int(b[t][0]):
+            raise SystemExit(f"--compare: {t} has {a[t][0]} triplets in one run and {b[t][0]} in the other; "
+                             "run both with the same --data, --max-trajectories and --chunk-stride")
+    A = np.asarray([a[t] for t in common], dtype=float)
+    B = np.asarray([b[t] for t in common], dtype=float)
+    idx = np.random.default_rng(seed).integers(0, len(common), size=(n_resamples, len(common)))
+    n = np.maximum(A[idx, 0].sum(1), 1)
+    diffs = (B[idx, 1].sum(1) - A[idx, 1].sum(1)) / n
+    lo, hi = np.percentile(diffs, [2.5, 97.5])
+    return {"trajectories": len(common), "a": A[:, 1].sum() / A[:, 0].sum(), "b": B[:, 1].sum() / B[:, 0].sum(),
+            "diff": (B[:, 1].sum() - A[:, 1].sum()) / A[:, 0].sum(), "ci": (float(lo), float(hi)),
+            "b_more": int((B[:, 1] > A[:, 1]).sum()), "b_fewer": int((B[:, 1] < A[:, 1]).sum())}
+
+
+def compare_runs(path_a: Path, path_b: Path) -> None:
+    """Print `paired_share_difference` for every split and source the two --json files share."""
+    runs = []
+    for path in (path_a, path_b):
+        try:
+            runs.append(json.loads(Path(path).read_text()))
+            runs[-1]["splits"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise SystemExit(f"--compare: {path} is not a --json file of this probe ({type(e).__name__}: {e})")
+    for split in sorted(set(runs[0]["splits"]) & set(runs[1]["splits"])):
+        sources = [r["splits"][split]["sources"] for r in runs]
+        for source in sorted(set(sources[0]) & set(sources[1])):
+            counts = [{t: tuple(v) for t, v in s[source].get("per_trajectory_triplets_ungated", {}).items()}
+                      for s in sources]
+            if not counts[0] or not counts[1]:
+                continue
+            d = paired_share_difference(*counts)
+            print(f"[{split}] {source}: ungated {100 * d['a']:.1f} % -> {100 * d['b']:.1f} %, "
+                  f"B - A {100 * d['diff']:+.1f} points [{100 * d['ci'][0]:+.1f}, {100 * d['ci'][1]:+.1f}] "
+                  f"(95% CI over {d['trajectories']} trajectories), B opens more on {d['b_more']}, fewer on {d['b_fewer']}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=64)
@@ -111,7 +159,12 @@ def main() -> None:
                     help="also the error of the pose-consistent p-f matches (the ones the masks use) against the "
                          "exact correspondence of the true poses and the world's depth (a check of the matcher)")
     ap.add_argument("--json", default=None, help="write the numbers here")
+    ap.add_argument("--compare", nargs=2, type=Path, default=None, metavar=("A.json", "B.json"),
+                    help="pair two runs' --json files by trajectory (B - A) instead of matching")
     a = ap.parse_args()
+    if a.compare:
+        compare_runs(*a.compare)
+        return
     if a.grid is None:
         a.grid = 16
         if a.anchor_model is not None:  # the grid the model's inference masks are built on

@@ -144,6 +144,37 @@ def test_mask_gating_probe_share_ci_resamples_whole_trajectories():
     assert hi_many - lo_many < hi - lo
 
 
+def test_mask_gating_probe_compares_two_runs_trajectory_for_trajectory(tmp_path, monkeypatch, capsys):
+    """--compare pairs two --json files by trajectory: a run against itself differs by exactly 0;
+    a run that opens 2 more triplets on one of two trajectories gains 2 / 20 of the pooled share;
+    runs of different chunkings and unreadable files are refused with the reason."""
+    import json
+
+    probe = runpy.run_path(str(ROOT / "scripts" / "mask_gating_probe.py"))
+    same = probe["paired_share_difference"]({"t0": (10, 3), "t1": (10, 5)}, {"t0": (10, 3), "t1": (10, 5)})
+    assert same["diff"] == 0.0 and same["ci"] == (0.0, 0.0) and same["b_more"] == same["b_fewer"] == 0
+    d = probe["paired_share_difference"]({"t0": (10, 3), "t1": (10, 5)}, {"t0": (10, 5), "t1": (10, 5), "t9": (4, 4)})
+    assert d["trajectories"] == 2 and abs(d["diff"] - 0.1) < 1e-12 and (d["b_more"], d["b_fewer"]) == (1, 0)
+    assert d["ci"][0] >= 0.0 and d["ci"][1] <= 0.2 + 1e-12
+    with pytest.raises(SystemExit, match="t0 has 10 triplets"):
+        probe["paired_share_difference"]({"t0": (10, 3)}, {"t0": (12, 3)})
+
+    def run_json(path, counts):
+        src = {"poses": {"per_trajectory_triplets_ungated": counts}}
+        path.write_text(json.dumps({"splits": {"test": {"sources": src}}}))
+        return str(path)
+
+    a = run_json(tmp_path / "a.json", {"t0": [10, 3], "t1": [10, 5]})
+    b = run_json(tmp_path / "b.json", {"t0": [10, 5], "t1": [10, 5]})
+    script = str(ROOT / "scripts" / "mask_gating_probe.py")
+    monkeypatch.setattr(sys, "argv", ["mask_gating_probe.py", "--compare", a, b])
+    runpy.run_path(script, run_name="__main__")
+    assert "[test] poses: ungated 40.0 % -> 50.0 %, B - A +10.0 points" in capsys.readouterr().out
+    monkeypatch.setattr(sys, "argv", ["mask_gating_probe.py", "--compare", a, str(tmp_path / "missing.json")])
+    with pytest.raises(SystemExit, match="missing.json is not a --json file"):
+        runpy.run_path(script, run_name="__main__")
+
+
 def test_mask_gating_probe_oracle_row_opens_the_gate(tmp_path, monkeypatch):
     """The probe's upper-bound row (exact correspondences from the world's depth, through the same
     chunk-mask builder as training) runs, and on true geometry opens at least as many triplets as
