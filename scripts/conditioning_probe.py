@@ -24,6 +24,15 @@ from pathlib import Path
 import torch
 
 
+def int_pair(text: str, sep: str) -> tuple[int, int] | None:
+    """Parse "LO<sep>HI" into (LO, HI); None when it is not two integers."""
+    try:
+        pair = tuple(int(v) for v in text.split(sep))
+    except ValueError:
+        return None
+    return pair if len(pair) == 2 else None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", type=Path, help="training checkpoint.pt (EMA and raw weights) or an exported folder")
@@ -39,28 +48,22 @@ def main() -> None:
     a = ap.parse_args()
     offsets = None
     if a.offsets is not None:
-        try:
-            offsets = tuple(int(v) for v in a.offsets.split("-"))
-        except ValueError:
-            offsets = ()
-        if len(offsets) != 2 or not 1 <= offsets[0] <= offsets[1]:
+        offsets = int_pair(a.offsets, "-")
+        if offsets is None or not 1 <= offsets[0] <= offsets[1]:
             raise SystemExit(f"--offsets must be LO-HI with 1 <= LO <= HI, got {a.offsets!r}")
-    try:
-        t_range = tuple(int(v) for v in a.t_range.split(","))
-    except ValueError:
-        t_range = ()
-    if len(t_range) != 2 or not 0 <= t_range[0] < t_range[1]:
+    t_range = int_pair(a.t_range, ",")
+    if t_range is None or not 0 <= t_range[0] < t_range[1]:
         raise SystemExit(f"--t-range must be LO,HI with 0 <= LO < HI, got {a.t_range!r}")
     if a.threads:
         torch.set_num_threads(a.threads)
 
+    from drnwm.data.samples import AnchorSamples
     from drnwm.eval.stats import paired_difference
     from drnwm.models import CDiT, from_pretrained
     from drnwm.models.cdit import CDiTConfig
     from drnwm.train import checkpoint as ckpt_io
     from drnwm.train.config import config_from_dict
     from drnwm.train.diagnostics import ConditioningProbe
-    from drnwm.data.samples import AnchorSamples
     from drnwm.train.recipes import CDiTStep, build_diffusion, build_tokenizer_from, oneshot_samples, open_dataset
 
     def load(path: Path):

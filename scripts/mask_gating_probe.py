@@ -99,8 +99,9 @@ def paired_share_difference(a: dict, b: dict, n_resamples: int = 2000, seed: int
     n = np.maximum(A[idx, 0].sum(1), 1)
     diffs = (B[idx, 1].sum(1) - A[idx, 1].sum(1)) / n
     lo, hi = np.percentile(diffs, [2.5, 97.5])
-    return {"trajectories": len(common), "a": A[:, 1].sum() / A[:, 0].sum(), "b": B[:, 1].sum() / B[:, 0].sum(),
-            "diff": (B[:, 1].sum() - A[:, 1].sum()) / A[:, 0].sum(), "ci": (float(lo), float(hi)),
+    total = max(A[:, 0].sum(), 1)  # both runs' triplet counts, checked equal above
+    return {"trajectories": len(common), "a": A[:, 1].sum() / total, "b": B[:, 1].sum() / total,
+            "diff": (B[:, 1].sum() - A[:, 1].sum()) / total, "ci": (float(lo), float(hi)),
             "b_more": int((B[:, 1] > A[:, 1]).sum()), "b_fewer": int((B[:, 1] < A[:, 1]).sum())}
 
 
@@ -109,10 +110,12 @@ def compare_runs(path_a: Path, path_b: Path) -> None:
     runs = []
     for path in (path_a, path_b):
         try:
-            runs.append(json.loads(Path(path).read_text()))
-            runs[-1]["splits"]
-        except (OSError, ValueError, KeyError, TypeError) as e:
+            run = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as e:
             raise SystemExit(f"--compare: {path} is not a --json file of this probe ({type(e).__name__}: {e})")
+        if not isinstance(run, dict) or not isinstance(run.get("splits"), dict):
+            raise SystemExit(f"--compare: {path} is not a --json file of this probe (no 'splits' table)")
+        runs.append(run)
     for split in sorted(set(runs[0]["splits"]) & set(runs[1]["splits"])):
         sources = [r["splits"][split]["sources"] for r in runs]
         for source in sorted(set(sources[0]) & set(sources[1])):
