@@ -95,13 +95,12 @@ def paired_share_difference(a: dict, b: dict, n_resamples: int = 2000, seed: int
                              "run both with the same --data, --max-trajectories and --chunk-stride")
     A = np.asarray([a[t] for t in common], dtype=float)
     B = np.asarray([b[t] for t in common], dtype=float)
-    idx = np.random.default_rng(seed).integers(0, len(common), size=(n_resamples, len(common)))
-    n = np.maximum(A[idx, 0].sum(1), 1)
-    diffs = (B[idx, 1].sum(1) - A[idx, 1].sum(1)) / n
-    lo, hi = np.percentile(diffs, [2.5, 97.5])
-    total = max(A[:, 0].sum(), 1)  # both runs' triplet counts, checked equal above
+    # with the triplet counts equal, B's share minus A's is the pooled share of (triplets, B - A
+    # ungated): the same trajectory bootstrap as a single run's CI
+    ci = ungated_share_ci(list(zip(A[:, 0], B[:, 1] - A[:, 1])), n_resamples=n_resamples, seed=seed)
+    total = max(A[:, 0].sum(), 1)
     return {"trajectories": len(common), "a": A[:, 1].sum() / total, "b": B[:, 1].sum() / total,
-            "diff": (B[:, 1].sum() - A[:, 1].sum()) / total, "ci": (float(lo), float(hi)),
+            "diff": (B[:, 1].sum() - A[:, 1].sum()) / total, "ci": ci,
             "b_more": int((B[:, 1] > A[:, 1]).sum()), "b_fewer": int((B[:, 1] < A[:, 1]).sum())}
 
 
