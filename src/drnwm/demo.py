@@ -3,9 +3,9 @@
 1. Render a small held-out split of the synthetic world the shipped checkpoints were trained on
    (same world seed, new trajectories).
 2. Load the shipped checkpoints (src/drnwm/assets/checkpoints/): the base world model
-   `synthetic-ae-cdit-uniform-cont` (a CDiT with the cdit recipe, autoencoder latents) rolled out
+   `synthetic-ae-cdit-uniform-cont2` (a CDiT with the cdit recipe, autoencoder latents) rolled out
    autoregressively (NWM's way), and DR-NWM's anchor-guided rollout: with the AC-DiT fine-tuned from
-   the same start at equal compute (`synthetic-ae-acdit-uniform`) when shipped, else with the same CDiT (the paper's Table 5 setting: AR vs anchor
+   the same start at equal compute (`synthetic-ae-acdit-uniform-long`) when shipped, else with the same CDiT (the paper's Table 5 setting: AR vs anchor
    inference, same model; the report says which). Without a shipped base model (or with
    --random-weights) random-weight tiny models stand in, so the pipeline still runs end to end; the
    report then says so in its title.
@@ -33,10 +33,11 @@ from drnwm.synthetic import generate_dataset
 
 CHECKPOINTS = Path(__file__).resolve().parent / "assets" / "checkpoints"
 # both branch from the shipped synthetic-ae-cdit-uniform (the best base model) for the same wall time:
-# the CDiT's continuation is the AC-DiT's equal-compute baseline (docs/training.md, "AC-DiT on the best
-# base"; chosen over session 13's -wsd / -d60 pair by Table 1, docs/results.md "DR-NWM on the best base")
-BASELINE = "synthetic-ae-cdit-uniform-cont"
-OURS = "synthetic-ae-acdit-uniform"  # used when shipped; else the base CDiT runs the anchor-guided schedule
+# the CDiT's continuation is the AC-DiT's equal-compute baseline (docs/training.md, "A longer AC-DiT
+# branch"; chosen over session 20's -uniform / -uniform-cont pair by a criterion written down before its
+# Table 1: it meets issue 14's anchor-use target at the same Table 1, docs/results.md "A longer branch")
+BASELINE = "synthetic-ae-cdit-uniform-cont2"
+OURS = "synthetic-ae-acdit-uniform-long"  # used when shipped; else the base CDiT runs the anchor-guided schedule
 
 
 def _checkpoint_world(ckpt: Path) -> dict:
