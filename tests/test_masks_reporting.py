@@ -31,6 +31,24 @@ def test_gate_stats_note_and_warning():
     s.add(_cm([True] * 20))
     d = s.to_dict()
     assert d["warn"] and d["gated_share"] == pytest.approx(22 / 23) and "WARNING: more than 90% gated" in d["note"]
+    assert d["by_anchor_frame"] == {}  # no anchor frame given: no breakdown
+
+
+def test_gate_stats_by_anchor_frame_and_merge():
+    """The per-anchor breakdown counts each chunk under its anchor's frame, and `eval merge` sums it."""
+    from drnwm.eval.merge import _merge_gating
+
+    s = GateStats()
+    s.add(_cm([False, False, True]), anchor_frame=4)
+    s.add(_cm([True, True, True]), anchor_frame=8)
+    s.add(_cm([True, False, True]), anchor_frame=4)
+    d = s.to_dict()
+    assert d["by_anchor_frame"] == {"4": {"triplets": 6, "gated": 3}, "8": {"triplets": 3, "gated": 3}}
+    assert (d["triplets"], d["gated"]) == (9, 6)
+    merged = _merge_gating([{"mask_gating": d}, {"mask_gating": d}])
+    assert merged["by_anchor_frame"] == {"4": {"triplets": 12, "gated": 6}, "8": {"triplets": 6, "gated": 6}}
+    old = {k: v for k, v in d.items() if k != "by_anchor_frame"}  # a results.json from before the breakdown
+    assert _merge_gating([{"mask_gating": old}, {"mask_gating": d}])["triplets"] == 18
 
 
 @pytest.fixture(scope="module")
@@ -87,6 +105,11 @@ def test_eval_records_the_gated_share(world64, tmp_path):
         saved = json.loads((tmp_path / matcher / "results.json").read_text())
         g = saved["mask_gating"]
         assert g["triplets"] > 0 and g == res["mask_gating"]
+        # every chunk counted under its anchor's frame (interval 4, 2 s = frame 8: anchors 4 and 8)
+        per_anchor = g["by_anchor_frame"]
+        assert set(per_anchor) == {"4", "8"}
+        assert sum(c["triplets"] for c in per_anchor.values()) == g["triplets"]
+        assert sum(c["gated"] for c in per_anchor.values()) == g["gated"]
         notes = [n for n in saved["notes"] if n.startswith("masks requested")]
         assert notes == [g["note"]] and f"gated off in {100 * g['gated_share']:.0f}%" in notes[0]
         out[matcher] = g

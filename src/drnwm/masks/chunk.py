@@ -12,7 +12,7 @@ px of the pose line F_{p->f}. The K masks are then smoothed in time (cfg.alpha, 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -83,15 +83,23 @@ GATED_WARN_SHARE = 0.9  # more gated triplets than this: the masks are effective
 class GateStats:
     """How many triplets a run's mask builder gated off (r_triplet < tau_rel: masks all True).
 
-    restricting = ungated triplets whose mask has at least one row that is not all True."""
+    restricting = ungated triplets whose mask has at least one row that is not all True.
+    by_anchor = {anchor frame index: [triplets, gated]} when `add` is told the chunk's anchor frame:
+    in an anchor-guided rollout every anchor is made in one jump from the observations, so the index
+    is that jump, and the breakdown shows whether the far (blurrier) anchors are the ones gated."""
 
     triplets: int = 0
     gated: int = 0
     restricting: int = 0
+    by_anchor: dict[int, list[int]] = field(default_factory=dict)
 
-    def add(self, cm: ChunkMasks) -> None:
+    def add(self, cm: ChunkMasks, anchor_frame: int | None = None) -> None:
         self.triplets += len(cm)
         self.gated += cm.num_gated
+        if anchor_frame is not None:
+            counts = self.by_anchor.setdefault(int(anchor_frame), [0, 0])
+            counts[0] += len(cm)
+            counts[1] += cm.num_gated
         self.restricting += sum(int(not g and bool((~m).any())) for g, m in zip(cm.gated.tolist(), cm.mask_past))
 
     @property
@@ -114,4 +122,5 @@ class GateStats:
         share = self.gated_share
         return {"requested": True, "triplets": self.triplets, "gated": self.gated, "gated_share": share,
                 "restricting": self.restricting, "warn": bool(share is not None and share > GATED_WARN_SHARE),
-                "note": self.note()}
+                "note": self.note(),
+                "by_anchor_frame": {str(f): {"triplets": t, "gated": g} for f, (t, g) in sorted(self.by_anchor.items())}}

@@ -48,7 +48,7 @@ def make_request(case: RolloutCase, frames: dict[int, torch.Tensor], spec: Reque
     rel_t = torch.tensor([t - spec.context[-1] for t in spec.targets], dtype=torch.long)
     req = GenerationRequest(context=context, rel_poses=rel, rel_t=rel_t, context_poses=context_poses,
                             target_poses=target_poses, seed=seed,
-                            meta={"case": case.case_id, "targets": list(spec.targets)})
+                            meta={"case": case.case_id, "targets": list(spec.targets), "future": spec.future})
     if spec.future is not None:
         fpose = case.pose_at(spec.future)
         req.future = frames[spec.future]
