@@ -117,9 +117,7 @@ def _merge_gating(runs: list[dict]) -> dict | None:
                       restricting=sum(g["restricting"] for g in gs))
     for g in gs:  # results.json written before session 22 have no breakdown
         for frame, c in g.get("by_anchor_frame", {}).items():
-            counts = stats.by_anchor.setdefault(int(frame), [0, 0])
-            counts[0] += c["triplets"]
-            counts[1] += c["gated"]
+            stats.count_anchor(int(frame), c["triplets"], c["gated"])
     return stats.to_dict()
 
 

@@ -97,10 +97,13 @@ class GateStats:
         self.triplets += len(cm)
         self.gated += cm.num_gated
         if anchor_frame is not None:
-            counts = self.by_anchor.setdefault(int(anchor_frame), [0, 0])
-            counts[0] += len(cm)
-            counts[1] += cm.num_gated
+            self.count_anchor(anchor_frame, len(cm), cm.num_gated)
         self.restricting += sum(int(not g and bool((~m).any())) for g, m in zip(cm.gated.tolist(), cm.mask_past))
+
+    def count_anchor(self, anchor_frame: int, triplets: int, gated: int) -> None:
+        counts = self.by_anchor.setdefault(int(anchor_frame), [0, 0])
+        counts[0] += triplets
+        counts[1] += gated
 
     @property
     def gated_share(self) -> float | None:
