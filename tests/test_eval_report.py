@@ -85,3 +85,15 @@ def test_component_ablation_table():
     assert t.header[:5] == ["Future Anchor", "Epi. Mask", "Chunk", "SE Int.=3 ↓", "SE Int.=1 ↓"]
     assert t.rows[1][:5] == ["✓", "✓", "✓", "2.50 ± 0.00", "1.25 ± 0.00"]
     assert t.rows[0][5] == "3.75"  # average of 5.0 and 2.5
+
+
+def test_strip_labels_wrap_long_run_names():
+    """A long run name is wrapped into short lines (it made tight_layout shrink every frame of the
+    strip); the words survive, a short name is left alone."""
+    from drnwm.eval.report import strip_label
+
+    name = "AC-DiT-long+masks I3, EXACT masks (privileged)"
+    label = strip_label(name)
+    assert all(len(line) <= 18 for line in label.splitlines()) and len(label.splitlines()) >= 3
+    assert label.replace("\n", " ").split() == name.split()
+    assert strip_label("NWM AR") == "NWM AR" and strip_label("") == ""

@@ -29,6 +29,7 @@ import html
 import io
 import math
 import os
+import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -416,6 +417,13 @@ def load_strips(run: dict) -> dict | None:
         return {k: z[k] for k in z.files}
 
 
+def strip_label(name: str, width: int = 18) -> str:
+    """A run's name wrapped into lines of at most `width` characters (words longer than that are
+    broken): the strip's label column then stays one frame wide, where a long one-line name made
+    tight_layout shrink every frame of the strip."""
+    return textwrap.fill(name, width=width, break_long_words=True) if name else ""
+
+
 def plot_strip(runs: list[dict], strips: list[dict], case: int, path: str | os.PathLike) -> bool:
     """Qualitative strip for one case: rows = ground truth, then each run; columns = horizons."""
     # lazy: matplotlib takes ~0.5 s to import, and its backend must be set before pyplot
@@ -441,7 +449,7 @@ def plot_strip(runs: list[dict], strips: list[dict], case: int, path: str | os.P
     axes[0, 1].text(0.03, 0.97, "GT", transform=axes[0, 1].transAxes, ha="left", va="top", fontsize=7,
                     bbox={"facecolor": "white", "alpha": 0.8, "pad": 1, "linewidth": 0})
     for i, (r, s) in enumerate(usable, start=1):
-        axes[i, 0].text(0.5, 0.5, r.get("name", ""), ha="center", va="center", fontsize=7, wrap=True)
+        axes[i, 0].text(0.5, 0.5, strip_label(r.get("name", "")), ha="center", va="center", fontsize=7)
         for j in range(min(len(hs), s["pred"].shape[1])):
             axes[i, j + 1].imshow(s["pred"][case, j])
     fig.tight_layout(pad=0.3)
