@@ -111,7 +111,8 @@ def test_inference_masks_use_the_checkpoints_mask_settings(tmp_path, monkeypatch
                               mask_config=wm.mask_config, device=torch.device("cpu"))
     pose = torch.zeros(3, dtype=torch.float64)
     req = SimpleNamespace(context_poses=pose.expand(4, 3), target_poses=pose.expand(2, 3), future_pose=pose,
-                          context=torch.zeros(4, 3, SIZE, SIZE), future=torch.zeros(3, SIZE, SIZE), num_targets=2)
+                          context=torch.zeros(4, 3, SIZE, SIZE), future=torch.zeros(3, SIZE, SIZE), num_targets=2,
+                          meta={})
     mp, mf = chunk_masks_from_poses(fake_wm, [req])
     assert mp.shape == (1, 2, 16, 16) and len(seen) == 2
     assert seen[0].variant == "line" and seen[0].tau_rel == 0.3 and seen[0].image_size == (SIZE, SIZE)

@@ -421,7 +421,7 @@ def strip_label(name: str, width: int = 18) -> str:
     """A run's name wrapped into lines of at most `width` characters (words longer than that are
     broken): the strip's label column then stays one frame wide, where a long one-line name made
     tight_layout shrink every frame of the strip."""
-    return textwrap.fill(name, width=width, break_long_words=True) if name else ""
+    return textwrap.fill(name, width=width)
 
 
 def plot_strip(runs: list[dict], strips: list[dict], case: int, path: str | os.PathLike) -> bool:

@@ -42,7 +42,8 @@ class GenerationRequest:
     future_pose:    (3,) world pose of the future anchor, or None.
     seed:           noise seed for this request (a model draws its noise from it, so results do
                     not depend on how requests are batched); None = use the call's generator.
-    meta:           free-form ids (case, target indices) for logging.
+    meta:           ids (case, target indices, the future anchor's frame index) for logging and
+                    for the masks' per-anchor gating counts.
     """
 
     context: torch.Tensor

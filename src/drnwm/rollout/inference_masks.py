@@ -43,7 +43,7 @@ def chunk_masks_from_poses(world_model, reqs) -> tuple[torch.Tensor, torch.Tenso
                          r.future_pose, cfg, world_model.matcher, pf_matches=pf)
         past.append(cm.mask_past)
         fut.append(cm.mask_future)
-        stats.add(cm, anchor_frame=(getattr(r, "meta", None) or {}).get("future"))
+        stats.add(cm, anchor_frame=r.meta.get("future"))
     _update_note(world_model, stats)
     dev = world_model.device
     return torch.stack(past).to(dev), torch.stack(fut).to(dev)
