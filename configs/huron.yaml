@@ -7,55 +7,12 @@
 #   weights/sd-vae-ft-ema      diffusers AutoencoderKL folder of stabilityai/sd-vae-ft-ema
 #   weights/nwm/cdit_xl_100000.pth.tar   NWM's public checkpoint (gated, CC-BY-NC)
 #   torchrun --nproc_per_node 8 -m drnwm.cli train --config configs/huron.yaml
+base: recon.yaml   # only what differs from it follows
 data:
   root: data/huron
   name: sacson
   splits_dir: ../shared/nwm_data_splits/sacson
-  split: train
-  context_size: 4
-  image_size: 224
-  latent_cache: null
-  num_workers: 4
-model:
-  arch: CDiT-XL/2
-  use_future: true
-  use_mask: true
-  use_chunk_attn: true
-tokenizer:
-  name: sd-vae
-  path: weights/sd-vae-ft-ema
-  sample: true
-diffusion:
-  num_timesteps: 1000
-optim:
-  lr: 8.0e-6
-  weight_decay: 0.0
-  warmup_steps: 0
-  grad_clip: 0.0
-  ema_decay: 0.9999
 train:
   out_dir: runs/huron-acdit
-  seed: 0
-  steps: 100000
-  batch_size: 4
-  ckpt_every: 2000
-  log_every: 50
-  preview_every: 2000
-  bf16: true
-  grad_checkpointing: false
 masks:
-  source: cache
   cache: data/huron-masks
-  variant: point
-  alpha: 0.6
-  tau_temp: 0.5
-  n_min: 16
-  n_sat: 64
-  tau_rel: 0.1
-recipe:
-  name: acdit
-  init: weights/nwm/cdit_xl_100000.pth.tar
-  init_which: ema
-  chunk_size: 3
-  chunk_fraction: 0.5
-  max_jump: 64

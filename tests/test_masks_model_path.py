@@ -15,9 +15,9 @@ G = 4            # token grid 4 x 4 (input 8, patch 2)
 L = G * G
 
 
-def _model(seed=0):
+def _model(seed=0, future_bias_key=True):
     cfg = models.cdit_config("CDiT-micro", input_size=8, in_channels=4)
-    m = models.ACDiT(models.ACDiTConfig(cdit=cfg, chunk_size=2))
+    m = models.ACDiT(models.ACDiTConfig(cdit=cfg, chunk_size=2, future_bias_key=future_bias_key))
     torch.manual_seed(seed)
     with torch.no_grad():  # random weights everywhere, gates included (zero gates hide the branches)
         for p in m.parameters():
@@ -57,11 +57,14 @@ def _attn_outputs(model, inp, mask_past, mask_future):
     return seen["pa"], seen["fa"]
 
 
-def test_mask_past_reaches_pa_and_mask_future_reaches_fa():
+@pytest.mark.parametrize("future_bias_key", [True, False])
+def test_mask_past_reaches_pa_and_mask_future_reaches_fa(future_bias_key):
     """M_past forbids goal token q to see token j of the last context frame, M_fut forbids it token
     j2 of the anchor (j != j2). Perturbing a forbidden key leaves q's output exactly unchanged, a
-    permitted one changes it. Swapping M_past and M_fut anywhere in the model fails this test."""
-    model, inp = _model(), _inputs()
+    permitted one changes it. Swapping M_past and M_fut anywhere in the model fails this test. The
+    same holds for an FA without its bias key (`future_bias_key=False`, whose mask has L keys)."""
+    model, inp = _model(future_bias_key=future_bias_key), _inputs()
+    assert (model.blocks[0].fttn.bias_k is None) == (not future_bias_key)
     q, j, j2 = 5, 6, 9
     M_past = torch.ones(1, 2, L, L, dtype=torch.bool)
     M_fut = torch.ones(1, 2, L, L, dtype=torch.bool)

@@ -287,3 +287,25 @@ def test_acdit_chunk_attn_switch_and_config_roundtrip(cdit_and_acdit):
     cfg = ac.ac_cfg
     assert ACDiTConfig.from_dict(cfg.to_dict()) == cfg
     assert "gamma_cond" in ac.new_parameters() and not any(n.startswith("blocks.0.attn.") for n in ac.new_parameters())
+
+
+def test_fa_without_bias_key_and_with_an_open_gate(cdit_and_acdit):
+    """The FA-only deviation (configs/synthetic-ae-acdit-fa.yaml): no bias key in FA, its gate
+    opened at init, PA's projections copied into FA. The anchor then changes the output from the
+    first step (the paper's zero gate hides it), an all-False M_fut leaves no query without keys,
+    and the config round-trips."""
+    cdit, _ = cdit_and_acdit
+    ac = ACDiT.from_cdit(cdit, future_bias_key=False, gate_fut_init=0.1, init_new_from_pretrained=True).eval()
+    fttn, cttn = ac.blocks[0].fttn, cdit.blocks[0].cttn
+    assert fttn.bias_k is None and fttn.n_extra_keys == 0 and cttn.bias_k is not None
+    torch.testing.assert_close(fttn.in_proj_weight, cttn.in_proj_weight)
+    assert all(torch.all(b.gate_fut == 0.1) for b in ac.blocks)
+    inp = chunk_inputs()
+    with torch.no_grad():
+        out = ac(**inp)
+        other = ac(**{**inp, "future": torch.roll(inp["future"], 1, 0)})
+        zeros = torch.zeros(2, 3, 16, 16, dtype=torch.bool)
+        all_masked = ac(**inp, mask_past=zeros, mask_future=zeros)
+    assert not torch.allclose(out, other, atol=1e-4)
+    assert torch.isfinite(all_masked).all()
+    assert ACDiTConfig.from_dict(ac.ac_cfg.to_dict()) == ac.ac_cfg

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -54,6 +55,8 @@ def test_overrides_are_typed_and_dotted():
     ({"masks": {"n_min": 64, "n_sat": 16}}, ["masks.n_min", "n_min < n_sat"]),
     ({"recipe": {"chunk_fraction": 2.0}}, ["chunk_fraction"]),
     ({"model": {"concat_future": True}}, ["model.concat_future", "acdit"]),
+    ({"model": {"future_bias_key": False}}, ["model.future_bias_key", "acdit"]),
+    ({"model": {"gate_fut_init": 0.1}}, ["model.gate_fut_init", "acdit"]),
 ])
 def test_bad_values_are_rejected(bad, words):
     with pytest.raises(ConfigError) as e:
@@ -151,3 +154,40 @@ def test_model_and_mask_sections_are_the_models_and_masks_own_fields():
     assert (mk.image_size, mk.grid) == ((16, 16), (4, 4))
     with pytest.raises(ConfigError, match=r"masks\.max_homography_ratio must be in \(0, 1\]"):
         load_config(None, ["masks.max_homography_ratio=1.5"])
+
+
+def test_a_config_inherits_its_base_section_by_section(tmp_path):
+    """`base:` reads another config first; the child's keys replace the base's in each section, the
+    base's other keys stay; bases chain; a cycle, a missing base and a non-path base are errors."""
+    (tmp_path / "a.yaml").write_text("train:\n  steps: 7\n  seed: 3\noptim:\n  lr: 0.01\n")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "b.yaml").write_text("base: ../a.yaml\ntrain:\n  steps: 9\n")
+    (tmp_path / "sub" / "c.yaml").write_text("base: b.yaml\noptim:\n  lr: 0.02\n")
+    cfg = load_config(tmp_path / "sub" / "c.yaml", ["train.seed=5"])
+    assert (cfg.train.steps, cfg.train.seed, cfg.optim.lr) == (9, 5, 0.02)
+    assert load_config(tmp_path / "sub" / "b.yaml").train.seed == 3
+    (tmp_path / "x.yaml").write_text("base: y.yaml\n")
+    (tmp_path / "y.yaml").write_text("base: x.yaml\n")
+    (tmp_path / "m.yaml").write_text("base: nowhere.yaml\n")
+    (tmp_path / "n.yaml").write_text("base: [a.yaml]\n")
+    for name, words in [("x.yaml", ["cycle"]), ("m.yaml", ["nowhere.yaml", "does not exist", "m.yaml"]),
+                        ("n.yaml", ["base must be a path"])]:
+        with pytest.raises(ConfigError) as e:
+            load_config(tmp_path / name)
+        for w in words:
+            assert w in str(e.value)
+
+
+def test_the_configs_that_inherit_resolve_to_complete_runs():
+    """Every shipped config with a `base:` loads, and differs from its base only where it says."""
+    import yaml
+    root = Path(__file__).resolve().parents[1] / "configs"
+    children = [p for p in sorted(root.glob("*.yaml")) if "base" in (yaml.safe_load(p.read_text()) or {})]
+    assert children, "no config uses base: (the session-21 branches do)"
+    for p in children:
+        own = yaml.safe_load(p.read_text())
+        child, parent = load_config(p), load_config(p.parent / own["base"])
+        for section in ("data", "model", "tokenizer", "diffusion", "optim", "train", "masks", "recipe"):
+            a, b = dataclasses.asdict(getattr(child, section)), dataclasses.asdict(getattr(parent, section))
+            changed = {k for k in a if a[k] != b[k]}
+            assert changed <= set((own.get(section) or {})), (p.name, section, changed)

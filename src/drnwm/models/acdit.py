@@ -43,6 +43,8 @@ class ACDiTConfig:
     use_chunk_attn: bool = True    # ablation "no chunk attention": TA off
     init_new_from_pretrained: bool = False
     concat_future: bool = False    # deviation: anchor patch embedding added to the chunk tokens
+    future_bias_key: bool = True   # FA appends NWM's learnt bias key/value (False: FA attends anchor tokens only)
+    gate_fut_init: float = 0.0     # gate_fut's initial value (0: the paper's zero gate; > 0 a deviation)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -88,9 +90,10 @@ class ChunkAttention(nn.Module):
 class ACDiTBlock(CDiTBlock):
     """CDiTBlock (pretrained keys unchanged) + FA (fttn) + TA (chunk_attn), zero-gated."""
 
-    def __init__(self, hidden_size: int, num_heads: int, mlp_ratio: float = 4.0, chunk_size: int = 3):
+    def __init__(self, hidden_size: int, num_heads: int, mlp_ratio: float = 4.0, chunk_size: int = 3,
+                 future_bias_key: bool = True):
         super().__init__(hidden_size, num_heads, mlp_ratio)
-        self.fttn = CrossAttention(hidden_size, num_heads, add_bias_kv=True)
+        self.fttn = CrossAttention(hidden_size, num_heads, add_bias_kv=future_bias_key)
         # shift/scale for FA's query and for the anchor tokens, from xi (zero init: plain LN at start)
         self.fut_adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden_size, 4 * hidden_size))
         self.gate_fut = nn.Parameter(torch.zeros(hidden_size))
@@ -99,7 +102,8 @@ class ACDiTBlock(CDiTBlock):
 
     def future_cross_attention(self, x: torch.Tensor, c: torch.Tensor, fut_normed: torch.Tensor,
                                mask: torch.Tensor | None = None) -> torch.Tensor:
-        """FA: x (B*K, L, D) attends to the anchor tokens fut_normed (B*K, L, D) (mask (B*K, L, L + 1)),
+        """FA: x (B*K, L, D) attends to the anchor tokens fut_normed (B*K, L, D) (mask (B*K, L, L + 1), or
+        (B*K, L, L) without the bias key),
         query and anchor modulated by `fut_adaLN_modulation(c)`, gated by gate_fut."""
         shift_fa_x, scale_fa_x, shift_fa_future, scale_fa_future = self.fut_adaLN_modulation(c).chunk(4, dim=-1)
         q = modulate(_layer_norm(x), shift_fa_x, scale_fa_x)
@@ -134,7 +138,8 @@ class ACDiT(CDiT):
 
     def _make_block(self) -> nn.Module:
         c = self.cfg
-        return ACDiTBlock(c.hidden_size, c.num_heads, c.mlp_ratio, self.ac_cfg.chunk_size)
+        return ACDiTBlock(c.hidden_size, c.num_heads, c.mlp_ratio, self.ac_cfg.chunk_size,
+                          future_bias_key=self.ac_cfg.future_bias_key)
 
     def _add_modules(self) -> None:
         """New: backward-direction conditioning and the anchor's position embedding."""
@@ -160,7 +165,7 @@ class ACDiT(CDiT):
         for block in self.blocks:
             nn.init.zeros_(block.fut_adaLN_modulation[-1].weight)
             nn.init.zeros_(block.fut_adaLN_modulation[-1].bias)
-            nn.init.zeros_(block.gate_fut)
+            nn.init.constant_(block.gate_fut, self.ac_cfg.gate_fut_init)
             nn.init.zeros_(block.gate_chunk)
             nn.init.normal_(block.chunk_attn.frame_embed, std=0.02)
 
@@ -179,7 +184,10 @@ class ACDiT(CDiT):
             with torch.no_grad():
                 model.future_pos_embed.copy_(cdit.pos_embed[cdit.cfg.context_size])
             for b_new, b_old in zip(model.blocks, cdit.blocks):
-                b_new.fttn.load_state_dict(b_old.cttn.state_dict())
+                pa = b_old.cttn.state_dict()
+                if b_new.fttn.bias_k is None:  # FA without a bias key takes PA's projections only
+                    pa = {k: v for k, v in pa.items() if k not in ("bias_k", "bias_v")}
+                b_new.fttn.load_state_dict(pa)
         return model.to(next(cdit.parameters()).device)
 
     def new_parameters(self) -> list[str]:
@@ -214,7 +222,7 @@ class ACDiT(CDiT):
         time, act (B*K, D) embeddings of rel_t and the actions (act None without actions); inverse
         (B*K, D) = gamma_cond * (inv_y_embedder(actions_inv) + future_time_embedder(rel_t_future))
         or None; fut (B*K, L, D) anchor tokens or None; concat (B*K, L, D) or None; cross_mask
-        (B*K, L, N*L + 1) and fut_mask (B*K, L, L + 1) bool or None; K; fa, ta (per block: run FA /
+        (B*K, L, N*L + 1) and fut_mask (B*K, L, L + 1) (L + 0 without FA's bias key) bool or None; K; fa, ta (per block: run FA /
         TA). forward(x, t, *cond) == step(x, t, prepare(*cond)).
         """
         cfg = self.ac_cfg
@@ -252,7 +260,7 @@ class ACDiT(CDiT):
                                                      geometry_frame=-1, n_extra_keys=1)
         if cfg.use_mask and use_future and mask_future is not None:
             out["fut_mask"] = cross_attention_mask(mask_future.flatten(0, 1), n_context=1, geometry_frame=0,
-                                                   n_extra_keys=1)
+                                                   n_extra_keys=self.blocks[0].fttn.n_extra_keys)
         return out
 
     def step(self, x: torch.Tensor, t: torch.Tensor, prepared: dict, dtype: torch.dtype | None = None,

@@ -68,13 +68,14 @@ def _section(name: str, owners, *, own=(), skip=(), unset=(), doc: str = ""):
 # mlp_ratio: None = the preset's; learn_sigma: None = True for eps prediction (NWM), False for x0 /
 # v; concat_context, rel_t_scale, action_scale as in CDiTConfig, where they are documented), then
 # ACDiTConfig's switches (use_future / use_mask / use_chunk_attn: the ablations;
-# init_new_from_pretrained; concat_future: acdit recipe only). The latent size and channels come
+# init_new_from_pretrained; concat_future, future_bias_key, gate_fut_init: acdit recipe only). The latent size and channels come
 # from the tokenizer, context_size from data.context_size, grad_checkpointing from
 # train.grad_checkpointing, chunk_size from recipe.chunk_size; with ray_embedding, ray_camera and
 # ray_spacing from the dataset (its camera.json and metric_waypoint_spacing).
 CDIT_PRESET_FIELDS = ("depth", "hidden_size", "num_heads", "patch_size", "mlp_ratio")
 CDIT_RUN_FIELDS = ("input_size", "in_channels", "context_size", "grad_checkpointing", "ray_camera", "ray_spacing")
-ACDIT_SWITCHES = ("use_future", "use_mask", "use_chunk_attn", "init_new_from_pretrained", "concat_future")
+ACDIT_SWITCHES = ("use_future", "use_mask", "use_chunk_attn", "init_new_from_pretrained", "concat_future",
+                  "future_bias_key", "gate_fut_init")
 ModelConfig = _section(
     "ModelConfig", (CDiTConfig, ACDiTConfig), own=[("arch", str, "CDiT-XL/2")],
     skip=CDIT_RUN_FIELDS + ("cdit", "chunk_size"), unset=CDIT_PRESET_FIELDS + ("learn_sigma",),
@@ -315,18 +316,39 @@ def apply_overrides(d: dict, overrides: list[str]) -> dict:
     return d
 
 
+def _read_config_file(path: Path, chain: tuple[Path, ...] = ()) -> dict:
+    """One YAML config as a dict, its `base:` (a path relative to the file) read first and merged
+    under it section by section: a section's keys in this file replace the base's, the rest of the
+    base's stay. A chain of bases is followed; a cycle or a missing base is a ConfigError naming it."""
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist" + (f" (the base of {chain[-1]})" if chain else ""))
+    if path.resolve() in chain:
+        raise ConfigError(f"config file {path}: its bases form a cycle: {' -> '.join(map(str, chain + (path,)))}")
+    try:
+        d = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
+    if not isinstance(d, dict):
+        raise ConfigError(f"config file {path}: the top level must be a mapping of sections")
+    d = rename_old_keys(d)
+    base = d.pop("base", None)
+    if base is None:
+        return d
+    if not isinstance(base, str):
+        raise ConfigError(f"config file {path}: base must be a path to another config file, got {base!r}")
+    merged = _read_config_file(path.parent / base, chain + (path.resolve(),))
+    for section, value in d.items():
+        if isinstance(value, dict) and isinstance(merged.get(section), dict):
+            merged[section] = {**merged[section], **value}
+        else:
+            merged[section] = value
+    return merged
+
+
 def load_config(path: str | Path | None, overrides: list[str] = ()) -> Config:
-    d: dict = {}
-    if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"config file {path} does not exist")
-        try:
-            d = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
-        if not isinstance(d, dict):
-            raise ConfigError(f"config file {path}: the top level must be a mapping of sections")
+    """The run's Config: the YAML file (with its `base:` chain, `_read_config_file`), then the
+    command-line overrides, then the checks. What a run saves is this resolved config."""
+    d = {} if path is None else _read_config_file(Path(path))
     d = rename_old_keys(d)  # before the overrides, which may use either name
     apply_overrides(d, list(overrides))
     return config_from_dict(d)
@@ -352,6 +374,8 @@ def check_values(cfg: Config) -> None:
     _need(r.init_which in ("ema", "model"), f"recipe.init_which must be ema or model, got {r.init_which!r}")
     _need(not cfg.model.concat_future or r.name == "acdit",
           "model.concat_future adds the future anchor: only the acdit recipe has one")
+    _need((cfg.model.future_bias_key and cfg.model.gate_fut_init == 0) or r.name == "acdit",
+          "model.future_bias_key / model.gate_fut_init shape the future cross-attention: only the acdit recipe has one")
     _need(d.context_size >= 1, f"data.context_size must be >= 1, got {d.context_size}")
     _need(d.image_size is None or d.image_size >= 8, f"data.image_size must be >= 8, got {d.image_size}")
     _need(d.num_workers >= 0, f"data.num_workers must be >= 0, got {d.num_workers}")

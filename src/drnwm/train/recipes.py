@@ -474,9 +474,9 @@ def with_rays(model: CDiT, cfg: CDiTConfig) -> CDiT:
 def continue_acdit(old: ACDiT, path, **switches) -> ACDiT:
     """`old`'s weights in an AC-DiT built with this config's switches. Only the switches may differ
     (use_mask / use_future / use_chunk_attn change no parameter; a continuation with masks on is
-    the use); chunk_size and concat_future must match, else a CheckpointError names what differs
-    (the CDiT config was checked by load_init_model)."""
-    diff = {k: (getattr(old.ac_cfg, k), switches[k]) for k in ("chunk_size", "concat_future")
+    the use); chunk_size, concat_future and future_bias_key must match, else a CheckpointError names
+    what differs (the CDiT config was checked by load_init_model; gate_fut_init is an init only)."""
+    diff = {k: (getattr(old.ac_cfg, k), switches[k]) for k in ("chunk_size", "concat_future", "future_bias_key")
             if getattr(old.ac_cfg, k) != switches[k]}
     if diff:
         raise CheckpointError(f"recipe.init {path}: its AC-DiT differs from the configured one (checkpoint, config): "
