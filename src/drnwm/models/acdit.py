@@ -6,7 +6,7 @@ Per target frame k of a chunk of K frames:
 Per block (x: the K frames' tokens):
     SA  self-attention within each frame                 (CDiT's attn, pretrained)
     PA  cross-attention to the past context, mask M_past  (CDiT's cttn, pretrained, adaLN gate)
-    FA  cross-attention to the future anchor, mask M_fut  (new, gate_fut = 0 at init)
+    FA  cross-attention to the future anchor, mask M_fut  (new, gate_fut = 0 at init unless gate_fut_init)
     TA  chunk attention across the K frames per token     (new, gate_chunk = 0 at init)
     MLP                                                    (pretrained)
 With the new gates and gamma_cond at zero, or with future=None and K=1, AC-DiT is exactly the CDiT
@@ -222,8 +222,8 @@ class ACDiT(CDiT):
         time, act (B*K, D) embeddings of rel_t and the actions (act None without actions); inverse
         (B*K, D) = gamma_cond * (inv_y_embedder(actions_inv) + future_time_embedder(rel_t_future))
         or None; fut (B*K, L, D) anchor tokens or None; concat (B*K, L, D) or None; cross_mask
-        (B*K, L, N*L + 1) and fut_mask (B*K, L, L + 1) (L + 0 without FA's bias key) bool or None; K; fa, ta (per block: run FA /
-        TA). forward(x, t, *cond) == step(x, t, prepare(*cond)).
+        (B*K, L, N*L + 1) and fut_mask (B*K, L, L + 1; L keys without FA's bias key) bool or None; K;
+        fa, ta (per block: run FA / TA). forward(x, t, *cond) == step(x, t, prepare(*cond)).
         """
         cfg = self.ac_cfg
         K = rel_t.shape[1] if K is None else K
