@@ -11,7 +11,9 @@ the true, swapped and no anchor mean the anchor branch is not used (yet). With -
 two more rows say how much the epipolar masks could change: the AC-DiT with its masks all open
 (full attention), and with its past cross-attention (PA, the branch M_past restricts) switched off in
 every block (its output zeroed by a forward hook); a model whose x0 barely moves without PA cannot
-be steered by masks on PA. The x0 estimate follows
+be steered by masks on PA. It also prints, for a model trained with masks, how much attention PA
+and FA put (without the mask, at the same inputs) on the keys the masks forbid: what the masks
+can take away. The x0 estimate follows
 the checkpoint's prediction target (eps or x0), and the samples are built with the model's
 rel_t_scale (the input contract, drnwm.data.actions.model_inputs).
 """
@@ -37,6 +39,32 @@ from drnwm.train.recipes import MaskedChunks
 def past_cross_attention_off(model):
     """Every block's PA output (`cttn`, CDiT's context cross-attention) zeroed while inside."""
     hooks = [b.cttn.register_forward_hook(lambda _m, _i, out: torch.zeros_like(out)) for b in model.blocks]
+    try:
+        yield
+    finally:
+        for h in hooks:
+            h.remove()
+
+
+@contextlib.contextmanager
+def forbidden_attention_mass(model, store: dict):
+    """While inside, for every masked call of PA (`cttn`) and FA (`fttn`): the attention the module
+    would give without its mask, at the same inputs, summed over the keys the mask forbids, and over
+    the geometry frame's block (PA: the last context frame; FA: the anchor), both averaged over
+    queries and heads -> store["PA" | "FA"] = [(forbidden, geometry block), ...]. Masks can only
+    move what attention puts on the keys they forbid."""
+    def hook(name):
+        def record(mod, args, kwargs):
+            mask = args[2] if len(args) > 2 else kwargs.get("attn_mask")
+            if mask is None or mask.dtype != torch.bool:
+                return
+            p = mod.attention_probs(args[0], args[1], None)          # (B, H, Lq, Lk)
+            L, end = p.shape[-2], p.shape[-1] - mod.n_extra_keys
+            store.setdefault(name, []).append(((p * (~mask)[:, None]).sum(-1).mean().item(),
+                                               p[..., end - L:end].sum(-1).mean().item()))
+        return record
+    hooks = [h for b in model.blocks for h in (b.cttn.register_forward_pre_hook(hook("PA"), with_kwargs=True),
+                                               b.fttn.register_forward_pre_hook(hook("FA"), with_kwargs=True))]
     try:
         yield
     finally:
@@ -88,6 +116,7 @@ def main() -> None:
     names = ["acdit (anchor + masks)", "acdit (swapped anchor)", "acdit (no future anchor)", *extra, *cdits,
              "copy last context frame", "linear blend last frame -> anchor"]
     res: dict[str, list] = {n: [] for n in names}
+    mass: dict[str, list] = {}
     enc = lambda x: tok.encode(x.flatten(0, 1)).unflatten(0, x.shape[:2])  # noqa: E731
     with torch.no_grad():
         for s in range(0, len(idx), 8):
@@ -107,7 +136,8 @@ def main() -> None:
 
             full = dict(actions_inv=b["actions_inv"], rel_t_future=b["rel_t_future"],
                         mask_past=b["mask_past"], mask_future=b["mask_future"])
-            res["acdit (anchor + masks)"].append(err(ac(fut, **full)))
+            with forbidden_attention_mass(acdit, mass) if args.cross_attention else contextlib.nullcontext():
+                res["acdit (anchor + masks)"].append(err(ac(fut, **full)))
             res["acdit (swapped anchor)"].append(err(ac(torch.roll(fut, 1, 0), **full)))  # another sample's
             res["acdit (no future anchor)"].append(err(ac(None)))
             if args.cross_attention:
@@ -125,6 +155,10 @@ def main() -> None:
             res["copy last context frame"].append(((last - x0) ** 2).flatten(2).mean(2))
             res["linear blend last frame -> anchor"].append((((1 - w) * last + w * fut[:, None] - x0) ** 2).flatten(2).mean(2))
     res = {name: torch.cat(v) for name, v in res.items()}  # (n, K)
+    for name, v in mass.items():
+        forbidden, block = (sum(x) / len(v) for x in zip(*v))
+        print(f"{name}: attention on the keys its mask forbids {forbidden:.2%} (without the mask, same inputs; "
+              f"on the geometry frame's block {block:.2%}; {len(v)} masked calls)")
     print(f"x0-MSE at t in [{lo}, {hi}) on {len(idx)} held-out chunks, per chunk position 1..K and overall:")
     for name, v in res.items():
         per = " ".join(f"{x:.4f}" for x in v.mean(0).tolist())

@@ -30,6 +30,7 @@ def test_anchor_use_script_runs(tmp_path, monkeypatch, capsys):
     out = capsys.readouterr().out
     assert "acdit (swapped anchor)" in out and "paired: acdit (no future anchor) minus anchor" in out
     assert "paired: acdit (past cross-attention off) minus anchor" in out and "acdit (masks all open)" in out
+    assert "PA: attention on the keys its mask forbids" in out
     # the masks' density script reads the same checkpoint's mask settings and token grid
     monkeypatch.setattr(sys, "argv", ["mask_density.py", "--data", str(data), "--checkpoint", str(tmp_path / "acdit"),
                                       "--trajectories", "1", "--chunk-stride", "16"])
