@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import dataclasses
 
 import torch
@@ -51,7 +52,8 @@ def forbidden_attention_mass(model, store: dict):
     """While inside, for every masked call of PA (`cttn`) and FA (`fttn`): the attention the module
     would give without its mask, at the same inputs, summed over the keys the mask forbids, and over
     the geometry frame's block (PA: the last context frame; FA: the anchor), both averaged over
-    queries and heads -> store["PA" | "FA"] = [(forbidden, geometry block), ...]. Masks can only
+    queries and heads, and its entropy (of uniform over all keys) -> store["PA" | "FA"] =
+    [(forbidden, geometry block, entropy), ...]. Masks can only
     move what attention puts on the keys they forbid."""
     def hook(name):
         def record(mod, args, kwargs):
@@ -60,8 +62,9 @@ def forbidden_attention_mass(model, store: dict):
                 return
             p = mod.attention_probs(args[0], args[1], None)          # (B, H, Lq, Lk)
             L, end = p.shape[-2], p.shape[-1] - mod.n_extra_keys
+            entropy = -(p * p.clamp_min(1e-12).log()).sum(-1) / math.log(p.shape[-1])
             store.setdefault(name, []).append(((p * (~mask)[:, None]).sum(-1).mean().item(),
-                                               p[..., end - L:end].sum(-1).mean().item()))
+                                               p[..., end - L:end].sum(-1).mean().item(), entropy.mean().item()))
         return record
     hooks = [h for b in model.blocks for h in (b.cttn.register_forward_pre_hook(hook("PA"), with_kwargs=True),
                                                b.fttn.register_forward_pre_hook(hook("FA"), with_kwargs=True))]
@@ -156,9 +159,9 @@ def main() -> None:
             res["linear blend last frame -> anchor"].append((((1 - w) * last + w * fut[:, None] - x0) ** 2).flatten(2).mean(2))
     res = {name: torch.cat(v) for name, v in res.items()}  # (n, K)
     for name, v in mass.items():
-        forbidden, block = (sum(x) / len(v) for x in zip(*v))
+        forbidden, block, entropy = (sum(x) / len(v) for x in zip(*v))
         print(f"{name}: attention on the keys its mask forbids {forbidden:.2%} (without the mask, same inputs; "
-              f"on the geometry frame's block {block:.2%}; {len(v)} masked calls)")
+              f"on the geometry frame's block {block:.2%}; entropy {entropy:.2f} of uniform; {len(v)} masked calls)")
     print(f"x0-MSE at t in [{lo}, {hi}) on {len(idx)} held-out chunks, per chunk position 1..K and overall:")
     for name, v in res.items():
         per = " ".join(f"{x:.4f}" for x in v.mean(0).tolist())
