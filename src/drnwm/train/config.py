@@ -68,10 +68,11 @@ def _section(name: str, owners, *, own=(), skip=(), unset=(), doc: str = ""):
 # mlp_ratio: None = the preset's; learn_sigma: None = True for eps prediction (NWM), False for x0 /
 # v; concat_context, rel_t_scale, action_scale as in CDiTConfig, where they are documented), then
 # ACDiTConfig's switches (use_future / use_mask / use_chunk_attn: the ablations;
-# init_new_from_pretrained; concat_future, future_bias_key, gate_fut_init: acdit recipe only). The latent size and channels come
-# from the tokenizer, context_size from data.context_size, grad_checkpointing from
-# train.grad_checkpointing, chunk_size from recipe.chunk_size; with ray_embedding, ray_camera and
-# ray_spacing from the dataset (its camera.json and metric_waypoint_spacing).
+# init_new_from_pretrained; concat_future, future_bias_key, gate_fut_init: acdit recipe only). The
+# latent size and channels come from the tokenizer, context_size from data.context_size,
+# grad_checkpointing from train.grad_checkpointing, chunk_size from recipe.chunk_size; with
+# ray_embedding, ray_camera and ray_spacing from the dataset (its camera.json and
+# metric_waypoint_spacing).
 CDIT_PRESET_FIELDS = ("depth", "hidden_size", "num_heads", "patch_size", "mlp_ratio")
 CDIT_RUN_FIELDS = ("input_size", "in_channels", "context_size", "grad_checkpointing", "ray_camera", "ray_spacing")
 ACDIT_SWITCHES = ("use_future", "use_mask", "use_chunk_attn", "init_new_from_pretrained", "concat_future",
