@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import math
 import dataclasses
+import math
 
 import torch
 
@@ -53,8 +53,8 @@ def forbidden_attention_mass(model, store: dict):
     would give without its mask, at the same inputs, summed over the keys the mask forbids, and over
     the geometry frame's block (PA: the last context frame; FA: the anchor), both averaged over
     queries and heads, and its entropy (of uniform over all keys) -> store["PA" | "FA"] =
-    [(forbidden, geometry block, entropy), ...]. Masks can only
-    move what attention puts on the keys they forbid."""
+    [(forbidden, geometry block, entropy), ...]. Masks can only move what attention puts on the
+    keys they forbid."""
     def hook(name):
         def record(mod, args, kwargs):
             mask = args[2] if len(args) > 2 else kwargs.get("attn_mask")

@@ -187,7 +187,7 @@ def test_the_configs_that_inherit_resolve_to_complete_runs():
     for p in children:
         own = yaml.safe_load(p.read_text())
         child, parent = load_config(p), load_config(p.parent / own["base"])
-        for section in ("data", "model", "tokenizer", "diffusion", "optim", "train", "masks", "recipe"):
+        for section in (f.name for f in dataclasses.fields(Config)):
             a, b = dataclasses.asdict(getattr(child, section)), dataclasses.asdict(getattr(parent, section))
             changed = {k for k in a if a[k] != b[k]}
             assert changed <= set((own.get(section) or {})), (p.name, section, changed)

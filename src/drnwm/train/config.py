@@ -331,7 +331,7 @@ def _read_config_file(path: Path, chain: tuple[Path, ...] = ()) -> dict:
         raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
     if not isinstance(d, dict):
         raise ConfigError(f"config file {path}: the top level must be a mapping of sections")
-    d = rename_old_keys(d)
+    d = rename_old_keys(d)  # per file, so a child's old key name replaces its base's new one
     base = d.pop("base", None)
     if base is None:
         return d
@@ -349,8 +349,7 @@ def _read_config_file(path: Path, chain: tuple[Path, ...] = ()) -> dict:
 def load_config(path: str | Path | None, overrides: list[str] = ()) -> Config:
     """The run's Config: the YAML file (with its `base:` chain, `_read_config_file`), then the
     command-line overrides, then the checks. What a run saves is this resolved config."""
-    d = {} if path is None else _read_config_file(Path(path))
-    d = rename_old_keys(d)  # before the overrides, which may use either name
+    d = {} if path is None else _read_config_file(Path(path))  # old key names already renamed
     apply_overrides(d, list(overrides))
     return config_from_dict(d)
 
