@@ -58,6 +58,7 @@ def _bad_traj_data():
         "empty": {"position": np.zeros((0, 2)), "yaw": np.zeros(0)},
         "object_strings": {"position": np.array([["a", "b"]] * T, dtype=object), "yaw": yaw},
         "object_nested": {"position": np.array([[[1.0, 2.0], None]] * T, dtype=object), "yaw": yaw},
+        "object_numbers": {"position": pos.astype(object), "yaw": yaw.astype(object)},
         "complex": {"position": pos.astype(np.complex128) * 1j, "yaw": yaw},
         "strings": {"position": pos.astype(str), "yaw": yaw},
         "yaw_scalar": {"position": pos, "yaw": 0.5},
@@ -71,6 +72,9 @@ def _bad_traj_data():
     }
 
 
+_NON_NUMERIC_ARRAYS = ("object_strings", "object_nested", "object_numbers", "strings")
+
+
 @pytest.mark.parametrize("case", sorted(_bad_traj_data()))
 def test_bad_traj_data_is_a_clear_error(ds_root, case):
     obj = _bad_traj_data()[case]
@@ -79,12 +83,14 @@ def test_bad_traj_data_is_a_clear_error(ds_root, case):
     with pytest.raises(DataError, match="traj_0|traj_data"):
         GNMDataset(ds_root).poses("traj_0")
     problems = check_dataset(ds_root, context=1, horizon=1)
-    assert any(p.traj == "traj_0" and p.kind in ("malformed_pose_file", "bad_pose_shape", "nonfinite_pose")
-               for p in problems), problems
+    # object and string arrays are refused by the unpickler itself (it builds numeric arrays only)
+    kinds = ("unsafe_pickle",) if case in _NON_NUMERIC_ARRAYS else ("malformed_pose_file", "bad_pose_shape",
+                                                                      "nonfinite_pose")
+    assert any(p.traj == "traj_0" and p.kind in kinds for p in problems), problems
     assert _digest(ds_root) == before
 
 
-@pytest.mark.parametrize("case", ["extra_keys", "int_dtype", "yaw_T1", "float32", "lists", "object_numbers"])
+@pytest.mark.parametrize("case", ["extra_keys", "int_dtype", "yaw_T1", "float32", "lists"])
 def test_acceptable_traj_data_variants(ds_root, case):
     pos, yaw = _good_poses()
     obj = {
@@ -93,7 +99,6 @@ def test_acceptable_traj_data_variants(ds_root, case):
         "yaw_T1": {"position": pos, "yaw": yaw[:, None]},
         "float32": {"position": pos.astype(np.float32), "yaw": yaw.astype(np.float32)},
         "lists": {"position": pos.tolist(), "yaw": yaw.tolist()},
-        "object_numbers": {"position": pos.astype(object), "yaw": yaw.astype(object)},
     }[case]
     _write_pkl(ds_root, obj)
     poses = GNMDataset(ds_root).poses("traj_0")

@@ -1,8 +1,24 @@
 """Restricted unpickler for untrusted dataset files (traj_data.pkl, NWM's test index files).
 
-`pickle.load` runs arbitrary code through `__reduce__`; these files come from the internet, so we
-only resolve the handful of globals that plain containers, numbers, strings and numpy arrays need.
+`pickle.load` runs arbitrary code through `__reduce__`; these files come from the internet. This
+loader can only produce plain data: None, bools, numbers, strings, bytes, lists, tuples, dicts,
+sets, `range`, `slice` and numpy arrays / scalars of a numeric dtype (bool, int, uint, float,
+complex). Nothing the file names ever reaches numpy or Python's constructors directly:
+
+- every global the file may name resolves to a stand-in of this module (`_Callable`) that checks
+  its arguments and refuses a BUILD on itself;
+- `numpy.dtype(...)` builds a `_DtypeSpec` (a type code and a byte order, nothing else); its BUILD
+  state is checked field by field (no fields, no sub-array, no flags: the flags are how an object
+  dtype is smuggled in), and only then turned into a real numeric `numpy.dtype`;
+- `numpy ... _reconstruct` builds an `_ArraySpec`; its BUILD state (shape, dtype spec, order, raw
+  bytes) is checked (non-negative shape, byte count = product of the shape x item size) and the
+  array is made from a copy of those bytes with `numpy.frombuffer`;
+- a final pass swaps the specs for the arrays and dtypes they stand for and rejects any object of
+  any other type anywhere in the result.
+
 Anything else raises `UnsafePickleError` naming the global and the file, before it is called.
+Written by hand because neither the standard library nor numpy offers a pickle reader restricted
+to data (`numpy.load(allow_pickle=False)` refuses pickles altogether, and GNM's format is one).
 """
 
 from __future__ import annotations
@@ -21,20 +37,24 @@ from typing import Any
 import numpy as np
 
 from drnwm.errors import DataError, UnsafePickleError
+from drnwm.utils.text import printable
 
 MAX_PICKLE_BYTES = 512 * 2**20  # traj_data.pkl / index files are kB to MB; refuse before reading more
 MAX_RANGE = 10**7  # range() is allowed, but set(range(10**11)) must not be built while unpickling
+MAX_NDIM = 32  # numpy's own limit
 # Budgets for one load, over everything the allowed callables build: a memo reference costs 2 bytes
 # of file, so `set(<memoised range(10**7)>)` repeated k times would otherwise build k sets from a
 # few dozen bytes (67 bytes -> 2.5 GB). Elements: set / frozenset / OrderedDict entries; bytes:
 # numpy array data, bytearray and _codecs.encode results, at most BUILT_BYTES_PER_INPUT_BYTE times
-# the pickle's size (an object array of memoised numbers costs ~2 file bytes per 8-byte slot) plus
-# MIN_BUILT_BYTES.
+# the pickle's size plus MIN_BUILT_BYTES.
 MAX_BUILT_ELEMENTS = 2 * 10**6
 BUILT_BYTES_PER_INPUT_BYTE = 8
 MIN_BUILT_BYTES = 64 * 2**20
 
-from drnwm.utils.text import printable  # noqa: E402
+# numpy type codes (as numpy.dtype.__reduce__ writes them) that may be built: numeric only.
+NUMERIC_TYPE_CODES = frozenset(
+    ["b1"] + [f"{k}{n}" for k in "iu" for n in (1, 2, 4, 8)] + ["f2", "f4", "f8", "f16", "c8", "c16", "c32"]
+)
 
 
 class _Budget:
@@ -69,133 +89,291 @@ def _sized(obj, what: str) -> int:
     except TypeError:
         raise UnsafePickleError(f"{what} of a {type(obj).__name__} in pickle (only sized containers)") from None
 
-# (module, name) pairs that may be resolved. Listed explicitly, no wildcards.
-_NUMPY_GLOBALS = [
-    ("multiarray", "_reconstruct"),  # ndarray.__reduce__
-    ("multiarray", "scalar"),  # numpy scalar (np.float64(1.0)) pickles
-    ("numeric", "_frombuffer"),  # protocol-5 out-of-band-friendly arrays
-]
-ALLOWED_GLOBALS: frozenset[tuple[str, str]] = frozenset(
-    [(f"{core}.{sub}", name) for core in ("numpy.core", "numpy._core") for sub, name in _NUMPY_GLOBALS]
-    + [
-        ("numpy", "ndarray"),
-        ("numpy", "dtype"),
-        ("builtins", "set"),
-        ("builtins", "frozenset"),
-        ("builtins", "complex"),
-        ("builtins", "slice"),
-        ("builtins", "range"),
-        ("builtins", "bytearray"),
-        ("collections", "OrderedDict"),
-        ("_codecs", "encode"),  # numpy arrays pickled with protocol 2 store bytes through it
-    ]
-)
+
+def _int(v, what: str) -> int:
+    if type(v) is not int and not isinstance(v, np.integer):
+        raise UnsafePickleError(f"{what} must be an integer, not {type(v).__name__}")
+    return int(v)
 
 
-class _CheckedArray(np.ndarray):
-    """What numpy's `_reconstruct` builds here: checks the claimed shape against the data it is given
-    before numpy allocates it (an object array of a claimed 10**10 elements would otherwise be
-    allocated and filled first). Turned back into plain ndarrays after loading."""
+def _buffer(data, what: str) -> bytes:
+    if type(data) not in (bytes, bytearray):
+        raise UnsafePickleError(f"{what} must be bytes, not {type(data).__name__} (object arrays are refused)")
+    return bytes(data)
 
-    def __setstate__(self, state):
-        try:
-            shape, dtype, data = (state[1], state[2], state[4]) if len(state) == 5 else (state[0], state[1], state[3])
-            n = int(np.prod([int(v) for v in shape], dtype=object))
-            dtype = np.dtype(dtype)
-        except Exception as e:
-            raise UnsafePickleError(f"malformed numpy array state in pickle ({type(e).__name__}: {e})") from None
-        have = len(data) if dtype.hasobject else len(memoryview(data).cast("B")) // max(dtype.itemsize, 1)
-        if n < 0 or have != n:
-            raise UnsafePickleError(f"numpy array in pickle claims shape {tuple(shape)} but holds {have} elements")
-        _charge(nbytes=n * max(dtype.itemsize, 1), what=f"numpy array {tuple(shape)}")
-        super().__setstate__(state)
+
+class _DtypeSpec:
+    """What `numpy.dtype(code, align, copy)` builds here: a numeric type code and a byte order."""
+
+    __slots__ = ("code", "byteorder", "built")
+    __hash__ = None  # never a set element or a dict key before it is turned into a real dtype
+
+    def __init__(self, code: str, byteorder: str | None = None):
+        self.code, self.byteorder, self.built = code, byteorder, False
+
+    def __setstate__(self, state) -> None:
+        # numpy writes (version, byteorder, subarray, names, fields, elsize, alignment, flags[, metadata])
+        if self.built or type(state) is not tuple or len(state) not in (8, 9):
+            raise UnsafePickleError("malformed numpy dtype state in pickle")
+        version, byteorder, subarray, names, fields, elsize, alignment, flags = state[:8]
+        if (version not in (3, 4) or byteorder not in ("<", ">", "|", "=") or subarray is not None
+                or names is not None or fields is not None or elsize != -1 or alignment != -1 or flags != 0
+                or (len(state) == 9 and state[8] is not None)):
+            raise UnsafePickleError(
+                f"numpy dtype {self.code!r} with a non-numeric state in pickle (fields, sub-arrays, flags or "
+                "metadata; only plain numeric dtypes are allowed)")
+        self.byteorder, self.built = byteorder, True
+
+    def dtype(self) -> np.dtype:
+        dt = np.dtype(self.code)
+        return dt.newbyteorder(self.byteorder) if self.byteorder not in (None, "|", "=") else dt
+
+
+def _make_dtype(code, align=False, copy=True):
+    if type(code) is not str or code not in NUMERIC_TYPE_CODES:
+        raise UnsafePickleError(
+            f"numpy dtype {printable(repr(code))} in pickle (only bool, int, uint, float and complex dtypes)")
+    return _DtypeSpec(code)
+
+
+def _real_dtype(spec, what: str) -> np.dtype:
+    if type(spec) is not _DtypeSpec:
+        raise UnsafePickleError(f"{what}: the dtype must be a numpy dtype, not {type(spec).__name__}")
+    return spec.dtype()
+
+
+def _array_from(data, dtype: np.dtype, shape, fortran: bool, what: str) -> np.ndarray:
+    if type(shape) not in (tuple, list) or len(shape) > MAX_NDIM:
+        raise UnsafePickleError(f"{what}: malformed shape in pickle")
+    dims = tuple(_int(v, f"{what} shape") for v in shape)
+    if any(d < 0 for d in dims):
+        raise UnsafePickleError(f"{what}: negative shape {dims} in pickle")
+    n = int(np.prod(dims, dtype=object)) if dims else 1
+    raw = data if type(data) is bytes else _buffer(data, f"{what} data")
+    if len(raw) != n * dtype.itemsize:
+        raise UnsafePickleError(f"numpy array in pickle claims shape {dims} of {dtype} "
+                                f"({n * dtype.itemsize} bytes) but holds {len(raw)} bytes")
+    _charge(nbytes=len(raw), what=f"numpy array {dims}")
+    return np.frombuffer(raw, dtype=dtype, count=n).reshape(dims, order="F" if fortran else "C").copy(order="K")
+
+
+class _ArraySpec:
+    """What numpy's `_reconstruct(ndarray, (0,), b'b')` builds here; BUILD gives it its data."""
+
+    __slots__ = ("array",)
+    __hash__ = None
+
+    def __init__(self):
+        self.array = None
+
+    def __setstate__(self, state) -> None:
+        if self.array is not None or type(state) is not tuple or len(state) not in (4, 5):
+            raise UnsafePickleError("malformed numpy array state in pickle")
+        shape, spec, fortran, data = state[1:] if len(state) == 5 else state
+        if len(state) == 5 and state[0] != 1:
+            raise UnsafePickleError(f"numpy array state version {printable(repr(state[0]))} in pickle")
+        if type(fortran) not in (bool, int) or fortran not in (0, 1):
+            raise UnsafePickleError("malformed numpy array state in pickle (order flag)")
+        self.array = _array_from(data, _real_dtype(spec, "numpy array"), shape, bool(fortran), "numpy array")
 
 
 class _NdarrayToken:
-    """Stands for numpy.ndarray, which pickles only pass to `_reconstruct`: calling ndarray(shape)
-    directly would allocate any shape the file names."""
+    """Stands for numpy.ndarray, which pickles only pass to `_reconstruct`."""
+
+    __slots__ = ()
+
+    def __setstate__(self, state):
+        raise UnsafePickleError("BUILD on numpy.ndarray itself in pickle")
 
 
 _NDARRAY = _NdarrayToken()
 
 
-def _safe_reconstruct(subtype, shape, dtype):
+class _Callable:
+    """A global the file may call: a checked function, and nothing BUILD can change."""
+
+    __slots__ = ("name", "fn")
+
+    def __init__(self, name: str, fn):
+        self.name, self.fn = name, fn
+
+    def __call__(self, *args, **kwargs):
+        return self.fn(*args, **kwargs)
+
+    def __setstate__(self, state):
+        raise UnsafePickleError(f"BUILD on the global {self.name} in pickle")
+
+    def __reduce__(self):
+        raise TypeError("not picklable")
+
+
+def _reconstruct(subtype, shape, typecode):
     if subtype is not _NDARRAY:
         raise UnsafePickleError("numpy _reconstruct of something other than numpy.ndarray")
-    if int(np.prod([int(v) for v in shape], dtype=object)) > 1:  # numpy itself always writes (0,)
-        raise UnsafePickleError(f"numpy _reconstruct with a pre-allocated shape {tuple(shape)}")
-    return _CheckedArray.__new__(_CheckedArray, (0,), dtype=np.uint8)
+    if type(shape) is not tuple or int(np.prod([_int(v, "_reconstruct shape") for v in shape], dtype=object)) > 1:
+        raise UnsafePickleError(f"numpy _reconstruct with a pre-allocated shape {printable(repr(shape))}")
+    return _ArraySpec()
 
 
-def _safe_bytearray(*args):
-    if args and not isinstance(args[0], (bytes, bytearray, str)):
-        raise UnsafePickleError(f"bytearray({type(args[0]).__name__}) in pickle (only bytearray(bytes) is allowed)")
+def _scalar(spec, data=None):
+    dtype = _real_dtype(spec, "numpy scalar")
+    return _array_from(_buffer(data, "numpy scalar data"), dtype, (), False, "numpy scalar")[()]
+
+
+def _frombuffer(buf, spec, shape, order):
+    if order not in ("C", "F"):
+        raise UnsafePickleError("malformed numpy buffer order in pickle")
+    return _array_from(_buffer(buf, "numpy buffer"), _real_dtype(spec, "numpy buffer"), shape, order == "F",
+                       "numpy buffer")
+
+
+def _bytearray(*args):
+    if len(args) > 1 or (args and type(args[0]) not in (bytes, bytearray)):
+        raise UnsafePickleError("bytearray(...) in pickle: only bytearray(bytes) is allowed")
     _charge(nbytes=len(args[0]) if args else 0, what="bytearray")
     return bytearray(*args)
 
 
-def _safe_set(*args):
+def _bytes(*args):
+    if args:  # pickle writes bytes() for b"" at protocols <= 2; bytes(n) would allocate n bytes
+        raise UnsafePickleError("bytes(...) with arguments in pickle")
+    return b""
+
+
+def _set(*args):
+    if len(args) > 1:
+        raise UnsafePickleError("set(...) with several arguments in pickle")
     _charge(elements=_sized(args[0], "set") if args else 0, what="set")
     return set(*args)
 
 
-def _safe_frozenset(*args):
+def _frozenset(*args):
+    if len(args) > 1:
+        raise UnsafePickleError("frozenset(...) with several arguments in pickle")
     _charge(elements=_sized(args[0], "frozenset") if args else 0, what="frozenset")
     return frozenset(*args)
 
 
-def _safe_ordered_dict(*args, **kwargs):
-    _charge(elements=(_sized(args[0], "OrderedDict") if args else 0) + len(kwargs), what="OrderedDict")
-    return collections.OrderedDict(*args, **kwargs)
+def _ordered_dict(*args):
+    if len(args) > 1:
+        raise UnsafePickleError("OrderedDict(...) with several arguments in pickle")
+    _charge(elements=_sized(args[0], "OrderedDict") if args else 0, what="OrderedDict")
+    return collections.OrderedDict(*args)
 
 
-def _safe_range(*args):
-    r = range(*args)
+def _range(*args):
+    r = range(*(_int(a, "range argument") for a in args))
     if len(r) > MAX_RANGE:
         raise UnsafePickleError(f"range of {len(r)} elements in pickle (more than {MAX_RANGE})")
     return r
 
 
-def _safe_encode(obj, encoding="utf-8", errors="strict"):
-    if not isinstance(obj, str) or encoding.lower().replace("-", "_") not in ("latin1", "latin_1", "utf_8", "utf8", "ascii"):
-        raise UnsafePickleError(f"_codecs.encode with {type(obj).__name__} / {encoding!r} in pickle")
+def _complex(*args):
+    if not all(type(a) in (int, float) for a in args):
+        raise UnsafePickleError("complex(...) of non-numbers in pickle")
+    return complex(*args)
+
+
+def _slice(*args):
+    if not all(a is None or type(a) is int for a in args):
+        raise UnsafePickleError("slice(...) of non-integers in pickle")
+    return slice(*args)
+
+
+def _encode(obj, encoding="utf-8", errors="strict"):
+    if (type(obj) is not str or type(encoding) is not str or errors != "strict"
+            or encoding.lower().replace("-", "_") not in ("latin1", "latin_1", "utf_8", "utf8", "ascii")):
+        raise UnsafePickleError(f"_codecs.encode with {type(obj).__name__} / {printable(repr(encoding))} in pickle")
     _charge(nbytes=len(obj), what="_codecs.encode")
     return _codecs.encode(obj, encoding, errors)
 
 
-# Globals resolved to a checked stand-in instead of the real callable.
-_SUBSTITUTES = {
+_NUMPY_CALLABLES = {"multiarray._reconstruct": _reconstruct, "multiarray.scalar": _scalar,
+                    "numeric._frombuffer": _frombuffer}
+# (module, name) -> what the file gets for it. Listed explicitly, no wildcards.
+ALLOWED_GLOBALS: dict[tuple[str, str], Any] = {
+    **{(f"{core}.{path.rsplit('.', 1)[0]}", path.rsplit(".", 1)[1]): _Callable(path, fn)
+       for core in ("numpy.core", "numpy._core") for path, fn in _NUMPY_CALLABLES.items()},
     ("numpy", "ndarray"): _NDARRAY,
-    ("builtins", "bytearray"): _safe_bytearray,
-    ("builtins", "range"): _safe_range,
-    ("builtins", "set"): _safe_set,
-    ("builtins", "frozenset"): _safe_frozenset,
-    ("collections", "OrderedDict"): _safe_ordered_dict,
-    ("_codecs", "encode"): _safe_encode,
-    **{(f"{core}.multiarray", "_reconstruct"): _safe_reconstruct for core in ("numpy.core", "numpy._core")},
+    ("numpy", "dtype"): _Callable("numpy.dtype", _make_dtype),
+    ("builtins", "bytes"): _Callable("bytes", _bytes),
+    ("builtins", "set"): _Callable("set", _set),
+    ("builtins", "frozenset"): _Callable("frozenset", _frozenset),
+    ("builtins", "complex"): _Callable("complex", _complex),
+    ("builtins", "slice"): _Callable("slice", _slice),
+    ("builtins", "range"): _Callable("range", _range),
+    ("builtins", "bytearray"): _Callable("bytearray", _bytearray),
+    ("collections", "OrderedDict"): _Callable("OrderedDict", _ordered_dict),
+    ("_codecs", "encode"): _Callable("_codecs.encode", _encode),  # protocol-2 pickles store bytes through it
 }
 
+_SCALARS = (type(None), bool, int, float, complex, str, bytes, range, slice, bytearray)
 
-def _plain(obj, seen: dict):
-    """Replace _CheckedArray by plain ndarrays in place, visiting each shared container once."""
-    if isinstance(obj, _CheckedArray):
-        return obj.view(np.ndarray)
-    if isinstance(obj, (list, dict, tuple)):
-        if id(obj) in seen:
-            return seen[id(obj)]
+
+def _to_plain(obj, seen: dict, depth: int = 0):
+    """The loaded object with every spec swapped for what it stands for; any other type refused."""
+    t = type(obj)
+    if t in _SCALARS:
+        if t is slice and not all(v is None or type(v) is int for v in (obj.start, obj.stop, obj.step)):
+            raise UnsafePickleError("slice of non-integers in pickle")
+        return obj
+    if t is _ArraySpec:
+        if obj.array is None:
+            raise UnsafePickleError("numpy array without its data in pickle")
+        return obj.array
+    if t is _DtypeSpec:
+        return obj.dtype()
+    if t is np.ndarray or isinstance(obj, (np.generic, np.dtype)):  # built here: numeric by construction
+        return obj
+    if id(obj) in seen:
+        return seen[id(obj)]
+    if t is list:
         seen[id(obj)] = obj
-        if isinstance(obj, list):
-            for i, v in enumerate(obj):
-                obj[i] = _plain(v, seen)
-        elif isinstance(obj, dict):
-            for k, v in obj.items():
-                obj[k] = _plain(v, seen)
+        for i, v in enumerate(obj):
+            obj[i] = _to_plain(v, seen, depth + 1)
+        return obj
+    if t in (dict, collections.OrderedDict):
+        if t is collections.OrderedDict and vars(obj):
+            raise UnsafePickleError("OrderedDict with attributes in pickle")
+        seen[id(obj)] = obj
+        for k in obj:
+            _to_plain(k, seen, depth + 1)  # keys are hashable, so no spec can be one: checked only
+            obj[k] = _to_plain(obj[k], seen, depth + 1)
+        return obj
+    if t is tuple:
+        seen[id(obj)] = obj  # a cycle through a tuple meets the original; _check_plain catches a spec left in it
+        new = tuple(_to_plain(v, seen, depth + 1) for v in obj)
+        out = obj if all(a is b for a, b in zip(new, obj)) else new
+        seen[id(obj)] = out
+        return out
+    if t in (set, frozenset):
+        seen[id(obj)] = obj
+        for v in obj:
+            _to_plain(v, seen, depth + 1)
+        return obj
+    raise UnsafePickleError(f"a {printable(t.__name__)} object in pickle (only plain data and numeric arrays)")
+
+
+def _check_plain(obj, seen: set) -> None:
+    """Iteratively verify that nothing but plain data remains (a spec caught in a cycle, for instance)."""
+    stack = [obj]
+    while stack:
+        o = stack.pop()
+        t = type(o)
+        if t in _SCALARS or t is np.ndarray or isinstance(o, (np.generic, np.dtype)):
+            if t not in _SCALARS and (o if isinstance(o, np.dtype) else o.dtype).hasobject:
+                raise UnsafePickleError("object array in pickle")
+            continue
+        if id(o) in seen:
+            continue
+        seen.add(id(o))
+        if t in (list, tuple, set, frozenset):
+            stack.extend(o)
+        elif t in (dict, collections.OrderedDict):
+            stack.extend(o.keys())
+            stack.extend(o.values())
         else:
-            new = tuple(_plain(v, seen) for v in obj)
-            if any(a is not b for a, b in zip(new, obj)):
-                seen[id(obj)] = new
-                return new
-    return obj
+            raise UnsafePickleError(f"a {printable(t.__name__)} object in pickle (only plain data and numeric arrays)")
 
 
 class _RestrictedUnpickler(pickle.Unpickler):
@@ -211,16 +389,14 @@ class _RestrictedUnpickler(pickle.Unpickler):
         else:
             module = _compat_pickle.IMPORT_MAPPING.get(module, module)
         if (module, name) in ALLOWED_GLOBALS:
-            if (module, name) in _SUBSTITUTES:
-                return _SUBSTITUTES[(module, name)]
-            return super().find_class(module, name)
+            return ALLOWED_GLOBALS[(module, name)]
         raise UnsafePickleError(
             f"{self._source}: refusing to unpickle global {printable(repr(f'{module}.{name}'))} "
-            "(only plain containers, numbers, strings and numpy arrays are allowed)"
+            "(only plain containers, numbers, strings and numeric numpy arrays are allowed)"
         )
 
     def persistent_load(self, pid: Any) -> Any:
-        raise UnsafePickleError(f"{self._source}: refusing persistent id {pid!r} in pickle")
+        raise UnsafePickleError(f"{self._source}: refusing persistent id {printable(repr(pid))} in pickle")
 
 
 def loads(data: bytes, source: str = "<bytes>") -> Any:
@@ -229,7 +405,9 @@ def loads(data: bytes, source: str = "<bytes>") -> Any:
         raise DataError(f"{source}: {len(data)} bytes is larger than any pickle drnwm reads ({MAX_PICKLE_BYTES})")
     token = _BUDGET.set(_Budget(len(data)))
     try:
-        return _plain(_RestrictedUnpickler(io.BytesIO(data), source).load(), {})
+        out = _to_plain(_RestrictedUnpickler(io.BytesIO(data), source).load(), {})
+        _check_plain(out, set())
+        return out
     except UnsafePickleError as e:
         if str(e).startswith(source):
             raise
