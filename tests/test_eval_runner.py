@@ -105,7 +105,7 @@ def test_ablate_builds_tables_5_and_6(world_dir, tmp_path):
     res = run_ablation("oracle", str(world_dir), tmp_path / "abl", cases=2, seeds=(0,), steps=1, horizons=(1,),
                        intervals=(4, 2), default_interval=4, metrics=MetricSet(fid=False), progress=False)
     t5, t6 = res["tables"]
-    assert [r[0] for r in t5.rows] == ["AR", "Ours (anchor)"]
+    assert [r[0] for r in t5.rows] == ["AR (4 fps)", "AR (1 fps)", "Ours (anchor)"]  # NWM's two AR protocols
     assert len(t6.rows) == len(VARIANTS) and t6.header[3:5] == ["SE Int.=3 ↓", "SE Int.=1 ↓"]
     # the oracle ignores conditioning: every variant gives the same (finite) Sampson error
     assert len({r[3] for r in t6.rows}) == 1 and t6.rows[0][3] not in ("-", "n/a")
@@ -175,3 +175,35 @@ def test_fast_path_and_component_switches_reach_the_model(world_dir, tmp_path):
                           ds, ds.camera)
     assert "epipolar masks: not in this model (trained without)" in wm.notes
     assert not any("switched off" in n for n in wm.notes)
+
+
+def test_step_runs_nwms_1fps_ar_protocol(world_dir, metrics, tmp_path):
+    """--step 4: one AR call per second (NWM's 1 fps rollout), each target 4 frames past the last."""
+    from drnwm.rollout.oracle import OracleWorldModel
+
+    class Counting(OracleWorldModel):
+        targets: list = []
+
+        def generate(self, requests, generator=None):
+            Counting.targets += [list(r.meta["targets"]) for r in requests]
+            return super().generate(requests, generator)
+
+    base = OracleWorldModel.from_dir(world_dir)
+    common = dict(checkpoint="oracle", data=str(world_dir), seeds=[0], cases=1, horizons=[1, 2], fid=False,
+                  geometric=False, baselines=False, progress=False)
+    for step, want in ((1, [[t] for t in range(1, 9)]), (4, [[4], [8]])):
+        Counting.targets = []
+        res = run_eval(EvalConfig(out=str(tmp_path / f"s{step}"), step=step, **common), metrics,
+                       world_model=Counting(base.render_fn, base.image_size, base.camera))
+        assert Counting.targets == want
+        assert res["config"]["step"] == step and res["name"] == f"oracle (ar {4 // step} fps)"
+        assert math.isfinite(res["protocols"]["rollout"]["perceptual"]["2"]["psnr"]["mean"])
+
+
+@pytest.mark.parametrize("bad", [dict(step=3), dict(step=4, mode="anchor"), dict(step=0)])
+def test_step_that_misses_a_horizon_or_mode_is_refused(world_dir, metrics, tmp_path, bad):
+    from drnwm.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--step"):
+        run_eval(EvalConfig(checkpoint="oracle", data=str(world_dir), out=str(tmp_path / "x"), seeds=[0], cases=1,
+                            horizons=[1, 2], progress=False, **bad), metrics)

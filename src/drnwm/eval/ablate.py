@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from drnwm.data.gnm import GNMDataset
 from drnwm.eval.report import Table, build_report, component_ablation_table, inference_ablation_table
 from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
 
@@ -24,7 +25,9 @@ def run_ablation(checkpoint: str, data: str, out: str | Path, *, tables=("5", "6
                  seeds=(0, 1, 2), steps: int = 50, sampler: str = "ddim", horizons=(1, 2, 4, 8, 16),
                  intervals=(4, 3, 2), default_interval: int = 4, lpips_backbone: str | None = None,
                  metrics: MetricSet | None = None, device: str = "cpu", progress: bool = True,
-                 vae_path: str | None = None) -> dict:
+                 vae_path: str | None = None, ar_steps=(1, 4)) -> dict:
+    """Tables 5 and 6 of `checkpoint`. Table 5 has one AR row per step in `ar_steps` (NWM's two
+    protocols: step 1 = 4 fps, step 4 = 1 fps at 4 Hz data) beside the anchor-guided row."""
     out = Path(out)
     metrics = metrics or MetricSet(lpips_backbone, device=device)
     common = dict(checkpoint=str(checkpoint), data=str(data), cases=cases, seeds=list(seeds), steps=steps,
@@ -33,9 +36,13 @@ def run_ablation(checkpoint: str, data: str, out: str | Path, *, tables=("5", "6
     extra: list[Table] = []
     runs5 = []
     if "5" in tables:
-        for mode, label in (("ar", "AR"), ("anchor", "Ours (anchor)")):
-            runs5.append(run_eval(EvalConfig(out=str(out / "table5" / mode), mode=mode, name=label,
-                                             horizons=list(horizons), interval=default_interval, **common), metrics))
+        fps = GNMDataset(data).config.fps
+        for step in ar_steps:
+            runs5.append(run_eval(EvalConfig(out=str(out / "table5" / f"ar-step{step}"), mode="ar", step=step,
+                                             name=f"AR ({fps / step:g} fps)", horizons=list(horizons),
+                                             interval=default_interval, **common), metrics))
+        runs5.append(run_eval(EvalConfig(out=str(out / "table5" / "anchor"), mode="anchor", name="Ours (anchor)",
+                                         horizons=list(horizons), interval=default_interval, **common), metrics))
         extra.append(inference_ablation_table(runs5))
     variants = []
     if "6" in tables:

@@ -25,6 +25,8 @@ def register(app: typer.Typer) -> None:
         sampler: str = typer.Option("ddim", "--sampler", help=F.SAMPLER_HELP),
         horizons: str = typer.Option("1,2,4,8,16", "--horizons", help="seconds"),
         intervals: str = typer.Option("4,3,2", "--intervals", help="anchor intervals in frames (Int. = I - 1)"),
+        ar_steps: str = typer.Option("1,4", "--ar-steps",
+                                     help="Table 5's AR rows: frames between targets (1 = 4 fps, 4 = 1 fps at 4 Hz)"),
         lpips_backbone: Optional[str] = typer.Option(None, "--lpips-backbone", help="AlexNet weights file (else $DRNWM_LPIPS_BACKBONE)"),
         vae_path: Optional[Path] = typer.Option(None, "--vae-path", help=F.VAE_HELP),
         device: str = typer.Option("cpu", "--device", help=F.DEVICE_HELP),
@@ -34,7 +36,8 @@ def register(app: typer.Typer) -> None:
                            seeds=parse_list(seeds, int), steps=steps, sampler=sampler,
                            horizons=parse_list(horizons), intervals=tuple(parse_list(intervals, int)),
                            default_interval=parse_list(intervals, int)[0], lpips_backbone=lpips_backbone,
-                           device=device, vae_path=None if vae_path is None else str(vae_path))
+                           device=device, vae_path=None if vae_path is None else str(vae_path),
+                           ar_steps=tuple(parse_list(ar_steps, int)))
         for t in res["tables"]:
             typer.echo(t.markdown())
         typer.echo(f"report: {res['report']}")

@@ -44,6 +44,9 @@ def register(app: typer.Typer) -> None:
         sampler: str = typer.Option("ddim", "--sampler", help=F.SAMPLER_HELP),
         horizons: str = typer.Option("1,2,4,8,16", "--horizons", help="horizons in seconds"),
         interval: int = typer.Option(4, "--interval", help="anchor interval in frames (anchor mode)"),
+        step: int = typer.Option(1, "--step",
+                                 help="AR rollout: frames between targets; 1 = NWM's 4 fps rollout, 4 = its 1 fps "
+                                      "rollout (at 4 Hz data)"),
         chunk_context: str = typer.Option("rolling", "--chunk-context", help=F.CHUNK_CONTEXT_HELP),
         name: Optional[str] = typer.Option(None, "--name", help="method name in tables"),
         lpips_backbone: Optional[str] = typer.Option(None, "--lpips-backbone", help="AlexNet weights file (else $DRNWM_LPIPS_BACKBONE)"),
@@ -85,7 +88,7 @@ def register(app: typer.Typer) -> None:
             raise ConfigError("drnwm eval needs --checkpoint, --data and --out (or use `drnwm eval compare`)")
         cfg = EvalConfig(checkpoint=checkpoint, data=str(data), out=str(out), protocols=parse_protocols(protocol),
                          mode=mode, cases=cases, seeds=parse_list(seeds, int), steps=steps, sampler=sampler,
-                         horizons=parse_list(horizons), interval=interval, chunk_context=chunk_context, name=name,
+                         horizons=parse_list(horizons), interval=interval, step=step, chunk_context=chunk_context, name=name,
                          lpips_backbone=lpips_backbone, dreamsim_dir=dreamsim_dir, fid=fid, geometric=geometric,
                          baselines=baselines, flow=flow, bootstrap=bootstrap, device=device, fast=fast,
                          compile=compile, vae_path=None if vae_path is None else str(vae_path),

@@ -77,6 +77,10 @@ class EvalConfig:
     sampler: str = "ddim"
     horizons: list[float] = field(default_factory=lambda: [1, 2, 4, 8, 16])
     interval: int = 4
+    # AR rollout (rollout protocol, --mode ar): frames between consecutive targets. NWM evaluates
+    # two AR protocols: step 1 (one call per frame, 4 fps at 4 Hz data) and step 4 (one call per
+    # second, 1 fps); the 1 fps rollout makes 4x fewer calls and drifts less at long horizons.
+    step: int = 1
     chunk_context: str = "rolling"
     name: str | None = None
     lpips_backbone: str | None = None
@@ -435,6 +439,11 @@ def _save_frames(path: Path, preds: list[dict], cases, h_frames, h_secs, seeds) 
     atomic_write_bytes(path, buf.getvalue())
 
 
+def ar_label(step: int, fps: float) -> str:
+    """'ar 4 fps' / 'ar 1 fps': the AR protocol named as NWM names it (calls per second)."""
+    return f"ar {fps / step:g} fps"
+
+
 def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None) -> dict:
     """Run cfg.protocols and write `cfg.out/results.json` (+ strips.npz). Returns the results dict."""
     t_start = time.perf_counter()
@@ -445,6 +454,11 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
             raise ConfigError(f"unknown protocol {p!r}; use time, rollout, planning or all")
     if not cfg.seeds:
         raise ConfigError("at least one seed is needed")
+    if isinstance(cfg.step, bool) or not isinstance(cfg.step, int) or cfg.step < 1:
+        raise ConfigError(f"--step must be a whole number of frames >= 1, got {cfg.step!r}")
+    if cfg.step != 1 and cfg.mode != "ar":
+        raise ConfigError(f"--step {cfg.step} applies to the AR rollout (--mode ar) only; the anchor-guided "
+                          "schedule is set by --interval")
     root = Path(cfg.data)
     dataset = GNMDataset(root)
     fps = dataset.config.fps
@@ -464,7 +478,12 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
     h_frames = [int(round(h * fps)) for h in h_secs]
     if any(h < 1 for h in h_frames):
         raise ConfigError(f"horizons {cfg.horizons} s must each be at least one frame at {fps} fps")
-    name = cfg.name or (f"{Path(cfg.checkpoint).name} ({cfg.mode}"
+    if "rollout" in cfg.protocols and any(h % cfg.step for h in h_frames):
+        bad = [f"{s:g} s" for s, h in zip(h_secs, h_frames) if h % cfg.step]
+        raise ConfigError(f"--step {cfg.step}: the AR rollout generates every {cfg.step}th frame "
+                          f"({cfg.step / fps:g} s at {fps} fps), so it has no frame at {', '.join(bad)}; "
+                          "use horizons that are multiples of the step")
+    name = cfg.name or (f"{Path(cfg.checkpoint).name} ({ar_label(cfg.step, fps) if cfg.mode == 'ar' else cfg.mode}"
                         + (f", anchors from {Path(cfg.anchor_checkpoint).name})" if cfg.anchor_checkpoint else ")"))
     results = {"schema": SCHEMA, "name": name, "horizons": h_secs, "protocols": {},
                "config": {k: v for k, v in asdict(cfg).items() if k not in ("progress",)},
@@ -493,7 +512,8 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
                 results["notes"].append(f"{protocol}: {cfg.cases} cases asked, the index has {len(cases)} usable")
             cases = cases[:cfg.cases]
         if protocol == "rollout":
-            sched = build_schedule(cfg.mode, horizon, n_ctx, interval=cfg.interval, chunk_context=cfg.chunk_context)
+            sched = build_schedule(cfg.mode, horizon, n_ctx, step=cfg.step, interval=cfg.interval,
+                                   chunk_context=cfg.chunk_context)
         else:
             sched = _time_schedule(h_frames, n_ctx)
         per_seed = []
