@@ -27,17 +27,22 @@ def _dataset(root: Path) -> Path:
 
 def test_split_is_seeded_and_disjoint(tmp_path):
     root = _dataset(tmp_path / "ds")
-    train, test = make_split(root, 0.34, seed=3)
-    assert sorted(train + test) == sorted(LENGTHS) and not set(train) & set(test) and len(test) == 2
-    assert read_traj_names(root / "splits" / "test" / "traj_names.txt") == test
-    assert make_split(root, 0.34, seed=3) == (train, test)
-    assert any(make_split(root, 0.34, seed=s)[1] != test for s in range(4, 10))
+    s = make_split(root, 0.34, seed=3, val_fraction=0.2)
+    train, val, test = s["train"], s["val"], s["test"]
+    assert sorted(train + val + test) == sorted(LENGTHS) and len(test) == 2 and len(val) == 1
+    assert not set(train) & set(test) and not set(train) & set(val) and not set(val) & set(test)
+    for split in ("train", "val", "test"):
+        assert read_traj_names(root / "splits" / split / "traj_names.txt") == s[split]
+    assert make_split(root, 0.34, seed=3, val_fraction=0.2) == s
+    assert any(make_split(root, 0.34, seed=k)["test"] != test for k in range(4, 10))
+    # the validation split is carved out of training: the test split stays what it was without it
+    assert make_split(root, 0.34, seed=3, val_fraction=0.0)["test"] == test
 
 
 @pytest.mark.parametrize("protocol,horizon", [("time", 64), ("rollout", 64), ("navigation", 8)])
 def test_make_index_valid_and_nwm_format(tmp_path, protocol, horizon):
     root = _dataset(tmp_path / "ds")
-    make_split(root, 0.0, seed=0)  # everything in train; index over all of it
+    make_split(root, 0.0, seed=0, val_fraction=0.0)  # everything in train; index over all of it
     cases = make_index(root, protocol, n=20, seed=1, split="train")
     assert 0 < len(cases) <= 20 and len(set(cases)) == len(cases)
     assert protocol_problems(root, cases, protocol, split="train") == []

@@ -18,7 +18,7 @@ def tiny_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("ae-data")
     # two train trajectories, one test trajectory
     make_tiny_dataset(root, n_traj=3, length=10, size=(16, 16),
-                      splits={"train": ["traj_0", "traj_1"], "test": ["traj_2"]})
+                      splits={"train": ["traj_0", "traj_1"], "val": ["traj_2"], "test": ["traj_2"]})
     return root
 
 

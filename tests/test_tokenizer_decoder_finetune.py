@@ -21,7 +21,7 @@ def source(tmp_path_factory):
     root = tmp_path_factory.mktemp("dec-data")
     # two train trajectories, one test trajectory
     make_tiny_dataset(root, n_traj=3, length=10, size=(16, 16),
-                      splits={"train": ["traj_0", "traj_1"], "test": ["traj_2"]})
+                      splits={"train": ["traj_0", "traj_1"], "val": ["traj_2"], "test": ["traj_2"]})
     tok = root / "tok"
     train_autoencoder(root, tok, steps=40, batch_size=8, lr=3e-3, latent_channels=4, widths=(16, 16),
                       space_to_depth=2, progress=False, log=lambda *_: None)

@@ -16,7 +16,7 @@ def tiny_dataset(root: Path, n_traj: int = 3, length: int = 40, size: int = 16) 
 
     names = make_tiny_dataset(root, n_traj=n_traj, length=length, size=(size, size), seed=0)
     make_tiny_dataset(root, n_traj=n_traj, length=length, size=(size, size), seed=0,
-                      splits={"train": names, "test": names[:1]})
+                      splits={"train": names, "val": names[:1], "test": names[:1]})
     return root
 
 

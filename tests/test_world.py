@@ -135,12 +135,14 @@ def test_generate_dataset_layout_and_determinism(tmp_path):
     assert da == db
     root = tmp_path / "a"
     names = [f"traj_{i:04d}" for i in range(3)]
-    expected = {"camera.json", "world.json", "splits/train/traj_names.txt", "splits/test/traj_names.txt"}
+    expected = {"camera.json", "world.json", "splits/train/traj_names.txt", "splits/val/traj_names.txt",
+                "splits/test/traj_names.txt"}
     expected |= {f"{n}/{i}.jpg" for n in names for i in range(6)} | {f"{n}/traj_data.pkl" for n in names}
     assert set(da) == expected
     train = (root / "splits/train/traj_names.txt").read_text().split()
+    val = (root / "splits/val/traj_names.txt").read_text().split()
     test = (root / "splits/test/traj_names.txt").read_text().split()
-    assert sorted(train + test) == names and len(test) == 1 and s["test"] == 1
+    assert sorted(train + val + test) == names and len(test) == 1 and s["test"] == 1 and len(val) == s["val"] == 1
     traj = _load_pickle(root / "traj_0000" / "traj_data.pkl")
     assert set(traj) == {"position", "yaw"}
     assert traj["position"].shape == (6, 2) and traj["position"].dtype == np.float64

@@ -212,6 +212,12 @@ def read_traj_names(path: str | os.PathLike) -> list[str]:
     path = Path(path)
     try:
         text = path.read_text()
+    except FileNotFoundError as e:
+        hint = ""
+        if path.parent.name == "val":  # datasets written before validation splits existed
+            hint = ("; `drnwm data split DIR` writes train/val/test (the test split stays the same for the same "
+                    "seed and --test-fraction), `drnwm world generate` writes all three")
+        raise DataError(f"{path}: cannot read split file ({e.strerror or e}){hint}") from e
     except OSError as e:
         raise DataError(f"{path}: cannot read split file ({e.strerror or e})") from e
     return [check_traj_name(line.strip(), str(path)) for line in text.splitlines() if line.strip()]

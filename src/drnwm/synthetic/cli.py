@@ -2,15 +2,28 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import typer
 from PIL import Image
 
-from drnwm.errors import DataError
+from drnwm.data.partition import DEFAULT_VAL_FRACTION
+from drnwm.errors import DataError, OutputError
 from drnwm.synthetic.dataset import generate_dataset
 from drnwm.utils.io import atomic_open
+
+
+def _check_out_folder(out: Path) -> None:
+    """OutputError when `out`, or the nearest existing folder above it, is not a folder (a file in
+    the way): said before any rendering, in one line."""
+    for p in (out, *out.parents):
+        if os.path.lexists(p):
+            if not p.is_dir():
+                what = "is" if p == out else f"is under {p}, which is"
+                raise OutputError(f"--out {out} {what} a file, not a folder; choose another --out")
+            return
 
 
 def register(app: typer.Typer) -> None:
@@ -22,15 +35,22 @@ def register(app: typer.Typer) -> None:
         size: int = typer.Option(64, "--size", help="square image size in pixels"),
         seed: int = typer.Option(0, "--seed", help="seed of the trajectories (and of the world unless --world-seed)"),
         test_fraction: float = typer.Option(0.2, "--test-fraction", help="share of trajectories in the test split"),
+        val_fraction: float = typer.Option(DEFAULT_VAL_FRACTION, "--val-fraction",
+                                           help="share of trajectories in the validation split (every choice and "
+                                                "in-training probe reads it; taken after the test split)"),
         world_seed: int = typer.Option(None, "--world-seed", help="seed of the scene (default: --seed)"),
         profile: str = typer.Option("classic", "--profile",
                                     help="motion profile: classic (stops, turns in place) or arcs (smooth driving)"),
         progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
     ) -> None:
         """Render a synthetic-world dataset: <traj>/{i}.jpg, traj_data.pkl, camera.json, world.json, splits."""
-        s = generate_dataset(out, trajectories, frames, size, seed, test_fraction=test_fraction,
-                             world_seed=world_seed, progress=progress, profile=profile)
-        typer.echo(f"wrote {s['out']}: {s['trajectories']} trajectories ({s['train']} train / {s['test']} test), "
+        _check_out_folder(out)
+        try:
+            s = generate_dataset(out, trajectories, frames, size, seed, test_fraction=test_fraction, val_fraction=val_fraction,
+                                 world_seed=world_seed, progress=progress, profile=profile)
+        except (FileExistsError, NotADirectoryError, IsADirectoryError) as e:  # a file or folder in the way inside --out
+            raise OutputError(f"cannot write under --out {out}: {e.filename or ''}: {e.strerror or e}") from None
+        typer.echo(f"wrote {s['out']}: {s['trajectories']} trajectories ({s['train']} train / {s['val']} val / {s['test']} test), "
                    f"{s['frames']} frames of {size}x{size}, {s['metres']:.1f} m driven, {s['seconds']:.1f} s")
 
     @app.command()

@@ -20,7 +20,8 @@ from PIL import Image
 from tqdm import tqdm
 
 from drnwm.data import layout
-from drnwm.errors import DataError
+from drnwm.data.partition import DEFAULT_VAL_FRACTION, SPLITS, partition, seeded_order
+from drnwm.errors import ConfigError, DataError
 from drnwm.synthetic.scene import World, default_camera
 from drnwm.synthetic.trajectory import DT
 from drnwm.utils.io import atomic_write_json
@@ -70,34 +71,31 @@ def _remove_leftovers(out: Path, keep: set[str]) -> list[str]:
     return removed
 
 
-def split_names(names: list[str], test_fraction: float, seed: int) -> tuple[list[str], list[str]]:
-    """Deterministic train/test split: round(n * test_fraction) test trajectories (>= 1 when
-    test_fraction > 0 and n >= 2), chosen by a seeded shuffle; both lists sorted."""
-    if not 0.0 <= test_fraction < 1.0:
-        raise DataError(f"test_fraction must be in [0, 1), got {test_fraction}")
-    n_test = int(round(len(names) * test_fraction))
-    if test_fraction > 0 and len(names) >= 2:
-        n_test = max(1, n_test)
-    n_test = min(n_test, len(names) - 1) if names else 0
-    order = np.random.default_rng([int(seed), 0x5B117]).permutation(len(names))
-    test = sorted(names[i] for i in order[:n_test])
-    train = sorted(names[i] for i in order[n_test:])
-    return train, test
+def split_names(names: list[str], test_fraction: float, seed: int,
+                val_fraction: float = DEFAULT_VAL_FRACTION) -> dict[str, list[str]]:
+    """Deterministic train / val / test split (`drnwm.data.partition`): round(n * fraction) test and
+    validation trajectories (>= 1 each when the fraction > 0 and there are enough), chosen by a
+    seeded shuffle; the test set does not depend on val_fraction. Each list sorted."""
+    try:
+        return partition(names, seeded_order(len(names), [int(seed), 0x5B117]), test_fraction, val_fraction)
+    except ConfigError as e:
+        raise DataError(str(e)) from None
 
 
 def generate_dataset(out: str | os.PathLike, trajectories: int, frames: int = 80, size: int = 64, seed: int = 0,
                      test_fraction: float = 0.2, world_seed: int | None = None, progress: bool = True,
-                     profile: str = "classic", **world_params) -> dict:
+                     profile: str = "classic", val_fraction: float = DEFAULT_VAL_FRACTION, **world_params) -> dict:
     """Render `trajectories` trajectories of `frames` frames at `size` x `size` into `out`.
 
     Returns a summary dict: out, trajectories, frames (total), metres (driven in total), seconds,
-    train / test counts, image_size, world_seed.
+    train / val / test counts, image_size, world_seed.
     """
     if trajectories < 1 or frames < 2 or size < 8:
         raise DataError(f"need trajectories >= 1, frames >= 2, size >= 8 (got {trajectories}, {frames}, {size})")
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not (out / "world.json").is_file():
         raise DataError(f"{out} exists, is not empty and is not a synthetic dataset; refusing to write into it")
+    split_names([traj_name(i) for i in range(trajectories)], test_fraction, seed, val_fraction)  # checked first
     if profile not in PROFILE_SPACING:
         raise DataError(f"unknown motion profile {profile!r}; known: {sorted(PROFILE_SPACING)}")
     out.mkdir(parents=True, exist_ok=True)
@@ -126,13 +124,13 @@ def generate_dataset(out: str | os.PathLike, trajectories: int, frames: int = 80
         layout.write_trajectory(out, name, _render_jpegs(world, poses, camera, size, bar), poses[:, :2], poses[:, 2],
                                 tmp_prefix=f".{name}.", tmp_suffix=".tmp")
     bar.close()
-    train, test = split_names(names, test_fraction, seed)
-    layout.write_traj_names(out, "train", train)
-    layout.write_traj_names(out, "test", test)
+    splits = split_names(names, test_fraction, seed, val_fraction)
+    for split in SPLITS:
+        layout.write_traj_names(out, split, splits[split])
     return {
         "out": str(out), "trajectories": trajectories, "frames": trajectories * frames,
         "frames_per_trajectory": frames, "metres": metres, "seconds": time.time() - t0,
-        "train": len(train), "test": len(test), "image_size": [size, size], "world_seed": world_seed,
+        **{split: len(splits[split]) for split in SPLITS}, "image_size": [size, size], "world_seed": world_seed,
         "duration_s_per_trajectory": (frames - 1) * DT, "motion_profile": profile,
     }
 

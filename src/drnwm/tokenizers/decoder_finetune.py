@@ -125,7 +125,7 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
     source_encoder = encoder_sha256(vae)
     ds = GNMDataset(data)
     train = _load_split(ds, "train", max_trajectories, progress)
-    test = _load_split(ds, "test", max_trajectories, progress)
+    test = _load_split(ds, "val", max_trajectories, progress)  # held-out frames for choices: validation
     if train.shape[-1] != int(src_meta.get("image_size", train.shape[-1])):
         raise ConfigError(f"{data} has {train.shape[-1]} px frames, the tokenizer {src} was trained at "
                           f"{src_meta.get('image_size')} px")

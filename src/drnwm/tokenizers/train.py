@@ -114,7 +114,7 @@ def train_autoencoder(data: str | Path, out: str | Path, steps: int = 3000, batc
     out = Path(out)
     ds = GNMDataset(data)
     train = _load_split(ds, "train", max_trajectories, progress)
-    test = _load_split(ds, "test", max_trajectories, progress)
+    test = _load_split(ds, "val", max_trajectories, progress)  # held-out frames for choices: validation
     H = train.shape[-1]
     s2d = int(space_to_depth)
     if H % (s2d * 2 ** (len(widths) - 1)):

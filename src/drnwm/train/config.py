@@ -39,7 +39,7 @@ class DataConfig:
     image_size: int | None = None     # None = the dataset preset's / camera.json's size
     latent_cache: str | None = None   # folder written by `drnwm data encode`; None = encode on the fly
     num_workers: int = 0              # DataLoader workers (0 = in the training process)
-    diag_split: str = "test"          # split of the held-out samples for train.diag_every
+    diag_split: str = "val"           # split of the held-out samples for train.diag_every (never test)
 
 
 def _section(name: str, owners, *, own=(), skip=(), unset=(), doc: str = ""):
@@ -331,8 +331,19 @@ def _read_config_file(path: Path, chain: tuple[Path, ...] = ()) -> dict:
         raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
     if not isinstance(d, dict):
         raise ConfigError(f"config file {path}: the top level must be a mapping of sections")
-    d = rename_old_keys(d)  # per file, so a child's old key name replaces its base's new one
     base = d.pop("base", None)
+    # A section whose keys are all commented out reads as null: it changes nothing (it would
+    # otherwise replace the base's section by the defaults). Any other non-mapping is no section.
+    # (Unknown names are left to the field check, which lists the valid ones.)
+    for section, value in list(d.items()):
+        if section not in {f.name for f in dataclasses.fields(Config)}:
+            continue
+        if value is None:
+            del d[section]
+        elif not isinstance(value, dict):
+            raise ConfigError(f"config file {path}: section {section!r} must be a mapping of keys, "
+                              f"got {type(value).__name__} {str(value)[:60]!r}")
+    d = rename_old_keys(d)  # per file, so a child's old key name replaces its base's new one
     if base is None:
         return d
     if not isinstance(base, str):

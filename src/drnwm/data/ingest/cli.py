@@ -9,7 +9,11 @@ import typer
 
 from drnwm.data.index import default_index_path, make_index, protocol_problems, write_index
 from drnwm.data.ingest.split import make_split
+from drnwm.data.partition import DEFAULT_VAL_FRACTION
 from drnwm.errors import ConfigError, DataError
+
+
+OVERWRITE_CAMERA_HELP = "Replace an existing OUT_DIR/camera.json with other settings (refused otherwise)."
 
 
 def register(app: typer.Typer) -> None:
@@ -23,13 +27,15 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(1, "--workers", "-j", help="Parallel processes."),
         size: str = typer.Option("320x240", help="Output image WIDTHxHEIGHT (centre-cropped to its aspect)."),
         min_frames: int = typer.Option(8, help="Skip files with fewer frames."),
+        overwrite_camera: bool = typer.Option(False, "--overwrite-camera", help=OVERWRITE_CAMERA_HELP),
     ) -> None:
         """RECON HDF5 files -> one trajectory per file. Resumable; unreadable files are skipped."""
         # lazy (both import commands): the importers load h5py or rosbags, which no other command needs
         from drnwm.data.ingest.common import format_summary, parse_size
         from drnwm.data.ingest.recon import import_recon
 
-        summary = import_recon(raw_dir, out_dir, parse_size(size), workers, min_frames)
+        summary = import_recon(raw_dir, out_dir, parse_size(size), workers, min_frames,
+                               overwrite_camera=overwrite_camera)
         typer.echo(format_summary(summary))
 
     @import_app.command("rosbag")
@@ -45,6 +51,7 @@ def register(app: typer.Typer) -> None:
         size: str = typer.Option("320x240", help="Output image WIDTHxHEIGHT."),
         min_frames: int = typer.Option(8, help="Drop pieces with fewer frames."),
         max_gap: float = typer.Option(1.0, help="Cut where the latest image or odometry is older than this (s)."),
+        overwrite_camera: bool = typer.Option(False, "--overwrite-camera", help=OVERWRITE_CAMERA_HELP),
     ) -> None:
         """ROS1 bags -> 4 Hz trajectories cut at backward motion. Resumable; bad bags are skipped."""
         from drnwm.data.ingest.common import format_summary, parse_size
@@ -54,18 +61,22 @@ def register(app: typer.Typer) -> None:
             raise ConfigError("give at least one bag (or folder) and the output folder: BAG... OUT_DIR")
         *bags, out_dir = paths
         summary = import_rosbags(bags, out_dir, dataset, odom_topic, image_topic, yaw_offset, crop, spacing,
-                                 parse_size(size), workers, min_frames, max_gap=max_gap)
+                                 parse_size(size), workers, min_frames, max_gap=max_gap,
+                                 overwrite_camera=overwrite_camera)
         typer.echo(format_summary(summary))
 
     @app.command("split")
     def split_cmd(
         root: Path = typer.Argument(..., help="Dataset folder."),
         test_fraction: float = typer.Option(0.2, help="Fraction of trajectories in the test split."),
+        val_fraction: float = typer.Option(DEFAULT_VAL_FRACTION,
+                                           help="Fraction in the validation split (taken after the test split)."),
         seed: int = typer.Option(0, help="Shuffle seed."),
     ) -> None:
-        """Write DIR/splits/{train,test}/traj_names.txt."""
-        train, test = make_split(root, test_fraction, seed)
-        typer.echo(f"{len(train)} train / {len(test)} test trajectories -> {root / 'splits'}")
+        """Write DIR/splits/{train,val,test}/traj_names.txt."""
+        s = make_split(root, test_fraction, seed, val_fraction)
+        typer.echo(f"{len(s['train'])} train / {len(s['val'])} val / {len(s['test'])} test trajectories "
+                   f"-> {root / 'splits'}")
 
     @app.command("make-index")
     def make_index_cmd(
