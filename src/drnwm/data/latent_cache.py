@@ -3,14 +3,18 @@
 Layout of a cache folder:
   manifest.json          {"key", "tokenizer", "tokenizer_files", "transform", "dtype",
                           "shards": [{"file", "trajectories"}], "complete": [shard files written],
+                          "shard_bytes": {shard file: size in bytes when written and verified},
                           "inputs": {trajectory: fingerprint of its frames and pose file}}
   shard-00000.safetensors  one tensor per trajectory, named by the trajectory, (T, C, h, w)
 The key hashes the tokenizer config, the image transform and the dtype: a cache is only reused for
 the same encoding. Each trajectory's inputs are fingerprinted (drnwm.data.fingerprint: size and
 mtime of every frame and of the pose file), and so are the tokenizer's weight files. Each shard is
-written atomically; a rerun skips a shard listed as complete only while the fingerprints of its
+written atomically, then read back (its header, tensor names, shapes and dtype, and the file's
+size) before the manifest lists it as complete. A rerun skips a shard listed as complete only while
+it still verifies (a truncated or replaced shard is re-encoded) and the fingerprints of its
 trajectories and of the tokenizer are unchanged (a stale shard is re-encoded), and training
-(`LatentCache.check_compatible`) refuses a cache whose inputs changed since encoding.
+(`LatentCache.check_compatible`) refuses a cache whose inputs changed since encoding;
+`LatentCache` refuses a shard whose size differs from the one recorded.
 """
 
 from __future__ import annotations
@@ -28,11 +32,12 @@ from tqdm import tqdm
 
 from drnwm.data.fingerprint import files_fingerprint, trajectory_fingerprint
 from drnwm.data.gnm import GNMDataset
-from drnwm.errors import ConfigError, DataError
+from drnwm.errors import ConfigError, DataError, OutputError
 from drnwm.utils.io import atomic_save_safetensors, atomic_write_json
 
 MANIFEST = "manifest.json"
 _DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
+_SAFETENSORS_DTYPES = {"float32": "F32", "float16": "F16", "bfloat16": "BF16"}  # names in a shard's header
 
 
 def cache_key(tokenizer_config: dict, transform: dict, dtype: str = "float32") -> str:
@@ -66,7 +71,8 @@ def encode_dataset(
     shards = [{"file": f"shard-{i // shard_size:05d}.safetensors", "trajectories": trajs[i: i + shard_size]}
               for i in range(0, len(trajs), shard_size)]
     manifest = {"key": key, "tokenizer": tok_cfg, "tokenizer_files": tok_files, "transform": transform,
-                "dtype": dtype, "dataset": str(ds.root), "shards": shards, "complete": [], "inputs": {}}
+                "dtype": dtype, "dataset": str(ds.root), "shards": shards, "complete": [], "shard_bytes": {},
+                "inputs": {}}
     mpath = out / MANIFEST
     if mpath.is_file():
         old = _read_manifest(mpath)
@@ -74,13 +80,19 @@ def encode_dataset(
             raise DataError(f"{out} holds latents of another tokenizer/transform (key {old.get('key')} != {key}); "
                             "choose another --out or delete it")
         old_inputs = old.get("inputs") if isinstance(old.get("inputs"), dict) else {}
+        old_bytes = old.get("shard_bytes") if isinstance(old.get("shard_bytes"), dict) else {}
         if old.get("shards") == shards and old.get("tokenizer_files") == tok_files:
-            for shard in shards:  # reuse a complete shard only while none of its inputs changed
-                if shard["file"] not in old.get("complete", []) or not (out / shard["file"]).is_file():
+            for shard in shards:  # reuse a complete shard only while it verifies and none of its inputs changed
+                if shard["file"] not in old.get("complete", []):
+                    continue
+                size = _shard_problem(out / shard["file"], shard["trajectories"], key, dtype,
+                                      old_bytes.get(shard["file"]))
+                if isinstance(size, str):
                     continue
                 now = {t: trajectory_fingerprint(ds.root, t) for t in shard["trajectories"]}
                 if all(old_inputs.get(t) == fp for t, fp in now.items()):
                     manifest["complete"].append(shard["file"])
+                    manifest["shard_bytes"][shard["file"]] = size
                     manifest["inputs"].update(now)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(mpath, manifest)
@@ -99,12 +111,54 @@ def encode_dataset(
                 chunks.append(z.detach().to("cpu", _DTYPES[dtype]))
                 bar.update(len(idx))
             tensors[traj] = torch.cat(chunks)
-        atomic_save_safetensors(out / shard["file"], tensors, metadata={"key": key})
+        try:
+            atomic_save_safetensors(out / shard["file"], tensors, metadata={"key": key})
+        except OutputError:
+            raise
+        except OSError as e:  # disk full, a folder in the way: said in one line
+            raise OutputError(f"{out / shard['file']}: cannot write the shard ({e.strerror or e})") from None
+        # listed as complete only once it reads back whole: a short write must not pass for a shard
+        size = _shard_problem(out / shard["file"], shard["trajectories"], key, dtype, shapes={
+            t: list(v.shape) for t, v in tensors.items()})
+        if isinstance(size, str):
+            raise OutputError(f"{out / shard['file']}: the shard just written does not read back ({size}); check "
+                              "the disk (full, failing, or a network file system), then rerun `drnwm data encode`")
         manifest["complete"].append(shard["file"])
+        manifest["shard_bytes"][shard["file"]] = size
         manifest["inputs"].update(inputs)
         atomic_write_json(mpath, manifest)
     bar.close()
     return out
+
+
+def _shard_problem(path: Path, trajectories: Sequence[str], key: str, dtype: str, size: int | None = None,
+                   shapes: dict[str, list[int]] | None = None) -> int | str:
+    """The shard's size in bytes when it is whole, else what is wrong with it: the file's size
+    against `size` (recorded when written), its header (safetensors refuses a file its header does
+    not exactly cover), the cache key, one tensor per trajectory of dtype `dtype` and rank 4 (and
+    of the shapes in `shapes`). Reads the header only."""
+    try:
+        actual = path.stat().st_size
+    except OSError as e:
+        return f"cannot stat it ({e.strerror or e})"
+    if size is not None and actual != size:
+        return f"{actual} bytes, {size} when written"
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            if (f.metadata() or {}).get("key") != key:
+                return "written for another cache key"
+            if set(f.keys()) != set(trajectories):
+                return "its tensors are not the shard's trajectories"
+            for t in trajectories:
+                sl = f.get_slice(t)
+                shape = list(sl.get_shape())
+                if len(shape) != 4 or (shapes is not None and shape != shapes[t]):
+                    return f"tensor {t!r} has shape {shape}"
+                if _SAFETENSORS_DTYPES[dtype] != sl.get_dtype():
+                    return f"tensor {t!r} has dtype {sl.get_dtype()}, expected {dtype}"
+    except (OSError, SafetensorError) as e:
+        return f"unreadable: {e}"
+    return actual
 
 
 def check_encode_options(shard_size: int, batch_size: int, dtype: str) -> None:
@@ -137,6 +191,17 @@ class LatentCache:
         if missing:
             raise DataError(f"{self.path}: latent cache is incomplete ({len(missing)} shard(s) missing, e.g. "
                             f"{missing[0]}); rerun `drnwm data encode` to finish it")
+        sizes = self.manifest.get("shard_bytes") if isinstance(self.manifest.get("shard_bytes"), dict) else {}
+        for s in self.manifest["shards"]:  # a stat each: a truncated or replaced shard is named here, not mid-training
+            want = sizes.get(s["file"])
+            try:
+                have = (self.path / s["file"]).stat().st_size
+            except OSError as e:
+                raise DataError(f"{self.path / s['file']}: latent shard unreadable ({e.strerror or e}); rerun "
+                                "`drnwm data encode` to re-encode it") from None
+            if want is not None and have != want:
+                raise DataError(f"{self.path / s['file']}: latent shard is {have} bytes, {want} when written "
+                                "(truncated or replaced); rerun `drnwm data encode` to re-encode it")
         self._where = {t: s["file"] for s in self.manifest["shards"] for t in s["trajectories"]}
         self._lru: OrderedDict[str, torch.Tensor] = OrderedDict()
         self._max = max(1, max_cached_trajectories)

@@ -2,13 +2,22 @@
 parallel driver over input files, and the import summary.
 
 Resuming. Each trajectory is written into `OUT/.tmp-<name>-<random>/` and renamed to `OUT/<name>`
-only once all its frames and `traj_data.pkl` are on disk, so a folder named like a trajectory is
-always complete. When every trajectory of one input file is in place, the worker writes the
-input's manifest `OUT/.ingest/<key>.json` (atomically). A restarted import skips inputs whose
-manifest matches (same file size, mtime and options) and whose trajectories all exist; it redoes
-the others, replacing any trajectory folder left from the interrupted attempt, and removes stale
-`.tmp-*` folders. Output is a deterministic function of the inputs and options, so an interrupted
-and resumed import is byte-identical to an uninterrupted one.
+only once all its frames, `traj_data.pkl` and its provenance file are on disk, so a folder named
+like a trajectory is always complete. When every trajectory of one input file is in place, the
+worker writes the input's manifest `OUT/.ingest/<key>.json` (atomically). A restarted import skips
+inputs whose manifest matches (same file size, mtime and options) and whose trajectories all exist
+and were written from that same input; it redoes the others, replacing any trajectory folder left
+from the interrupted attempt, and removes stale `.tmp-<name>*` folders of its inputs' trajectory
+names. Output is a deterministic function of the inputs and options, so an interrupted and resumed
+import is byte-identical to an uninterrupted one.
+
+Ownership. An import writes only its own trajectory folders, `.ingest/`, `ingest_summary.json`
+and `camera.json`. Each trajectory folder records the sha256 of the input file it came from
+(`SOURCE_FILE`); an existing folder is replaced only by an input with the same content, so a
+second batch whose file names repeat the first's, or a folder the import did not write, is refused
+(the input is skipped with the reason). Names of the dataset's own files and folders (`splits`,
+`camera.json`, hidden names, ...) are refused as trajectory names. `camera.json` is written only
+when absent or identical unless the caller asks to overwrite it.
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ import multiprocessing
 import os
 import re
 import shutil
+import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -31,12 +41,17 @@ from tqdm import tqdm
 
 from drnwm.data import layout
 from drnwm.data.layout import traj_data_bytes  # noqa: F401  (importers' name for it)
-from drnwm.errors import ConfigError, DataError
+from drnwm.errors import ConfigError, DataError, OutputError
 from drnwm.utils.io import atomic_write_json
 
 MANIFEST_DIR = ".ingest"
 SUMMARY_FILE = "ingest_summary.json"
 TMP_PREFIX = ".tmp-"
+SOURCE_FILE = ".drnwm-source.json"  # in each trajectory folder: the input (by content) that wrote it
+# names the dataset root uses for itself (compared case-insensitively: datasets move between file systems)
+RESERVED_NAMES = (layout.SPLITS_DIR, layout.CAMERA_FILE, "world.json", SUMMARY_FILE, MANIFEST_DIR, "README.md")
+_RESERVED_LOWER = frozenset(n.lower() for n in RESERVED_NAMES)
+_HASH_CHUNK = 1 << 20
 JPEG_QUALITY = 95
 FPS = 4.0
 
@@ -110,12 +125,14 @@ def decode_encoded_image(data: bytes | np.ndarray) -> np.ndarray:
 
 @dataclass
 class Trajectory:
-    """One output trajectory: JPEG frames and poses (float64 (T, 2), (T,))."""
+    """One output trajectory: JPEG frames and poses (float64 (T, 2), (T,)); `source`: the
+    provenance written beside them (`source_record`), set by the driver."""
 
     name: str
     jpegs: list[bytes]
     position: np.ndarray
     yaw: np.ndarray
+    source: dict | None = None
 
     @property
     def num_frames(self) -> int:
@@ -128,12 +145,81 @@ class Trajectory:
 
 
 def write_trajectory(out_dir: Path, traj: Trajectory) -> None:
-    """Write `traj` into a temp folder `.tmp-<name>-*`, then rename it to OUT/<name> (replacing a
-    leftover of an interrupted attempt at this same input: same content); `drnwm.data.layout`."""
+    """Write `traj` (frames, poses and its provenance) into a temp folder `.tmp-<name>-*`, then
+    rename it to OUT/<name>, replacing a folder the caller has checked is this input's own
+    (`claim_name`); `drnwm.data.layout`."""
     if traj.num_frames != len(traj.position) or traj.num_frames != len(traj.yaw):
         raise ValueError(f"{traj.name}: {traj.num_frames} frames but {len(traj.position)} poses")
-    layout.write_trajectory(out_dir, traj.name, traj.jpegs, traj.position, traj.yaw,
-                            tmp_prefix=f"{TMP_PREFIX}{traj.name}-")
+    out_dir = Path(out_dir)
+    # built inside a private temp folder, so the provenance is in place before the folder is visible
+    stage = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{traj.name}-", dir=out_dir))
+    try:
+        folder = layout.write_trajectory(stage, traj.name, traj.jpegs, traj.position, traj.yaw, tmp_prefix=TMP_PREFIX)
+        if traj.source is not None:
+            (folder / SOURCE_FILE).write_text(json.dumps(traj.source, indent=2, sort_keys=True) + "\n")
+        final = out_dir / traj.name
+        if final.is_dir() and not final.is_symlink():
+            shutil.rmtree(final)
+        os.replace(folder, final)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------- names and ownership
+
+def name_problem(name: str) -> str | None:
+    """Why `name` cannot be a trajectory folder of an imported dataset, or None."""
+    if not name or name.startswith(".") or any(c in name for c in "/\\\x00"):
+        return (f"trajectory name {name!r} (from the input's file name) is empty, not one folder name, or "
+                "hidden (names starting with '.' are reserved for temporary and cache folders, and loaders "
+                "skip them); rename the input file")
+    if name.lower() in _RESERVED_LOWER:
+        return (f"trajectory name {name!r} (from the input's file name) is reserved for the dataset's own "
+                f"files ({', '.join(RESERVED_NAMES)}); rename the input file")
+    return None
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(_HASH_CHUNK):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def source_record(path: Path, sha256: str) -> dict:
+    """The provenance of a trajectory: its input's file name, size and content hash."""
+    return {"input": path.name, "sha256": sha256, "size": path.stat().st_size}
+
+
+def read_source(folder: Path) -> dict | None:
+    """The provenance recorded in a trajectory folder; None when it has none (or it is unreadable)."""
+    try:
+        rec = json.loads((folder / SOURCE_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    return rec if isinstance(rec, dict) and isinstance(rec.get("sha256"), str) else None
+
+
+def claim_name(out_dir: Path, name: str, sha256: str) -> None:
+    """InputSkipped unless OUT/<name> is free or holds a trajectory written from an input with
+    content `sha256` (then it may be replaced)."""
+    problem = name_problem(name)
+    if problem:
+        raise InputSkipped(problem)
+    path = out_dir / name
+    if not path.exists() and not path.is_symlink():
+        return
+    if path.is_symlink() or not path.is_dir():
+        raise InputSkipped(f"{path} exists and is not a trajectory folder; rename the input or import into "
+                           "another folder")
+    owner = read_source(path)
+    if owner is None:
+        raise InputSkipped(f"{path} exists and was not written by `drnwm data import` (no {SOURCE_FILE}); "
+                           "move it away or import into another folder")
+    if owner["sha256"] != sha256:
+        raise InputSkipped(f"{path} holds a trajectory imported from another input ({owner.get('input')!r}, "
+                           f"sha256 {owner['sha256'][:12]}...); rename this input or import into another folder")
 
 
 def split_segments(valid_step: np.ndarray, min_frames: int) -> list[tuple[int, int]]:
@@ -203,6 +289,8 @@ def _manifest_path(out_dir: Path, key: str) -> Path:
 
 
 def _reusable(out_dir: Path, path: Path, key: str, options: dict) -> InputResult | None:
+    """The recorded result of an input already imported: same size, mtime and options, and every
+    trajectory it lists still holds what this input wrote (its recorded content hash)."""
     mpath = _manifest_path(out_dir, key)
     if not mpath.is_file():
         return None
@@ -210,27 +298,44 @@ def _reusable(out_dir: Path, path: Path, key: str, options: dict) -> InputResult
         man = json.loads(mpath.read_text())
         if man.get("fingerprint") != json.loads(json.dumps(_fingerprint(path, options))):
             return None
+        sha = man["source"]["sha256"]
         res = InputResult(**man["result"])
     except (OSError, ValueError, TypeError, KeyError):
         return None
-    if all((out_dir / t["name"] / layout.POSE_FILE).is_file() for t in res.trajectories):
-        return res
-    return None
+    for t in res.trajectories:
+        folder = out_dir / t["name"]
+        if not (folder / layout.POSE_FILE).is_file() or (read_source(folder) or {}).get("sha256") != sha:
+            return None
+    return res
 
 
 def _remove_previous(out_dir: Path, key: str) -> None:
-    """Before redoing an input, drop the trajectories its stale manifest lists (options changed)."""
+    """Before redoing an input, drop the trajectories its stale manifest lists (options changed)
+    that are still its own: written from the content it recorded (or, for a manifest of an
+    importer that recorded no provenance, folders without one)."""
     mpath = _manifest_path(out_dir, key)
     if not mpath.is_file():
         return
     try:
-        names = [t["name"] for t in json.loads(mpath.read_text())["result"]["trajectories"]]
-    except (OSError, ValueError, TypeError, KeyError):
-        names = []
+        man = json.loads(mpath.read_text())
+        names = [t["name"] for t in man["result"]["trajectories"]]
+        sha = (man.get("source") or {}).get("sha256")
+    except (OSError, ValueError, TypeError, KeyError, AttributeError):
+        names, sha = [], None
     mpath.unlink(missing_ok=True)
     for name in names:
-        if name and "/" not in name and not name.startswith("."):
-            shutil.rmtree(out_dir / name, ignore_errors=True)
+        if not isinstance(name, str) or name_problem(name):
+            continue
+        folder = out_dir / name
+        if folder.is_symlink() or not folder.is_dir():
+            continue
+        owner = read_source(folder)
+        if owner is not None:
+            own = owner["sha256"] == sha
+        else:
+            own = sha is None and not (folder / SOURCE_FILE).exists()
+        if own:
+            shutil.rmtree(folder, ignore_errors=True)
 
 
 # A worker: (path, base name, options) -> (trajectories to write, warnings). Raises InputSkipped.
@@ -242,9 +347,15 @@ def run_one(worker: Worker, path: str, base: str, out_dir: str, key: str, option
     path_p, out_p = Path(path), Path(out_dir)
     res = InputResult(input=str(path), key=key, status="ok")
     try:
+        fingerprint = _fingerprint(path_p, options)  # before reading: a later change is seen on resume
+        sha = file_sha256(path_p)
         trajs, warnings = worker(path_p, base, options)
         res.warnings = list(warnings)
+        for traj in trajs:  # every name checked before any is written: an input is refused whole
+            claim_name(out_p, traj.name, sha)
+        source = source_record(path_p, sha)
         for traj in trajs:
+            traj.source = source
             write_trajectory(out_p, traj)
             res.trajectories.append(
                 {
@@ -262,7 +373,7 @@ def run_one(worker: Worker, path: str, base: str, out_dir: str, key: str, option
         return asdict(
             InputResult(input=str(path), key=key, status="skipped", reason=f"{type(e).__name__}: {e}")
         )
-    manifest = {"input": str(path), "fingerprint": _fingerprint(path_p, options), "result": asdict(res)}
+    manifest = {"input": str(path), "fingerprint": fingerprint, "source": source, "result": asdict(res)}
     atomic_write_json(_manifest_path(out_p, key), manifest)
     return asdict(res)
 
@@ -276,32 +387,49 @@ def run_import(
     dataset: str = "custom",
     progress: bool = True,
     meta: dict | None = None,
+    overwrite_camera: bool = False,
 ) -> dict:
     """Run `worker` over `inputs` ((path, base trajectory name) pairs), resumably, in parallel.
 
-    Returns the summary dict (also written atomically to OUT/ingest_summary.json).
+    `meta`: the camera.json to write; an existing one with other content is a DataError (before
+    any work) unless `overwrite_camera`. Returns the summary dict (also written atomically to
+    OUT/ingest_summary.json).
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / MANIFEST_DIR).mkdir(exist_ok=True)
-    for stale in out.glob(f"{TMP_PREFIX}*"):  # half-written trajectories of a killed run
-        shutil.rmtree(stale, ignore_errors=True)
+    if meta is not None and not overwrite_camera:
+        _check_camera(out, meta)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / MANIFEST_DIR).mkdir(exist_ok=True)
+    except OSError as e:  # a file in the way, a read-only parent
+        raise OutputError(f"cannot create the dataset folder {out}: {e.strerror or e}") from None
+    # half-written trajectories of a killed run: temp folders of this import's own trajectory names only
+    own_tmp = tuple(f"{TMP_PREFIX}{b}" for _, b in inputs if not name_problem(b))
+    for stale in out.glob(f"{TMP_PREFIX}*"):
+        if own_tmp and stale.name.startswith(own_tmp) and stale.is_dir() and not stale.is_symlink():
+            shutil.rmtree(stale, ignore_errors=True)
 
-    bases = [b for _, b in inputs]
+    bases = [b for _, b in inputs if not name_problem(b)]
     dupes = sorted({b for b in bases if bases.count(b) > 1})
     if dupes:
         raise DataError(f"several inputs would produce the same trajectory names: {', '.join(dupes[:5])}")
 
     results: dict[int, dict] = {}
     todo: list[tuple[int, Path, str, str]] = []
+    reused_inputs = 0
     for i, (path, base) in enumerate(inputs):
         key = input_key(path, base)
         if not path.is_file():
             results[i] = asdict(InputResult(str(path), key, "skipped", "file not found"))
             continue
+        problem = name_problem(base)
+        if problem:
+            results[i] = asdict(InputResult(str(path), key, "skipped", problem))
+            continue
         reused = _reusable(out, path, key, options)
         if reused is not None:
             results[i] = asdict(reused)
+            reused_inputs += 1
         else:
             _remove_previous(out, key)
             todo.append((i, path, base, key))
@@ -323,11 +451,43 @@ def run_import(
 
     ordered = [results[i] for i in range(len(inputs))]
     summary = summarize(ordered, dataset)
-    if meta is not None:
-        layout.write_camera_json(out, meta)
+    if meta is not None and _read_camera(out) != _normalized(meta):
+        try:
+            layout.write_camera_json(out, meta)
+        except OSError as e:  # e.g. a folder named camera.json
+            raise OutputError(f"cannot write {out / layout.CAMERA_FILE}: {e.strerror or e}") from None
     atomic_write_json(out / SUMMARY_FILE, summary)
-    summary["reused_inputs"] = len(inputs) - len(todo)  # not written: the file is run-independent
+    summary["reused_inputs"] = reused_inputs  # not written: the file is run-independent
     return summary
+
+
+def _normalized(meta: dict) -> dict:
+    return json.loads(json.dumps(meta))
+
+
+def _read_camera(out: Path) -> object:
+    """The parsed OUT/camera.json; None when absent, a marker string when unreadable."""
+    path = out / layout.CAMERA_FILE
+    if not path.exists() and not path.is_symlink():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        return f"<unreadable: {e}>"
+
+
+def _check_camera(out: Path, meta: dict) -> None:
+    """DataError when OUT/camera.json exists with other settings than this import's `meta`."""
+    have, want = _read_camera(out), _normalized(meta)
+    if have is None or have == want:
+        return
+    if isinstance(have, dict):
+        keys = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+        diff = ", ".join(f"{k} {have.get(k)!r} != {want.get(k)!r}" for k in keys[:4])
+    else:
+        diff = str(have)
+    raise DataError(f"{out / layout.CAMERA_FILE} exists with other settings than this {want.get('dataset')} import "
+                    f"({diff}); import into another folder, or pass --overwrite-camera to replace it")
 
 
 def summarize(results: list[dict], dataset: str) -> dict:

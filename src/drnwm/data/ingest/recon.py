@@ -1,6 +1,6 @@
 """RECON's released HDF5 files -> GNM trajectories (one per file, as GNM's process_recon.py).
 
-Per file: `jackal/position` (T, 3; x, y used), `jackal/yaw` (T,), `images/rgb_left` (T encoded
+Per file: `jackal/position` (T, 3; x, y used), `jackal/yaw` (T,) or (T, 1), `images/rgb_left` (T encoded
 JPEG byte strings). RECON is already at 4 Hz and is not cut at backward motion (GNM did not).
 """
 
@@ -49,7 +49,7 @@ def recon_worker(path: Path, base: str, options: dict) -> tuple[list[Trajectory]
     with f:
         try:
             position = np.asarray(f["jackal"]["position"][()], dtype=np.float64)
-            yaw = np.asarray(f["jackal"]["yaw"][()], dtype=np.float64).reshape(-1)
+            yaw = np.asarray(f["jackal"]["yaw"][()], dtype=np.float64)
             images = f["images"]["rgb_left"]
             n_images = images.shape[0]
         except KeyError as e:
@@ -58,6 +58,10 @@ def recon_worker(path: Path, base: str, options: dict) -> tuple[list[Trajectory]
             raise InputSkipped(f"cannot read ({e})") from e
         if position.ndim != 2 or position.shape[1] < 2:
             raise InputSkipped(f"jackal/position has shape {position.shape}, expected (T, 3)")
+        if yaw.ndim == 2 and yaw.shape[1] == 1:
+            yaw = yaw[:, 0]
+        if yaw.ndim != 1:  # flattening (T, 3) would interleave three angles as one heading per frame
+            raise InputSkipped(f"jackal/yaw has shape {yaw.shape}, expected (T,) (one heading per frame, radians)")
         n = min(len(position), len(yaw), n_images)
         if n != len(position) or n != len(yaw) or n != n_images:
             warnings.append(f"lengths differ (position {len(position)}, yaw {len(yaw)}, images {n_images}); kept {n}")
@@ -82,13 +86,15 @@ def import_recon(
     workers: int = 1,
     min_frames: int = 8,
     progress: bool = True,
+    overwrite_camera: bool = False,
 ) -> dict:
-    """Import RECON HDF5 files (or folders of them) into OUT_DIR. Returns the summary dict."""
+    """Import RECON HDF5 files (or folders of them) into OUT_DIR. Returns the summary dict.
+    An OUT_DIR/camera.json with other settings is a DataError unless `overwrite_camera`."""
     inputs = recon_inputs(raw)
     options = {
         "image": {"width": size[0], "height": size[1], "crop": True},
         "min_frames": int(min_frames),
     }
     return run_import(recon_worker, inputs, out_dir, options, workers, "recon", progress,
-                      meta=dataset_meta("recon", RECON_SPACING))
+                      meta=dataset_meta("recon", RECON_SPACING), overwrite_camera=overwrite_camera)
 

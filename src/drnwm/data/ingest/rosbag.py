@@ -233,8 +233,10 @@ def import_rosbags(
     max_gap: float = 1.0,
     forward_eps: float = 1e-5,
     progress: bool = True,
+    overwrite_camera: bool = False,
 ) -> dict:
-    """Import ROS1 bags (or folders of them) into OUT_DIR with a dataset preset or custom topics."""
+    """Import ROS1 bags (or folders of them) into OUT_DIR with a dataset preset or custom topics.
+    An OUT_DIR/camera.json with other settings is a DataError unless `overwrite_camera`."""
     if dataset not in DATASETS:
         raise ConfigError(f"unknown --dataset {dataset!r}; one of {', '.join(DATASETS)}")
     preset = PRESETS.get(dataset, BagPreset((), (), 0.0, crop=True, spacing=None))
@@ -256,4 +258,5 @@ def import_rosbags(
     }
     inputs = bag_inputs(bags)
     meta = dataset_meta(dataset, spacing if spacing is not None else preset.spacing)
-    return run_import(rosbag_worker, inputs, out_dir, options, workers, dataset, progress, meta=meta)
+    return run_import(rosbag_worker, inputs, out_dir, options, workers, dataset, progress, meta=meta,
+                      overwrite_camera=overwrite_camera)
