@@ -26,6 +26,14 @@ import torch
 
 from drnwm.errors import ConfigError
 
+#: Largest float32: a model's inputs are float32, so a finite float64 motion beyond it reaches the
+#: model as inf (and comes out as black frames).
+FLOAT32_MAX = float(torch.finfo(torch.float32).max)
+
+
+def _finite(t: torch.Tensor | None) -> bool:
+    return t is None or bool(torch.isfinite(t).all())
+
 
 @dataclass
 class GenerationRequest:
@@ -70,6 +78,11 @@ class GenerationRequest:
             raise ConfigError("request rel_poses must be (K, 3) and rel_t (K,)")
         if self.future is not None and (self.rel_poses_inv is None or self.rel_t_future is None):
             raise ConfigError("a request with a future anchor needs rel_poses_inv and rel_t_future")
+        # NaN / inf conditioning gives NaN frames, which end up as black uint8 frames
+        for name in ("context", "future", "rel_poses", "rel_poses_inv"):
+            if not _finite(getattr(self, name)):
+                raise ConfigError(f"request for frame(s) {self.meta.get('targets', '?')} of case "
+                                  f"{self.meta.get('case', '?')}: its {name} holds NaN/inf values")
 
 
 class WorldModel(ABC):
@@ -95,6 +108,10 @@ class WorldModel(ABC):
     def generate(self, requests: Sequence[GenerationRequest],
                  generator: torch.Generator | None = None) -> list[torch.Tensor]:
         """One batched model call. Returns, per request, (K, 3, H, W) images in [-1, 1]."""
+
+    def check_schedule(self, schedule) -> None:
+        """ConfigError when `schedule` asks for what this world model was not trained to do (called
+        by the executor before the first model call). Default: anything goes."""
 
 
 @dataclass
@@ -125,6 +142,20 @@ class RolloutCase:
     def num_context(self) -> int:
         return int(self.context.shape[0])
 
+    def nonfinite_motion(self, spacing: float) -> list[int]:
+        """Frames 1..horizon whose commanded motion, from the previous frame or from frame 0, is not
+        finite as a model's float32 action (NWM's normalised action at waypoint `spacing`). Empty =
+        every action this case can produce is usable."""
+        from drnwm.data.actions import nwm_action
+        from drnwm.geometry.se2 import relative_pose
+
+        poses = torch.cat([self.context_poses[-1:], self.future_poses]).double()
+        ok = torch.ones(len(poses) - 1, dtype=torch.bool)
+        for ref in (poses[:-1], poses[:1].expand(len(poses) - 1, 3)):
+            a = nwm_action(relative_pose(ref, poses[1:]), float(spacing))
+            ok &= (torch.isfinite(a) & (a.abs() <= FLOAT32_MAX)).all(-1)
+        return [i + 1 for i in torch.nonzero(~ok).flatten().tolist()]
+
     def pose_at(self, index: int) -> torch.Tensor:
         """World pose (3,) of frame `index` (observation if <= 0, commanded if >= 1)."""
         if index <= 0:
@@ -134,7 +165,8 @@ class RolloutCase:
 
 @dataclass
 class RolloutResult:
-    """frames[i] is the predicted frame at indices[i] (1..horizon; every index with step 1).
+    """frames[i] is the predicted frame at indices[i] (1..horizon; every index with step 1, every
+    s-th with an AR step s).
 
     frames: (T, 3, H, W) in [-1, 1]; indices: list of T ints; schedule: the executed
     `drnwm.rollout.schedule.Schedule`; poses: (T, 3) commanded world poses of those frames;

@@ -22,7 +22,7 @@ from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError
 from drnwm.rollout.api import GenerationRequest, WorldModel
 from drnwm.rollout.interactive import InteractiveMixin
-from drnwm.rollout.model import ModelWorldModel
+from drnwm.rollout.model import ModelWorldModel, check_spacing_override
 from drnwm.rollout.oracle import OracleWorldModel
 from drnwm.utils.images import to_uint8
 
@@ -118,6 +118,7 @@ def load_world_model(spec: str | os.PathLike, dataset=None, *, sampler: str = "d
     were ignored.
     """
     spec = str(spec)
+    check_spacing_override(spacing_override)  # also where no model uses it: a bad value is never ignored
     switches = (use_future, use_mask, use_chunk_attn)
     if spec == COPY_LAST:
         wm: WorldModel = CopyLastWorldModel(

@@ -20,11 +20,23 @@ from drnwm.rollout.rollout import build_schedule, rollout_batch
 from drnwm.rollout.schedule import ModelCall, RequestSpec, Schedule
 from drnwm.utils.images import as_images, to_uint8
 
-def _relative_motion(actions, spacing: float, units: str) -> torch.Tensor:
-    """actions (..., 3) -> relative poses (..., 3) in metres / radians."""
-    a = torch.as_tensor(actions, dtype=torch.float64)
-    if a.shape[-1:] != (3,):
-        raise ConfigError(f"an action is (dx, dy, dyaw), got shape {tuple(a.shape)}")
+
+def _relative_motion(actions, spacing: float, units: str, one: bool = False) -> torch.Tensor:
+    """actions (T, 3), or one (3,) -> relative poses (T, 3) in metres / radians (rows = steps)."""
+    try:
+        a = torch.as_tensor(actions, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise ConfigError(f"actions must be numbers, (T, 3) or (3,): {e}") from None
+    shape = tuple(a.shape)
+    if a.ndim == 1:
+        a = a[None]
+    if a.ndim != 2 or a.shape[-1] != 3 or (one and a.shape[0] != 1):
+        want = "one action (dx, dy, dyaw)" if one else "actions (T, 3): one (dx, dy, dyaw) row per frame"
+        hint = " (transposed? rows are steps)" if a.ndim == 2 and a.shape[0] == 3 and not one else ""
+        raise ConfigError(f"give {want}, got shape {shape}{hint}")
+    bad = torch.nonzero(~torch.isfinite(a).all(-1)).flatten().tolist()
+    if bad:  # NaN / inf motion reaches the model as NaN and comes out as black frames
+        raise ConfigError(f"action(s) {bad[:8]} hold NaN/inf values: every action must be finite")
     if units == "metric":
         return a
     if units == "nwm":
@@ -32,22 +44,52 @@ def _relative_motion(actions, spacing: float, units: str) -> torch.Tensor:
     raise ConfigError(f"units must be 'nwm' (NWM's normalised actions) or 'metric' (metres, radians), got {units!r}")
 
 
+def _context_poses(poses, n: int) -> torch.Tensor:
+    """World poses of the n context frames: (n, 3), one (x, y, yaw) row per frame (a (3,) pose when
+    n = 1). A (3, n) array is refused as transposed; a square (3, 3) one is read as rows = frames."""
+    try:
+        p = torch.as_tensor(poses, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise ConfigError(f"poses must be numbers, ({n}, 3): {e}") from None
+    if n == 1 and p.shape == (3,):
+        p = p[None]
+    if tuple(p.shape) != (n, 3):
+        hint = " (transposed? give one (x, y, yaw) row per frame)" if tuple(p.shape) == (3, n) else ""
+        raise ConfigError(f"poses must be ({n}, 3) for {n} context frame(s), got shape {tuple(p.shape)}{hint}")
+    if not bool(torch.isfinite(p).all()):
+        raise ConfigError("poses hold NaN/inf values: every context pose must be finite")
+    return p
+
+
 def _api_case(world_model, context, poses, future_poses_fn) -> RolloutCase:
     ctx = as_images(context)
     if ctx.ndim == 3:
         ctx = ctx[None]
+    if not bool(torch.isfinite(ctx).all()):
+        raise ConfigError("the context frames hold NaN/inf values")
     size = getattr(world_model, "image_size", None)
     if size is not None and tuple(ctx.shape[-2:]) != tuple(size):
         raise ConfigError(f"the world model takes {size[0]} x {size[1]} frames, but the context frames are "
                           f"{ctx.shape[-2]} x {ctx.shape[-1]}")
     n = ctx.shape[0]
-    if poses is None:  # only the last observation's pose matters to a model: put it at the origin
-        ctx_poses = torch.zeros(n, 3, dtype=torch.float64)
-    else:
-        ctx_poses = torch.as_tensor(poses, dtype=torch.float64).reshape(-1, 3)
-        if ctx_poses.shape[0] != n:
-            raise ConfigError(f"{ctx_poses.shape[0]} poses for {n} context frames")
-    return RolloutCase(context=ctx, context_poses=ctx_poses, future_poses=future_poses_fn(ctx_poses[-1]))
+    # without poses only the last observation's pose matters to a model: put it at the origin
+    ctx_poses = torch.zeros(n, 3, dtype=torch.float64) if poses is None else _context_poses(poses, n)
+    case = RolloutCase(context=ctx, context_poses=ctx_poses, future_poses=future_poses_fn(ctx_poses[-1]))
+    bad = case.nonfinite_motion(getattr(world_model, "spacing", 0.25))
+    if bad:  # finite but huge: inf as the model's float32 action
+        raise ConfigError(f"the motion to frame(s) {bad[:8]} overflows a model's float32 action: the actions or "
+                          "poses are too large")
+    return case
+
+
+def _whole(value, name: str) -> int:
+    try:
+        ok = not isinstance(value, bool) and int(value) == value
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        raise ConfigError(f"{name} must be a whole number of frames, got {value!r}")
+    return int(value)
 
 
 def predict_frame(world_model: WorldModel, context, action, offset: int = 1, *, units: str = "nwm",
@@ -55,10 +97,10 @@ def predict_frame(world_model: WorldModel, context, action, offset: int = 1, *, 
     """One-shot prediction (NWM's "time" protocol): the frame `offset` frames after the last context
     frame, whose pose relative to it is `action` (NWM's normalised action of that frame, or
     metres / radians with units="metric"). -> uint8 (H, W, 3)."""
-    if int(offset) < 1:
+    offset = _whole(offset, "offset")
+    if offset < 1:
         raise ConfigError(f"offset is in frames after the last context frame (>= 1), got {offset}")
-    rel = _relative_motion(action, getattr(world_model, "spacing", 0.25), units).reshape(3)
-    offset = int(offset)
+    rel = _relative_motion(action, getattr(world_model, "spacing", 0.25), units, one=True).reshape(3)
     case = _api_case(world_model, context, poses,
                      lambda p0: se2_compose(p0, rel)[None].expand(offset, 3).clone())
     n = case.num_context
@@ -68,13 +110,36 @@ def predict_frame(world_model: WorldModel, context, action, offset: int = 1, *, 
 
 
 def rollout_actions(world_model: WorldModel, context, actions, mode: str = "ar", *, units: str = "nwm",
-                    poses=None, seed: int = 0, step: int = 1, interval: int = 4, chunk_context: str = "rolling"):
+                    poses=None, seed: int = 0, step: int = 1, interval: int | None = None,
+                    chunk_context: str = "rolling", return_indices: bool = False):
     """Roll out one action per frame (each the motion of that frame in the robot's current frame:
     NWM's normalised per-step action, or metres / radians with units="metric"), composed in SE(2).
-    -> uint8 (T, H, W, 3), one frame per action."""
-    deltas = _relative_motion(actions, getattr(world_model, "spacing", 0.25), units).reshape(-1, 3)
-    if deltas.shape[0] < 1:
+
+    -> uint8 (T, H, W, 3), one frame per action; with return_indices=True, (frames, indices):
+    frames[i] is frame indices[i], i.e. the frame after action number indices[i] (1-based).
+    step s > 1 (mode "ar"; NWM's 1 fps eval is s = 4) jumps s frames per model call, so it predicts
+    frames s, 2s, ..., T only: it needs return_indices=True and T a multiple of s (ConfigError
+    otherwise: no frame may be missing unannounced). interval: mode "anchor" only (default 4).
+    actions: (T, 3), one row per frame (a (3, 3) array is read that way too).
+    """
+    step = _whole(step, "step")
+    deltas = _relative_motion(actions, getattr(world_model, "spacing", 0.25), units)
+    T = deltas.shape[0]
+    if T < 1:
         raise ConfigError("give at least one action")
+    if mode == "anchor" and step != 1:
+        raise ConfigError(f"step={step} is the AR rollout's frames per model call; mode='anchor' places its anchors "
+                          "every `interval` frames instead")
+    if mode == "ar" and interval is not None:
+        raise ConfigError("interval is the anchor rollout's anchor spacing; mode='ar' moves `step` frames per call")
+    interval = 4 if interval is None else _whole(interval, "interval")
+    if mode == "ar" and step > 1:
+        if T % step:
+            raise ConfigError(f"{T} actions with step={step}: the AR rollout predicts every {step}th frame, so the "
+                              f"number of actions must be a multiple of {step} (the last {T % step} would be dropped)")
+        if not return_indices:
+            raise ConfigError(f"step={step} predicts every {step}th frame only ({T // step} frames for {T} actions): "
+                              "pass return_indices=True to get (frames, indices)")
 
     def future(p0):
         out, p = [], p0
@@ -86,7 +151,9 @@ def rollout_actions(world_model: WorldModel, context, actions, mode: str = "ar",
     case = _api_case(world_model, context, poses, future)
     sched = build_schedule(mode, case.horizon, case.num_context, step=step, interval=interval,
                            chunk_context=chunk_context)
-    return to_uint8(rollout_batch(world_model, [case], sched, seed=seed)[0].frames)
+    res = rollout_batch(world_model, [case], sched, seed=seed)[0]
+    frames = to_uint8(res.frames)
+    return (frames, list(res.indices)) if return_indices else frames
 
 
 class InteractiveMixin:
@@ -98,6 +165,7 @@ class InteractiveMixin:
         return predict_frame(self, context, action, offset, **kwargs)
 
     def rollout(self, context, actions, mode: str = "ar", **kwargs):
-        """One frame per action (one action per frame), `mode` ar | anchor. -> uint8 (T, H, W, 3).
-        kwargs: units, poses, seed, step, interval, chunk_context."""
+        """One frame per action (one action per frame), `mode` ar | anchor. -> uint8 (T, H, W, 3),
+        or (frames, frame indices) with return_indices=True (required with step > 1: see
+        `rollout_actions`). kwargs: units, poses, seed, step, interval, chunk_context, return_indices."""
         return rollout_actions(self, context, actions, mode, **kwargs)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 import os
 from collections import defaultdict
 from pathlib import Path
@@ -45,9 +46,13 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
                  camera=None, device: str | torch.device = "cpu", max_batch: int | None = None,
                  use_masks: bool | None = None, matcher=None, dtype: torch.dtype = torch.float32,
                  fast: bool = False, compile: bool = False, mask_config=None, use_future: bool | None = None,
-                 use_chunk_attn: bool | None = None):
+                 use_chunk_attn: bool | None = None, source: str = "the model",
+                 trained_chunk: tuple[int, str] | None = None):
         """use_future / use_masks / use_chunk_attn: the AC-DiT component switches at inference (the
-        paper's Table 6): None = as trained; a switch only turns a trained component off."""
+        paper's Table 6): None = as trained; a switch only turns a trained component off.
+        source: how errors name the model (its folder). trained_chunk: (K, where it is recorded),
+        the chunk length of the AC-DiT's training samples (default: its config's chunk_size)."""
+        self.source = str(source)
         self.model = model.to(device).eval()
         self.tokenizer = tokenizer
         self.sampler = sampler
@@ -59,6 +64,9 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
         self.dtype = dtype
         self.notes: list[str] = []
         self.is_acdit = isinstance(model, ACDiT)
+        if self.is_acdit and trained_chunk is None:
+            trained_chunk = (int(model.ac_cfg.chunk_size), "its config's model.chunk_size")
+        self.trained_chunk = trained_chunk
         self.rel_t_scale = float(getattr(getattr(model, "cfg", None), "rel_t_scale", REL_T_SCALE))
         if fast or compile:  # opt-in fast path (drnwm.fastpath): bf16, step-invariant work cached
             self.model = FastModel(self.model, compile=compile)
@@ -134,6 +142,7 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
         checkpoint that records none). use_future / use_mask (or use_masks) / use_chunk_attn: the
         AC-DiT switches (`__init__`).
         """
+        spacing_override = check_spacing_override(spacing_override)  # before loading anything
         path = Path(path)
         if not path.is_dir():
             raise CheckpointError(f"{path}: not a checkpoint folder (expected model.safetensors + config.json)")
@@ -144,9 +153,10 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
             tokenizer = _vae_tokenizer(path, config, vae_path)
         if tokenizer is None:
             tokenizer = checkpoint_tokenizer(path, config)
+        refuse_nonfinite_tokenizer(tokenizer, path)
         trained = config_value(config, "metric_waypoint_spacing")
         if spacing_override is not None:
-            spacing = float(spacing_override)
+            spacing = spacing_override
             notes.append(f"waypoint spacing overridden: {spacing:g} m (trained with {trained} m)")
         elif trained is not None:
             if spacing is not None and abs(float(spacing) - float(trained)) > 1e-6 * float(trained):
@@ -183,7 +193,8 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
         wm = cls(model, tokenizer, smp, spacing=float(spacing), image_size=(int(image_size), int(image_size)),
                  camera=camera, device=device, max_batch=max_batch,
                  use_masks=use_mask if use_masks is None else use_masks, fast=fast, compile=compile,
-                 mask_config=mask_cfg, use_future=use_future, use_chunk_attn=use_chunk_attn)
+                 mask_config=mask_cfg, use_future=use_future, use_chunk_attn=use_chunk_attn, source=str(path),
+                 trained_chunk=trained_chunk_size(config, model) if isinstance(model, ACDiT) else None)
         wm.notes = notes + wm.notes
         wm.notes.append(f"sampler {sampler}, {steps} steps")
         return wm
@@ -199,12 +210,63 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
             g = torch.Generator().manual_seed(int(req.seed) * 1000003 + part)
         return torch.randn(shape, generator=g).to(self.device, self.dtype)
 
-    def _sample(self, model_fn, noise: torch.Tensor, generator):
+    def _sample(self, model_fn, noise: torch.Tensor, generator, what: str):
+        """x0 from `noise`; CheckpointError when the network's output is non-finite at any step (a
+        clipped x0 would hide an inf output as a saturated frame, a NaN would decode to black)."""
         kwargs = {}
         if "generator" in inspect.signature(self.sampler.sample).parameters:
             kwargs["generator"] = generator
+        finite = torch.ones((), dtype=torch.bool, device=self.device)
+
+        def checked(x, t):
+            nonlocal finite
+            out = model_fn(x, t)
+            finite = finite & torch.isfinite(out).all()  # stays on the device: one sync at the end
+            return out
+
         with torch.no_grad():
-            return self.sampler.sample(model_fn, noise, **kwargs)
+            x0 = self.sampler.sample(checked, noise, **kwargs)
+        if not bool(finite & torch.isfinite(x0).all()):
+            raise CheckpointError(f"{self.source}: the model's prediction of {what} is not finite (NaN/inf) from "
+                                  "finite inputs: its weights (or actions far outside any training range) overflow; "
+                                  "no frame is returned")
+        return x0
+
+    def _decode(self, x0: torch.Tensor, what: str) -> torch.Tensor:
+        with torch.no_grad():
+            imgs = self.tokenizer.decode(x0).float().cpu()
+        if not bool(torch.isfinite(imgs).all()):
+            name = getattr(self.tokenizer, "name", "")
+            raise CheckpointError(f"{self.source}: the {name} tokenizer decoded {what} to non-finite (NaN/inf) pixels: "
+                                  "its weights overflow; no frame is returned")
+        return imgs
+
+    def _check_inputs(self, what: str, *tensors: torch.Tensor) -> None:
+        # finite float64 motion can still overflow the float32 the model takes
+        if not all(bool(torch.isfinite(z).all()) for z in tensors):
+            raise ConfigError(f"the actions of {what} are not finite as the model's float32 inputs (NaN/inf, or a "
+                              "motion beyond 3.4e38 action units)")
+
+    def check_schedule(self, schedule) -> None:
+        """ConfigError before the first model call when an anchor schedule's chunks are longer than
+        the AC-DiT's training chunks, or their future anchor further ahead (see `_check_chunk`)."""
+        if not self.supports_future:
+            return  # chunks go one-shot through the backbone: no chunk length to respect
+        for spec in schedule.chunks():
+            self._check_chunk(len(spec.targets), spec.future - spec.context[-1], schedule.interval)
+
+    def _check_chunk(self, k: int, jump: int, interval: int | None = None) -> None:
+        """An AC-DiT's chunk samples were K frames with the anchor K + 1 frames ahead (stride 1): a
+        shorter chunk (an anchor interval <= K + 1, the paper's interval ablation) stays within what it
+        saw; a longer one exceeds its chunk position embedding, or, with chunk attention off, runs
+        on relations it has never seen."""
+        K, where = self.trained_chunk
+        if k > K or jump > K + 1:
+            asked = f"anchor interval {interval}" if interval else "this request"
+            raise ConfigError(f"{self.source} was trained on chunks of {K} frames with the future anchor {K + 1} "
+                              f"frames ahead ({where} = {K}), but {asked} asks for chunks of {k} frames with the "
+                              f"anchor {jump} frames ahead: use an anchor interval of at most {K + 1} (--interval, "
+                              "interval=)")
 
     def generate(self, requests: Sequence[GenerationRequest], generator=None) -> list[torch.Tensor]:
         out: list[torch.Tensor | None] = [None] * len(requests)
@@ -212,6 +274,7 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
         for i, r in enumerate(requests):
             r.validate()
             if r.future is not None and self.supports_future:
+                self._check_chunk(r.num_targets, int(r.rel_t[0] - r.rel_t_future[0]))
                 chunks[(r.num_targets, r.context.shape[0])].append(i)
             else:
                 for j in range(r.num_targets):
@@ -238,6 +301,8 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
             y, rel_t = model_inputs(torch.stack([requests[i].rel_poses[j] for i, j in items]),
                                     torch.stack([requests[i].rel_t[j] for i, j in items]), self.spacing,
                                     self.rel_t_scale)
+            what = _describe([requests[i] for i, _ in items], [j for _, j in items])
+            self._check_inputs(what, y, rel_t)
             y, rel_t = y.to(self.device, self.dtype), rel_t.to(self.device, self.dtype)
             shape = lat_ctx.shape[2:]
             noise = torch.stack([self._noise(requests[i], shape, generator, j) for i, j in items])
@@ -248,9 +313,7 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
             else:
                 def model_fn(x, t):
                     return self.model(x, t, y, lat_ctx, rel_t)
-            x0 = self._sample(model_fn, noise, generator)
-            with torch.no_grad():
-                imgs = self.tokenizer.decode(x0).float().cpu()
+            imgs = self._decode(self._sample(model_fn, noise, generator, what), what)
             for (i, j), img in zip(items, imgs):
                 parts[i].append((j, img))
         for i, lst in parts.items():
@@ -269,6 +332,8 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
                                    self.spacing, self.rel_t_scale)
         acts_inv, rel_t_f = model_inputs(torch.stack([r.rel_poses_inv for r in reqs]),
                                          torch.stack([r.rel_t_future for r in reqs]), self.spacing, self.rel_t_scale)
+        what = _describe(reqs)
+        self._check_inputs(what, acts, rel_t, acts_inv, rel_t_f)
         acts, rel_t, acts_inv, rel_t_f = (z.to(**d) for z in (acts, rel_t, acts_inv, rel_t_f))
         noise = torch.stack([self._noise(r, (K, *lat_ctx.shape[2:]), generator) for r in reqs])
         masks = self._masks(reqs) if self.use_masks else None
@@ -278,9 +343,8 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
             return self.model(x, t, acts, rel_t, lat_ctx, future=lat_fut, actions_inv=acts_inv,
                               rel_t_future=rel_t_f, mask_past=mask_past, mask_future=mask_fut)
 
-        x0 = self._sample(model_fn, noise, generator)
-        with torch.no_grad():
-            imgs = self.tokenizer.decode(x0.flatten(0, 1)).float().cpu()
+        x0 = self._sample(model_fn, noise, generator, what)
+        imgs = self._decode(x0.flatten(0, 1), what)
         return list(imgs.view(B, K, *imgs.shape[1:]))
 
     def _masks(self, reqs: list[GenerationRequest]):
@@ -292,6 +356,67 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
                 self.notes.append(str(e))
             self.use_masks = False
             return None
+
+
+def check_spacing_override(value) -> float | None:
+    """`--spacing-override` / `spacing_override=` as a float: None stays None; anything but a
+    positive finite number of metres (in float32, where actions are computed) is a ConfigError:
+    actions are metres / spacing, so 0 gives infinite actions, a negative spacing mirrors them,
+    NaN poisons every frame."""
+    if value is None:
+        return None
+    try:
+        spacing = float(value)
+    except (TypeError, ValueError):
+        spacing = float("nan")
+    f32 = torch.finfo(torch.float32)
+    if isinstance(value, bool) or not math.isfinite(spacing) or not f32.tiny <= spacing <= f32.max:
+        raise ConfigError(f"--spacing-override must be a positive finite waypoint spacing in metres, got {value!r}")
+    return spacing
+
+
+def _describe(reqs, parts=None) -> str:
+    """'frame(s) [..] of case(s) [..]' of requests (only target parts[n] of reqs[n] when given)."""
+    targets, cases = set(), set()
+    for n, r in enumerate(reqs):
+        ts = list(r.meta.get("targets") or [])
+        targets.update(ts if parts is None else ts[parts[n]:parts[n] + 1])
+        cases.add(r.meta.get("case", 0))
+
+    def show(xs):
+        xs = sorted(xs)
+        return str(xs[:8])[:-1] + ", ...]" if len(xs) > 8 else str(xs)
+
+    return f"frame(s) {show(targets)} of case(s) {show(cases)}"
+
+
+def trained_chunk_size(config: dict, model) -> tuple[int, str]:
+    """(K, where it is recorded): the chunk length of an AC-DiT's training samples. A training export
+    records its recipe (config.json training.config.recipe.chunk_size); otherwise the model's chunk
+    position embedding (model.chunk_size) is the bound."""
+    own = int(model.ac_cfg.chunk_size)
+    training = config.get("training") if isinstance(config.get("training"), dict) else {}
+    run = training.get("config") if isinstance(training.get("config"), dict) else {}
+    recipe = run.get("recipe") if isinstance(run.get("recipe"), dict) else {}
+    k = recipe.get("chunk_size")
+    if type(k) is int and k >= 1 and recipe.get("name", "acdit") == "acdit":
+        return min(k, own), "config.json training.config.recipe.chunk_size"
+    return own, "config.json model.chunk_size"
+
+
+def refuse_nonfinite_tokenizer(tokenizer, path) -> None:
+    """CheckpointError when the tokenizer's network holds NaN/inf weights (they decode every frame to
+    NaN, which becomes black uint8 frames); the model's own weights are checked when read."""
+    net = getattr(tokenizer, "vae", None)
+    if not isinstance(net, torch.nn.Module):
+        return
+    bad = [n for n, t in [*net.named_parameters(), *net.named_buffers()]
+           if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:
+        where = getattr(tokenizer, "path", None) or path
+        name = getattr(tokenizer, "name", "")
+        raise CheckpointError(f"{where}: the {name} tokenizer has non-finite (NaN/inf) weights "
+                              f"({', '.join(bad[:5])}{' ...' if len(bad) > 5 else ''}); refusing these weights")
 
 
 def checkpoint_tokenizer(path: Path, config: dict):

@@ -109,6 +109,9 @@ def rollout_batch(world_model: WorldModel, cases: Sequence[RolloutCase], schedul
         if c.horizon < schedule.horizon:
             raise ConfigError(f"case {c.case_id} commands {c.horizon} frames, schedule needs {schedule.horizon}")
     check_frame_size(world_model, cases[0].context)
+    check = getattr(world_model, "check_schedule", None)
+    if check is not None:  # before any model call: a long anchor call must not run for nothing
+        check(schedule)
     stores: list[dict[int, torch.Tensor]] = []
     for c in cases:
         n = c.num_context

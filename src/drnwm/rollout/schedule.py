@@ -64,6 +64,10 @@ class Schedule:
         """target index -> (context indices, future index)."""
         return {t: (r.context, r.future) for c in self.calls for r in c.requests for t in r.targets}
 
+    def chunks(self) -> list[RequestSpec]:
+        """The requests with a future anchor (anchor mode's chunks), in call order."""
+        return [r for c in self.calls for r in c.requests if r.future is not None]
+
     def call_of(self) -> dict[int, int]:
         return {t: i for i, c in enumerate(self.calls) for t in c.targets}
 
