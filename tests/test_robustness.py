@@ -885,14 +885,15 @@ def _main_out(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
 def _tiny_cdit_state():
     from drnwm.models.cdit import CDiT, CDiTConfig
 
-    cfg = CDiTConfig(input_size=8, in_channels=4, patch_size=2, hidden_size=64, depth=1, num_heads=1, context_size=1)
+    # CDiT-micro's width, depth and heads: an NWM file records no head count, its preset does
+    cfg = CDiTConfig(input_size=8, in_channels=4, patch_size=2, hidden_size=64, depth=2, num_heads=2, context_size=1)
     return CDiT(cfg).state_dict()
 
 
 def _nwm_file(path: Path, ema) -> Path:
     import argparse
 
-    torch.save({"ema": ema, "model": ema, "args": argparse.Namespace(model="tiny"), "epoch": 0}, path)
+    torch.save({"ema": ema, "model": ema, "args": argparse.Namespace(model="CDiT-micro"), "epoch": 0}, path)
     return path
 
 

@@ -11,6 +11,7 @@ import torch.nn.functional as Fnn
 from drnwm.errors import MissingWeightsError
 from drnwm.matching.base import Matcher
 from drnwm.matching.filters import ConfidenceFilter
+from drnwm.utils.torch_load import load_weights_only
 
 _HOW_TO_GET = (
     "download kornia's LoFTR 'outdoor' weights (loftr_outdoor.ckpt, linked from kornia.feature.LoFTR's "
@@ -38,7 +39,7 @@ class LoFTRMatcher(Matcher):
         self.weights_path, self.threshold = Path(weights_path), threshold
         if not self.weights_path.is_file():
             raise MissingWeightsError(f"LoFTR weights not found at {self.weights_path}: {_HOW_TO_GET}")
-        state = torch.load(self.weights_path, map_location="cpu", weights_only=True)
+        state = load_weights_only(self.weights_path, MissingWeightsError, "LoFTR weights")
         if isinstance(state, dict) and "state_dict" in state:
             state = state["state_dict"]
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))

@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file
 
 from drnwm.errors import ConfigError, MissingWeightsError
+from drnwm.utils.torch_load import load_weights_only
 
 LPIPS_BACKBONE_ENV = "DRNWM_LPIPS_BACKBONE"
 FID_INCEPTION_ENV = "DRNWM_FID_INCEPTION"
@@ -128,10 +129,7 @@ _ALEX_SLICE_OF_LAYER = {0: 1, 3: 2, 6: 3, 8: 4, 10: 5}
 def _load_state_dict_file(path: Path) -> dict:
     if path.suffix == ".safetensors":
         return load_file(str(path))
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any failure means "not a plain weights file"
-        raise MissingWeightsError(f"could not read weights from {path}: {e}") from e
+    obj = load_weights_only(path, MissingWeightsError, "weights file")
     if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
         obj = obj["state_dict"]
     if not isinstance(obj, dict):

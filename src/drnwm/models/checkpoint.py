@@ -13,17 +13,20 @@ import json
 import math
 import os
 import re
+import typing
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 import torch.nn as nn
 from safetensors.torch import load_file
 
-from drnwm.errors import CheckpointError
+from drnwm.errors import CheckpointError, ConfigError
 from drnwm.models.acdit import ACDiT, ACDiTConfig
 from drnwm.models.cdit import CDIT_CONFIGS, CDiT, CDiTConfig, cdit_config, cdit_param_count
 from drnwm.utils.io import atomic_save_safetensors, atomic_write_json
 from drnwm.utils.text import printable
+from drnwm.utils.torch_load import load_error_reason
 
 FORMAT_VERSION = 1
 _SAFE_GLOBALS = [argparse.Namespace]
@@ -71,14 +74,6 @@ def _global_refused(text: str) -> str | None:
     return found.group(1).rstrip(".,:") if found else None
 
 
-def _torch_reason(text: str) -> str:
-    """torch's load error without its advice to retry with the unrestricted unpickler (never do that)."""
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
-    lines = [ln for ln in lines if not ln.startswith(("Weights only load failed", "Check the documentation"))
-             and "weights_only" not in ln]
-    return lines[0] if lines else "not a torch checkpoint"
-
-
 def read_nwm_file(path: str | Path) -> dict:
     """torch.load(weights_only=True) with argparse.Namespace allowlisted; CheckpointError otherwise."""
     path = Path(path)
@@ -101,8 +96,7 @@ def read_nwm_file(path: str | Path) -> dict:
             raise CheckpointError(f"refused checkpoint {path}: it references the global {printable(refused)}, which "
                                   "is not allowed (only tensors, containers and argparse.Namespace are loaded; "
                                   "it was not unpickled)") from None
-        raise CheckpointError(f"unreadable checkpoint {path}: "
-                              f"{printable(_torch_reason(text)) if text else type(e).__name__}") from None
+        raise CheckpointError(f"unreadable checkpoint {path}: {load_error_reason(e)}") from None
     if not isinstance(obj, dict):
         raise CheckpointError(f"{path}: expected a dict checkpoint, got {type(obj).__name__}")
     return obj
@@ -119,10 +113,15 @@ def strip_prefix(state: dict, prefix: str = "_orig_mod.") -> dict:
     return out
 
 
-def infer_cdit_config(state: dict, args: argparse.Namespace | None = None) -> CDiTConfig:
-    """CDiTConfig from a CDiT state dict's shapes. The head count is not in the shapes: it comes
-    from the preset with the same width/depth, else `args.model` if it names a preset, else
-    hidden // 64 (DiT's head width)."""
+# The CDiT fields that no weight's shape determines: a foreign checkpoint without a recorded config
+# gets them from a preset (num_heads) or NWM's values (the CDiTConfig defaults).
+UNSEEN_FIELDS = ("num_heads", "rel_t_scale", "action_scale")
+# Where `drnwm convert-nwm --to-nwm` records every CDiTConfig field in NWM's `args` Namespace.
+ARGS_CONFIG_KEY = "cdit_config"
+
+
+def _shape_fields(state: dict) -> dict:
+    """The CDiTConfig fields a CDiT state dict's shapes determine."""
     try:
         pos = state["pos_embed"]
         proj = state["x_embedder.proj.weight"]
@@ -143,17 +142,104 @@ def infer_cdit_config(state: dict, args: argparse.Namespace | None = None) -> CD
         raise CheckpointError(f"not a CDiT state dict: hidden {hidden}, patch {p}, channels {in_ch}")
     grid = math.isqrt(pos.shape[1])
     out_ch = final.shape[0] // (p * p)
-    fields = dict(input_size=grid * p, in_channels=in_ch, patch_size=p, hidden_size=hidden, depth=depth,
-                  mlp_ratio=fc1.shape[0] / hidden, context_size=pos.shape[0] - 1, learn_sigma=out_ch == 2 * in_ch)
-    for cfg in CDIT_CONFIGS.values():
-        if cfg.hidden_size == hidden and cfg.depth == depth:
-            return CDiTConfig(**{**fields, "num_heads": cfg.num_heads})
-    name = getattr(args, "model", None)
-    if isinstance(name, str) and name in CDIT_CONFIGS:
-        return CDiTConfig(**{**fields, "num_heads": CDIT_CONFIGS[name].num_heads})
-    if hidden % 64:
-        raise CheckpointError(f"cannot infer the head count for hidden size {hidden}; pass arch=")
-    return CDiTConfig(**{**fields, "num_heads": hidden // 64})
+    return dict(input_size=grid * p, in_channels=in_ch, patch_size=p, hidden_size=hidden, depth=depth,
+                mlp_ratio=fc1.shape[0] / hidden, context_size=pos.shape[0] - 1, learn_sigma=out_ch == 2 * in_ch)
+
+
+def shape_config(state: dict) -> CDiTConfig:
+    """The CDiTConfig of a state dict's shapes with one head: enough for its parameter count (which
+    the head count does not change), not for building the model."""
+    return CDiTConfig(**_shape_fields(state), num_heads=1)
+
+
+def _arg(args, name: str):
+    return args.get(name) if isinstance(args, dict) else getattr(args, name, None)
+
+
+def _field_type_ok(value, tp) -> bool:
+    """A recorded value against its CDiTConfig annotation (int, float, bool; the optional ray
+    settings are CDiTConfig's own checks)."""
+    if tp is bool:
+        return isinstance(value, bool)
+    if tp is int:
+        return type(value) is int
+    if tp is float:
+        return type(value) in (int, float) and math.isfinite(value)
+    return True
+
+
+def recorded_cdit_config(args, source: str = "checkpoint") -> CDiTConfig | None:
+    """The CDiTConfig a checkpoint's `args` records (written by `convert-nwm --to-nwm`), None when
+    it records none (NWM's own checkpoints); a malformed record is a CheckpointError."""
+    rec = _arg(args, ARGS_CONFIG_KEY)
+    if rec is None:
+        return None
+    where = f"{source}: args.{ARGS_CONFIG_KEY}"
+    if not isinstance(rec, dict):
+        raise CheckpointError(f"{where} is a {type(rec).__name__}, expected a mapping of CDiT fields")
+    hints = typing.get_type_hints(CDiTConfig)
+    bad = [f"{k} = {printable(repr(v))[:40]}" for k, v in rec.items() if k in hints and not _field_type_ok(v, hints[k])]
+    if bad:
+        raise CheckpointError(f"{where}: wrong types ({'; '.join(bad[:4])})")
+    small = [f"{k} = {rec[k]}" for k in ("input_size", "in_channels", "patch_size", "hidden_size", "depth", "num_heads")
+             if k in rec and rec[k] < 1]
+    if small:
+        raise CheckpointError(f"{where}: {'; '.join(small)} (each must be >= 1)")
+    try:
+        return CDiTConfig.from_dict(rec)
+    except ConfigError as e:
+        raise CheckpointError(f"{where}: {e}") from None
+
+
+def _heads_hint(fields: dict) -> str:
+    return (f"pass the head count (`drnwm convert-nwm --num-heads N`, load_nwm_checkpoint(num_heads=N)) or the preset "
+            f"(`--arch`, one of {', '.join(CDIT_CONFIGS)}); the shapes give hidden {fields['hidden_size']}, depth "
+            f"{fields['depth']}, patch {fields['patch_size']}, mlp_ratio {fields['mlp_ratio']:g}")
+
+
+def infer_cdit_config(state: dict, args=None, num_heads: int | None = None,
+                      source: str = "checkpoint") -> CDiTConfig:
+    """The CDiTConfig of an NWM-layout state dict. Every field the file's `args` records (a
+    `convert-nwm --to-nwm` export), checked against the shapes; otherwise the shapes give the sizes
+    and the head count, which no shape holds, is `num_heads`, else that of the preset whose
+    width, depth, patch and MLP ratio the shapes match (the one `args.model` names, when it names
+    one). Anything else is a CheckpointError naming the option to pass: a head count guessed from
+    the width would load without an error and give other outputs."""
+    if num_heads is not None and (type(num_heads) is not int or num_heads < 1):
+        raise CheckpointError(f"num_heads must be an integer >= 1, got {num_heads!r}")
+    fields = _shape_fields(state)
+    recorded = recorded_cdit_config(args, source)
+    if recorded is not None:
+        width = round(fields["hidden_size"] * fields["mlp_ratio"])  # fc1's rows: the ratio is a rounded quotient
+        differ = [f"{k} {getattr(recorded, k)!r} (weights: {v!r})" for k, v in fields.items()
+                  if (int(recorded.hidden_size * recorded.mlp_ratio) != width if k == "mlp_ratio"
+                      else getattr(recorded, k) != v)]
+        if differ:
+            raise CheckpointError(f"{source}: the config recorded in args.{ARGS_CONFIG_KEY} does not match its "
+                                  f"weights: {'; '.join(differ)}")
+        if num_heads is not None and num_heads != recorded.num_heads:
+            raise CheckpointError(f"{source} records num_heads {recorded.num_heads}, not {num_heads}: leave "
+                                  "--num-heads out for this file")
+        return recorded
+    if num_heads is not None:
+        if fields["hidden_size"] % num_heads:
+            raise CheckpointError(f"{source}: hidden size {fields['hidden_size']} is not a multiple of "
+                                  f"num_heads {num_heads}")
+        return CDiTConfig(**fields, num_heads=num_heads)
+    core = ("hidden_size", "depth", "patch_size", "mlp_ratio")
+    matches = [name for name, c in CDIT_CONFIGS.items() if all(getattr(c, k) == fields[k] for k in core)]
+    named = _arg(args, "model")
+    if named is not None and not (isinstance(named, str) and named in CDIT_CONFIGS):
+        raise CheckpointError(f"{source}: its args name the model {printable(repr(named))[:80]}, not a preset, and "
+                              f"it records no head count: {_heads_hint(fields)}")
+    if named is not None and named not in matches:
+        raise CheckpointError(f"{source}: its args name the preset {named}, whose shapes its weights do not have: "
+                              f"{_heads_hint(fields)}")
+    preset = named or (matches[0] if matches else None)
+    if preset is None:
+        raise CheckpointError(f"{source}: the head count is not in the file and its shapes match no preset: "
+                              f"{_heads_hint(fields)}")
+    return CDiTConfig(**fields, num_heads=CDIT_CONFIGS[preset].num_heads)
 
 
 def load_state_strict(model: nn.Module, state: dict, source: str = "checkpoint") -> None:
@@ -183,12 +269,17 @@ def _refuse_nonfinite(state: dict, source: str) -> None:
 
 
 def load_nwm_checkpoint(path: str | Path, which: str = "ema", arch: str | CDiTConfig | None = None,
-                        max_params: int | None = None) -> CDiT:
-    """An NWM `.pth.tar` -> CDiT in eval mode. `which` = "ema" (inference) or "model".
-    Refused (CheckpointError): an entry that is not a dict of tensors, non-finite weights, and a
-    model larger than `max_params` (default MAX_PARAMS / DRNWM_MAX_PARAMS), before it is built."""
+                        max_params: int | None = None, num_heads: int | None = None) -> CDiT:
+    """An NWM `.pth.tar` -> CDiT in eval mode. `which` = "ema" (inference) or "model". Its config:
+    `arch` (a preset name or a CDiTConfig), else `infer_cdit_config` (the config the file records,
+    or the shapes with `num_heads` / a matching preset's head count).
+    Refused (CheckpointError): an entry that is not a dict of tensors, non-finite weights, a model
+    larger than `max_params` (default MAX_PARAMS / DRNWM_MAX_PARAMS), before it is built, an unknown
+    head count, and an `arch` that contradicts what the file records."""
     if which not in ("ema", "model"):
         raise CheckpointError(f"which must be 'ema' or 'model', got {which!r}")
+    if num_heads is not None and (type(num_heads) is not int or num_heads < 1):
+        raise CheckpointError(f"num_heads must be an integer >= 1, got {num_heads!r}")
     ckpt = read_nwm_file(path)
     if which not in ckpt:
         raise CheckpointError(f"{path} has no {which!r} entry (keys: {printable(sorted(map(str, ckpt)))})")
@@ -201,16 +292,29 @@ def load_nwm_checkpoint(path: str | Path, which: str = "ema", arch: str | CDiTCo
         raise CheckpointError(f"{path}: the {which!r} entry holds non-tensor values or non-string keys "
                               f"({printable(', '.join(not_tensors[:8]))})")
     state = strip_prefix(entry)
-    if arch is None:
-        cfg = infer_cdit_config(state, ckpt.get("args"))
-    elif isinstance(arch, str):
-        cfg = cdit_config(arch)
+    source = f"{path} [{which}]"
+    if arch is not None:
+        cfg = cdit_config(arch) if isinstance(arch, str) else arch
+        if num_heads is not None:
+            cfg = replace(cfg, num_heads=num_heads)
+        recorded = recorded_cdit_config(ckpt.get("args"), source)
+        if recorded is not None:  # the options may only say what the file does not
+            differ = [f"{k} {getattr(recorded, k)!r} (given: {getattr(cfg, k)!r})" for k in UNSEEN_FIELDS
+                      if getattr(recorded, k) != getattr(cfg, k)]
+            if differ:
+                raise CheckpointError(f"{source} records another model than the one asked for: {'; '.join(differ)}")
     else:
-        cfg = arch
-    check_model_size(cfg, f"{path} [{which}]", max_params)
-    _refuse_nonfinite(state, f"{path} [{which}]")
-    model = CDiT(cfg)
-    load_state_strict(model, state, f"{path} [{which}]")
+        cfg = None
+    check_model_size(cfg or shape_config(state), source, max_params)
+    _refuse_nonfinite(state, source)
+    if cfg is None:
+        cfg = infer_cdit_config(state, ckpt.get("args"), num_heads, source)
+        check_model_size(cfg, source, max_params)  # a recorded config may describe more than the shapes
+    try:
+        model = CDiT(cfg)
+    except Exception as e:  # a recorded setting CDiTConfig lets through (e.g. an unusable ray camera)
+        raise CheckpointError(f"{source}: invalid model description ({type(e).__name__}: {printable(e)})") from None
+    load_state_strict(model, state, source)
     return model.eval()
 
 

@@ -16,10 +16,11 @@ import typer
 from drnwm.errors import ConfigError
 from drnwm.models import ACDiT, CDIT_CONFIGS, from_pretrained
 from drnwm.models.cdit import count_parameters
-from drnwm.models.checkpoint import load_nwm_checkpoint, save_pretrained
+from drnwm.models.checkpoint import ARGS_CONFIG_KEY, config_value, load_nwm_checkpoint, save_pretrained
 from drnwm.tokenizers import build_tokenizer
 from drnwm.utils.io import atomic_torch_save
 from drnwm.utils.model_card import write_model_card
+from drnwm.utils.text import printable
 
 
 def _vae_latent_check(vae_path: Path, cfg, image_size: int | None) -> int:
@@ -41,12 +42,68 @@ NWM_SETTINGS = {"concat_context": False, "ray_embedding": False, "rel_t_scale": 
                 "learn_sigma": True}
 
 
+# The files `convert-nwm IN OUT_DIR` writes into OUT_DIR.
+MODEL_FOLDER_FILES = ("model.safetensors", "config.json", "README.md")
+
+
+def _refuse_inside(out: Path, folder: Path, what: str) -> None:
+    """ConfigError when writing `out` would write into `folder`: by its real path, or by its name in
+    its real parent (what an atomic rename replaces)."""
+    root = folder.resolve()
+    for target in (out.resolve(), out.parent.resolve() / out.name):
+        if target == root or root in target.parents:
+            raise ConfigError(f"{out} is inside {what} {folder}: writing it there would replace that folder's "
+                              "files; write it elsewhere")
+
+
+def _is_model_config(path: Path) -> bool:
+    try:
+        config = json.loads(path.read_text()) if path.stat().st_size <= 16 * 2**20 else None
+    except (OSError, ValueError, RecursionError):
+        return False
+    return isinstance(config, dict) and config.get("arch") in ("CDiT", "ACDiT") and "format_version" in config
+
+
+def check_model_out_dir(out_dir: Path, inputs: tuple[Path, ...] = ()) -> None:
+    """ConfigError unless `out_dir` may receive a model folder's files: none of them may be one of
+    the `inputs`, and files of those names are replaced only in a model folder (a config.json
+    written by save_pretrained), never in a tokenizer's, a VAE's, a run's or any other folder."""
+    out_dir = Path(out_dir)
+    for name in MODEL_FOLDER_FILES:
+        target = out_dir / name
+        for src in inputs:
+            if Path(src).exists() and target.resolve() == Path(src).resolve():
+                raise ConfigError(f"{src} is the {name} this command writes into {out_dir}: write into another folder")
+    present = [name for name in MODEL_FOLDER_FILES if (out_dir / name).exists()]
+    if present and not _is_model_config(out_dir / "config.json"):
+        raise ConfigError(f"{out_dir} is not a drnwm model folder but holds {', '.join(present)}, which this command "
+                          "would replace (a tokenizer, VAE or run folder?): write into a new folder")
+
+
+def _check_nwm_tokenizer(model_dir: Path, config: dict, cfg) -> None:
+    """NWM's scripts encode and decode frames with SD-VAE: a model on other inputs (pixels, another
+    autoencoder's latents) would load there and produce garbage."""
+    tok = config_value(config, "tokenizer")
+    name = tok.get("name") if isinstance(tok, dict) else tok
+    if tok is None and cfg.in_channels == 4:
+        return  # an NWM checkpoint converted without --vae-path: SD-VAE latents
+    if name in ("sd-vae", "sd_vae") and cfg.in_channels == 4:
+        return
+    what = (f"the {printable(name)} tokenizer" if tok is not None else "no tokenizer (= pixels)")
+    raise ConfigError(f"{model_dir} uses {what} with {cfg.in_channels}-channel inputs: NWM's checkpoints take "
+                      "4-channel SD-VAE latents (tokenizer sd-vae); only such a model can be exported to NWM's layout")
+
+
 def export_nwm_checkpoint(model_dir: str | Path, out_path: str | Path) -> Path:
     """A save_pretrained CDiT folder -> NWM's `.pth.tar` layout. The folder's weights are written as
     both `model` and `ema` (fp32), `opt` is a fresh AdamW state (lr 8e-5, no weight decay: NWM's),
-    `args` an argparse.Namespace naming the size preset. An AC-DiT, or a CDiT with settings NWM's
-    model does not have (concatenated context, other rel_t / action scales, no learned sigma), is
-    a ConfigError naming them."""
+    `args` an argparse.Namespace naming the size preset and holding every CDiTConfig field
+    (`args.cdit_config`: the head count is in no weight's shape, so the import reads it back).
+    Refused (ConfigError): an AC-DiT; a CDiT with settings NWM's model does not have (concatenated
+    context, other rel_t / action scales, no learned sigma); a model on other inputs than SD-VAE
+    latents; an output inside the model's folder or its tokenizer's."""
+    model_dir, out_path = Path(model_dir), Path(out_path)
+    _refuse_inside(out_path, model_dir, "the model folder")
     model, config = from_pretrained(model_dir)
     if isinstance(model, ACDiT):
         raise ConfigError(f"{model_dir} holds an AC-DiT; NWM's checkpoint layout holds a CDiT only")
@@ -54,22 +111,32 @@ def export_nwm_checkpoint(model_dir: str | Path, out_path: str | Path) -> Path:
     odd = [f"{k} = {getattr(cfg, k)!r} (NWM: {v!r})" for k, v in NWM_SETTINGS.items() if getattr(cfg, k) != v]
     if odd:
         raise ConfigError(f"{model_dir}: NWM's CDiT cannot hold this model: {'; '.join(odd)}")
+    _check_nwm_tokenizer(model_dir, config, cfg)
+    tok = config_value(config, "tokenizer")
+    tok_path = tok.get("path") if isinstance(tok, dict) else None
+    if isinstance(tok_path, str) and tok_path:
+        # a relative path is the folder's own copy when there is one, else relative to here (as loading reads it)
+        tok_dir = model_dir / tok_path if (model_dir / tok_path).is_dir() else Path(tok_path)
+        if tok_dir.is_dir():
+            _refuse_inside(out_path, tok_dir, "the model's tokenizer folder")
     model = model.float()
     preset = next((name for name, c in CDIT_CONFIGS.items()
-                   if (c.hidden_size, c.depth, c.num_heads, c.patch_size) ==
-                   (cfg.hidden_size, cfg.depth, cfg.num_heads, cfg.patch_size)), None)
+                   if (c.hidden_size, c.depth, c.num_heads, c.patch_size, c.mlp_ratio) ==
+                   (cfg.hidden_size, cfg.depth, cfg.num_heads, cfg.patch_size, cfg.mlp_ratio)), None)
     size = (config.get("dataset") or {}).get("image_size") if isinstance(config.get("dataset"), dict) else None
     size = size or config.get("image_size")
     state = {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()}
     opt = torch.optim.AdamW(model.parameters(), lr=8e-5, weight_decay=0)
     steps = int((config.get("training") or {}).get("step") or 0)
-    args = argparse.Namespace(model=preset or f"CDiT-custom (hidden {cfg.hidden_size}, depth {cfg.depth})",
+    args = argparse.Namespace(model=preset or f"CDiT-custom (hidden {cfg.hidden_size}, depth {cfg.depth}, "
+                                              f"{cfg.num_heads} heads)",
                               image_size=size, context_size=cfg.context_size, learn_sigma=cfg.learn_sigma,
+                              **{ARGS_CONFIG_KEY: cfg.to_dict()},
                               exported_by="drnwm convert-nwm --to-nwm", source=str(model_dir))
     ckpt = {"model": state, "ema": {k: v.clone() for k, v in state.items()}, "opt": opt.state_dict(), "args": args,
             "epoch": 0, "train_steps": steps}
     atomic_torch_save(out_path, ckpt)
-    return Path(out_path)
+    return out_path
 
 
 def register(app: typer.Typer) -> None:
@@ -80,7 +147,11 @@ def register(app: typer.Typer) -> None:
         out_dir: Path = typer.Argument(..., help="output folder (model.safetensors + config.json + README.md); with "
                                                  "--to-nwm: the .pth.tar to write"),
         which: str = typer.Option("ema", help="'ema' (inference weights) or 'model'"),
-        arch: Optional[str] = typer.Option(None, help="size preset (CDiT-XL/2, ...); default: inferred"),
+        arch: Optional[str] = typer.Option(None, help="size preset (CDiT-XL/2, ...); default: the config the file "
+                                                      "records, else its shapes' preset"),
+        num_heads: Optional[int] = typer.Option(None, "--num-heads",
+                                                help="attention heads, for a checkpoint that records none and "
+                                                     "matches no preset (no weight's shape holds the head count)"),
         max_params: Optional[float] = typer.Option(None, help="refuse a model with more parameters than this "
                                                    "(default 4e9 or $DRNWM_MAX_PARAMS), checked before building it"),
         vae_path: Optional[Path] = typer.Option(None, "--vae-path",
@@ -96,7 +167,8 @@ def register(app: typer.Typer) -> None:
             out = export_nwm_checkpoint(checkpoint, out_dir)
             typer.echo(f"wrote {out} (NWM layout: model, ema, opt, args, epoch, train_steps)")
             return
-        model = load_nwm_checkpoint(checkpoint, which=which, arch=arch,
+        check_model_out_dir(out_dir, (checkpoint,))
+        model = load_nwm_checkpoint(checkpoint, which=which, arch=arch, num_heads=num_heads,
                                     max_params=None if max_params is None else int(max_params))
         extra: dict = {"source": {"nwm_checkpoint": str(checkpoint), "which": which}}
         if vae_path is not None:
