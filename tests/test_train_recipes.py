@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 
+import numpy as np
 import pytest
 import torch
 from test_train_common import REPO, nwm_like_init, restrict_mask_cache, tiny_dataset, tiny_overrides
@@ -290,3 +291,83 @@ def test_acdit_continues_an_acdit_folder_with_its_masks_switched_on(data, base_c
     assert shares == [1.0, 1.0]
     unmasked = [json.loads(line) for line in (first / "metrics.jsonl").read_text().splitlines()]
     assert all("mask_gated_share" not in r for r in unmasked)
+
+
+PAPER_SCRATCH_CFG = REPO / "configs" / "synthetic-acdit-paper-scratch.yaml"
+
+
+def test_paper_scratch_acdit_trains_with_exact_masks_and_is_probed(tmp_path):
+    """The masks experiment's recipe (AC-DiT from random weights, nothing by concatenation, one
+    context frame) with arm C's exact masks, at a tiny size; then `probe anchor` on its export."""
+    from drnwm.models.acdit import ACDiT
+    from drnwm.probes.anchor import anchor_probe
+    from drnwm.synthetic import generate_dataset
+
+    root = tmp_path / "world"
+    generate_dataset(root, trajectories=4, frames=24, size=32, seed=0, test_fraction=0.25, val_fraction=0.25,
+                     profile="arcs", progress=False)
+    over = tiny_overrides(root, tmp_path / "run", **{
+        "data.image_size": "32", "model.arch": "CDiT-micro", "model.patch_size": "4", "recipe.max_jump": "8",
+        "recipe.init": "scratch", "model.use_mask": "true", "masks.source": "exact", "train.steps": "2",
+        "train.ckpt_every": "2", "train.diag_every": "2", "train.diag_samples": "4", "train.batch_size": "8",
+        "optim.decay_steps": "0", "recipe.chunk_sizes": "[3, 2, 1]", "recipe.chunk_fraction": "1.0"})
+    cfg = load_config(PAPER_SCRATCH_CFG, over)
+    assert cfg.data.context_size == 1 and not cfg.model.concat_context and not cfg.model.concat_future
+    from drnwm.train.recipes import build_recipe
+
+    recipe = build_recipe(cfg)  # every chunk length is drawn, and a batch collates one sub-batch per length
+    batch = recipe.collate([recipe.dataset[i] for i in range(24)])
+    assert {k for k, v in batch.items() if k.startswith("chunk") and v is not None} == {"chunk", "chunk2", "chunk1"}
+    assert [batch[k]["targets"].shape[1] for k in ("chunk", "chunk2", "chunk1")] == [3, 2, 1]
+    out = train(cfg)
+    assert out["step"] == 2 and torch.isfinite(torch.tensor(out["history"])).all()
+    metrics = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    shares = [m["mask_gated_share"] for m in metrics if "mask_gated_share" in m]
+    assert shares and min(shares) < 1.0  # exact correspondences: some triplets are not gated
+    folder = export_checkpoint(tmp_path / "run" / "checkpoint.pt", tmp_path / "export", dtype="fp32")
+    res = anchor_probe(folder, root, split="val", samples=4, batch=4)
+    assert set(res["rows"]) == {"as trained", "swapped anchor", "no anchor", "masks exact", "masks poses"}
+    assert all(torch.isfinite(torch.tensor(r["mse"])) for r in res["rows"].values())
+    assert res["rows"]["masks exact"]["gated_share"] < 1.0
+
+
+def test_teacher_forced_chunk_test_pairs_models_chunk_by_chunk(tmp_path):
+    """The masks experiment's primary endpoint on a tiny AC-DiT: the same chunks scored for two
+    mask settings pair up; the oracle-free numbers are finite where matches exist."""
+    from drnwm.data.gnm import GNMDataset
+    from drnwm.probes.chunks import chunk_cases, load_chunk_model, paired_relative, teacher_forced_chunks
+    from drnwm.synthetic import generate_dataset
+
+    root = tmp_path / "world"
+    generate_dataset(root, trajectories=3, frames=16, size=32, seed=1, test_fraction=0.34, val_fraction=0.0,
+                     profile="arcs", progress=False)
+    over = tiny_overrides(root, tmp_path / "run", **{
+        "data.image_size": "32", "model.arch": "CDiT-micro", "model.patch_size": "4", "recipe.max_jump": "4",
+        "recipe.init": "scratch", "model.use_mask": "true", "masks.source": "exact", "train.steps": "1",
+        "train.ckpt_every": "1", "train.batch_size": "4", "optim.decay_steps": "0", "train.diag_every": "0"})
+    train(load_config(PAPER_SCRATCH_CFG, over))
+    folder = export_checkpoint(tmp_path / "run" / "checkpoint.pt", tmp_path / "export", dtype="fp32")
+    ds = GNMDataset(root)
+    cases = chunk_cases(ds, "test", 3, chunk_sizes=(3, 1), seed=0)
+    assert [k for _, _, k in cases] == [3, 3, 3, 1, 1, 1]
+    wm, trained = load_chunk_model(folder, ds, steps=2)
+    assert trained == "exact"
+    a = teacher_forced_chunks(wm, ds, cases, progress=False)
+    b = teacher_forced_chunks(load_chunk_model(folder, ds, steps=2, masks="off")[0], ds, cases, progress=False)
+    assert [len(x["frames"]) for x in a] == [3, 3, 3, 1, 1, 1]
+    assert all(np.isfinite(x["psnr"]) for x in a + b)
+    same = paired_relative(a, a, "psnr")
+    assert same["n"] == 6 and same["change"] == 0.0
+    assert paired_relative(a, b, "psnr", K=1)["n_all"] == 3
+    # the same through the CLI, and the comparison table
+    from typer.testing import CliRunner
+
+    from drnwm.cli import build_app
+
+    run = CliRunner().invoke(build_app(), ["probe", "chunks", "--checkpoint", str(folder), "--data", str(root),
+                                           "--out", str(tmp_path / "c.json"), "--chunks", "2", "--chunk-sizes", "2",
+                                           "--steps", "2"])
+    assert run.exit_code == 0, run.output
+    cmp = CliRunner().invoke(build_app(), ["probe", "chunks-compare", str(tmp_path / "c.json"), str(tmp_path / "c.json"),
+                                           "--metric", "psnr"])
+    assert cmp.exit_code == 0 and "0.0% [" in cmp.output and "(n=2/2)" in cmp.output, cmp.output

@@ -46,9 +46,9 @@ def register(app: typer.Typer) -> None:
         """Render a synthetic-world dataset: <traj>/{i}.jpg, traj_data.pkl, camera.json, world.json, splits."""
         _check_out_folder(out)
         try:
-            s = generate_dataset(out, trajectories, frames, size, seed, test_fraction=test_fraction, val_fraction=val_fraction,
-                                 world_seed=world_seed, progress=progress, profile=profile)
-        except (FileExistsError, NotADirectoryError, IsADirectoryError) as e:  # a file or folder in the way inside --out
+            s = generate_dataset(out, trajectories, frames, size, seed, test_fraction=test_fraction,
+                                 val_fraction=val_fraction, world_seed=world_seed, progress=progress, profile=profile)
+        except (FileExistsError, NotADirectoryError, IsADirectoryError) as e:  # something in the way inside --out
             raise OutputError(f"cannot write under --out {out}: {e.filename or ''}: {e.strerror or e}") from None
         typer.echo(f"wrote {s['out']}: {s['trajectories']} trajectories ({s['train']} train / {s['val']} val / {s['test']} test), "
                    f"{s['frames']} frames of {size}x{size}, {s['metres']:.1f} m driven, {s['seconds']:.1f} s")

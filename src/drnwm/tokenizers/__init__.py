@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from drnwm.errors import ConfigError
 from drnwm.tokenizers.autoencoder import AutoencoderTokenizer
-from drnwm.tokenizers.base import Tokenizer
+from drnwm.tokenizers.base import Tokenizer, tokenizer_fingerprint
 from drnwm.tokenizers.pixel import PixelTokenizer
 from drnwm.tokenizers.sd_vae import SD_VAE_SCALE, SDVAETokenizer
 
@@ -27,4 +27,5 @@ def build_tokenizer(cfg: dict) -> Tokenizer:
     raise ConfigError(f"unknown tokenizer {name!r}; use 'pixel', 'sd-vae' or 'autoencoder'")
 
 
-__all__ = ["AutoencoderTokenizer", "PixelTokenizer", "SDVAETokenizer", "SD_VAE_SCALE", "Tokenizer", "build_tokenizer"]
+__all__ = ["AutoencoderTokenizer", "PixelTokenizer", "SDVAETokenizer", "SD_VAE_SCALE", "Tokenizer", "build_tokenizer",
+           "tokenizer_fingerprint"]

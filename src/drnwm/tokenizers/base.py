@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
 import torch
 
 
@@ -47,3 +50,29 @@ def quiet_from_pretrained(cls, folder):
         return cls.from_pretrained(str(folder), local_files_only=True)
     finally:
         diffusers_logging.set_verbosity(level)
+
+
+# the files of a tokenizer folder that decide its latents and decodes: configs (scaling, shift,
+# space-to-depth) and weights; READMEs and training states (train_state.pt) are left out
+FINGERPRINT_SUFFIXES = (".json", ".safetensors", ".bin")
+
+
+def tokenizer_fingerprint(spec: dict) -> str | None:
+    """sha256 (hex, 32 chars) of the contents of the top-level config and weight files of the
+    folder a tokenizer spec (`Tokenizer.config()`) loads from, by name; symlinks are followed (a
+    Hugging Face snapshot links to its blobs). The same files anywhere give the same value; a
+    folder retrained in place gives another. None for a tokenizer without files (pixel) or a
+    folder that is not there."""
+    path = spec.get("path") if isinstance(spec, dict) else None
+    if not path or not Path(path).is_dir():
+        return None
+    h = hashlib.sha256()
+    for f in sorted(Path(path).iterdir()):
+        if f.suffix not in FINGERPRINT_SUFFIXES or not f.is_file():
+            continue
+        h.update(f.name.encode("utf-8", "surrogateescape") + b"\0")
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        h.update(b"\0")
+    return h.hexdigest()[:32]

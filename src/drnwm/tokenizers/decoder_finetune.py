@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 from pathlib import Path
 
@@ -36,10 +37,12 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from drnwm.data.gnm import GNMDataset
-from drnwm.errors import ConfigError, MissingWeightsError
+from drnwm.errors import CheckpointError, ConfigError, MissingWeightsError
 from drnwm.tokenizers.autoencoder import AutoencoderTokenizer
-from drnwm.tokenizers.train import _load_split, _save_folder, cosine_lr, random_batch, reconstruction_psnr
+from drnwm.tokenizers.train import (_load_split, _save_folder, check_finite, check_lr, cosine_lr, random_batch,
+                                    reconstruction_psnr, refuse_nonfinite_weights)
 from drnwm.utils.io import atomic_torch_save, atomic_write_text
+from drnwm.utils.torch_load import load_weights_only
 
 # parameters of the AutoencoderKL that produce the latents: frozen and checked unchanged
 _ENCODER_PREFIXES = ("encoder.", "quant_conv.")
@@ -112,8 +115,14 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
     Returns the tokenizer.json written to OUT."""
     if steps < 1 or batch_size < 1:
         raise ConfigError(f"steps and batch_size must be >= 1, got {steps} and {batch_size}")
-    if adv_weight < 0 or latent_noise < 0:
-        raise ConfigError(f"adv_weight and latent_noise must be >= 0, got {adv_weight} and {latent_noise}")
+    check_lr(lr)
+    # `not x >= 0` also refuses NaN, which every comparison would let through (a NaN --adv-weight
+    # silently turned the adversarial term off)
+    if not (adv_weight >= 0 and latent_noise >= 0) or not math.isfinite(adv_weight + latent_noise):
+        raise ConfigError(f"adv_weight and latent_noise must be finite and >= 0, got {adv_weight} and {latent_noise}")
+    if disc_width < 1 or disc_start < 0 or ckpt_every < 1:
+        raise ConfigError(f"disc_width and ckpt_every must be >= 1 and disc_start >= 0, got {disc_width}, "
+                          f"{ckpt_every} and {disc_start}")
     src, out = Path(tokenizer), Path(out)
     if src.resolve() == out.resolve():
         raise ConfigError(f"--out {out} is the source tokenizer folder: write the fine-tuned decoder elsewhere")
@@ -143,7 +152,7 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
     step, state_path = 0, out / "finetune_state.pt"
     hinge_avg, hinge_steps, warned = 0.0, 0, False  # the discriminator's hinge loss, moving average
     if state_path.is_file():
-        state = torch.load(state_path, map_location="cpu", weights_only=True)
+        state = load_weights_only(state_path, CheckpointError, "fine-tuning state")
         if state["settings"] != settings:
             raise ConfigError(f"{state_path} was written with other settings ({state['settings']}); use a new --out")
         vae.load_state_dict(state["vae"])
@@ -156,6 +165,8 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
         log(f"resuming {out} at step {step}")
 
     def save_state():
+        refuse_nonfinite_weights(step, {**vae.state_dict(), **{f"disc.{k}": v for k, v in disc.state_dict().items()}},
+                                 state_path)
         atomic_torch_save(state_path, {"vae": vae.state_dict(), "disc": disc.state_dict(), "opt_g": opt_g.state_dict(),
                                        "opt_d": opt_d.state_dict(), "gen": gen.get_state(), "step": step,
                                        "settings": settings, "hinge": [hinge_avg, hinge_steps, warned]})
@@ -189,18 +200,16 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
             loss = rec + weight * adv
         else:
             adv, weight, loss = torch.zeros(()), torch.zeros(()), rec
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"decoder fine-tune loss is {loss.item()} at step {step}")
+        check_finite(step, "decoder loss", loss, state_path)
         opt_g.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(dec_params, 1.0)
+        check_finite(step, "decoder gradient norm", torch.nn.utils.clip_grad_norm_(dec_params, 1.0), state_path)
         opt_g.step()
         d_loss = torch.zeros(())
         if adv_weight > 0 and step >= disc_start // 2:
             # the discriminator starts earlier than its loss term so it is not random when it does
             d_loss = F.relu(1 - disc(x)).mean() + F.relu(1 + disc(y.detach())).mean()
-            if not torch.isfinite(d_loss):
-                raise FloatingPointError(f"discriminator loss is {d_loss.item()} at step {step}")
+            check_finite(step, "discriminator loss", d_loss, state_path)
             opt_d.zero_grad(set_to_none=True)
             d_loss.backward()
             opt_d.step()

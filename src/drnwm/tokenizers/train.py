@@ -25,9 +25,10 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from drnwm.data.gnm import GNMDataset
-from drnwm.errors import ConfigError
+from drnwm.errors import CheckpointError, ConfigError, TrainingError
 from drnwm.tokenizers.autoencoder import AutoencoderTokenizer, small_autoencoder_config
 from drnwm.utils.io import _umask, atomic_torch_save, atomic_write_json, atomic_write_text
+from drnwm.utils.torch_load import load_weights_only
 
 
 def _load_split(ds, split: str, max_trajectories: int | None = None, progress: bool = True) -> torch.Tensor:
@@ -40,6 +41,31 @@ def _load_split(ds, split: str, max_trajectories: int | None = None, progress: b
         f = ds.frames(t, range(ds.num_frames(t)))
         out.append(((f + 1) * 127.5).round().clamp(0, 255).to(torch.uint8))
     return torch.cat(out)
+
+
+def check_lr(lr: float) -> None:
+    """A learning rate in (0, 1] (`not` also catches NaN): torch's optimisers raise a bare
+    ValueError on a negative one, and a huge one only shows as a NaN loss steps later."""
+    if not (0 < lr <= 1):
+        raise ConfigError(f"lr must be > 0 and <= 1, got {lr}")
+
+
+def check_finite(step: int, what: str, value: torch.Tensor, state_path: Path) -> None:
+    """A TrainingError naming the (1-based) step when `value` is NaN or infinite; the weights have
+    not been updated with it, and the resume state on disk is the last finite one."""
+    if not bool(torch.isfinite(value)):
+        raise TrainingError(f"step {step + 1}: non-finite {what} ({value.item()}); the weights were not updated "
+                            f"and no state with them was written (the last one, if any, is {state_path}); "
+                            "lower --lr or check the data")
+
+
+def refuse_nonfinite_weights(step: int, state_dict: dict, state_path: Path) -> None:
+    """Never write a resume state whose weights hold NaN or infinity (a resume would go on from them)."""
+    bad = [k for k, v in state_dict.items()
+           if isinstance(v, torch.Tensor) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise TrainingError(f"step {step}: non-finite weights ({', '.join(bad[:5])}); {state_path} was not "
+                            "written (the last one, if any, is kept); lower --lr")
 
 
 def _to_float(x: torch.Tensor) -> torch.Tensor:
@@ -109,6 +135,10 @@ def train_autoencoder(data: str | Path, out: str | Path, steps: int = 3000, batc
 
     if steps < 1 or batch_size < 1:
         raise ConfigError(f"steps and batch_size must be >= 1, got {steps} and {batch_size}")
+    check_lr(lr)
+    if latent_channels < 1 or ckpt_every < 1 or not widths or min(widths) < 1:
+        raise ConfigError(f"latent_channels, ckpt_every and the widths must be >= 1, got {latent_channels}, "
+                          f"{ckpt_every} and {list(widths)}")
     if threads:
         torch.set_num_threads(int(threads))
     out = Path(out)
@@ -126,7 +156,7 @@ def train_autoencoder(data: str | Path, out: str | Path, steps: int = 3000, batc
     gen = torch.Generator().manual_seed(seed)
     step, state_path = 0, out / "train_state.pt"
     if state_path.is_file():
-        state = torch.load(state_path, map_location="cpu", weights_only=True)
+        state = load_weights_only(state_path, CheckpointError, "training state")
         if state["config"] != json.loads(json.dumps(cfg)):
             raise ConfigError(f"{state_path} was trained with another autoencoder config; use a new --out")
         vae.load_state_dict(state["model"])
@@ -136,6 +166,7 @@ def train_autoencoder(data: str | Path, out: str | Path, steps: int = 3000, batc
         log(f"resuming {out} at step {step}")
 
     def save_state():
+        refuse_nonfinite_weights(step, vae.state_dict(), state_path)
         atomic_torch_save(state_path, {"model": vae.state_dict(), "opt": opt.state_dict(), "gen": gen.get_state(),
                                        "step": step, "config": json.loads(json.dumps(cfg))})
 
@@ -160,11 +191,10 @@ def train_autoencoder(data: str | Path, out: str | Path, steps: int = 3000, batc
         rec = F.l1_loss(y, x) + F.mse_loss(y, x)
         kl = post.kl().mean() / x[0].numel()
         loss = rec + kl_weight * kl
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"autoencoder loss is {loss.item()} at step {step}")
+        check_finite(step, "autoencoder loss", loss, state_path)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(vae.parameters(), 1.0)
+        check_finite(step, "gradient norm", torch.nn.utils.clip_grad_norm_(vae.parameters(), 1.0), state_path)
         opt.step()
         step += 1
         bar.update(1)

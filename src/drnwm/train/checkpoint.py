@@ -16,13 +16,16 @@ import contextlib
 import os
 import random
 import shutil
+import socket
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from drnwm.errors import CheckpointError
+from drnwm.errors import CheckpointError, ConfigError, OutputError
 from drnwm.utils.io import atomic_torch_save, atomic_write_text
+from drnwm.utils.torch_load import load_weights_only
 
 CHECKPOINT_NAME = "checkpoint.pt"
 FORMAT_VERSION = 1
@@ -114,10 +117,7 @@ def load_checkpoint(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file to the user
-        raise CheckpointError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}") from None
+    ckpt = load_weights_only(path, CheckpointError, "checkpoint")
     if not isinstance(ckpt, dict) or ckpt.get("version") != FORMAT_VERSION or "model" not in ckpt:
         raise CheckpointError(f"{path} is not a drnwm training checkpoint (format {FORMAT_VERSION})")
     _check_layout(path, ckpt)
@@ -166,10 +166,15 @@ def save_numbered(out_dir: str | Path, step: int, keep_last: int, state: dict) -
     os.replace(tmp, main)
     atomic_write_text(folder / LATEST_NAME, path.name + "\n")
     if keep_last and keep_last > 0:
-        numbered = sorted(p for p in folder.glob("step_*.pt") if p.name[5:-3].isdigit())
+        # Only the checkpoints this run wrote up to now compete for the `keep_last` places: after a
+        # rollback (a resume from an earlier checkpoint) the higher-numbered files are those of the
+        # abandoned continuation; ranking them as newer deleted the file just written and left
+        # `latest` naming nothing. They stay until this run reaches (and replaces) their steps.
+        numbered = sorted(p for p in folder.glob("step_*.pt") if p.name[5:-3].isdigit() and int(p.name[5:-3]) <= step)
         for old in numbered[:-keep_last]:
-            with contextlib.suppress(FileNotFoundError):
-                old.unlink()
+            if old != path:
+                with contextlib.suppress(FileNotFoundError):
+                    old.unlink()
     return path
 
 
@@ -185,3 +190,82 @@ def latest_checkpoint(run_dir: str | Path) -> Path:
         if "/" not in name and (run_dir / NUMBERED_DIR / name).is_file():
             return run_dir / NUMBERED_DIR / name
     raise CheckpointError(f"{run_dir} holds no training checkpoint ({CHECKPOINT_NAME} or {NUMBERED_DIR}/{LATEST_NAME})")
+
+
+# ---------------------------------------------------------------------------------------------
+# one run per folder
+
+LOCK_NAME = ".lock"  # held (flock) by the run writing the folder; left in place when it ends
+
+
+def check_new_run_folder(run_dir: str | Path) -> None:
+    """A new run (not --resume) takes a missing or empty folder only: a folder holding any file
+    (numbered checkpoints, metrics, config.json, the user's own files) belongs to something else,
+    and a new run would overwrite its checkpoints, cut its metrics and keep its config.json.
+    ConfigError naming what is there and how to go on."""
+    run_dir = Path(run_dir)
+    if not run_dir.exists():
+        return
+    if not run_dir.is_dir():
+        raise ConfigError(f"train.out_dir {run_dir} is a file, not a folder")
+    held = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_NAME)
+    if not held:
+        return
+    listed = ", ".join(held[:6]) + (" ..." if len(held) > 6 else "")
+    try:
+        latest_checkpoint(run_dir)
+    except CheckpointError:
+        raise ConfigError(f"train.out_dir {run_dir} is not empty ({listed}) and holds no checkpoint to resume: "
+                          "a new run needs a new or empty folder (choose another train.out_dir)") from None
+    raise ConfigError(f"train.out_dir {run_dir} holds a run ({listed}): pass --resume to continue it, or choose "
+                      "another train.out_dir (a new run needs a new or empty folder)")
+
+
+class RunLock:
+    """An exclusive lock (flock) on `run_dir/.lock`, held while a run writes the folder, so that two
+    runs (two starts, or a start and a --resume) never interleave their checkpoints and logs. The
+    kernel drops it when the process ends, however it ends. Where the file system cannot lock
+    (some network mounts) the run goes on with a warning."""
+
+    def __init__(self, run_dir: str | Path):
+        self.run_dir = Path(run_dir)
+        self.path = self.run_dir / LOCK_NAME
+        self._fd: int | None = None
+
+    def acquire(self) -> "RunLock":
+        try:
+            import fcntl
+        except ImportError:  # no flock on this platform
+            return self
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError as e:
+            raise OutputError(f"cannot lock the run folder {self.run_dir}: {e.strerror or e}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 200, 0).decode("utf-8", "replace").strip() or "another process"
+            os.close(fd)
+            raise OutputError(f"train.out_dir {self.run_dir} is in use by another run ({holder}): wait for it "
+                              "to end, or choose another train.out_dir") from None
+        except OSError as e:
+            os.close(fd)
+            warnings.warn(f"cannot lock {self.path} ({e.strerror or e}): nothing stops a second run from "
+                          "writing the same folder")
+            return self
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor releases the flock
+            self._fd = None
+
+    def __enter__(self) -> "RunLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()

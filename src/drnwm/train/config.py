@@ -136,6 +136,10 @@ class TrainConfig:
     tensorboard: bool = True
 
 
+INIT_SCRATCH = "scratch"  # recipe.init value: train the AC-DiT from random weights
+# poses: F from the poses, x_p <-> x_f from the matcher; exact: the same F with the synthetic world's
+# exact correspondences (PRIVILEGED: an upper bound); cache: read masks.cache; none: no masks
+MASK_SOURCES = ("poses", "exact", "cache", "none")
 # masks: where the masks come from (source: poses = computed on the fly, cache = read masks.cache,
 # none), then MaskConfig's fields (the paper's n_min, n_sat, tau_rel, alpha, tau_temp, variant; the
 # matcher and match_upscale; RANSAC settings), documented there. The frame size and token grid come
@@ -159,9 +163,14 @@ class RecipeConfig:
     short_goal_share: float = 0.4
     anchor_goal_share: float = 0.35
     end_margin: int | None = None     # cdit: frames needed after the current time (None = goal_range)
-    init: str | None = None           # acdit: NWM .pth.tar, a from_pretrained dir, or our training ckpt
+    init: str | None = None           # acdit: NWM .pth.tar, a from_pretrained dir, our training ckpt, or
+    #                                   "scratch" (a fresh CDiT of the configured architecture: the AC-DiT
+    #                                   trained from random weights, every module at the base lr)
     init_which: str = "ema"           # which weights of the init checkpoint: ema | model
-    chunk_size: int = 3               # K goal frames per chunk sample
+    chunk_size: int = 3               # K goal frames per chunk sample (the longest, with chunk_sizes)
+    # chunk lengths trained, each drawn with equal probability (e.g. [3, 2, 1]: the paper scores
+    # intervals 3, 2 and 1); the future anchor sits K + 1 frames ahead. None = [chunk_size].
+    chunk_sizes: list[int] | None = None
     chunk_fraction: float = 0.5       # share of chunk samples in the mixture (rest: anchor samples)
     max_jump: int = 64                # anchor samples: the target k in [1, max_jump] frames ahead
     anchor_interval: int = 4          # chunk samples: the future anchor sits K + 1 frames ahead
@@ -205,6 +214,11 @@ def _coerce(value: Any, tp, where: str) -> Any:
             except ConfigError as e:
                 errors.append(e)
         raise ConfigError(f"{where}: expected {' or '.join(_type_name(a) for a in args)}, got {value!r}")
+    if typing.get_origin(tp) is list:
+        if not isinstance(value, list) or not value:
+            raise ConfigError(f"{where}: expected a non-empty list, got {value!r}")
+        (item,) = typing.get_args(tp)
+        return [_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
     if dataclasses.is_dataclass(tp):
         if value is None:
             value = {}
@@ -375,10 +389,15 @@ def _need(ok: bool, msg: str) -> None:
 
 def check_values(cfg: Config) -> None:
     r, t, o, m, d = cfg.recipe, cfg.train, cfg.optim, cfg.masks, cfg.data
+    # train.steps first: the checks below compare other counts with it
+    _need(t.steps >= 1, f"train.steps must be >= 1, got {t.steps}")
     _need(r.name in RECIPES, f"recipe.name must be one of {list(RECIPES)}, got {r.name!r}")
     _need(r.goals_per_sample >= 1, f"recipe.goals_per_sample must be >= 1, got {r.goals_per_sample}")
     _need(1 <= r.goal_range <= 1024, f"recipe.goal_range must be in [1, 1024], got {r.goal_range}")
     _need(r.chunk_size >= 1, f"recipe.chunk_size must be >= 1, got {r.chunk_size}")
+    if r.chunk_sizes is not None:
+        _need(all(1 <= k <= r.chunk_size for k in r.chunk_sizes) and len(set(r.chunk_sizes)) == len(r.chunk_sizes),
+              f"recipe.chunk_sizes {r.chunk_sizes} must be distinct lengths in [1, recipe.chunk_size = {r.chunk_size}]")
     _need(0.0 <= r.chunk_fraction <= 1.0, f"recipe.chunk_fraction must be in [0, 1], got {r.chunk_fraction}")
     _need(r.max_jump >= 1, f"recipe.max_jump must be >= 1, got {r.max_jump}")
     _need(r.anchor_interval >= 2, f"recipe.anchor_interval must be >= 2, got {r.anchor_interval}")
@@ -402,7 +421,7 @@ def check_values(cfg: Config) -> None:
     _need(o.grad_clip >= 0, f"optim.grad_clip must be >= 0 (0 = off), got {o.grad_clip}")
     _need(0.0 <= o.ema_decay < 1.0, f"optim.ema_decay must be in [0, 1), got {o.ema_decay}")
     _need(o.new_params_lr_mult > 0, f"optim.new_params_lr_mult must be > 0, got {o.new_params_lr_mult}")
-    _need(t.steps >= 1, f"train.steps must be >= 1, got {t.steps}")
+    _need(0 <= t.seed < 2**63, f"train.seed must be >= 0 (and < 2**63), got {t.seed}")
     _need(t.batch_size >= 1, f"train.batch_size must be >= 1, got {t.batch_size}")
     _need(t.grad_accum >= 1, f"train.grad_accum must be >= 1, got {t.grad_accum}")
     _need(t.batch_size % t.grad_accum == 0,
@@ -410,6 +429,8 @@ def check_values(cfg: Config) -> None:
     _need(t.ckpt_every >= 1, f"train.ckpt_every must be >= 1, got {t.ckpt_every}")
     _need(t.log_every >= 1, f"train.log_every must be >= 1, got {t.log_every}")
     _need(t.preview_every >= 0, f"train.preview_every must be >= 0, got {t.preview_every}")
+    _need(t.diag_every >= 0, f"train.diag_every must be >= 0 (0 = off), got {t.diag_every}")
+    _need(t.diag_samples >= 1, f"train.diag_samples must be >= 1, got {t.diag_samples}")
     _need(t.device in ("auto", "cpu", "cuda"), f"train.device must be auto, cpu or cuda, got {t.device!r}")
     _need(t.threads >= 0, f"train.threads must be >= 0, got {t.threads}")
     _need(bool(t.out_dir), "train.out_dir must not be empty")
@@ -422,11 +443,14 @@ def check_values(cfg: Config) -> None:
     _need(cfg.diffusion.loss_weighting in ("none", "min_snr"),
           f"diffusion.loss_weighting must be none or min_snr, got {cfg.diffusion.loss_weighting!r}")
     _need(r.goal_offsets in ("uniform", "mixed"), f"recipe.goal_offsets must be uniform or mixed, got {r.goal_offsets!r}")
+    _need(r.short_goal_max >= 1, f"recipe.short_goal_max must be >= 1, got {r.short_goal_max}")
+    _need(r.end_margin is None or r.end_margin >= 0,
+          f"recipe.end_margin must be >= 0 frames (null = recipe.goal_range), got {r.end_margin}")
     _need(0 <= r.short_goal_share and 0 <= r.anchor_goal_share and r.short_goal_share + r.anchor_goal_share <= 1,
           f"recipe.short_goal_share + anchor_goal_share must be shares summing to <= 1, got "
           f"{r.short_goal_share}, {r.anchor_goal_share}")
     _need(cfg.model.rel_t_scale > 0, f"model.rel_t_scale must be > 0, got {cfg.model.rel_t_scale}")
-    _need(m.source in ("poses", "cache", "none"), f"masks.source must be poses, cache or none, got {m.source!r}")
+    _need(m.source in MASK_SOURCES, f"masks.source must be one of {', '.join(MASK_SOURCES)}, got {m.source!r}")
     try:  # the mask values are MaskConfig's fields: its own checks, named by this config's key
         MaskConfig(**{f.name: getattr(m, f.name) for f in dataclasses.fields(MaskConfig) if f.name not in MASK_RUN_FIELDS})
     except ConfigFieldError as e:
@@ -460,7 +484,7 @@ def validate_paths(cfg: Config) -> None:
         _need(cfg.recipe.init is not None,
               "recipe.init is not set: AC-DiT fine-tunes a CDiT (an NWM .pth.tar, a from_pretrained folder "
               "or a drnwm training checkpoint)")
-    if cfg.recipe.init is not None:
+    if cfg.recipe.init is not None and cfg.recipe.init != INIT_SCRATCH:
         _need(Path(cfg.recipe.init).exists(), f"recipe.init {cfg.recipe.init} does not exist")
     if cfg.recipe.name == "acdit" and cfg.model.use_mask and cfg.masks.source == "cache":
         _need(cfg.masks.cache is not None and Path(cfg.masks.cache).exists(),

@@ -5,11 +5,14 @@
     OUT_DIR/tokenizer/          a copy of the autoencoder tokenizer's folder (tokenizer.name autoencoder),
                                 so the folder is self-contained; config.json's tokenizer.path is "tokenizer"
 
+OUT_DIR is new, empty or an earlier export (its config.json says so), which is replaced.
+
 `drnwm.models.from_pretrained(OUT_DIR)` loads it (it casts nothing: call `.float()` for fp32 math).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 
@@ -17,24 +20,30 @@ import torch
 
 from drnwm.errors import CheckpointError, ConfigError
 from drnwm.models import ACDiT, ACDiTConfig, CDiT, CDiTConfig, count_parameters, save_pretrained
+from drnwm.tokenizers import tokenizer_fingerprint
 from drnwm.train import checkpoint as ckpt_io
+from drnwm.train.recipes import TOKENIZER_FINGERPRINT
 from drnwm.utils.io import atomic_write_bytes
 from drnwm.utils.model_card import write_model_card
 
 DTYPES = {"fp16": torch.float16, "bf16": torch.bfloat16, "fp32": torch.float32}
+TOKENIZER_DIR = "tokenizer"
+EXPORT_FILES = frozenset({"model.safetensors", "config.json", "README.md", TOKENIZER_DIR})
+# files only a training run folder has (config.json is in both)
+RUN_FILES = (ckpt_io.CHECKPOINT_NAME, ckpt_io.NUMBERED_DIR, "runs.jsonl", "metrics.jsonl", ckpt_io.LOCK_NAME)
+TRAINING_STATES = ("train_state.pt", "finetune_state.pt")  # a tokenizer run's resume state, not needed to use it
 
 
 def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path, dtype: str = "fp16", which: str = "ema") -> Path:
     """Write the EMA (or `which="model"`) weights of a drnwm training checkpoint to `out_dir`, with a
-    model card (README.md). `ckpt_path` may be a run folder (its newest checkpoint). `out_dir` may
-    not be a run folder: an export never writes into a run's files (a subfolder is fine)."""
+    model card (README.md). `ckpt_path` may be a run folder (its newest checkpoint). `out_dir` must
+    be new, empty or an earlier export: an export never writes into a run's or a tokenizer's files
+    (a subfolder is fine). The tokenizer's files must still be those the model was trained with."""
     ckpt_path, out_dir = Path(ckpt_path), Path(out_dir)
     if ckpt_path.is_dir():
         ckpt_path = ckpt_io.latest_checkpoint(ckpt_path)
     run_dir = ckpt_path.parent.parent if ckpt_path.parent.name == ckpt_io.NUMBERED_DIR else ckpt_path.parent
-    if out_dir.resolve() == run_dir.resolve() or (out_dir / ckpt_io.CHECKPOINT_NAME).exists():
-        raise ConfigError(f"{out_dir} is a training run folder: the export would overwrite its config.json; "
-                          "export into another folder (a subfolder such as RUN/export is fine)")
+    _check_out_dir(out_dir, run_dir)
     if dtype not in DTYPES:
         raise ConfigError(f"--dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
     if which not in ("ema", "model"):
@@ -72,20 +81,91 @@ def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path, dtype: str = "
                                   "final_loss": float(ck["history"][-1]) if ck["history"] else None,
                                   "config": ck["config"]}}
     tok = meta.get("tokenizer") or {}
+    recorded = meta.get(TOKENIZER_FINGERPRINT)
+    _check_tokenizer_target(out_dir, tok.get("path"))
+    if recorded is not None:  # the tokenizer folder still holds the files the model was trained with
+        now = tokenizer_fingerprint(tok)
+        if now is not None and now != recorded:
+            raise CheckpointError(f"{ckpt_path} was trained with another tokenizer than the one now in "
+                                  f"{tok.get('path')} (its files' fingerprint was {recorded}, now {now}): the export "
+                                  "would package a tokenizer the model never saw; restore that tokenizer, or retrain")
     if tok.get("name") == "autoencoder":
-        extra["tokenizer"] = {**tok, "path": copy_tokenizer_folder(tok.get("path"), Path(out_dir) / "tokenizer", ckpt_path)}
+        dst = out_dir / TOKENIZER_DIR
+        extra["tokenizer"] = {**tok, "path": copy_tokenizer_folder(tok.get("path"), dst, ckpt_path)}
+        if recorded is not None and tokenizer_fingerprint({"path": str(dst)}) != recorded:
+            raise CheckpointError(f"{tok.get('path')} changed while it was copied into {dst}: export again")
+    else:
+        _remove_stale_tokenizer(out_dir / TOKENIZER_DIR)
     out = save_pretrained(model, out_dir, extra_config=extra)
     write_model_card(out, json.loads((out / "config.json").read_text()), count_parameters(model),
                      title=f"{cls_name} exported from {ckpt_path} (step {int(ck['step'])})")
     return out
 
 
+def _is_temp(name: str) -> bool:
+    return name.startswith(".") and name.endswith(".tmp")  # a killed atomic write's temp file
+
+
+def _check_out_dir(out_dir: Path, run_dir: Path) -> None:
+    """OUT_DIR takes an export only when it is new, empty or an earlier export (which this one
+    replaces): never a run folder (the export would overwrite its config.json), nor a folder of
+    anything else (a tokenizer's config.json and README.md, the user's files)."""
+    if out_dir.resolve() == run_dir.resolve() or any((out_dir / n).exists() for n in RUN_FILES):
+        raise ConfigError(f"{out_dir} is a training run folder: the export would overwrite its config.json; "
+                          "export into another folder (a subfolder such as RUN/export is fine)")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"{out_dir} is a file, not a folder: export into a new or empty folder")
+    if not out_dir.is_dir():
+        return
+    held = sorted(p.name for p in out_dir.iterdir() if not _is_temp(p.name))
+    foreign = [n for n in held if n not in EXPORT_FILES]
+    if held and not foreign:  # an earlier export is known by its config.json, nothing else
+        try:
+            c = json.loads((out_dir / "config.json").read_text())
+            ours = isinstance(c, dict) and isinstance(c.get("training"), dict) and "arch" in c
+        except (OSError, ValueError):
+            ours = False
+        if not ours:
+            foreign = held
+    if foreign:
+        listed = ", ".join(foreign[:6]) + (" ..." if len(foreign) > 6 else "")
+        raise ConfigError(f"{out_dir} holds files that are not a drnwm export ({listed}), which the export would "
+                          "overwrite or mix with: export into a new or empty folder")
+
+
+def _check_tokenizer_target(out_dir: Path, tok_path: str | None) -> None:
+    """The export's tokenizer/ copy may not land on the tokenizer folder itself, nor write through a
+    link into another folder."""
+    dst = out_dir / TOKENIZER_DIR
+    if tok_path and Path(tok_path).exists():
+        src = Path(tok_path).resolve()
+        if out_dir.resolve() == src or dst.resolve() == src:
+            raise ConfigError(f"{out_dir} would overwrite the tokenizer folder {tok_path}: export into another folder")
+    if dst.is_symlink() or (dst.exists() and not dst.is_dir()):
+        raise ConfigError(f"{dst} is a link or a file, not a folder of an earlier export: export into a new or "
+                          "empty folder")
+
+
+def _remove_stale_tokenizer(dst: Path, keep: set[str] = frozenset()) -> None:
+    """Remove the files of an earlier export's tokenizer copy that this export does not write."""
+    if not dst.is_dir() or dst.is_symlink():
+        return
+    for f in dst.iterdir():
+        if f.name not in keep and (f.is_file() or f.is_symlink()):
+            f.unlink()
+    if not keep:
+        with contextlib.suppress(OSError):
+            dst.rmdir()
+
+
 def copy_tokenizer_folder(src: str | None, dst: Path, ckpt_path) -> str:
-    """Copy an autoencoder tokenizer's files into `dst` atomically; returns the relative path."""
+    """Copy an autoencoder tokenizer's files (not its training states) into `dst` atomically, and
+    remove what an earlier export left there; returns the relative path."""
     if not src or not (Path(src) / "config.json").is_file():
         raise CheckpointError(f"{ckpt_path} was trained with the autoencoder tokenizer in {src}, which is gone: "
                               "the exported folder would not be usable (restore it, or retrain)")
-    for f in sorted(Path(src).iterdir()):
-        if f.is_file() and f.name != "train_state.pt":
-            atomic_write_bytes(dst / f.name, f.read_bytes())
+    files = [f for f in sorted(Path(src).iterdir()) if f.is_file() and f.name not in TRAINING_STATES]
+    for f in files:
+        atomic_write_bytes(dst / f.name, f.read_bytes())
+    _remove_stale_tokenizer(dst, keep={f.name for f in files})
     return dst.name

@@ -41,13 +41,17 @@ from drnwm.masks.epipolar import MaskConfig
 from drnwm.models import from_pretrained, load_nwm_checkpoint
 from drnwm.models.acdit import ACDiT
 from drnwm.models.cdit import CDiT, CDiTConfig, cdit_config
-from drnwm.tokenizers import build_tokenizer
+from drnwm.tokenizers import build_tokenizer, tokenizer_fingerprint
 from drnwm.train import checkpoint as ckpt_io
-from drnwm.train.config import ACDIT_SWITCHES, CDIT_PRESET_FIELDS, CDIT_RUN_FIELDS, MASK_RUN_FIELDS, Config
+from drnwm.train.config import (ACDIT_SWITCHES, CDIT_PRESET_FIELDS, CDIT_RUN_FIELDS, INIT_SCRATCH, MASK_RUN_FIELDS,
+                                Config)
 from drnwm.train.diagnostics import LOW_T_RANGE, AnchorProbe, ConditioningProbe
 from drnwm.train.sampler import per_sample_randint, per_sample_randn
 
 _SALT_T, _SALT_NOISE, _SALT_VAE, _SALT_KIND = 1, 2, 3, 4
+# key of export_meta (so of every checkpoint's dataset_meta and export's config.json): the content
+# fingerprint of the tokenizer's files, compared by --resume and by export (absent for pixel)
+TOKENIZER_FINGERPRINT = "tokenizer_fingerprint"
 
 
 @dataclass
@@ -99,7 +103,9 @@ def dataset_meta(cfg: Config, dataset, tokenizer) -> dict:
     """What a rollout needs to use the exported model: tokenizer, image transform, camera, spacing."""
     c = dataset.config
     cam = dataset.camera
+    fingerprint = tokenizer_fingerprint(tokenizer.config())
     return {
+        **({TOKENIZER_FINGERPRINT: fingerprint} if fingerprint else {}),
         "tokenizer": tokenizer.config(),
         "dataset": {"name": c.name, "image_size": int(c.image_size), "crop_aspect": c.crop_aspect,
                     "metric_waypoint_spacing": float(c.metric_waypoint_spacing), "fps": int(c.fps),
@@ -273,14 +279,21 @@ class MaskedChunks(Dataset):
     source "poses": `drnwm.masks.chunk.chunk_masks`, the builder inference uses too: F from the SE(2)
     poses and the dataset camera, x_p <-> x_f from the mask config's matcher (masks.matcher at
     masks.match_upscale) on the past frame and the future anchor, then temporal smoothing.
+    source "exact": as "poses", with x_p <-> x_f the synthetic world's exact correspondences from its
+    depth (`drnwm.synthetic.geometry.ExactCorrespondences`): PRIVILEGED, the masks' upper bound.
     source "cache": read from a MaskCache (built by `drnwm masks build`), smoothed the same way.
     """
 
     def __init__(self, chunks, mask_cfg, source: str, cache=None, smooth=(0.6, 0.5)):
         self.chunks, self.mask_cfg, self.source, self.cache, self.smooth = chunks, mask_cfg, source, cache, smooth
         self._matcher = None
-        if source == "poses" and chunks.dataset.camera is None:
-            raise ConfigError("masks.source=poses needs a camera (camera.json); use masks.source=cache")
+        self._exact = None
+        if source in ("poses", "exact") and chunks.dataset.camera is None:
+            raise ConfigError(f"masks.source={source} needs a camera (camera.json); use masks.source=cache")
+        if source == "exact":
+            from drnwm.synthetic.geometry import ExactCorrespondences  # the synthetic world only
+
+            self._exact = ExactCorrespondences(chunks.dataset.root, camera=chunks.dataset.camera)
 
     def __len__(self) -> int:
         return len(self.chunks)
@@ -307,8 +320,9 @@ class MaskedChunks(Dataset):
                 self._matcher = matcher_for(self.mask_cfg)
             ds = self.chunks.dataset
             poses = ds.poses(traj)
+            pf = self._exact(poses[c], poses[fut]) if self._exact is not None else None
             cm = chunk_masks(ds.frame(traj, c), ds.frame(traj, fut), ds.camera, poses[c], poses[goals], poses[fut],
-                             cfg, self._matcher)
+                             cfg, self._matcher, pf_matches=pf)
         item["mask_past"], item["mask_future"] = cm.mask_past, cm.mask_future
         item["mask_reliability"] = cm.reliability
         item["mask_gated"] = cm.gated
@@ -318,43 +332,59 @@ class MaskedChunks(Dataset):
 def mask_gating_stats(batch: dict) -> dict:
     """{"mask_gated_share": (gated triplets, triplets)} of a mixture batch's chunk samples (empty
     when it has none): the training side of the gated share every eval run reports."""
-    chunk = batch.get("chunk")
-    if chunk is None or "mask_gated" not in chunk:
+    parts = [c for c in chunk_batches(batch) if "mask_gated" in c]
+    if not parts:
         return {}
-    gated = chunk["mask_gated"]
-    return {"mask_gated_share": (float(gated.sum()), float(gated.numel()))}
+    return {"mask_gated_share": (float(sum(c["mask_gated"].sum() for c in parts)),
+                                 float(sum(c["mask_gated"].numel() for c in parts)))}
 
 
 class MixtureSamples(Dataset):
     """Index i is a chunk sample with probability `chunk_fraction` (seeded by (seed, epoch, i)),
-    else an anchor sample; the item gets `kind` = "chunk" | "anchor"."""
+    else an anchor sample; the item gets `kind` = "chunk" | "anchor". `chunks` may be a list of
+    chunk datasets of different chunk lengths: a chunk sample then comes from one of them, drawn
+    uniformly (seeded the same way), with kind "chunk" for the first and "chunk<K>" for the others,
+    so that a batch's chunk samples of one length collate together."""
 
     def __init__(self, anchors, chunks, chunk_fraction: float, seed: int):
-        self.anchors, self.chunks, self.p, self.seed, self.epoch = anchors, chunks, chunk_fraction, seed, 0
-        self.n = len(anchors) + len(chunks)
+        self.chunk_parts = list(chunks) if isinstance(chunks, (list, tuple)) else [chunks]
+        self.anchors, self.chunks = anchors, self.chunk_parts[0]
+        self.p, self.seed, self.epoch = chunk_fraction, seed, 0
+        self.kinds = ["chunk"] + [f"chunk{part.chunks.chunk_size if hasattr(part, 'chunks') else part.chunk_size}"
+                                  for part in self.chunk_parts[1:]]
+        self.n = len(anchors) + len(self.chunks)
 
     def __len__(self) -> int:
         return self.n
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
-        for part in (self.anchors, self.chunks):
+        for part in (self.anchors, *self.chunk_parts):
             part.set_epoch(epoch)
 
     def __getitem__(self, i: int) -> dict:
-        u = np.random.default_rng(np.random.SeedSequence([self.seed, _SALT_KIND, self.epoch, int(i)])).random()
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, _SALT_KIND, self.epoch, int(i)]))
+        u = rng.random()
         if u < self.p:
-            return {**self.chunks[i % len(self.chunks)], "kind": "chunk"}
+            j = int(rng.integers(len(self.chunk_parts))) if len(self.chunk_parts) > 1 else 0
+            part = self.chunk_parts[j]
+            return {**part[i % len(part)], "kind": self.kinds[j]}
         return {**self.anchors[i % len(self.anchors)], "kind": "anchor"}
 
 
 def collate_mixture(items: list[dict]) -> dict:
-    """-> {"anchor": batch | None, "chunk": batch | None, "n": number of samples}."""
+    """-> {"anchor": batch | None, "chunk": batch | None, ["chunk<K>": batch, ...] "n": number of samples}."""
     out = {"n": torch.tensor(len(items))}
-    for kind in ("anchor", "chunk"):
+    kinds = ["anchor", "chunk"] + sorted({it["kind"] for it in items} - {"anchor", "chunk"})
+    for kind in kinds:
         part = [{k: v for k, v in it.items() if k != "kind"} for it in items if it["kind"] == kind]
         out[kind] = collate_dicts(part) if part else None
     return out
+
+
+def chunk_batches(batch: dict) -> list[dict]:
+    """The chunk sub-batches of a mixture batch (one per chunk length present)."""
+    return [v for k, v in batch.items() if k.startswith("chunk") and v is not None]
 
 
 class ACDiTStep(nn.Module):
@@ -402,9 +432,10 @@ class ACDiTStep(nn.Module):
 
     def forward(self, batch: dict) -> torch.Tensor:
         total = 0.0
-        for kind, fn in (("anchor", self._anchor_loss), ("chunk", self._chunk_loss)):
-            if batch[kind] is not None:
-                total = total + fn(batch[kind]).sum()
+        if batch["anchor"] is not None:
+            total = total + self._anchor_loss(batch["anchor"]).sum()
+        for part in chunk_batches(batch):
+            total = total + self._chunk_loss(part).sum()
         return total / batch["n"].float()
 
     @torch.no_grad()
@@ -493,12 +524,19 @@ def build_acdit(cfg: Config, device) -> Recipe:
     common = dict(split=cfg.data.split, context_size=cfg.data.context_size, seed=cfg.train.seed, latents=latents,
                   rel_t_scale=m.rel_t_scale)
     anchors = AnchorSamples(ds, max_jump=r.max_jump, **common)
-    chunks = ChunkSamples(ds, chunk_size=r.chunk_size, **common)
+    lengths = [r.chunk_size] + sorted({k for k in (r.chunk_sizes or []) if k != r.chunk_size}, reverse=True)
+    chunk_parts = [ChunkSamples(ds, chunk_size=k, **common) for k in lengths]
+    chunks = chunk_parts[0]
     _need_samples(anchors, cfg)
-    _need_samples(chunks, cfg)
+    for part in chunk_parts:
+        _need_samples(part, cfg)
     mcfg = cdit_config_for(cfg, tok, ds)
     switches = dict(chunk_size=r.chunk_size, **{k: getattr(m, k) for k in ACDIT_SWITCHES})
-    init = load_init_model(cfg, expect=mcfg)
+    if cfg.recipe.init == INIT_SCRATCH:
+        torch.manual_seed(cfg.train.seed)  # the same random start for every arm of an experiment
+        init = CDiT(mcfg)
+    else:
+        init = load_init_model(cfg, expect=mcfg)
     if isinstance(init, ACDiT):  # continue an AC-DiT (e.g. with its masks switched on)
         model = continue_acdit(init, cfg.recipe.init, **switches)
     else:
@@ -514,9 +552,12 @@ def build_acdit(cfg: Config, device) -> Recipe:
         if cache is not None:  # chunk K, stride, context, and the data the masks were built from
             cache.check_compatible(ds, chunk_size=chunks.chunk_size, strides=chunks.strides,
                                    context_size=cfg.data.context_size, split=cfg.data.split)
-        chunks = MaskedChunks(chunks, mask_config_for(cfg, ds.image_size, mcfg.grid_size), cfg.masks.source,
-                              cache=cache, smooth=(cfg.masks.alpha, cfg.masks.tau_temp))
-    samples = MixtureSamples(anchors, chunks, r.chunk_fraction, cfg.train.seed)
+        if cache is not None and len(chunk_parts) > 1:
+            raise ConfigError("recipe.chunk_sizes with a mask cache: build the masks on the fly (masks.source=poses "
+                              "or exact); a cache holds one chunk length")
+        chunk_parts = [MaskedChunks(part, mask_config_for(cfg, ds.image_size, mcfg.grid_size), cfg.masks.source,
+                                    cache=cache, smooth=(cfg.masks.alpha, cfg.masks.tau_temp)) for part in chunk_parts]
+    samples = MixtureSamples(anchors, chunk_parts, r.chunk_fraction, cfg.train.seed)
     diffusion = build_diffusion(cfg)
     step = ACDiTStep(model, diffusion, tok, cfg.train.seed, cfg.tokenizer.sample, latents is not None,
                      m.use_future, use_mask)
@@ -525,8 +566,8 @@ def build_acdit(cfg: Config, device) -> Recipe:
     diag = None
     if cfg.train.diag_every and m.use_future:
         held_out = ChunkSamples(ds, chunk_size=r.chunk_size, **{**common, "split": cfg.data.diag_split, "seed": 12345})
-        if use_mask and cfg.masks.source == "poses":
-            held_out = MaskedChunks(held_out, mask_config_for(cfg, ds.image_size, mcfg.grid_size), "poses",
+        if use_mask and cfg.masks.source in ("poses", "exact"):
+            held_out = MaskedChunks(held_out, mask_config_for(cfg, ds.image_size, mcfg.grid_size), cfg.masks.source,
                                     smooth=(cfg.masks.alpha, cfg.masks.tau_temp))
         diag = AnchorProbe(held_out, cfg.train.diag_samples, diffusion, step._chunk_inputs, device=device)
     return Recipe(model, step, samples, collate_mixture, step.preview, meta, find_unused_parameters=True,

@@ -35,9 +35,9 @@ from tqdm import tqdm
 
 from drnwm.errors import CheckpointError, ConfigError, TrainingError
 from drnwm.train import checkpoint as ckpt_io
-from drnwm.train.config import Config, validate_paths
+from drnwm.train.config import Config, rename_old_keys, validate_paths
 from drnwm.train.diagnostics import describe
-from drnwm.train.recipes import build_recipe
+from drnwm.train.recipes import TOKENIZER_FINGERPRINT, build_recipe
 from drnwm.train.sampler import KeyedSamples, ResumableBatchSampler
 from drnwm.utils.hardware import cpu_has_native_bf16, slow_bf16_warning
 from drnwm.utils.io import atomic_open, atomic_write_text
@@ -201,12 +201,30 @@ def _same(a, b) -> bool:
 
 def config_changes(old: dict, new: dict) -> dict[str, tuple]:
     """{key: (checkpoint's value, new value)} for the hyperparameters that differ (keys only one
-    side has are ignored: a field added to the code after the run started)."""
-    fo, fn = _flat(old or {}), _flat(new)
+    side has are ignored: a field added to the code after the run started). A checkpoint written
+    before a key was renamed (RENAMED_KEYS) has its value compared under the new name."""
+    try:
+        old = rename_old_keys(old or {})
+    except ConfigError as e:
+        raise CheckpointError(f"the checkpoint's config is inconsistent: {e}") from None
+    fo, fn = _flat(old), _flat(new)
     # train.steps only bounds the loop, except that a decay phase ends at it
     decays = bool(fo.get("optim.decay_steps") or fn.get("optim.decay_steps"))
     return {k: (fo[k], fn[k]) for k in sorted(set(fo) & set(fn))
             if (k not in RESUMABLE_CHANGES or (k == "train.steps" and decays)) and not _same(fo[k], fn[k])}
+
+
+def _check_tokenizer(ck: dict, meta: dict, out_dir: Path) -> None:
+    """The tokenizer's files are those the run started with (by content: a tokenizer folder
+    continued or retrained in place keeps its path and changes the latent space the model learns
+    in). A checkpoint without a recorded fingerprint predates the check and is not compared."""
+    was = (ck.get("dataset_meta") or {}).get(TOKENIZER_FINGERPRINT)
+    now = meta.get(TOKENIZER_FINGERPRINT)
+    if was is not None and was != now:
+        path = (meta.get("tokenizer") or {}).get("path")
+        raise CheckpointError(f"--resume of {out_dir}: the tokenizer in {path} is not the one the run was trained "
+                              f"with (its files' fingerprint was {was}, now {now}); its latents differ, so "
+                              "restore that tokenizer, or start a new run")
 
 
 def train(cfg: Config, resume: bool = False, *, allow_changes: bool = False, keep_last: int = KEEP_LAST) -> dict:
@@ -214,30 +232,48 @@ def train(cfg: Config, resume: bool = False, *, allow_changes: bool = False, kee
 
     Checkpoints: `out_dir/checkpoints/step_NNNNNNN.pt` every train.ckpt_every steps (the last
     `keep_last` kept; 0 = all), `checkpoints/latest` names the newest, and `out_dir/checkpoint.pt`
-    is the newest (a hard link; what `--resume` reads). `resume` with a hyperparameter that differs
-    from the checkpoint's is a ConfigError unless `allow_changes`. `out_dir/config.json` is the
-    config the run started with (never rewritten); every start and resume appends its header and
-    any accepted changes to `out_dir/runs.jsonl`."""
+    is the newest (a hard link; what `--resume` reads, else the one `latest` names). `resume` with a
+    hyperparameter that differs from the checkpoint's is a ConfigError unless `allow_changes`, and
+    with a tokenizer whose files changed a CheckpointError. `out_dir/config.json` is the config the
+    run started with (never rewritten); every start and resume appends its header and any accepted
+    changes to `out_dir/runs.jsonl`. A new run needs a new or empty `out_dir`; `out_dir/.lock` is
+    held while the run writes it, so a second run there is an OutputError."""
     validate_paths(cfg)
     tc, oc = cfg.train, cfg.optim
     out_dir = Path(tc.out_dir)
-    ckpt_path = out_dir / ckpt_io.CHECKPOINT_NAME
-    if resume and not ckpt_path.is_file():
-        raise CheckpointError(f"--resume: no checkpoint at {ckpt_path}")
-    if not resume and ckpt_path.is_file():
-        raise ConfigError(f"{ckpt_path} exists: pass --resume to continue it, or choose another train.out_dir")
-    if tc.threads:
-        torch.set_num_threads(tc.threads)
-    env = Dist(tc.device)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"train.out_dir {out_dir} is a file, not a folder")
+    if resume and not out_dir.is_dir():
+        raise CheckpointError(f"--resume: no checkpoint at {out_dir / ckpt_io.CHECKPOINT_NAME} (no folder {out_dir})")
+    # One run owns a folder: the main process locks it for the run's lifetime, and looks at what it
+    # holds only once it holds the lock (the other ranks write nothing before the process group,
+    # which waits for every rank, exists). A new run takes an empty folder only.
+    lock = ckpt_io.RunLock(out_dir).acquire() if int(os.environ.get("RANK", "0")) == 0 else None
     try:
-        micro = tc.batch_size // (env.world_size * tc.grad_accum)
-        if micro * env.world_size * tc.grad_accum != tc.batch_size:
-            raise ConfigError(f"train.batch_size {tc.batch_size} is not divisible by world_size ({env.world_size}) "
-                              f"* grad_accum ({tc.grad_accum})")
-        with StopRequest() as stop:
-            return _train(cfg, env, resume, ckpt_path, allow_changes, keep_last, stop)
+        if resume:
+            try:
+                ckpt_path = ckpt_io.latest_checkpoint(out_dir)
+            except CheckpointError:
+                raise CheckpointError(f"--resume: no checkpoint at {out_dir / ckpt_io.CHECKPOINT_NAME} "
+                                      f"(nor {ckpt_io.NUMBERED_DIR}/{ckpt_io.LATEST_NAME})") from None
+        else:
+            ckpt_io.check_new_run_folder(out_dir)
+            ckpt_path = None
+        if tc.threads:
+            torch.set_num_threads(tc.threads)
+        env = Dist(tc.device)
+        try:
+            micro = tc.batch_size // (env.world_size * tc.grad_accum)
+            if micro * env.world_size * tc.grad_accum != tc.batch_size:
+                raise ConfigError(f"train.batch_size {tc.batch_size} is not divisible by world_size "
+                                  f"({env.world_size}) * grad_accum ({tc.grad_accum})")
+            with StopRequest() as stop:
+                return _train(cfg, env, out_dir, ckpt_path, allow_changes, keep_last, stop)
+        finally:
+            env.close()
     finally:
-        env.close()
+        if lock is not None:
+            lock.release()
 
 
 def lr_factor(step: int, warmup_steps: int, total_steps: int, decay_steps: int = 0,
@@ -257,10 +293,11 @@ def lr_factor(step: int, warmup_steps: int, total_steps: int, decay_steps: int =
     return f
 
 
-def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes: bool = False,
+def _train(cfg: Config, env: Dist, out_dir: Path, ckpt_path: Path | None, allow_changes: bool = False,
            keep_last: int = KEEP_LAST, stop: StopRequest | None = None) -> dict:
+    """`ckpt_path`: the checkpoint to resume from (None: a new run)."""
     tc, oc = cfg.train, cfg.optim
-    out_dir = ckpt_path.parent
+    resume = ckpt_path is not None
     seed_all(tc.seed)  # identical model init on every rank
     recipe = build_recipe(cfg, device=env.device)
     model = recipe.model.to(env.device)
@@ -286,10 +323,11 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
     changes: dict = {}
     if resume:
         ck = ckpt_io.load_checkpoint(ckpt_path)
+        _check_tokenizer(ck, recipe.export_meta, out_dir)
         changes = config_changes(ck.get("config") or {}, cfg.to_dict())
         if changes and not allow_changes:
             listed = "; ".join(f"{k}: {a!r} in the run, {b!r} now" for k, (a, b) in changes.items())
-            raise ConfigError(f"--resume of {ckpt_path.parent} with changed hyperparameters ({listed}); resume with "
+            raise ConfigError(f"--resume of {out_dir} with changed hyperparameters ({listed}); resume with "
                               "the run's own settings, or pass --allow-changes to continue with the new ones "
                               "(recorded in runs.jsonl)")
         try:
@@ -347,7 +385,8 @@ def _train(cfg: Config, env: Dist, resume: bool, ckpt_path: Path, allow_changes:
         out_dir.mkdir(parents=True, exist_ok=True)
         if not (out_dir / "config.json").is_file():  # the record of what ran: written once, never rewritten
             atomic_write_text(out_dir / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
-        header = run_header(cfg, env, model, len(samples), step, resume)
+        header = {**run_header(cfg, env, model, len(samples), step, resume),
+                  TOKENIZER_FINGERPRINT: recipe.export_meta.get(TOKENIZER_FINGERPRINT)}
         print(format_header(header), flush=True)
         _append_jsonl(out_dir / "runs.jsonl", {**header, "changes": {k: list(v) for k, v in changes.items()}})
         if tc.tensorboard:
