@@ -27,6 +27,7 @@ _REGISTRY: list[tuple[str | None, str, str]] = [
     ("tokenizer", "drnwm.tokenizers.cli", "Tokenizers: train the small autoencoder of a dataset."),
     ("masks", "drnwm.masks.cli", "Bidirectional epipolar masks: build the cache, draw a triplet."),
     ("eval", "drnwm.eval.cli", "Evaluation per horizon and paper-style reports."),
+    ("probe", "drnwm.probes.cli", "Probes of what a trained model uses (its future anchor, the masks' effect)."),
     (None, "drnwm.models.cli", ""),
     (None, "drnwm.train.cli", ""),
     (None, "drnwm.rollout.cli", ""),

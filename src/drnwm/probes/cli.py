@@ -1,0 +1,77 @@
+"""`drnwm probe anchor`: what an AC-DiT reads (drnwm.probes.anchor)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from drnwm.utils.io import atomic_write_json
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("anchor")
+    def anchor_cmd(
+        checkpoint: Path = typer.Option(..., "--checkpoint", help="AC-DiT checkpoint folder (an export)"),
+        data: Path = typer.Option(..., "--data", help="dataset folder (GNM layout)"),
+        split: str = typer.Option("val", "--split", help="held-out split (choices are made on val)"),
+        samples: int = typer.Option(96, "--samples", help="held-out chunks"),
+        chunk_size: Optional[int] = typer.Option(None, "--chunk-size", help="frames per chunk (default: the model's)"),
+        masks: str = typer.Option("exact,poses", "--masks",
+                                  help="mask sources applied at inference: exact (synthetic world, PRIVILEGED), poses"),
+        seed: int = typer.Option(0, "--seed", help="seed of the chunk draw, t and noise"),
+        out: Optional[Path] = typer.Option(None, "--out", help="also write the figures as JSON here"),
+    ) -> None:
+        """Anchor use and mask effect: held-out chunk x0-MSE with a swapped / no anchor and with masks."""
+        from drnwm.probes.anchor import anchor_probe, format_probe
+
+        res = anchor_probe(checkpoint, data, split=split, samples=samples, chunk_size=chunk_size,
+                           mask_sources=tuple(m for m in masks.split(",") if m), seed=seed)
+        typer.echo(format_probe(res))
+        if out is not None:
+            atomic_write_json(out, res)
+            typer.echo(f"wrote {out}")
+
+    @app.command("chunks")
+    def chunks_cmd(
+        checkpoint: Path = typer.Option(..., "--checkpoint", help="AC-DiT checkpoint folder (an export)"),
+        data: Path = typer.Option(..., "--data", help="dataset folder (GNM layout)"),
+        out: Path = typer.Option(..., "--out", help="JSON file of the per-chunk results"),
+        split: str = typer.Option("test", "--split", help="split of the chunks (the final test: test)"),
+        chunks: int = typer.Option(300, "--chunks", help="chunks per chunk length"),
+        chunk_sizes: str = typer.Option("3,2,1", "--chunk-sizes", help="chunk lengths (the paper's intervals)"),
+        masks: str = typer.Option("as trained", "--masks", help="as trained | exact | matcher | off"),
+        steps: int = typer.Option(10, "--steps", help="DDIM steps"),
+        seed: int = typer.Option(0, "--seed", help="seed of the chunk draw and the noise"),
+    ) -> None:
+        """Teacher-forced chunks (true past frame and anchor): Sampson error, ED, PSNR per chunk."""
+        from drnwm.data.gnm import GNMDataset
+        from drnwm.errors import OutputError
+        from drnwm.probes.chunks import chunk_cases, load_chunk_model, summarize, teacher_forced_chunks
+
+        if out.exists() and not out.is_file():
+            raise OutputError(f"--out {out} exists and is not a file")
+        ds = GNMDataset(data)
+        sizes = tuple(int(k) for k in chunk_sizes.split(",") if k)
+        wm, trained = load_chunk_model(checkpoint, ds, steps=steps, masks=masks)
+        n_ctx = int(wm.model.cfg.context_size)
+        cases = chunk_cases(ds, split, chunks, chunk_sizes=sizes, num_context=n_ctx, seed=seed)
+        res = teacher_forced_chunks(wm, ds, cases, seed=seed)
+        payload = {"checkpoint": str(checkpoint), "data": str(data), "split": split, "masks": masks,
+                   "trained_masks": trained, "steps": steps, "seed": seed, "chunks": res}
+        atomic_write_json(out, payload)
+        typer.echo(summarize(res))
+        typer.echo(f"wrote {out}")
+
+    @app.command("chunks-compare")
+    def chunks_compare_cmd(
+        runs: list[Path] = typer.Argument(..., help="`probe chunks` JSON files; the first is the reference"),
+        metric: str = typer.Option("se", "--metric", help="se | ed | inliers | psnr"),
+    ) -> None:
+        """Paired relative change of each run against the first, per chunk length and over all."""
+        from drnwm.probes.chunks import compare_runs
+
+        loaded = [json.loads(Path(r).read_text()) for r in runs]
+        typer.echo(compare_runs(loaded, [str(r) for r in runs], metric))
