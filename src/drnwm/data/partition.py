@@ -29,12 +29,11 @@ def _count(fraction: float, n: int, available: int) -> int:
 def partition(names: Sequence[str], order: Sequence[int], test_fraction: float,
               val_fraction: float = DEFAULT_VAL_FRACTION) -> dict[str, list[str]]:
     """{"train", "val", "test"} -> sorted names. `order` is a permutation of range(len(names)):
-    test = order[:n_test], val = the next n_val, train = the rest (never empty when names is not)."""
+    test = order[:n_test], val = the next n_val, train = the rest (never empty when names is not:
+    validation takes only from what the test split leaves, and never the last training trajectory)."""
     for flag, v in (("--test-fraction", test_fraction), ("--val-fraction", val_fraction)):
         if not 0.0 <= v < 1.0:
             raise ConfigError(f"{flag} must be in [0, 1), got {v}")
-    if test_fraction + val_fraction >= 1.0:
-        raise ConfigError(f"--test-fraction {test_fraction} + --val-fraction {val_fraction} leave no training data")
     n = len(names)
     n_test = _count(test_fraction, n, n)
     n_val = _count(val_fraction, n, n - n_test)

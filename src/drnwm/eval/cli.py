@@ -9,7 +9,7 @@ import typer
 
 from drnwm.errors import ConfigError
 from drnwm.eval.report import build_report, inference_ablation_table
-from drnwm.eval.merge import copy_strips, merge_seed_runs
+from drnwm.eval.merge import check_out, copy_strips, merge_seed_runs
 from drnwm.eval.results import load_results, save_results
 from drnwm.eval.runner import EvalConfig, run_eval
 from drnwm.rollout import factory as F
@@ -128,6 +128,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Merge runs on other sampling seeds of the same evaluation into one (e.g. seed 0 + seeds 1,2)."""
         loaded = [load_results(r) for r in runs]
+        check_out(loaded, out)
         merged = merge_seed_runs(loaded, accept_checkpoints=accept_checkpoint)
         out.mkdir(parents=True, exist_ok=True)
         merged["config"]["out"] = str(out)

@@ -4,15 +4,22 @@ A 3-seed decision run on this CPU takes hours; run seed 0 once, seeds 1,2 later 
 machine), and merge: the merged results.json is what one run with all the seeds would have
 written (per-case values side by side, means / spreads over all seeds, the paired statistics
 against copy-last recomputed). Refused, with the reason, unless the runs share everything that
-makes their numbers comparable: the config apart from seeds / out / name, the protocols, the
-horizons, the cases in the same order; and their seeds must be disjoint. The reference rows
-(copy-last, oracle) do not depend on the seed: they are taken from the lowest-seed run that has
-them, so the later seeds may run with `--no-baselines` (saves their rendering and scoring).
+makes their numbers comparable: the config apart from seeds / out / name / the data's path, the
+protocols, the horizons, the cases in the same order, the weights (their content fingerprint)
+and the data (the content fingerprint of the frames and poses each protocol scored,
+`data_sha256`: a dataset regenerated in place between two seed runs keeps its path, not its
+fingerprint); and their seeds must be disjoint. A results.json without a data fingerprint
+(written before it was recorded) is refused: re-run that seed. The reference rows (copy-last,
+oracle) do not depend on the seed: they are taken from the lowest-seed run that has them, so the
+later seeds may run with `--no-baselines` (saves their rendering and scoring); those a later run
+has are checked to equal the kept ones.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import os
 from pathlib import Path
 
 from drnwm.errors import ConfigError, DataError
@@ -25,6 +32,12 @@ from drnwm.utils.io import atomic_write_bytes
 # config keys that may differ between runs that are merged ("baselines": the reference rows are
 # seed-independent, one run with them is enough)
 FREE_KEYS = ("seeds", "out", "name", "baselines")
+# the dataset is compared by the content fingerprint every section records (`data_sha256`), not by
+# its path: two copies of one dataset merge, one regenerated in place does not
+DATA_KEYS = ("data",)
+# reference rows of two runs that scored the same data through the same tokenizer agree to float
+# noise (another device or thread count); a real difference is far larger
+REF_RTOL, REF_ATOL = 1e-4, 1e-6
 # the checkpoint is compared by the fingerprint of its weights, config and tokenizer (its docs left
 # out) when both runs recorded one; else by the fingerprint of every file of it (runs before
 # session 12: a README edit changed it); else (older runs) by its path
@@ -52,7 +65,7 @@ def _check_compatible(runs: list[dict], accepted: tuple[str, ...] = ()) -> None:
     for r in runs:
         check_structure(r, r.get("_path", r.get("name")), strict=True)
     first = runs[0]
-    free = FREE_KEYS + CHECKPOINT_KEYS
+    free = FREE_KEYS + CHECKPOINT_KEYS + DATA_KEYS
     base = {k: v for k, v in first["config"].items() if k not in free}
     seen = set()
     for r in runs:
@@ -80,9 +93,60 @@ def _check_compatible(runs: list[dict], accepted: tuple[str, ...] = ()) -> None:
         for p, sec in r["protocols"].items():
             if sec["cases"] != first["protocols"][p]["cases"]:
                 raise ConfigError(f"{where}: {p} was scored on other cases than {first.get('_path')}")
+            fp, fp0 = sec.get("data_sha256"), first["protocols"][p].get("data_sha256")
+            if not fp or not fp0:
+                who = where if not fp else first.get("_path", first.get("name"))
+                raise ConfigError(f"{who}: {p} records no fingerprint of the data it scored (written before "
+                                  "drnwm recorded it), so it cannot be checked against the other runs' data; "
+                                  "re-run that seed with this version to merge it")
+            if fp != fp0:
+                raise ConfigError(f"{where}: {p} was scored on other data than {first.get('_path')} (data "
+                                  f"fingerprint {fp} vs {fp0}: the frames or poses of its cases differ, e.g. the "
+                                  f"dataset was regenerated between the runs); re-run every seed on one copy of it")
             ref = first["protocols"][p]
             if any(_layout(sec[k]) != _layout(ref[k]) for k in ("per_case", "perceptual", "geometric")):
                 raise ConfigError(f"{where}: {p} has other horizons or metrics than {first.get('_path')}")
+
+
+def _numbers_differ(a, b, where: str) -> str | None:
+    """Where two reference rows' numbers (or layouts) first differ, beyond float noise; None if nowhere.
+    Text (notes, unavailable reasons) is not compared."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        if set(a) != set(b):
+            return f"{where}: keys {sorted(set(a) ^ set(b))} in one run only"
+        return next((d for k in a if k != "note" and (d := _numbers_differ(a[k], b[k], f"{where}[{k!r}]"))), None)
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return f"{where}: {len(a)} vs {len(b)} values"
+        return next((d for i, (x, y) in enumerate(zip(a, b)) if (d := _numbers_differ(x, y, f"{where}[{i}]"))), None)
+    num = (lambda v: v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)))
+    if num(a) and num(b):
+        x = math.nan if a is None else float(a)
+        y = math.nan if b is None else float(b)
+        if (math.isnan(x) and math.isnan(y)) or math.isclose(x, y, rel_tol=REF_RTOL, abs_tol=REF_ATOL):
+            return None
+        return f"{where}: {a} vs {b}"
+    if num(a) != num(b) or type(a) is not type(b):
+        return f"{where}: {a!r} vs {b!r}"
+    return None
+
+
+def _check_references(runs: list[dict], protocol: str) -> dict | None:
+    """The reference rows of the lowest-seed run that has them (runs sorted by seed), after checking
+    that every later run's rows, which the merge drops, are the same rows; DataError otherwise."""
+    with_refs = [r for r in runs if r["protocols"][protocol].get("references")]
+    if not with_refs:
+        return None
+    kept_run = with_refs[0]
+    kept = kept_run["protocols"][protocol]["references"]
+    for r in with_refs[1:]:
+        refs = r["protocols"][protocol]["references"]
+        diff = _numbers_differ(kept, refs, f"{protocol} references")
+        if diff:
+            raise DataError(f"{r.get('_path', r.get('name'))}: its reference rows differ from those of "
+                            f"{kept_run.get('_path', kept_run.get('name'))} ({diff}); they depend on the data "
+                            "and the tokenizer only, so the runs did not score the same thing")
+    return kept
 
 
 def _merge_metric(ms: list[dict], where: str = "") -> dict:
@@ -143,9 +207,9 @@ def merge_seed_runs(runs: list[dict], n_resamples: int | None = None, accept_che
     for p in first["protocols"]:
         secs = [r["protocols"][p] for r in runs]
         sec = {k: v for k, v in secs[0].items() if k not in ("paired", "references")}
-        with_refs = [s["references"] for s in secs if s.get("references")]
-        if with_refs:
-            sec["references"] = with_refs[0]
+        refs = _check_references(runs, p)
+        if refs:
+            sec["references"] = refs
         sec["perceptual"] = _merge_cells([s["perceptual"] for s in secs])
         sec["geometric"] = _merge_cells([s["geometric"] for s in secs])
         sec["per_case"] = {h: {m: [[v for s in secs for v in s["per_case"][h][m][i]]
@@ -175,6 +239,23 @@ def merge_seed_runs(runs: list[dict], n_resamples: int | None = None, accept_che
             merged[k] = first[k]
     merged["wall_s"] = float(sum(r.get("wall_s", 0.0) for r in runs))
     return merged
+
+
+def check_out(runs: list[dict], out: Path) -> None:
+    """Refuse an --out whose files (results.json, strips.npz, report/) would replace an input run's:
+    the folder holding any input's results file (the input folder itself, or a results.json file's
+    folder)."""
+    def same(a: Path, b: Path) -> bool:
+        try:
+            return os.path.samefile(a, b)
+        except OSError:
+            return a.resolve() == b.resolve()
+
+    for r in runs:
+        src = Path(r["_path"])
+        if same(out, src) or same(out, src.parent):
+            raise ConfigError(f"--out {out}: holds the input run {src}, which the merge would overwrite; "
+                              "give a new folder")
 
 
 def copy_strips(runs: list[dict], out: Path) -> None:

@@ -9,6 +9,7 @@ Schema `drnwm-eval/1` (plain JSON):
                     "geometric":  {"1": {"ed": M, "se": M, "gt_reproj": M, "flow_epe": M}, ...},
                     "met3r":      {"1": M, ...},
                     "n_cases": N, "cases": [[traj, time], ...],          # the cases, in order
+                    "data_sha256": "...",   # contents of the frames / poses the cases read (eval merge)
                     "per_case": {"1": {"psnr": [[seed values] per case], ...}, ...},
                     "references": {"copy_last": {"perceptual", "geometric", "per_case", "note"},
                                    "oracle": {...same...}},             # synthetic world only

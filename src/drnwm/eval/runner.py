@@ -59,6 +59,7 @@ from drnwm.rollout.schedule import ModelCall, RequestSpec, Schedule
 from drnwm.synthetic import World
 from drnwm.synthetic.geometry import ExactCorrespondences
 from drnwm.utils.io import atomic_write_bytes
+from drnwm.utils.outputs import cases_fingerprint
 from drnwm.utils.provenance import code_version
 
 PROTOCOL_INDEX = {"rollout": "rollout", "time": "time", "planning": "navigation_eval"}
@@ -511,6 +512,9 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
             if len(cases) < cfg.cases:
                 results["notes"].append(f"{protocol}: {cfg.cases} cases asked, the index has {len(cases)} usable")
             cases = cases[:cfg.cases]
+        # the contents of the frames and poses just read: `eval merge` refuses seed runs on a dataset
+        # that changed in between (one regenerated in place keeps its path)
+        data_sha256 = cases_fingerprint(root, cases, horizon, n_ctx)
         if protocol == "rollout":
             sched = build_schedule(cfg.mode, horizon, n_ctx, step=cfg.step, interval=cfg.interval,
                                    chunk_context=cfg.chunk_context)
@@ -527,7 +531,8 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
         scored = _score_predictions(preds, cases, h_frames, h_secs, metrics, gtg, camera, cfg, protocol)
         section = {"perceptual": scored["perceptual"], "geometric": scored["geometric"], "n_cases": len(cases),
                    "model_wall_s": float(sum(r[0].wall_s for r in per_seed if r)),
-                   "cases": [[str(c.traj), int(c.time)] for c in cases], "per_case": scored["per_case"]}
+                   "cases": [[str(c.traj), int(c.time)] for c in cases], "per_case": scored["per_case"],
+                   "data_sha256": data_sha256}
         if cfg.baselines and cases:
             refs = reference_predictions(wm, cases, h_frames, root, dataset.image_size)
             section["references"], section["paired"] = {}, {}

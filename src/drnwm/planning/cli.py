@@ -11,6 +11,7 @@ from typing import List, Optional
 
 import typer
 
+from drnwm.data.fingerprint import content_fingerprint
 from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError
 from drnwm.planning.cem import PRESETS, get_prior
@@ -20,9 +21,13 @@ from drnwm.planning.evaluate import PLANNERS, evaluate_planning, summarize
 from drnwm.rollout import factory as F
 from drnwm.rollout.cases import load_cases
 from drnwm.rollout.schedule import parse_horizon
-from drnwm.utils.io import atomic_write_bytes, atomic_write_json
+from drnwm.utils.outputs import OutputFolder, cases_fingerprint
+from drnwm.utils.provenance import code_version
 
 DEFAULT_CASES = 5  # cases planned when neither --case nor --cases is given
+# the files each command writes into its --out (the folder holds nothing else: utils/outputs.py)
+PLAN_FILES = (r"case_\d{4,}\.json", r"summary\.json", r"trajectories\.png")
+COMPARE_FILES = (r"table4_planning\.md", r"table4_planning\.json")
 
 
 def select_cases(case: list[int] | None, cases: str | None) -> list[int] | int | None:
@@ -60,7 +65,7 @@ def select_cases(case: list[int] | None, cases: str | None) -> list[int] | int |
     return n
 
 
-def plot_plans(path: Path, rows: list[dict]) -> None:
+def plot_plans(rows: list[dict]) -> bytes:
     # lazy: matplotlib takes ~0.5 s to import, and its backend must be set before pyplot
     import matplotlib
 
@@ -81,7 +86,57 @@ def plot_plans(path: Path, rows: list[dict]) -> None:
     fig.tight_layout()
     fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    return buf.getvalue()
+
+
+def _case_entry(data, case: int, traj: str, time: int, horizon: int, num_context: int) -> dict:
+    """A planned case as the manifest lists it, with the fingerprint of the frames and poses it reads."""
+    return {"case": int(case), "traj": str(traj), "time": int(time),
+            "data_sha256": cases_fingerprint(data, [(traj, time)], horizon, num_context)}
+
+
+def _flat(d: dict) -> dict:
+    """{"preset": {"seed": 0}} -> {"preset.seed": 0} (one level: the settings' nesting)."""
+    return {f"{k}.{j}" if isinstance(v, dict) else k: w for k, v in d.items()
+            for j, w in (v.items() if isinstance(v, dict) else [(None, v)])}
+
+
+def _open_plan_folder(out: Path, append: bool, settings: dict, planned: list[dict], data, horizon: int,
+                      num_context: int) -> tuple[OutputFolder, list[dict]]:
+    """The plan folder of this run, and the rows of the earlier run it keeps (`--append`). Without
+    --append an earlier run's files are removed (a re-run with fewer cases keeps no stale case);
+    with it the earlier run must have the same settings, its cases' data must be unchanged, and a
+    case number must name the same case in both."""
+    extra = {"data": str(data), "code": code_version()}  # provenance, not compared
+    if not append:
+        return OutputFolder.claim(out, "plan", PLAN_FILES, {**settings, **extra, "cases": planned}), []
+    from drnwm.planning.compare import load_plan_run, manifest_cases
+
+    if not out.is_dir():
+        raise ConfigError(f"--append: {out} is not the folder of an earlier `drnwm plan` run")
+    files, manifest = OutputFolder.resume(out, "plan", PLAN_FILES)
+    old = _flat({k: v for k, v in manifest["config"].items() if k not in extra and k != "cases"})
+    now = _flat(settings)
+    diff = sorted(k for k in set(now) | set(old) if old.get(k) != now.get(k))
+    if diff:
+        raise ConfigError(f"--append: {out} was planned with other {', '.join(diff)}; plan into another --out")
+    old_rows, _ = load_plan_run(out)
+    by_id = {e["case"]: e for e in manifest_cases(manifest, out).values()}
+    for e in planned:
+        o = by_id.get(e["case"])
+        if o is not None and (o["traj"], o["time"]) != (e["traj"], e["time"]):
+            raise ConfigError(f"--append: case {e['case']} is {e['traj']} t={e['time']} now but was "
+                              f"{o['traj']} t={o['time']} in {out} (the index changed); re-plan without --append")
+    new_ids = {e["case"] for e in planned}
+    kept = [e for i, e in sorted(by_id.items()) if i not in new_ids]
+    for e in kept:
+        if cases_fingerprint(data, [(e["traj"], e["time"])], horizon, num_context) != e["data_sha256"]:
+            raise ConfigError(f"--append: the data of case {e['case']} ({e['traj']} t={e['time']}) changed since "
+                              f"{out} was planned; re-plan every case without --append")
+    files.config = {**settings, **extra, "cases": kept + planned}
+    files.begin()
+    kept_keys = {(e["traj"], e["time"]) for e in kept}
+    return files, [r for k, r in old_rows.items() if k in kept_keys]
 
 
 def register(app: typer.Typer) -> None:
@@ -115,6 +170,9 @@ def register(app: typer.Typer) -> None:
         split: str = typer.Option("test", "--split", help=F.SPLIT_HELP),
         fast: bool = typer.Option(False, "--fast", help=F.FAST_HELP),
         compile: bool = typer.Option(False, "--compile", help=F.COMPILE_HELP),
+        append: bool = typer.Option(False, "--append",
+                                    help="add these cases to the finished `drnwm plan` run in --out (same settings, "
+                                         "its cases' data unchanged) instead of replacing that run"),
     ) -> None:
         """Plan towards each case's goal image (the true frame at the horizon) and score the plans."""
         spec = F.world_model_spec(checkpoint, oracle)
@@ -146,15 +204,25 @@ def register(app: typer.Typer) -> None:
         selected = load_cases(ds, cfg.horizon, chosen if isinstance(chosen, list) else None, ds.config.context_size,
                               split, index="navigation_eval",
                               limit=None if isinstance(chosen, list) else (chosen or DEFAULT_CASES))
-        out.mkdir(parents=True, exist_ok=True)
+        # what the plans depend on, for `plan-compare` and `--append`: the settings, the weights and
+        # each case's data (a content fingerprint: a dataset regenerated in place keeps its path);
+        # the folder is claimed only now, so a run refused above leaves an earlier run's folder as it was
+        settings = {"checkpoint": spec, "checkpoint_weights_sha256": content_fingerprint(spec, skip_docs=True),
+                    "split": split, "planner": planner, "preset": dataclasses.asdict(cfg), "cost": cost,
+                    "sampler": sampler, "steps": steps,
+                    "candidates_sha256": content_fingerprint(candidates) if candidates else None}
+        planned = [_case_entry(data, c.case_id, c.traj, c.time, cfg.horizon, ds.config.context_size) for c in selected]
+        files, kept = _open_plan_folder(out, append, settings, planned, data, cfg.horizon, ds.config.context_size)
         rows = evaluate_planning(wm, selected, cost_fn, prior, spacing, cfg, planner=planner, proposals=props,
                                  progress=True, desc=f"plan ({planner})",
-                                 on_row=lambda r: atomic_write_json(out / f"case_{r['case']:04d}.json", r))
+                                 on_row=lambda r: files.write_json(f"case_{r['case']:04d}.json", r))
+        rows = sorted(kept + rows, key=lambda r: r["case"])
         means = summarize(rows)
         summary = {"planner": planner, "preset": dataclasses.asdict(cfg), "cost": cost, "prior": dataclasses.asdict(prior),
                    "cases": len(rows), "notes": list(wm.notes), **means}
-        atomic_write_json(out / "summary.json", summary)
-        plot_plans(out / "trajectories.png", rows[:8])
+        files.write_json("summary.json", summary)
+        files.write_bytes("trajectories.png", plot_plans(rows[:8]))
+        files.finish()
         typer.echo(f"planned: ATE {summary['planned']['ate_m']:.3f} m, FDE {summary['planned']['fde_m']:.3f} m | "
                    f"random: ATE {summary['random']['ate_m']:.3f} m, FDE {summary['random']['fde_m']:.3f} m -> {out}")
 
@@ -166,7 +234,9 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Table 4 from saved plans: means and paired 95% CIs over the cases the runs share."""
         res = compare_plans(runs, F.parse_names(names, len(runs)))
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(out / "table4_planning.md", res["markdown"].encode())
-        atomic_write_json(out / "table4_planning.json", {k: v for k, v in res.items() if k != "markdown"})
+        files = OutputFolder.claim(out, "plan-compare", COMPARE_FILES,
+                                   {"runs": [str(r) for r in runs], "names": res["names"], "code": code_version()})
+        files.write_bytes("table4_planning.md", res["markdown"].encode())
+        files.write_json("table4_planning.json", {k: v for k, v in res.items() if k != "markdown"})
+        files.finish()
         typer.echo(res["markdown"] + f"-> {out}")
