@@ -94,3 +94,17 @@ def test_costs():
         make_cost("nope")
     with pytest.raises(MissingWeightsError):
         make_cost("lpips", lpips_backbone="/nonexistent/alexnet.pth")
+
+
+def test_ar_candidates_at_nwms_1fps_step():
+    """--step 4: an AR candidate of 16 frames is rolled out in 4 calls (NWM's 1 fps), and a step
+    that misses the goal frame or is asked of another mode is refused."""
+    from drnwm.errors import ConfigError
+    from drnwm.planning.cem import candidate_schedule
+
+    assert len(candidate_schedule("ar", 16, 4, 1).calls) == 16
+    sched = candidate_schedule("ar", 16, 4, 4)
+    assert [c.targets for c in sched.calls] == [[4], [8], [12], [16]]
+    for bad in (("ar", 16, 4, 3), ("anchor", 16, 4, 4)):
+        with pytest.raises(ConfigError, match="--step"):
+            candidate_schedule(*bad)

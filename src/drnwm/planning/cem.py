@@ -80,6 +80,7 @@ class CEMConfig:
     min_sigma: float = 1e-3
     rollout: str = "final"  # final | ar | anchor: how candidates are rolled out before scoring
     seed: int = 0
+    ar_step: int = 1  # AR rollouts: frames between calls (1 = NWM's 4 fps, 4 = its 1 fps at 4 Hz data)
 
 
 # The paper: 32 samples over a 4 s horizon. NWM: 120 samples, top-5, 8 steps (2 s).
@@ -110,13 +111,18 @@ def final_frame_schedule(horizon: int, num_context: int = 4) -> Schedule:
                     chunk_context="anchors", interval=horizon)
 
 
-def candidate_schedule(mode: str, horizon: int, num_context: int) -> Schedule:
+def candidate_schedule(mode: str, horizon: int, num_context: int, ar_step: int = 1) -> Schedule:
     """How a candidate is rolled out before its last frame is scored: only the calls that frame
     depends on (`Schedule.pruned`). In anchor mode that is the one anchor call for the horizon (the
-    horizon is always an anchor), the same frame as `final`; AR keeps every step."""
+    horizon is always an anchor), the same frame as `final`; AR keeps every `ar_step`-th frame."""
     if mode == "final":
         return final_frame_schedule(horizon, num_context)
-    return build_schedule(mode, horizon, num_context, chunk_context="anchors").pruned({horizon})
+    if ar_step != 1 and mode != "ar":
+        raise ConfigError(f"--step {ar_step} applies to AR candidate rollouts (--mode ar) only")
+    if mode == "ar" and horizon % ar_step:
+        raise ConfigError(f"--step {ar_step}: the planning horizon of {horizon} frames is not a multiple of it, so "
+                          "the AR rollout has no frame at the goal")
+    return build_schedule(mode, horizon, num_context, step=ar_step, chunk_context="anchors").pruned({horizon})
 
 
 def score_trajectories(world_model: WorldModel, case: RolloutCase, poses: torch.Tensor, goal: torch.Tensor, cost,
@@ -149,7 +155,7 @@ def cem_plan(world_model: WorldModel, case: RolloutCase, goal: torch.Tensor, cos
     mu = torch.tensor(prior.mu, dtype=torch.float64).expand(config.num_segments, 3).clone()
     sigma = torch.tensor(prior.sigma, dtype=torch.float64).expand(config.num_segments, 3).clone()
     start = case.context_poses[-1]
-    sched = candidate_schedule(config.rollout, config.horizon, case.num_context)
+    sched = candidate_schedule(config.rollout, config.horizon, case.num_context, config.ar_step)
     best = (float("inf"), None, None)
     history = []
     for it in tqdm(range(config.iterations), desc="CEM", disable=not progress):
@@ -169,11 +175,11 @@ def cem_plan(world_model: WorldModel, case: RolloutCase, goal: torch.Tensor, cos
 
 
 def rank_trajectories(world_model: WorldModel, case: RolloutCase, candidates: torch.Tensor, goal: torch.Tensor,
-                      cost, rollout: str = "final", seed: int = 0) -> PlanResult:
+                      cost, rollout: str = "final", seed: int = 0, ar_step: int = 1) -> PlanResult:
     """Score externally proposed trajectories (S, T, 3) world poses and pick the cheapest."""
     if candidates.ndim != 3 or candidates.shape[-1] != 3:
         raise ConfigError(f"candidates must be (S, T, 3) world poses, got {tuple(candidates.shape)}")
-    sched = candidate_schedule(rollout, candidates.shape[1], case.num_context)
+    sched = candidate_schedule(rollout, candidates.shape[1], case.num_context, ar_step)
     costs, _ = score_trajectories(world_model, case, candidates, goal, cost, sched, seed=seed)
     i = int(torch.argmin(costs))
     return PlanResult(poses=candidates[i], actions=None, cost=float(costs[i]), index=i,

@@ -162,6 +162,8 @@ def register(app: typer.Typer) -> None:
         mode: str = typer.Option(F.DEFAULT_MODE, "--mode", help="how candidates roll out before scoring: " + F.MODE_HELP
                                  + " | final (one jump to the last frame: fastest)"),
         rollout_mode: Optional[str] = typer.Option(None, "--rollout", hidden=True, help="deprecated spelling of --mode"),
+        step: int = typer.Option(1, "--step", help="AR candidate rollouts: frames between calls (1 = NWM's 4 fps, "
+                                                    "4 = its 1 fps at 4 Hz data)"),
         vae_path: Optional[Path] = typer.Option(None, "--vae-path", help=F.VAE_HELP),
         sampler: str = typer.Option("ddim", "--sampler", help=F.SAMPLER_HELP),
         steps: int = typer.Option(50, "--steps", help=F.STEPS_HELP),
@@ -185,7 +187,9 @@ def register(app: typer.Typer) -> None:
         if preset not in PRESETS:
             raise ConfigError(f"--preset must be one of {sorted(PRESETS)}")
         chosen = select_cases(case, cases)
-        cfg = dataclasses.replace(PRESETS[preset], seed=seed, rollout=mode)
+        if step < 1:
+            raise ConfigError(f"--step must be >= 1 frame, got {step}")
+        cfg = dataclasses.replace(PRESETS[preset], seed=seed, rollout=mode, ar_step=step)
         if iterations:
             cfg = dataclasses.replace(cfg, iterations=iterations)
         ds = GNMDataset(data)

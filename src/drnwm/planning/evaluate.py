@@ -36,7 +36,7 @@ def _plan(wm: WorldModel, case: RolloutCase, goal: torch.Tensor, cost, prior: Ac
     else:  # no proposals given: samples from the prior stand in for NoMaD's
         cand = torch.stack([random_plan(case, prior, spacing, cfg, seed=cfg.seed * 1000 + s)
                             for s in range(cfg.num_samples)])
-    return rank_trajectories(wm, case, cand, goal, cost, cfg.rollout, cfg.seed)
+    return rank_trajectories(wm, case, cand, goal, cost, cfg.rollout, cfg.seed, cfg.ar_step)
 
 
 def plan_case(wm: WorldModel, case: RolloutCase, cost, prior: ActionPrior, spacing: float, cfg: CEMConfig, *,
@@ -61,7 +61,7 @@ def plan_case(wm: WorldModel, case: RolloutCase, cost, prior: ActionPrior, spaci
                             "planned": [start] + res.poses.tolist(),
                             "random": [start] + rnd.tolist()}}
     if final_cost is not None:
-        sched = candidate_schedule(cfg.rollout, cfg.horizon, case.num_context)
+        sched = candidate_schedule(cfg.rollout, cfg.horizon, case.num_context, cfg.ar_step)
         out = rollout_batch(wm, [replace(case, future_poses=res.poses, gt_frames=None)], sched, seed=cfg.seed)[0]
         row["final_cost"] = float(final_cost(out.frame(cfg.horizon)[None], goal[None])[0])
     return row

@@ -44,7 +44,8 @@ def register(app: typer.Typer) -> None:
         chunk_sizes: str = typer.Option("3,2,1", "--chunk-sizes", help="chunk lengths (the paper's intervals)"),
         masks: str = typer.Option("as trained", "--masks", help="as trained | exact | matcher | off"),
         steps: int = typer.Option(10, "--steps", help="DDIM steps"),
-        seed: int = typer.Option(0, "--seed", help="seed of the chunk draw and the noise"),
+        seed: int = typer.Option(0, "--seed", help="seed of the sampling noise"),
+        case_seed: int = typer.Option(0, "--case-seed", help="seed of the chunk draw (keep it to pair runs)"),
     ) -> None:
         """Teacher-forced chunks (true past frame and anchor): Sampson error, ED, PSNR per chunk."""
         from drnwm.data.gnm import GNMDataset
@@ -57,10 +58,10 @@ def register(app: typer.Typer) -> None:
         sizes = tuple(int(k) for k in chunk_sizes.split(",") if k)
         wm, trained = load_chunk_model(checkpoint, ds, steps=steps, masks=masks)
         n_ctx = int(wm.model.cfg.context_size)
-        cases = chunk_cases(ds, split, chunks, chunk_sizes=sizes, num_context=n_ctx, seed=seed)
+        cases = chunk_cases(ds, split, chunks, chunk_sizes=sizes, num_context=n_ctx, seed=case_seed)
         res = teacher_forced_chunks(wm, ds, cases, seed=seed)
         payload = {"checkpoint": str(checkpoint), "data": str(data), "split": split, "masks": masks,
-                   "trained_masks": trained, "steps": steps, "seed": seed, "chunks": res}
+                   "trained_masks": trained, "steps": steps, "seed": seed, "case_seed": case_seed, "chunks": res}
         atomic_write_json(out, payload)
         typer.echo(summarize(res))
         typer.echo(f"wrote {out}")
