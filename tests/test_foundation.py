@@ -92,4 +92,4 @@ def test_cli_help_lists_commands():
     panel = result.output[result.output.index("Commands"):]
     listed = set(re.findall(r"^\W (\w[\w-]*)\s", panel, flags=re.M))
     assert listed == {"version", "convert-nwm", "train", "rollout", "plan", "plan-compare", "ablate", "demo", "world", "data",
-                      "masks", "eval", "tokenizer"}, result.output
+                      "masks", "eval", "tokenizer", "probe"}, result.output

@@ -67,7 +67,8 @@ def test_frame_stats_scores_the_tokenizer_ceiling_and_draws_a_strip(tmp_path, mo
     from drnwm.tokenizers.train import train_autoencoder
 
     data = tmp_path / "data"
-    make_tiny_dataset(data, n_traj=2, length=6, size=(16, 16), splits={"train": ["traj_0"], "test": ["traj_1"]})
+    make_tiny_dataset(data, n_traj=2, length=6, size=(16, 16),
+                      splits={"train": ["traj_0"], "val": ["traj_1"], "test": ["traj_1"]})
     train_autoencoder(data, tmp_path / "ae", steps=2, batch_size=4, lr=3e-3, latent_channels=4, widths=(16, 16),
                       space_to_depth=2, progress=False, log=lambda *_: None)
     rng = np.random.default_rng(0)
