@@ -369,5 +369,9 @@ def test_teacher_forced_chunk_test_pairs_models_chunk_by_chunk(tmp_path):
                                            "--steps", "2"])
     assert run.exit_code == 0, run.output
     cmp = CliRunner().invoke(build_app(), ["probe", "chunks-compare", str(tmp_path / "c.json"), str(tmp_path / "c.json"),
-                                           "--metric", "psnr"])
+                                           "--metric", "psnr", "--strip", str(tmp_path / "strip.png")])
+    from PIL import Image
+
+    # 2 stored chunks of 2 frames: per chunk a truth row and one row per run, 4 frames (p, 2, anchor) wide
+    assert Image.open(tmp_path / "strip.png").size == (4 * 32, 2 * 3 * 32)
     assert cmp.exit_code == 0 and "0.0% [" in cmp.output and "(n=2/2)" in cmp.output, cmp.output

@@ -48,9 +48,13 @@ def chunk_cases(dataset: GNMDataset, split: str, n: int, chunk_sizes=(3, 2, 1), 
 
 
 def teacher_forced_chunks(world_model, dataset: GNMDataset, cases, *, seed: int = 0, batch: int = 8,
-                          progress: bool = True) -> list[dict]:
+                          progress: bool = True, keep_frames: int = 0) -> list[dict]:
     """Generate every case's chunk with `world_model` (a drnwm.rollout WorldModel that takes a future
-    anchor) from its true past frames and true anchor; score it (module doc). -> one dict per case."""
+    anchor) from its true past frames and true anchor; score it (module doc). -> one dict per case;
+    the first `keep_frames` cases also carry "images": uint8 (2, K + 2, H, W, 3), row 0 the truth
+    (past frame, chunk frames, anchor), row 1 the same with the generated chunk frames."""
+    from drnwm.utils.images import to_uint8
+
     from drnwm.rollout.api import RolloutCase
     from drnwm.rollout.rollout import make_request, request_seed
     from drnwm.rollout.schedule import RequestSpec
@@ -84,9 +88,14 @@ def teacher_forced_chunks(world_model, dataset: GNMDataset, cases, *, seed: int 
                                "psnr": 10 * math.log10(1.0 / max(mse, 1e-10))})
             ok = [f for f in frames if f["ok"]]
             mean = lambda k: float(np.mean([f[k] for f in ok])) if ok else math.nan  # noqa: E731
-            out.append({"traj": traj, "c": c, "K": K, "se": mean("se"), "ed": mean("ed"), "inliers": mean("inliers"),
-                        "all_matched": len(ok) == K, "psnr": float(np.mean([f["psnr"] for f in frames])),
-                        "frames": frames})
+            row = {"traj": traj, "c": c, "K": K, "se": mean("se"), "ed": mean("ed"), "inliers": mean("inliers"),
+                   "all_matched": len(ok) == K, "psnr": float(np.mean([f["psnr"] for f in frames])),
+                   "frames": frames}
+            if len(out) < keep_frames:
+                truth = torch.cat([p[None], case.gt_frames])  # p, chunk frames, anchor
+                made = torch.cat([p[None], gen[:K].float().clamp(-1, 1), case.gt_frames[-1:]])
+                row["images"] = np.stack([to_uint8(truth), to_uint8(made)])
+            out.append(row)
     return out
 
 
@@ -151,3 +160,15 @@ def compare_runs(loaded: list[dict], names: list[str], metric: str = "se") -> st
                          f"{p['change']:+.1%} [{p['ci_low']:+.1%}, {p['ci_high']:+.1%}] (n={p['n']}/{p['n_all']})")
         lines.append(f"{name}:\n  " + "\n  ".join(cells))
     return "\n".join(lines)
+
+
+def strip_image(rows: list[dict], labels: list[str]) -> np.ndarray:
+    """uint8 image: for each case, the truth row then one generated row per run (rows[i] is a list of
+    the runs' results for case i, each with "images"); the past frame, the K chunk frames, the anchor."""
+    lines = []
+    for per_run in rows:
+        lines.append(per_run[0]["images"][0])
+        lines += [r["images"][1] for r in per_run]
+    width = max(line.shape[0] for line in lines)
+    pad = lambda a: np.concatenate([a, np.zeros((width - a.shape[0],) + a.shape[1:], np.uint8)]) if a.shape[0] < width else a  # noqa: E731
+    return np.concatenate([np.concatenate(list(pad(line)), axis=1) for line in lines], axis=0)

@@ -46,6 +46,8 @@ def register(app: typer.Typer) -> None:
         steps: int = typer.Option(10, "--steps", help="DDIM steps"),
         seed: int = typer.Option(0, "--seed", help="seed of the sampling noise"),
         case_seed: int = typer.Option(0, "--case-seed", help="seed of the chunk draw (keep it to pair runs)"),
+        keep_frames: int = typer.Option(3, "--keep-frames", help="store the frames of the first N chunks of each "
+                                                                   "length (for `chunks-compare --strip`)"),
     ) -> None:
         """Teacher-forced chunks (true past frame and anchor): Sampson error, ED, PSNR per chunk."""
         from drnwm.data.gnm import GNMDataset
@@ -59,7 +61,12 @@ def register(app: typer.Typer) -> None:
         wm, trained = load_chunk_model(checkpoint, ds, steps=steps, masks=masks)
         n_ctx = int(wm.model.cfg.context_size)
         cases = chunk_cases(ds, split, chunks, chunk_sizes=sizes, num_context=n_ctx, seed=case_seed)
-        res = teacher_forced_chunks(wm, ds, cases, seed=seed)
+        res = []
+        for K in sizes:  # one call per length, so each length keeps the frames of its first chunks
+            res += teacher_forced_chunks(wm, ds, [c for c in cases if c[2] == K], seed=seed, keep_frames=keep_frames)
+        for r in res:
+            if "images" in r:
+                r["images"] = r["images"].tolist()
         payload = {"checkpoint": str(checkpoint), "data": str(data), "split": split, "masks": masks,
                    "trained_masks": trained, "steps": steps, "seed": seed, "case_seed": case_seed, "chunks": res}
         atomic_write_json(out, payload)
@@ -70,9 +77,24 @@ def register(app: typer.Typer) -> None:
     def chunks_compare_cmd(
         runs: list[Path] = typer.Argument(..., help="`probe chunks` JSON files; the first is the reference"),
         metric: str = typer.Option("se", "--metric", help="se | ed | inliers | psnr"),
+        strip: Optional[Path] = typer.Option(None, "--strip", help="also write a PNG: per stored chunk, the truth "
+                                                                     "and each run's generated frames"),
     ) -> None:
         """Paired relative change of each run against the first, per chunk length and over all."""
-        from drnwm.probes.chunks import compare_runs
+        import numpy as np
+        from PIL import Image
+
+        from drnwm.probes.chunks import compare_runs, strip_image
+        from drnwm.utils.io import atomic_open
 
         loaded = [json.loads(Path(r).read_text()) for r in runs]
         typer.echo(compare_runs(loaded, [str(r) for r in runs], metric))
+        if strip is not None:
+            stored = [i for i, r in enumerate(loaded[0]["chunks"]) if "images" in r]
+            rows = [[{"images": np.asarray(run["chunks"][i]["images"], np.uint8)} for run in loaded] for i in stored
+                    if all("images" in run["chunks"][i] for run in loaded)]
+            if not rows:
+                raise typer.BadParameter("the runs stored no frames (probe chunks --keep-frames)")
+            with atomic_open(strip, "wb") as f:
+                Image.fromarray(strip_image(rows, [str(r) for r in runs])).save(f, format="PNG")
+            typer.echo(f"wrote {strip}: {len(rows)} chunks, rows = truth, " + ", then ".join(str(r) for r in runs))
