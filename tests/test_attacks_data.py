@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -268,3 +269,289 @@ def test_spacing_override_zero_on_the_command_line_exits_2(tmp_path, monkeypatch
                       "--checkpoint", "copy-last", "--spacing-override", "0", "--horizon", "4")
     assert code == 2 and "--spacing-override" in err, err
     assert not (tmp_path / "o").exists()
+
+
+# ----------------------------------------------------------------------------- S6: FIFOs in the dataset folder
+
+def _cli(*args: str, timeout: float = 120) -> tuple[int, str]:
+    """`drnwm ARGS` in a child process (a hang is a failure, not a stuck test run): (rc, stderr)."""
+    import subprocess
+
+    try:
+        p = subprocess.run([sys.executable, "-c", "from drnwm.cli import main; main()", *args],
+                           capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"drnwm {' '.join(args)} hung (> {timeout} s)")
+    return p.returncode, p.stderr
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs FIFOs")
+def test_import_never_blocks_on_a_fifo_in_the_output_folder(tmp_path):
+    raw = tmp_path / "raw" / "good.h5"
+    _write_recon(raw, 9, 0)
+    out = tmp_path / "o"
+    out.mkdir()
+    os.mkfifo(out / "camera.json")  # the hostile pass: `mkfifo o/camera.json; drnwm data import recon ...`
+    code, err = _cli("data", "import", "recon", str(raw), str(out), "--size", "32x24")
+    assert code == 2 and err.startswith("error:") and "camera.json" in err and "regular file" in err, err
+    assert len(err.strip().splitlines()) == 1 and not (out / "good").exists()
+    (out / "camera.json").unlink()
+    code, err = _cli("data", "import", "recon", str(raw), str(out), "--size", "32x24")
+    assert code == 0, err
+    source = out / "good" / ".drnwm-source.json"
+    source.unlink()
+    os.mkfifo(source)  # a FIFO in place of a trajectory's provenance, then a re-run
+    code, err = _cli("data", "import", "recon", str(raw), str(out), "--size", "32x24")
+    assert code == 2 and ".drnwm-source.json" in err and "regular file" in err, err
+    assert len(err.strip().splitlines()) == 1
+    source.unlink()
+    source.write_text("{}")
+    (manifest,) = (out / ".ingest").glob("*.json")
+    manifest.unlink()
+    os.mkfifo(manifest)  # and in place of an input's manifest
+    code, err = _cli("data", "import", "recon", str(raw), str(out), "--size", "32x24")
+    assert code == 2 and manifest.name in err and "regular file" in err, err
+
+
+def test_read_regular_refuses_what_is_not_a_regular_file(tmp_path):
+    from drnwm.data.ingest.common import read_regular_text
+
+    (tmp_path / "d").mkdir()
+    with pytest.raises(DataError, match="folder"):
+        read_regular_text(tmp_path / "d")
+    if hasattr(os, "mkfifo"):
+        os.mkfifo(tmp_path / "f")
+        with pytest.raises(DataError, match="FIFO"):
+            read_regular_text(tmp_path / "f")
+    (tmp_path / "ok.json").write_text('{"a": 1}')
+    assert read_regular_text(tmp_path / "ok.json") == '{"a": 1}'
+    assert read_regular_text(tmp_path / "missing.json") is None
+    (tmp_path / "bad.json").write_bytes(b"\xff\xfe")  # corrupt, but a file: unreadable, not refused
+    with pytest.raises(ValueError):
+        read_regular_text(tmp_path / "bad.json")
+
+
+# ----------------------------------------------------------------------------- S7: rosbag record-time jumps
+
+def _write_jump_bag(path: Path, jump_ns: int, jump_at: int = 30, n: int = 60) -> None:
+    """/tmp/hostile/mk_bag.py: odometry and a JPEG at 10 Hz for 6 s; from message `jump_at` on,
+    record time jumps by `jump_ns` (a bag that was paused, or sim time mixed with wall time)."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    T = ts.types
+    Odom, CI = T["nav_msgs/msg/Odometry"], T["sensor_msgs/msg/CompressedImage"]
+    P, Q, Pose = T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Quaternion"], T["geometry_msgs/msg/Pose"]
+    V, Tw = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Twist"]
+    PwC, TwC = T["geometry_msgs/msg/PoseWithCovariance"], T["geometry_msgs/msg/TwistWithCovariance"]
+
+    def hdr(t: int):
+        return T["std_msgs/msg/Header"](seq=0, stamp=T["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9),
+                                        frame_id="odom")
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with Writer(path) as w:
+        co = w.add_connection("/odom", Odom.__msgtype__, typestore=ts)
+        ci = w.add_connection("/image_raw/compressed", CI.__msgtype__, typestore=ts)
+        for k in range(n):
+            t = 10**9 + k * 10**8 + (jump_ns if k >= jump_at else 0)
+            odom = Odom(header=hdr(t), child_frame_id="base",
+                        pose=PwC(pose=Pose(position=P(x=0.1 * k, y=0.0, z=0.0), orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0)),
+                                 covariance=np.zeros(36)),
+                        twist=TwC(twist=Tw(linear=V(x=0.0, y=0.0, z=0.0), angular=V(x=0.0, y=0.0, z=0.0)),
+                                  covariance=np.zeros(36)))
+            w.write(co, t, ts.serialize_ros1(odom, Odom.__msgtype__))
+            img = CI(header=hdr(t), format="jpeg", data=np.frombuffer(_jpeg((k * 10) % 250), np.uint8))
+            w.write(ci, t + 1000, ts.serialize_ros1(img, CI.__msgtype__))
+
+
+def _bag_options(max_gap: float = 1.0) -> dict:
+    return {"odom_topics": ["/odom"], "image_topics": ["/image_raw/compressed"], "yaw_offset": 0.0,
+            "image": {"width": SIZE[0], "height": SIZE[1], "crop": True}, "min_frames": 8, "rate": 4.0,
+            "max_gap": max_gap, "forward_eps": 1e-5}
+
+
+def test_rosbag_time_jump_cuts_the_trajectory_without_generating_ticks_across_it(tmp_path):
+    import time
+
+    from drnwm.data.ingest.rosbag import import_rosbags, read_bag
+
+    jumps = {"day": 86_400 * 10**9, "11.6 days": 10**15, "sim->wall": 1_700_000_000 * 10**9}
+    for label, jump in jumps.items():
+        bag = tmp_path / label.replace(" ", "_").replace(">", "") / "d" / "x.bag"
+        _write_jump_bag(bag, jump)
+        start = time.monotonic()
+        images, position, yaw, valid, warnings = read_bag(bag, _bag_options())
+        # 6 s of data at 4 Hz: 24 ticks, plus one marking the gap; before: one tick per 0.25 s of the jump
+        assert len(images) <= 30, (label, len(images))
+        assert time.monotonic() - start < 20
+        assert any("max-gap" in w for w in warnings), warnings
+        summary = import_rosbags([bag.parent.parent], tmp_path / f"out_{bag.parent.parent.name}", "scand",
+                                 size=SIZE, progress=False)
+        names = summary["per_input"][0]["trajectories"]
+        assert names == ["d_x_0", "d_x_1"], (label, summary)  # both sides of the jump, cut there
+        first = _position(tmp_path / f"out_{bag.parent.parent.name}", "d_x_0")
+        second = _position(tmp_path / f"out_{bag.parent.parent.name}", "d_x_1")
+        assert first[:, 0].max() < 3.0 <= second[:, 0].min()  # nothing from one side leaks into the other
+
+
+# ----------------------------------------------------------------------------- S8: RECON fill-value bomb
+
+def _write_recon_bomb(path: Path, rows: int, n: int = 10, chunk_rows: int = 1024, write_chunk: bool = False) -> None:
+    """/tmp/hostile/mk_recon.py: `jackal/position` claims `rows` rows that are only a fill value
+    (a few KB on disk); yaw and images hold `n` frames."""
+    with h5py.File(path, "w") as f:
+        g = f.create_group("jackal")
+        d = g.create_dataset("position", shape=(rows, 3), dtype="f8", chunks=(chunk_rows, 3), compression="gzip",
+                             fillvalue=0.0)
+        if write_chunk:  # one written chunk: compresses to almost nothing, decompresses to chunk_rows x 3 x 8 B
+            d[:chunk_rows] = 0.0
+            d[:n] = np.stack([np.arange(n) * 0.25, np.zeros(n), np.zeros(n)], 1)
+        g.create_dataset("yaw", data=np.zeros(n))
+        ds = f.create_dataset("images/rgb_left", (n,), dtype=h5py.vlen_dtype(np.dtype("uint8")))
+        for i in range(n):
+            ds[i] = np.frombuffer(_jpeg(20 * i + 10), np.uint8)
+
+
+def _peak_alloc(fn) -> tuple[object, int]:
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        try:
+            result = fn()
+        except Exception as e:  # noqa: BLE001 - the caller looks at what it was
+            result = e
+        return result, tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def test_recon_position_claiming_millions_of_fill_rows_is_not_read_whole(tmp_path):
+    from drnwm.data.ingest.common import InputSkipped
+    from drnwm.data.ingest.recon import recon_worker
+
+    options = {"image": {"width": SIZE[0], "height": SIZE[1], "crop": True}, "min_frames": 8}
+    bomb = tmp_path / "bomb.h5"
+    _write_recon_bomb(bomb, 3_000_000)  # 72 MB of float64 from a file of a few KB
+    assert bomb.stat().st_size < 100_000
+    result, peak = _peak_alloc(lambda: recon_worker(bomb, "bomb", options))
+    assert peak < 16 * 2**20, peak  # only the 10 rows the images need are read
+    trajs, warnings = result
+    assert trajs[0].num_frames == 10 and any("lengths differ" in w for w in warnings)
+    # a chunk that decompresses to far more than a trajectory's poses is refused before reading
+    chunky = tmp_path / "chunky.h5"
+    _write_recon_bomb(chunky, 3_000_000, chunk_rows=3_000_000, write_chunk=True)  # 72 MB chunk
+    result, peak = _peak_alloc(lambda: recon_worker(chunky, "chunky", options))
+    assert isinstance(result, InputSkipped) and "chunk" in str(result), result
+    assert peak < 16 * 2**20, peak
+    # every dataset claiming more frames than any recording has: refused by shape, nothing read
+    huge = tmp_path / "huge.h5"
+    with h5py.File(huge, "w") as f:
+        for name, shape in (("jackal/position", (50_000_000, 3)), ("jackal/yaw", (50_000_000,))):
+            f.create_dataset(name, shape=shape, dtype="f8", chunks=(4096,) + shape[1:], fillvalue=0.0)
+        f.create_dataset("images/rgb_left", (50_000_000,), dtype=h5py.vlen_dtype(np.dtype("uint8")), chunks=(4096,))
+    result, peak = _peak_alloc(lambda: recon_worker(huge, "huge", options))
+    assert isinstance(result, InputSkipped) and "50000000" in str(result), result
+    assert peak < 16 * 2**20, peak
+
+
+def test_recon_datasets_of_the_wrong_kind_are_skipped_with_the_reason(tmp_path):
+    from drnwm.data.ingest.common import InputSkipped
+    from drnwm.data.ingest.recon import recon_worker
+
+    options = {"image": {"width": SIZE[0], "height": SIZE[1], "crop": True}, "min_frames": 8}
+    path = tmp_path / "strings.h5"
+    _write_recon(path, 9, 0)
+    with h5py.File(path, "a") as f:
+        del f["jackal/position"]
+        f["jackal/position"] = np.array([["a", "b", "c"]] * 9, dtype="S1")
+    with pytest.raises(InputSkipped, match="jackal/position"):
+        recon_worker(path, "strings", options)
+    with h5py.File(path, "a") as f:
+        del f["jackal/position"]
+        f.create_group("jackal/position")
+    with pytest.raises(InputSkipped, match="jackal/position"):
+        recon_worker(path, "strings", options)
+
+
+# ----------------------------------------------------------------------------- M2: names that are not split-file lines
+
+@pytest.mark.parametrize("stem", ["x\ny", "tail ", " lead", "tab\tbed", "cr\rx", "ls\u2028x"])
+def test_import_refuses_names_that_cannot_be_a_line_of_a_split_file(tmp_path, stem):
+    from drnwm.data.ingest.split import make_split
+
+    raw = tmp_path / "raw"
+    _write_recon(raw / f"{stem}.h5", 9, 0)
+    _write_recon(raw / "ok_0.h5", 9, 1)
+    _write_recon(raw / "ok_1.h5", 9, 2)
+    out = tmp_path / "ds"
+    summary = _import(raw, out)
+    reason = _skipped(summary)[f"{stem}.h5"]
+    assert "split file" in reason, reason
+    assert not (out / stem).exists()
+    assert summary["trajectories"] == 2
+    from drnwm.data.ingest.common import format_summary
+
+    text = format_summary(summary)  # one line per skipped input, the name escaped
+    assert len(text.splitlines()) == 1 + len(summary["skipped"]) + len(summary["warnings"]), text
+    splits = make_split(out, 0.5, 0)
+    from drnwm.data.layout import read_traj_names, split_file
+
+    assert sorted(n for s in ("train", "val", "test") for n in read_traj_names(split_file(out, s))) == ["ok_0", "ok_1"]
+    assert sorted(sum(splits.values(), [])) == ["ok_0", "ok_1"]
+
+
+def test_split_refuses_a_dataset_holding_a_name_that_is_not_a_split_line(tmp_path):
+    from drnwm.data.ingest.split import make_split
+    from drnwm.data.testing import make_tiny_dataset
+
+    root = tmp_path / "ds"
+    make_tiny_dataset(root, n_traj=2, length=6, size=(16, 16))
+    shutil.copytree(root / "traj_0", root / "bad\nname")  # written by hand, not by the importer
+    with pytest.raises(DataError, match="split file"):
+        make_split(root, 0.5, 0)
+
+
+# ----------------------------------------------------------------------------- M5: symlinked splits/
+
+@pytest.mark.parametrize("where", ["splits", "splits/train"])
+def test_split_does_not_write_through_a_symlink_into_another_dataset(tmp_path, monkeypatch, capsys, where):
+    from drnwm.data.ingest.split import make_split
+    from drnwm.data.testing import make_tiny_dataset
+
+    other, root = tmp_path / "other", tmp_path / "ds"
+    make_tiny_dataset(other, n_traj=3, length=6, size=(16, 16))
+    make_split(other, 0.34, 0)
+    before = {p.relative_to(other): p.read_bytes() for p in (other / "splits").rglob("*") if p.is_file()}
+    make_tiny_dataset(root, n_traj=3, length=6, size=(16, 16), splits=None)
+    shutil.rmtree(root / "splits", ignore_errors=True)
+    if where == "splits":
+        (root / "splits").symlink_to(other / "splits")
+    else:
+        (root / "splits").mkdir()
+        (root / "splits" / "train").symlink_to(other / "splits" / "train")
+    code, err = _main(monkeypatch, capsys, "data", "split", str(root))
+    assert code == 2 and err.startswith("error:") and "symlink" in err, err
+    assert len(err.strip().splitlines()) == 1
+    after = {p.relative_to(other): p.read_bytes() for p in (other / "splits").rglob("*") if p.is_file()}
+    assert after == before
+
+
+# ----------------------------------------------------------------------------- M6: --spacing / --max-gap
+
+@pytest.mark.parametrize("flag,value", [("--spacing", "-1"), ("--spacing", "nan"), ("--spacing", "0"),
+                                        ("--spacing", "inf"), ("--max-gap", "0"), ("--max-gap", "-1"),
+                                        ("--max-gap", "nan"), ("--max-gap", "inf"), ("--max-gap", "1e9"), ("--yaw-offset", "nan")])
+def test_rosbag_spacing_and_max_gap_must_be_positive_finite(tmp_path, monkeypatch, capsys, flag, value):
+    from test_ingest import _write_bag
+
+    _write_bag(tmp_path / "b" / "d" / "x.bag", "/odom", "/image_raw/compressed", "compressed", duration=3.0)
+    out = tmp_path / "out"
+    code, err = _main(monkeypatch, capsys, "data", "import", "rosbag", str(tmp_path / "b"), str(out), "-d", "custom",
+                      "--odom-topic", "/odom", "--image-topic", "/image_raw/compressed", "--spacing", "0.3",
+                      "--size", "32x24", flag, value)
+    assert code == 2 and err.startswith("error:") and flag in err, err
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists()

@@ -46,11 +46,11 @@ def register(app: typer.Typer) -> None:
         image_topic: Optional[list[str]] = typer.Option(None, "--image-topic", help="Image topic(s) (CompressedImage or Image)."),
         yaw_offset: Optional[float] = typer.Option(None, help="Added to the odometry yaw (rad); preset's by default."),
         crop: Optional[bool] = typer.Option(None, "--crop/--no-crop", help="Centre-crop to the output aspect (preset's by default)."),
-        spacing: Optional[float] = typer.Option(None, help="metric_waypoint_spacing (m) written to camera.json (custom)."),
+        spacing: Optional[float] = typer.Option(None, help="metric_waypoint_spacing (m, > 0) written to camera.json (custom)."),
         workers: int = typer.Option(1, "--workers", "-j", help="Parallel processes."),
         size: str = typer.Option("320x240", help="Output image WIDTHxHEIGHT."),
         min_frames: int = typer.Option(8, help="Drop pieces with fewer frames."),
-        max_gap: float = typer.Option(1.0, help="Cut where the latest image or odometry is older than this (s)."),
+        max_gap: float = typer.Option(1.0, help="Cut where the latest image or odometry is older than this (s; > 0, at most 60)."),
         overwrite_camera: bool = typer.Option(False, "--overwrite-camera", help=OVERWRITE_CAMERA_HELP),
     ) -> None:
         """ROS1 bags -> 4 Hz trajectories cut at backward motion. Resumable; bad bags are skipped."""

@@ -16,8 +16,14 @@ and `camera.json`. Each trajectory folder records the sha256 of the input file i
 (`SOURCE_FILE`); an existing folder is replaced only by an input with the same content, so a
 second batch whose file names repeat the first's, or a folder the import did not write, is refused
 (the input is skipped with the reason). Names of the dataset's own files and folders (`splits`,
-`camera.json`, hidden names, ...) are refused as trajectory names. `camera.json` is written only
-when absent or identical unless the caller asks to overwrite it.
+`camera.json`, hidden names, ...) are refused as trajectory names, and so are names that cannot be
+one line of a split file (control characters, line separators, leading / trailing whitespace).
+`camera.json` is written only when absent or identical unless the caller asks to overwrite it.
+
+Reading. Every file of the output folder the import reads (`camera.json`, provenance files,
+manifests) and every input it hashes is opened non-blocking and checked to be a regular file
+before a byte is read (`read_regular_text`, `open_regular`): a FIFO there is a DataError naming
+it, never a hang.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ import multiprocessing
 import os
 import re
 import shutil
+import stat
 import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -40,9 +47,11 @@ import numpy as np
 from tqdm import tqdm
 
 from drnwm.data import layout
+from drnwm.data.ingest.split import split_line_problem
 from drnwm.data.layout import traj_data_bytes  # noqa: F401  (importers' name for it)
 from drnwm.errors import ConfigError, DataError, OutputError
 from drnwm.utils.io import atomic_write_json
+from drnwm.utils.text import printable
 
 MANIFEST_DIR = ".ingest"
 SUMMARY_FILE = "ingest_summary.json"
@@ -52,6 +61,7 @@ SOURCE_FILE = ".drnwm-source.json"  # in each trajectory folder: the input (by c
 RESERVED_NAMES = (layout.SPLITS_DIR, layout.CAMERA_FILE, "world.json", SUMMARY_FILE, MANIFEST_DIR, "README.md")
 _RESERVED_LOWER = frozenset(n.lower() for n in RESERVED_NAMES)
 _HASH_CHUNK = 1 << 20
+MAX_METADATA_BYTES = 16 * 2**20  # camera.json, provenance files and manifests are a few kB
 JPEG_QUALITY = 95
 FPS = 4.0
 
@@ -165,6 +175,50 @@ def write_trajectory(out_dir: Path, traj: Trajectory) -> None:
         shutil.rmtree(stage, ignore_errors=True)
 
 
+# ----------------------------------------------------------------------------- reading the output folder
+
+def _kind(mode: int) -> str:
+    return ("a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else
+            "a socket" if stat.S_ISSOCK(mode) else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
+            else "not a regular file")
+
+
+class NotRegularFileError(DataError):
+    """A file the import reads is a FIFO, device, socket or folder: never read (a FIFO would block)."""
+
+
+def open_regular(path: Path):
+    """`path` opened for binary reading if it is a regular file; NotRegularFileError (one line, naming it)
+    when it is a FIFO, device, socket or folder: opened with O_NONBLOCK, so a FIFO never blocks,
+    and checked with fstat on the opened descriptor (no race with a swap after a stat). OSError
+    (missing file, permissions) as open() raises it."""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            raise NotRegularFileError(f"{path}: is {_kind(mode)}, not a regular file; it was not read (move it away)")
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def read_regular_text(path: Path, max_bytes: int = MAX_METADATA_BYTES) -> str | None:
+    """The text of a small metadata file of the output folder; None when it does not exist.
+    NotRegularFileError (a DataError) when it is not a regular file (`open_regular`); ValueError
+    when it is larger than `max_bytes` or not UTF-8 (a corrupt file); OSError when unreadable."""
+    try:
+        f = open_regular(path)
+    except FileNotFoundError:
+        return None
+    with f:
+        data = f.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise ValueError(f"{path}: larger than {max_bytes} bytes, not a file drnwm wrote")
+    return data.decode("utf-8")  # UnicodeDecodeError is a ValueError
+
+
 # ----------------------------------------------------------------------------- names and ownership
 
 def name_problem(name: str) -> str | None:
@@ -173,6 +227,9 @@ def name_problem(name: str) -> str | None:
         return (f"trajectory name {name!r} (from the input's file name) is empty, not one folder name, or "
                 "hidden (names starting with '.' are reserved for temporary and cache folders, and loaders "
                 "skip them); rename the input file")
+    problem = split_line_problem(name, " (from the input's file name)")
+    if problem:
+        return f"{problem}; rename the input file"
     if name.lower() in _RESERVED_LOWER:
         return (f"trajectory name {name!r} (from the input's file name) is reserved for the dataset's own "
                 f"files ({', '.join(RESERVED_NAMES)}); rename the input file")
@@ -181,7 +238,7 @@ def name_problem(name: str) -> str | None:
 
 def file_sha256(path: Path) -> str:
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with open_regular(path) as f:
         while chunk := f.read(_HASH_CHUNK):
             h.update(chunk)
     return h.hexdigest()
@@ -193,9 +250,14 @@ def source_record(path: Path, sha256: str) -> dict:
 
 
 def read_source(folder: Path) -> dict | None:
-    """The provenance recorded in a trajectory folder; None when it has none (or it is unreadable)."""
+    """The provenance recorded in a trajectory folder; None when it has none (or it is unreadable).
+    NotRegularFileError when the provenance path is not a regular file (a FIFO is never opened
+    blocking)."""
     try:
-        rec = json.loads((folder / SOURCE_FILE).read_text())
+        text = read_regular_text(folder / SOURCE_FILE)
+        rec = json.loads(text) if text is not None else None
+    except NotRegularFileError:
+        raise
     except (OSError, ValueError):
         return None
     return rec if isinstance(rec, dict) and isinstance(rec.get("sha256"), str) else None
@@ -292,15 +354,18 @@ def _reusable(out_dir: Path, path: Path, key: str, options: dict) -> InputResult
     """The recorded result of an input already imported: same size, mtime and options, and every
     trajectory it lists still holds what this input wrote (its recorded content hash)."""
     mpath = _manifest_path(out_dir, key)
-    if not mpath.is_file():
-        return None
     try:
-        man = json.loads(mpath.read_text())
+        text = read_regular_text(mpath)
+        if text is None:
+            return None
+        man = json.loads(text)
         if man.get("fingerprint") != json.loads(json.dumps(_fingerprint(path, options))):
             return None
         sha = man["source"]["sha256"]
         res = InputResult(**man["result"])
-    except (OSError, ValueError, TypeError, KeyError):
+    except NotRegularFileError:
+        raise
+    except (OSError, ValueError, TypeError, KeyError, AttributeError):
         return None
     for t in res.trajectories:
         folder = out_dir / t["name"]
@@ -314,13 +379,19 @@ def _remove_previous(out_dir: Path, key: str) -> None:
     that are still its own: written from the content it recorded (or, for a manifest of an
     importer that recorded no provenance, folders without one)."""
     mpath = _manifest_path(out_dir, key)
-    if not mpath.is_file():
+    try:
+        text = read_regular_text(mpath)
+    except NotRegularFileError:
+        raise
+    except (OSError, ValueError):
+        text = ""  # unreadable: dropped below, as a corrupt one
+    if text is None:
         return
     try:
-        man = json.loads(mpath.read_text())
+        man = json.loads(text)
         names = [t["name"] for t in man["result"]["trajectories"]]
         sha = (man.get("source") or {}).get("sha256")
-    except (OSError, ValueError, TypeError, KeyError, AttributeError):
+    except (ValueError, TypeError, KeyError, AttributeError):
         names, sha = [], None
     mpath.unlink(missing_ok=True)
     for name in names:
@@ -398,6 +469,8 @@ def run_import(
     out = Path(out_dir)
     if meta is not None and not overwrite_camera:
         _check_camera(out, meta)
+    elif meta is not None:
+        _read_camera(out)  # a FIFO / device there is refused before any work, even when overwriting
     try:
         out.mkdir(parents=True, exist_ok=True)
         (out / MANIFEST_DIR).mkdir(exist_ok=True)
@@ -420,7 +493,8 @@ def run_import(
     for i, (path, base) in enumerate(inputs):
         key = input_key(path, base)
         if not path.is_file():
-            results[i] = asdict(InputResult(str(path), key, "skipped", "file not found"))
+            reason = "not a regular file (a FIFO, device or folder)" if path.exists() else "file not found"
+            results[i] = asdict(InputResult(str(path), key, "skipped", reason))
             continue
         problem = name_problem(base)
         if problem:
@@ -466,12 +540,19 @@ def _normalized(meta: dict) -> dict:
 
 
 def _read_camera(out: Path) -> object:
-    """The parsed OUT/camera.json; None when absent, a marker string when unreadable."""
+    """The parsed OUT/camera.json; None when absent, a marker string when unreadable.
+    NotRegularFileError when it is not a regular file (a FIFO is refused, never opened blocking), even with
+    --overwrite-camera: the import did not put it there."""
     path = out / layout.CAMERA_FILE
     if not path.exists() and not path.is_symlink():
         return None
     try:
-        return json.loads(path.read_text())
+        text = read_regular_text(path)
+        return json.loads(text) if text is not None else "<unreadable: a dangling symlink>"
+    except NotRegularFileError as e:
+        if path.is_dir():  # as before: a folder in the way is an OutputError when camera.json is written
+            return f"<unreadable: {e}>"
+        raise
     except (OSError, ValueError) as e:
         return f"<unreadable: {e}>"
 
@@ -536,9 +617,13 @@ def format_summary(summary: dict) -> str:
         f"{summary['hours']:.3f} h, {summary['metres']:.1f} m from {summary['imported_inputs']}/"
         f"{summary['inputs']} inputs ({summary.get('reused_inputs', 0)} already done)"
     ]
+
+    def one_line(text: object) -> str:  # an input named "x\ny.h5" must not break the listing's lines
+        return printable(text, keep_newlines=False)
+
     for s in summary["skipped"]:
-        lines.append(f"  skipped {s['input']}: {s['reason']}")
+        lines.append(f"  skipped {one_line(s['input'])}: {one_line(s['reason'])}")
     for w in summary["warnings"]:
-        lines.append(f"  warning {w['input']}: {w['warning']}")
+        lines.append(f"  warning {one_line(w['input'])}: {one_line(w['warning'])}")
     return "\n".join(lines)
 

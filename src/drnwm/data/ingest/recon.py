@@ -39,7 +39,39 @@ def recon_inputs(raw: Sequence[str | os.PathLike]) -> list[tuple[Path, str]]:
     return [(f, f.name.split(".")[0]) for f in files]
 
 
+MAX_FRAMES = 100_000  # ~7 h at 4 Hz, far beyond one RECON file (minutes); all frames are held in memory
+MAX_CHUNK_BYTES = 64 * 2**20  # one HDF5 chunk is decompressed whole to read any row of it
+
+
+def _dataset(f: h5py.File, name: str) -> h5py.Dataset:
+    try:
+        obj = f[name]
+    except (KeyError, TypeError, ValueError):
+        raise InputSkipped(f"missing dataset {name!r} (expected jackal/position, jackal/yaw, images/rgb_left)") from None
+    if not isinstance(obj, h5py.Dataset):
+        raise InputSkipped(f"{name} is a {type(obj).__name__}, not a dataset")
+    return obj
+
+
+def _check_chunks(ds: h5py.Dataset, name: str) -> None:
+    """Refuse a dataset whose chunks decompress to more than MAX_CHUNK_BYTES (a few bytes of gzip
+    can hold a chunk of zeros of hundreds of MB: reading one row decompresses all of it)."""
+    if ds.chunks is not None:
+        nbytes = int(np.prod(ds.chunks, dtype=np.int64)) * ds.dtype.itemsize
+        if nbytes > MAX_CHUNK_BYTES:
+            raise InputSkipped(f"{name} is stored in chunks of {ds.chunks} ({nbytes} bytes decompressed each, "
+                               f"more than {MAX_CHUNK_BYTES}); not read")
+
+
+def _numeric(ds: h5py.Dataset, name: str) -> None:
+    if ds.dtype.kind not in "fiu":
+        raise InputSkipped(f"{name} has dtype {ds.dtype}, expected numbers")
+
+
 def recon_worker(path: Path, base: str, options: dict) -> tuple[list[Trajectory], list[str]]:
+    """Shapes, dtypes and chunk sizes are checked before any data is read, and only the first n
+    rows (n = the smallest of the three lengths, at most MAX_FRAMES) of each dataset are read: a
+    dataset's shape is only a claim (a file of a few kB can declare 30 million fill-value rows)."""
     opts = ImageOptions(**options["image"])
     warnings: list[str] = []
     try:
@@ -47,34 +79,44 @@ def recon_worker(path: Path, base: str, options: dict) -> tuple[list[Trajectory]
     except OSError as e:
         raise InputSkipped(f"not a readable HDF5 file ({e})") from e
     with f:
-        try:
-            position = np.asarray(f["jackal"]["position"][()], dtype=np.float64)
-            yaw = np.asarray(f["jackal"]["yaw"][()], dtype=np.float64)
-            images = f["images"]["rgb_left"]
-            n_images = images.shape[0]
-        except KeyError as e:
-            raise InputSkipped(f"missing dataset {e} (expected jackal/position, jackal/yaw, images/rgb_left)") from e
-        except OSError as e:
-            raise InputSkipped(f"cannot read ({e})") from e
-        if position.ndim != 2 or position.shape[1] < 2:
-            raise InputSkipped(f"jackal/position has shape {position.shape}, expected (T, 3)")
-        if yaw.ndim == 2 and yaw.shape[1] == 1:
-            yaw = yaw[:, 0]
-        if yaw.ndim != 1:  # flattening (T, 3) would interleave three angles as one heading per frame
-            raise InputSkipped(f"jackal/yaw has shape {yaw.shape}, expected (T,) (one heading per frame, radians)")
-        n = min(len(position), len(yaw), n_images)
-        if n != len(position) or n != len(yaw) or n != n_images:
-            warnings.append(f"lengths differ (position {len(position)}, yaw {len(yaw)}, images {n_images}); kept {n}")
-        position, yaw = position[:n, :2], yaw[:n]
-        if not (np.isfinite(position).all() and np.isfinite(yaw).all()):
-            raise InputSkipped("non-finite position or yaw values")
+        pos_ds = _dataset(f, "jackal/position")
+        yaw_ds = _dataset(f, "jackal/yaw")
+        images = _dataset(f, "images/rgb_left")
+        if pos_ds.ndim != 2 or pos_ds.shape[1] < 2:
+            raise InputSkipped(f"jackal/position has shape {pos_ds.shape}, expected (T, 3)")
+        if not (yaw_ds.ndim == 1 or (yaw_ds.ndim == 2 and yaw_ds.shape[1] == 1)):
+            # flattening (T, 3) would interleave three angles as one heading per frame
+            raise InputSkipped(f"jackal/yaw has shape {yaw_ds.shape}, expected (T,) (one heading per frame, radians)")
+        if images.ndim != 1:
+            raise InputSkipped(f"images/rgb_left has shape {images.shape}, expected (T,) (one encoded image per frame)")
+        if images.dtype.itemsize > MAX_CHUNK_BYTES:  # a fixed-size element is allocated whole, fill value or not
+            raise InputSkipped(f"images/rgb_left has elements of {images.dtype.itemsize} bytes (dtype "
+                               f"{images.dtype}), more than {MAX_CHUNK_BYTES}; not read")
+        _numeric(pos_ds, "jackal/position")
+        _numeric(yaw_ds, "jackal/yaw")
+        for ds, name in ((pos_ds, "jackal/position"), (yaw_ds, "jackal/yaw"), (images, "images/rgb_left")):
+            _check_chunks(ds, name)
+        n_pos, n_yaw, n_images = pos_ds.shape[0], yaw_ds.shape[0], images.shape[0]
+        n = min(n_pos, n_yaw, n_images)
+        if n > MAX_FRAMES:
+            raise InputSkipped(f"the file claims {n} frames (position {n_pos}, yaw {n_yaw}, images {n_images}), "
+                               f"more than {MAX_FRAMES} (about {MAX_FRAMES / 4 / 3600:.0f} h at 4 Hz); not read")
+        if n != n_pos or n != n_yaw or n != n_images:
+            warnings.append(f"lengths differ (position {n_pos}, yaw {n_yaw}, images {n_images}); kept {n}")
         if n < options["min_frames"]:
             raise InputSkipped(f"only {n} frames (< --min-frames {options['min_frames']})")
+        try:
+            position = np.asarray(pos_ds[:n, :2], dtype=np.float64)
+            yaw = np.asarray(yaw_ds[:n] if yaw_ds.ndim == 1 else yaw_ds[:n, 0], dtype=np.float64)
+        except OSError as e:
+            raise InputSkipped(f"cannot read ({e})") from e
+        if not (np.isfinite(position).all() and np.isfinite(yaw).all()):
+            raise InputSkipped("non-finite position or yaw values")
         jpegs = []
         for i in range(n):
             try:
                 jpegs.append(process_image(decode_encoded_image(images[i]), opts))
-            except (ValueError, OSError) as e:
+            except (ValueError, OSError, TypeError) as e:
                 raise InputSkipped(f"frame {i}: {e}") from e
     return [Trajectory(base, jpegs, position, wrap_angle(yaw))], warnings
 

@@ -5,7 +5,10 @@ Semantics follow GNM's process_bags.py (visualnav-transformer), re-implemented:
 - 4 Hz: ticks every 0.25 s (bag record time) from the moment both an image and an odometry
   message have arrived; each tick takes the most recent image and the most recent odometry at or
   before it. A tick whose latest image or odometry is older than `max_gap` s, or whose image does
-  not decode, is a gap: trajectories are cut there (no invented frames);
+  not decode, is a gap: trajectories are cut there (no invented frames). Across a gap no ticks are
+  generated: one stale tick marks it and the 0.25 s grid resumes at the next message, so a jump
+  in record time (a paused recording, sim time mixed with wall time: days to decades) costs one
+  tick, not one per 0.25 s of the jump;
 - yaw from the orientation quaternion (rotation about z) plus the dataset's offset, wrapped;
 - cut where the robot does not move forward (GNM's `filter_backwards`: forward displacement in
   the robot frame below 1e-5 m), drop pieces shorter than `min_frames`;
@@ -58,6 +61,7 @@ PRESETS: dict[str, BagPreset] = {
     "sacson": BagPreset(("/odometry",), ("/fisheye_image/compressed",), 0.0, crop=True, spacing=0.255),
 }
 DATASETS = (*PRESETS, "custom")
+MAX_GAP_LIMIT = 60.0  # s: --max-gap above this would carry one image / pose over a minute of 4 Hz frames
 
 ODOM_TYPES = ("nav_msgs/msg/Odometry",)
 IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
@@ -130,11 +134,27 @@ def read_bag(path: Path, options: dict) -> tuple[list[np.ndarray], np.ndarray, n
         latest_odom: tuple[int, bytes, str] | None = None
         next_tick: int | None = None
         ticks: list[tuple[int, tuple, tuple]] = []
+        gap_marked = False  # the last tick appended is a stale one marking a gap
+        n_gaps, widest = 0, (0, 0)  # gaps skipped, (length ns, where ns) of the widest
 
         def emit_until(t: int) -> None:
-            nonlocal next_tick
+            """Ticks of the grid before `t`, with the latest image and odometry. Once those are
+            older than max_gap every further tick before `t` is stale (nothing new arrives before
+            t): one stale tick marks the gap (it cuts the trajectory as any stale tick does) and
+            the grid jumps to its first tick at or after t, without generating the ticks between."""
+            nonlocal next_tick, gap_marked, n_gaps, widest
             while next_tick is not None and next_tick < t:
+                if next_tick - min(latest_img[0], latest_odom[0]) > max_gap:
+                    if not gap_marked:
+                        ticks.append((next_tick, latest_img, latest_odom))
+                        gap_marked = True
+                        n_gaps += 1
+                    skipped = -(-(t - next_tick) // period)  # grid ticks left before t (>= 1)
+                    widest = max(widest, (t - min(latest_img[0], latest_odom[0]), next_tick))
+                    next_tick += skipped * period
+                    return
                 ticks.append((next_tick, latest_img, latest_odom))
+                gap_marked = False
                 next_tick += period
 
         last_t = None
@@ -149,6 +169,10 @@ def read_bag(path: Path, options: dict) -> tuple[list[np.ndarray], np.ndarray, n
             last_t = t
         if last_t is not None:
             emit_until(last_t + 1)  # ticks at or before the last message
+        if n_gaps:
+            warnings.append(f"{n_gaps} gap(s) longer than --max-gap {options['max_gap']:g} s with no new image or "
+                            f"odometry (widest {widest[0] / 1e9:.6g} s, at t={widest[1]} ns); trajectories cut "
+                            "there, no frames generated across them")
     except InputSkipped:
         raise
     except Exception as e:
@@ -208,6 +232,26 @@ def rosbag_worker(path: Path, base: str, options: dict) -> tuple[list[Trajectory
     return trajs, warnings
 
 
+def _finite(flag: str, value) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{flag} must be a number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise ConfigError(f"{flag} must be a finite number, got {value!r}")
+    return v
+
+
+def _positive_finite(flag: str, value, upper: float | None = None) -> float:
+    """`value` as a float if finite and > 0 (and <= upper); ConfigError naming `flag` otherwise."""
+    v = _finite(flag, value)
+    if v <= 0:
+        raise ConfigError(f"{flag} must be > 0, got {value!r}")
+    if upper is not None and v > upper:
+        raise ConfigError(f"{flag} must be at most {upper:g} s, got {value!r}")
+    return v
+
+
 def bag_inputs(raw: Sequence[str | os.PathLike]) -> list[tuple[Path, str]]:
     """Bag files and folders (searched recursively for *.bag) -> (path, base trajectory name)."""
     files: list[Path] = []
@@ -246,6 +290,11 @@ def import_rosbags(
         raise ConfigError("--dataset custom needs --odom-topic and --image-topic")
     if min_frames < 2:
         raise ConfigError("--min-frames must be at least 2")
+    spacing = _positive_finite("--spacing", spacing) if spacing is not None else None
+    max_gap = _positive_finite("--max-gap", max_gap, MAX_GAP_LIMIT)
+    rate = _positive_finite("rate", rate)
+    forward_eps = _finite("forward_eps", forward_eps)
+    yaw_offset = _finite("--yaw-offset", yaw_offset) if yaw_offset is not None else None
     options = {
         "odom_topics": list(odom),
         "image_topics": list(image),
