@@ -9,7 +9,15 @@ of the same folder) can do, and checks that nothing is overwritten, mixed or sil
 - a checkpoint's old key name (`masks.threshold`) is compared under its new one (`masks.tau_temp`);
 - nonsense numbers in a train config, and in `tokenizer finetune-decoder`, are one-line errors;
   a NaN there stops with a TrainingError and no NaN state on disk;
-- `train export` never writes into a run's or a tokenizer's folder.
+- `train export` never writes into a run's or a tokenizer's folder, and never deletes or replaces
+  an earlier export (its tokenizer/ may be another run's tokenizer.path) unless `--overwrite`,
+  which builds the new export beside it and swaps it in (a failure loses nothing);
+- the run lock never follows a symlinked or hard-linked `.lock`, nor writes into a FIFO / folder;
+- `--keep-last` ranks checkpoints by step, also past step 9,999,999;
+- conditioning scales (model.action_scale / rel_t_scale) of 0, < 0 or absurd size are refused, in a
+  config and in an NWM file's recorded config; recipe.init=scratch is refused for the cdit recipe;
+- the tokenizer fingerprint counts only the files that define the tokenizer (an extra notes.json
+  blocks neither --resume nor export).
 """
 
 from __future__ import annotations
@@ -315,7 +323,198 @@ def test_export_refuses_another_runs_folder_and_the_tokenizer_folder(data, tmp_p
     with pytest.raises(ConfigError, match="not a drnwm export"):
         export_checkpoint(run, mine, dtype="fp32")
     assert (mine / "config.json").read_text() == '{"mine": true}\n'
-    # an earlier export is replaced
+    # an earlier export is replaced when asked (overwrite), else refused
     first = export_checkpoint(run, tmp_path / "export", dtype="fp32")
-    assert export_checkpoint(run, first, dtype="fp16") == first
+    with pytest.raises(ConfigError, match="earlier export.*--overwrite"):
+        export_checkpoint(run, first, dtype="fp16")
+    assert json.loads((first / "config.json").read_text())["training"]["dtype"] == "fp32"
+    assert export_checkpoint(run, first, dtype="fp16", overwrite=True) == first
     assert json.loads((first / "config.json").read_text())["training"]["dtype"] == "fp16"
+
+
+# ---------------------------------------------------------------------------------------------
+# S14: an export into an earlier export deleted that export's tokenizer/, which another run
+# trained with (the repo's configs point tokenizer.path at assets/checkpoints/<export>/tokenizer)
+
+def _hidden_beside(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.parent.iterdir() if p.name.startswith(f".{folder.name}."))
+
+
+def test_export_never_deletes_an_earlier_exports_tokenizer_unless_asked(data, tmp_path, monkeypatch, capsys):
+    import drnwm.train.export as export_mod
+
+    tok, ae_run = _autoencoder_run(data, tmp_path)
+    shipped = export_checkpoint(ae_run, tmp_path / "assets" / "shipped", dtype="fp32")
+    # a second run trains with the shipped export's tokenizer, as configs/synthetic-ae-acdit*.yaml do
+    user = tmp_path / "user"
+    train(_tok_cfg(data, user, shipped / "tokenizer", **{"train.steps": 2}))
+    pixel_run = tmp_path / "pixel"
+    train(_cfg(data, pixel_run, **{"train.steps": 1, "train.ckpt_every": 1}))
+    before = _snapshot(shipped)
+    # unasked: a one-line error, nothing deleted (the pixel export has no tokenizer/ and removed it)
+    with pytest.raises(ConfigError, match="earlier export.*--overwrite"):
+        export_checkpoint(pixel_run, shipped, dtype="fp32")
+    capsys.readouterr()  # the training runs' progress bars
+    code, err = _main(monkeypatch, capsys, "train", "export", str(pixel_run), str(shipped), "--dtype", "fp32")
+    assert code == 2 and "--overwrite" in err and len(err.strip().splitlines()) == 1, err
+    assert _snapshot(shipped) == before
+    assert train(_tok_cfg(data, user, shipped / "tokenizer", **{"train.steps": 4}), resume=True)["step"] == 4
+    # asked, but the export fails half way: the earlier export is whole, no staging folder is left
+    real = export_mod.write_model_card
+
+    def broken(*a, **k):
+        real(*a, **k)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(export_mod, "write_model_card", broken)
+    with pytest.raises(OSError, match="No space"):
+        export_checkpoint(pixel_run, shipped, dtype="fp16", overwrite=True)
+    monkeypatch.setattr(export_mod, "write_model_card", real)
+    assert _snapshot(shipped) == before and _hidden_beside(shipped) == []
+    # re-exporting the run that trains with the shipped tokenizer/ into the shipped folder: it is
+    # copied from there into the new export before the swap, and the run can still resume
+    assert export_checkpoint(user, shipped, dtype="fp32", overwrite=True) == shipped
+    assert json.loads((shipped / "config.json").read_text())["training"]["step"] == 4
+    assert {k: v for k, v in _snapshot(shipped).items() if k.startswith("tokenizer/")} == \
+        {k: v for k, v in before.items() if k.startswith("tokenizer/")}
+    assert _hidden_beside(shipped) == []
+    assert train(_tok_cfg(data, user, shipped / "tokenizer", **{"train.steps": 5}), resume=True)["step"] == 5
+    # asked on the command line: the folder is replaced as a whole (the pixel export has no tokenizer/)
+    capsys.readouterr()
+    code, err = _main(monkeypatch, capsys, "train", "export", str(pixel_run), str(shipped), "--dtype", "fp32",
+                      "--overwrite")
+    assert code in (0, None), err
+    assert not (shipped / "tokenizer").exists() and _hidden_beside(shipped) == []
+    assert json.loads((shipped / "config.json").read_text())["tokenizer"]["name"] == "pixel"
+
+
+# ---------------------------------------------------------------------------------------------
+# S5: the run lock followed a symlinked / hard-linked `.lock` and wrote "pid ... on host" into its
+# target; a FIFO there was an OSError traceback
+
+@pytest.mark.parametrize("kind", ["symlink", "dangling-symlink", "hardlink", "fifo", "folder"])
+def test_run_lock_never_writes_through_a_planted_lock_file(data, tmp_path, monkeypatch, capsys, kind):
+    precious = tmp_path / "precious.txt"
+    precious.write_text("my notes\n")
+    run = tmp_path / "r5"
+    run.mkdir()
+    lock = run / ".lock"
+    if kind == "symlink":
+        os.symlink(precious, lock)
+    elif kind == "dangling-symlink":
+        os.symlink(tmp_path / "created-through-the-link", lock)
+    elif kind == "hardlink":
+        os.link(precious, lock)
+    elif kind == "fifo":
+        os.mkfifo(lock)
+    else:
+        lock.mkdir()
+    code, err = _main(monkeypatch, capsys, "train", "--config", CFG,
+                      *tiny_overrides(data, run, **{"train.steps": 1, "train.ckpt_every": 1}))
+    assert code == 2 and "not a lock file" in err and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert precious.read_text() == "my notes\n"
+    assert not (tmp_path / "created-through-the-link").exists()
+    assert sorted(p.name for p in run.iterdir()) == [".lock"]  # nothing of a run was written either
+    # the user removes it: the run creates its own lock file and goes on
+    lock.rmdir() if kind == "folder" else lock.unlink()
+    assert train(_cfg(data, run, **{"train.steps": 1, "train.ckpt_every": 1}))["step"] == 1
+    assert lock.is_file() and not lock.is_symlink() and lock.stat().st_nlink == 1
+    assert precious.read_text() == "my notes\n"
+
+
+# ---------------------------------------------------------------------------------------------
+# S18: --keep-last sorted the numbered checkpoints by name: past step 9,999,999 ("step_10000000.pt"
+# sorts before "step_9999999.pt") it deleted the newest ones
+
+def test_keep_last_ranks_checkpoints_by_step_past_ten_million(tmp_path):
+    from drnwm.train.checkpoint import save_numbered
+
+    run = tmp_path / "run"
+    for step in (9_999_998, 9_999_999, 10_000_000, 10_000_001):
+        save_numbered(run, step, 2, {"step": step})
+    kept = sorted(p.name for p in (run / "checkpoints").glob("step_*.pt"))
+    assert kept == ["step_10000000.pt", "step_10000001.pt"], kept
+    assert (run / "checkpoints" / "latest").read_text().strip() == "step_10000001.pt"
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 10_000_001
+
+
+# ---------------------------------------------------------------------------------------------
+# S20: model.action_scale 0 (the model then ignores its actions), negative or absurd, and such a
+# scale recorded in an NWM file's args.cdit_config, were accepted
+
+SCALES = {"model.action_scale": ["0", "-1", "1e300", "1e-300"], "model.rel_t_scale": ["1e-300", "1e300", "-2"]}
+
+
+def test_conditioning_scales_out_of_range_are_refused(data, tmp_path, monkeypatch, capsys):
+    missed = {}
+    for key, values in SCALES.items():
+        for v in values:
+            try:
+                load_config(CFG, tiny_overrides(data, tmp_path / "run", **{key: v}))
+                missed[f"{key}={v}"] = "accepted"
+            except ConfigError as e:
+                if key not in str(e):
+                    missed[f"{key}={v}"] = str(e)
+    assert not missed, missed
+    code, err = _main(monkeypatch, capsys, "train", "--config", CFG, "--check",
+                      *tiny_overrides(data, tmp_path / "run", **{"model.action_scale": 0}))
+    assert code == 2 and "model.action_scale" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1, err
+    # the configs' values still load
+    for key, v in (("model.action_scale", "100.0"), ("model.rel_t_scale", "1.0"), ("model.rel_t_scale", "128")):
+        load_config(CFG, tiny_overrides(data, tmp_path / "run", **{key: v}))
+
+
+@pytest.mark.parametrize("field,value", [("action_scale", 0.0), ("action_scale", -1.0), ("action_scale", 1e300),
+                                         ("rel_t_scale", 1e-300), ("rel_t_scale", float("nan"))])
+def test_an_nwm_file_recording_an_unusable_scale_is_refused(tmp_path, field, value):
+    from test_train_common import nwm_like_init
+
+    from drnwm.models import cdit_config, load_nwm_checkpoint
+
+    path = nwm_like_init(tmp_path / "m.pth.tar")
+    ck = torch.load(path, weights_only=False)
+    ck["args"].cdit_config = {**cdit_config("CDiT-micro", input_size=8, in_channels=12).to_dict(), field: value}
+    torch.save(ck, path)
+    with pytest.raises(CheckpointError, match=field):
+        load_nwm_checkpoint(path)
+    ck["args"].cdit_config[field] = 100.0 if field == "action_scale" else 1.0  # a sane one loads
+    torch.save(ck, path)
+    assert getattr(load_nwm_checkpoint(path).cfg, field) == ck["args"].cdit_config[field]
+
+
+# ---------------------------------------------------------------------------------------------
+# M7: any extra .json in a tokenizer folder (notes.json) changed its fingerprint, and blocked
+# --resume and export ("its latents differ")
+
+def test_an_extra_file_in_the_tokenizer_folder_blocks_neither_resume_nor_export(data, tmp_path):
+    tok, run = _autoencoder_run(data, tmp_path)
+    (tok / "notes.json").write_text('{"note": "trained on the laptop"}\n')
+    (tok / "README.md").write_text("my tokenizer\n")
+    assert train(_tok_cfg(data, run, tok, **{"train.steps": 4}), resume=True)["step"] == 4
+    out = export_checkpoint(run, tmp_path / "export", dtype="fp32")
+    assert (out / "tokenizer" / "diffusion_pytorch_model.safetensors").is_file()
+    # the files that define the tokenizer still count: its config (scaling) and tokenizer.json
+    cfg = json.loads((tok / "config.json").read_text())
+    (tok / "config.json").write_text(json.dumps({**cfg, "scaling_factor": 0.5}))
+    with pytest.raises(CheckpointError, match="not the one the run was trained with"):
+        train(_tok_cfg(data, run, tok, **{"train.steps": 6}), resume=True)
+    (tok / "config.json").write_text(json.dumps(cfg))
+    meta = json.loads((tok / "tokenizer.json").read_text())
+    (tok / "tokenizer.json").write_text(json.dumps({**meta, "space_to_depth": 1}))
+    with pytest.raises(CheckpointError, match="another tokenizer"):
+        export_checkpoint(run, tmp_path / "export2", dtype="fp32")
+
+
+# ---------------------------------------------------------------------------------------------
+# M8: recipe.init=scratch with the cdit recipe passed --check, then failed in training with
+# "checkpoint file not found: scratch"
+
+def test_init_scratch_with_the_cdit_recipe_is_refused_at_check_time(data, tmp_path, monkeypatch, capsys):
+    with pytest.raises(ConfigError, match="scratch is for the acdit recipe"):
+        load_config(CFG, tiny_overrides(data, tmp_path / "run", **{"recipe.init": "scratch"}))
+    code, err = _main(monkeypatch, capsys, "train", "--config", CFG, "--check",
+                      *tiny_overrides(data, tmp_path / "run", **{"recipe.init": "scratch"}))
+    assert code == 2 and "scratch is for the acdit recipe" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "run").exists()

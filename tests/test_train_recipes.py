@@ -375,3 +375,239 @@ def test_teacher_forced_chunk_test_pairs_models_chunk_by_chunk(tmp_path):
     # 2 stored chunks of 2 frames: per chunk a truth row and one row per run, 4 frames (p, 2, anchor) wide
     assert Image.open(tmp_path / "strip.png").size == (4 * 32, 2 * 3 * 32)
     assert cmp.exit_code == 0 and "0.0% [" in cmp.output and "(n=2/2)" in cmp.output, cmp.output
+
+
+# ----------------------------------------------------------------------------- probes: hostile pass
+# S9 (chunks-compare paired runs on different data), S10 (its reads), S11 (--masks), S12
+# (recipe.chunk_sizes), M4 (the swapped anchor within a batch), M9/M10 (probe arguments)
+
+
+def _probe_main(monkeypatch, capsys, *args) -> tuple[int, str, str]:
+    """`drnwm ARGS` through the real entry point: (exit code, stdout, stderr)."""
+    import sys
+
+    from drnwm.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["drnwm", *map(str, args)])
+    with pytest.raises(SystemExit) as e:
+        main()
+    out = capsys.readouterr()
+    return e.value.code, out.out, out.err
+
+
+def _one_line_error(code, err, *needles):
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    for n in needles:
+        assert n in lines[0], (n, err)
+
+
+@pytest.fixture(scope="module")
+def probe_models(tmp_path_factory):
+    """A tiny world, its twin with the same trajectory names but another world (world_seed 5), and
+    two exported paper-scratch AC-DiTs trained 1 step on it: with exact masks and without masks."""
+    from drnwm.synthetic import generate_dataset
+
+    tmp = tmp_path_factory.mktemp("probes")
+    kw = dict(trajectories=4, frames=16, size=32, seed=1, test_fraction=0.25, val_fraction=0.25, profile="arcs",
+              progress=False)
+    root, twin = tmp / "world", tmp / "world5"
+    generate_dataset(root, **kw)
+    generate_dataset(twin, world_seed=5, **kw)
+    folders = {}
+    for name, masks in (("exact", {"model.use_mask": "true", "masks.source": "exact"}),
+                        ("none", {"model.use_mask": "false", "masks.source": "none"})):
+        over = tiny_overrides(root, tmp / f"run_{name}", **{
+            "data.image_size": "32", "model.arch": "CDiT-micro", "model.patch_size": "4", "recipe.max_jump": "4",
+            "recipe.init": "scratch", "train.steps": "1", "train.ckpt_every": "1", "train.batch_size": "4",
+            "optim.decay_steps": "0", "train.diag_every": "0", **masks})
+        train(load_config(PAPER_SCRATCH_CFG, over))
+        folders[name] = export_checkpoint(tmp / f"run_{name}" / "checkpoint.pt", tmp / f"export_{name}", dtype="fp32")
+    return {"root": root, "twin": twin, **folders}
+
+
+def _chunks_run(monkeypatch, capsys, models, out, *extra, data=None, model="exact"):
+    return _probe_main(monkeypatch, capsys, "probe", "chunks", "--checkpoint", models[model],
+                       "--data", data or models["root"], "--out", out, "--chunks", "2", "--chunk-sizes", "1",
+                       "--steps", "1", "--keep-frames", "0", *extra)
+
+
+def test_probe_chunks_compare_refuses_runs_made_on_different_data(probe_models, tmp_path, monkeypatch, capsys):
+    """S9: one checkpoint scored on two worlds with the same trajectory names (the same chunk list)
+    used to pair chunk by chunk (+6.7% [+4.5%, +9.0%] in the hostile pass). `probe chunks` records
+    the content fingerprint of what its chunks read and its case list; `chunks-compare` refuses runs
+    whose fingerprints or case lists differ, and files without a fingerprint."""
+    a, a2, b, few = (tmp_path / n for n in ("a.json", "a2.json", "b.json", "few.json"))
+    for out, data, extra in ((a, None, ()), (a2, None, ("--seed", "1")), (b, probe_models["twin"], ()),
+                             (few, None, ("--chunks", "1"))):
+        code, _, err = _chunks_run(monkeypatch, capsys, probe_models, out, *extra, data=data)
+        assert code == 0, err
+    code, out, err = _probe_main(monkeypatch, capsys, "probe", "chunks-compare", a, b, "--metric", "psnr")
+    _one_line_error(code, err, "different data")  # before: "+x% [..]" over chunks of two different worlds
+    code, out, err = _probe_main(monkeypatch, capsys, "probe", "chunks-compare", a, a2, "--metric", "psnr")
+    assert code == 0 and "(n=2/2)" in out, err  # same data, same chunks, two noise seeds: they pair
+    ra, rb = json.loads(a.read_text()), json.loads(b.read_text())
+    assert [[r["traj"], r["c"], r["K"]] for r in ra["chunks"]] == [[r["traj"], r["c"], r["K"]] for r in rb["chunks"]]
+    assert ra["cases"] == rb["cases"] == [[r["traj"], r["c"], r["K"]] for r in ra["chunks"]]  # the same names
+    assert ra["data_fingerprint"] != rb["data_fingerprint"]
+    assert ra["data_fingerprint"] == json.loads(a2.read_text())["data_fingerprint"]
+    code, out, err = _probe_main(monkeypatch, capsys, "probe", "chunks-compare", a, few, "--metric", "psnr")
+    _one_line_error(code, err, "different chunk lists")
+    old = tmp_path / "old.json"  # written before the fingerprint was recorded
+    old.write_text(json.dumps({k: v for k, v in ra.items() if k != "data_fingerprint"}))
+    code, out, err = _probe_main(monkeypatch, capsys, "probe", "chunks-compare", a, old, "--metric", "psnr")
+    _one_line_error(code, err, "no data fingerprint")
+
+
+def test_probe_chunks_compare_reads_only_regular_json_run_files(probe_models, tmp_path, monkeypatch, capsys):
+    """S10: a FIFO among the runs hung `chunks-compare` (read_text blocks for a writer); missing
+    files, bad JSON, a file without `chunks`, a huge file and an unknown --metric are one-line errors."""
+    import os
+    import subprocess
+    import sys
+
+    good = tmp_path / "good.json"
+    code, _, err = _chunks_run(monkeypatch, capsys, probe_models, good)
+    assert code == 0, err
+    fifo = tmp_path / "fifo.json"
+    os.mkfifo(fifo)
+    try:  # a separate process: before the fix it blocked forever
+        res = subprocess.run([sys.executable, "-m", "drnwm.cli", "probe", "chunks-compare", str(good), str(fifo)],
+                             capture_output=True, text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    except subprocess.TimeoutExpired:
+        pytest.fail("chunks-compare blocked on a FIFO")
+    _one_line_error(res.returncode, res.stderr, "FIFO")
+    (tmp_path / "bad.json").write_text("{not json")
+    (tmp_path / "nochunks.json").write_text(json.dumps({"checkpoint": "x"}))
+    with open(tmp_path / "huge.json", "wb") as f:  # sparse: no disk used
+        f.truncate((512 << 20) + 1)
+    for name, needle in (("missing.json", "no such file"), ("bad.json", "not valid JSON"),
+                         ("nochunks.json", "no `chunks`"), ("huge.json", "larger than")):
+        code, _, err = _probe_main(monkeypatch, capsys, "probe", "chunks-compare", good, tmp_path / name)
+        _one_line_error(code, err, needle)
+    code, _, err = _probe_main(monkeypatch, capsys, "probe", "chunks-compare", good, good, "--metric", "bogus")
+    _one_line_error(code, err, "--metric")
+
+
+def test_probe_chunks_masks_are_validated_and_the_applied_ones_recorded(probe_models, tmp_path, monkeypatch,
+                                                                         capsys):
+    """S11: `--masks matcher` on a model trained without masks ran with no masks while the JSON said
+    "matcher", and `--masks bogus` was accepted. Now --masks is one of as trained | exact | matcher |
+    off, exact / matcher for a model trained without masks is refused, and the JSON records what
+    the world model applied."""
+    for model, masks in (("none", "matcher"), ("none", "exact")):
+        code, _, err = _chunks_run(monkeypatch, capsys, probe_models, tmp_path / "x.json", "--masks", masks,
+                                   model=model)
+        _one_line_error(code, err, "trained without epipolar masks")
+    code, _, err = _chunks_run(monkeypatch, capsys, probe_models, tmp_path / "x.json", "--masks", "bogus")
+    _one_line_error(code, err, "--masks")
+    assert not (tmp_path / "x.json").exists()
+    for model, masks, applied in (("none", "as trained", "off"), ("none", "off", "off"),
+                                  ("exact", "as trained", "exact"), ("exact", "matcher", "matcher"),
+                                  ("exact", "off", "off")):
+        out = tmp_path / f"{model}_{masks.replace(' ', '_')}.json"
+        code, _, err = _chunks_run(monkeypatch, capsys, probe_models, out, "--masks", masks, model=model)
+        assert code == 0, err
+        rec = json.loads(out.read_text())
+        assert (rec["masks"], rec["masks_requested"]) == (applied, masks)
+
+
+def test_recipe_chunk_sizes_are_exactly_the_lengths_trained(data, base_ckpt, tmp_path):
+    """S12: recipe.chunk_sizes [1] with chunk_size 3 also trained chunks of 3. Given, chunk_sizes
+    is the set of lengths trained, the first part (kind "chunk") the longest, and chunk_size
+    (the model's K) must be its maximum."""
+    from drnwm.errors import ConfigError
+    from drnwm.train.recipes import build_recipe
+
+    def cfg(**kw):
+        return load_config(ACDIT_CFG, tiny_overrides(data, tmp_path / "run", **{"recipe.init": base_ckpt,
+                                                                                "recipe.chunk_fraction": 1.0, **kw}))
+
+    with pytest.raises(ConfigError, match=r"recipe.chunk_size must be their maximum 1, got 3"):
+        cfg(**{"recipe.chunk_sizes": "[1]", "recipe.chunk_size": 3})
+    with pytest.raises(ConfigError, match="maximum 2, got 3"):
+        cfg(**{"recipe.chunk_sizes": "[1, 2]", "recipe.chunk_size": 3})
+    for sizes, K, kinds in (("[1]", 1, ["chunk"]), ("[1, 2]", 2, ["chunk", "chunk1"]),
+                            ("[3, 2, 1]", 3, ["chunk", "chunk2", "chunk1"])):
+        recipe = build_recipe(cfg(**{"recipe.chunk_sizes": sizes, "recipe.chunk_size": K}))
+        mix = recipe.dataset
+        assert mix.kinds == kinds
+        lengths = [getattr(p, "chunk_size", None) or p.chunks.chunk_size for p in mix.chunk_parts]
+        assert lengths == sorted(lengths, reverse=True) and set(lengths) == set(json.loads(sizes)) and lengths[0] == K
+        seen = {len(mix[i]["target_idx"]) for i in range(len(mix)) if mix[i]["kind"] != "anchor"}
+        assert seen == set(json.loads(sizes))
+
+
+def _opened_from_pretrained(monkeypatch):
+    """drnwm.probes.anchor.from_pretrained with the future path opened (gates 1, weights perturbed),
+    so that the anchor changes the prediction of a 1-step model."""
+    import drnwm.probes.anchor as anchor_mod
+
+    real = anchor_mod.from_pretrained
+
+    def opened(path):
+        model, cfg = real(path)
+        g = torch.Generator().manual_seed(0)
+        with torch.no_grad():
+            for p in model.parameters():
+                p.add_(0.05 * torch.randn(p.shape, generator=g))
+            for blk in model.blocks:
+                blk.gate_fut.fill_(1.0)
+        return model, cfg
+
+    monkeypatch.setattr(anchor_mod, "from_pretrained", opened)
+
+
+def test_probe_anchor_swaps_anchors_across_the_whole_probe_set(probe_models, monkeypatch):
+    """M4: the swapped anchor was torch.roll within a batch, so a batch of one swapped nothing
+    (the row was exactly the model as trained). Each sample's partner is now drawn from the whole
+    probe set (a seeded derangement), whatever the batch size."""
+    from drnwm.probes.anchor import anchor_probe
+
+    _opened_from_pretrained(monkeypatch)
+    res = anchor_probe(probe_models["none"], probe_models["root"], split="val", samples=3, batch=1, mask_sources=())
+    own, swapped = res["per_chunk"]["as trained"], res["per_chunk"]["swapped anchor"]
+    assert len(own) == 3 and all(a != b for a, b in zip(own, swapped)), (own, swapped)
+    assert res["rows"]["swapped anchor"]["change"] != 0.0
+    whole = anchor_probe(probe_models["none"], probe_models["root"], split="val", samples=3, batch=3, mask_sources=())
+    assert all(a != b for a, b in zip(whole["per_chunk"]["as trained"], whole["per_chunk"]["swapped anchor"]))
+    from drnwm.probes.anchor import swap_partners
+
+    for n in (2, 3, 7, 96):  # a derangement (no sample keeps its own anchor), fixed by the seed
+        for seed in (0, 1):
+            p = swap_partners(n, seed)
+            assert sorted(p) == list(range(n)) and all(p[i] != i for i in range(n))
+            assert p == swap_partners(n, seed)
+
+
+def test_probe_arguments_are_checked_in_one_line(probe_models, tmp_path, monkeypatch, capsys):
+    """M9/M10: `probe anchor --samples 0/-1`, `--chunk-size 0`, `--out EXISTING_DIR` and `probe chunks
+    --chunk-sizes a|0|-1`, `--chunks -1`, `--steps 0` gave tracebacks or ran something else (-1
+    samples dropped one; chunk size 0 fell back to the model's; the folder failed after the run)."""
+    ck, root = probe_models["exact"], probe_models["root"]
+    anchor = ["probe", "anchor", "--checkpoint", ck, "--data", root]
+    (tmp_path / "dir").mkdir()
+    for extra, needle in ((["--samples", "0"], "--samples"), (["--samples=-1"], "--samples"),
+                          (["--samples", "1"], "--samples"), (["--chunk-size", "0"], "--chunk-size"),
+                          (["--chunk-size=-2"], "--chunk-size"),
+                          (["--samples", "2", "--out", tmp_path / "dir"], "not a regular file")):
+        code, _, err = _probe_main(monkeypatch, capsys, *anchor, *extra)
+        _one_line_error(code, err, needle)
+    chunks = ["probe", "chunks", "--checkpoint", ck, "--data", root, "--out", tmp_path / "c.json"]
+    for extra, needle in ((["--chunk-sizes", "a"], "--chunk-sizes"), (["--chunk-sizes", "0"], "--chunk-sizes"),
+                          (["--chunk-sizes=-1"], "--chunk-sizes"), (["--chunk-sizes", "2,2"], "--chunk-sizes"),
+                          (["--chunk-sizes", ","], "--chunk-sizes"), (["--chunks=-1"], "chunks per length"),
+                          (["--chunks", "0"], "chunks per length"), (["--steps", "0"], "--steps"),
+                          (["--keep-frames=-1"], "--keep-frames"), (["--out", tmp_path / "dir"], "not a regular file")):
+        code, _, err = _probe_main(monkeypatch, capsys, *chunks, *extra)
+        _one_line_error(code, err, needle)
+    assert not (tmp_path / "c.json").exists()
+    from drnwm.errors import ConfigError
+    from drnwm.probes.chunks import chunk_cases
+
+    from drnwm.data.gnm import GNMDataset
+
+    for n, sizes in ((-1, (1,)), (0, (1,)), (2, (0,)), (2, (1, 1)), (2, ())):
+        with pytest.raises(ConfigError):
+            chunk_cases(GNMDataset(root), "test", n, chunk_sizes=sizes)

@@ -34,6 +34,25 @@ from drnwm.utils.config import strict_from_dict
 # ----------------------------------------------------------------------------------------------
 # Config
 # ----------------------------------------------------------------------------------------------
+# The range a conditioning scale (rel_t_scale, action_scale) may take: both multiply (or divide)
+# an input before its sinusoidal features, so 0 or a negative value silences or mirrors the input
+# (action_scale 0: the model ignores its actions), and values far outside this range make the
+# features constant or fp32 noise. A bound on nonsense, not advice (NWM: 128 and 1; our configs 1, 100).
+SCALE_RANGE = (1e-6, 1e6)
+SCALE_FIELDS = ("rel_t_scale", "action_scale")
+
+
+def scale_problem(name: str, value) -> str | None:
+    """Why `value` is no usable conditioning scale `name` (SCALE_RANGE), None when it is one; the
+    one check CDiTConfig and the training config's `model.` keys both apply."""
+    lo, hi = SCALE_RANGE
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return f"{name} must be a number, got {value!r}"
+    if not (math.isfinite(value) and lo <= value <= hi):
+        return f"{name} must be a finite number in [{lo:g}, {hi:g}], got {value!r}"
+    return None
+
+
 @dataclass(frozen=True)
 class CDiTConfig:
     input_size: int = 28          # latent height = width
@@ -87,6 +106,10 @@ class CDiTConfig:
         return strict_from_dict(cls, d)
 
     def __post_init__(self):
+        for name in SCALE_FIELDS:
+            problem = scale_problem(name, getattr(self, name))
+            if problem:
+                raise ConfigError(problem)
         if self.input_size % self.patch_size:
             raise ConfigError(f"input_size {self.input_size} is not a multiple of patch_size {self.patch_size}")
         if self.hidden_size % self.num_heads:

@@ -4,8 +4,10 @@ Held-out chunk samples (the validation split by default), every variant at the s
 noise; reported per variant: the x0-MSE (latent space) of the chunk frames and its paired
 relative change against the model as trained, with a 95% bootstrap CI over the chunks:
 
-- `swapped anchor`: another sample's anchor. Its cost is how much the prediction depends on the
-  anchor (what FA and, if the model has it, the anchor's concatenation carry).
+- `swapped anchor`: another sample's anchor (each chunk's partner drawn from the whole probe set:
+  a fixed, seeded derangement of the chosen chunks, so no chunk keeps its own anchor, whatever the
+  batch size). Its cost is how much the prediction depends on the anchor (what FA and, if the model
+  has it, the anchor's concatenation carry).
 - `no anchor`: the chunk generated from the past context only.
 - `masks <source>`: the masks built from `source` (`exact` = the synthetic world's exact
   correspondences, PRIVILEGED; `poses` = F from the poses with the mask config's matcher) applied at
@@ -34,6 +36,31 @@ from drnwm.models.acdit import ACDiT
 MASK_SOURCES = ("exact", "poses")
 
 
+SWAP_SALT = 0x5A7  # the swap partners' generator: seed + SWAP_SALT (the draws of t and noise are untouched)
+
+
+def check_probe_request(samples, chunk_size=None) -> None:
+    """ConfigError unless samples >= 2 (the swapped anchor needs another sample) and chunk_size is
+    None (the model's) or >= 1."""
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 2:
+        raise ConfigError(f"--samples must be an integer >= 2 (the swapped anchor is another sample's), "
+                          f"got {samples!r}")
+    if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ConfigError(f"--chunk-size must be an integer >= 1 (or left out: the model's), got {chunk_size!r}")
+
+
+def swap_partners(n: int, seed: int) -> list[int]:
+    """A seeded derangement of range(n) (n >= 2): position i gets partner[i] != i. A random cyclic
+    order of the n samples, each paired with the next, so every sample lends its anchor once."""
+    if n < 2:
+        raise ConfigError(f"the swapped anchor needs at least 2 samples, got {n}")
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(int(seed) + SWAP_SALT)).tolist()
+    partner = [0] * n
+    for k, i in enumerate(order):
+        partner[i] = order[(k + 1) % n]
+    return partner
+
+
 def _masked_copy(model: ACDiT, use_mask: bool) -> ACDiT:
     """The same weights with the mask switch set (the switch changes no parameter)."""
     if model.ac_cfg.use_mask == use_mask:
@@ -51,6 +78,7 @@ def anchor_probe(checkpoint: str | Path, data: str | Path, *, split: str = "val"
     from drnwm.rollout.model import checkpoint_mask_config, checkpoint_tokenizer
     from drnwm.train.recipes import MaskedChunks
 
+    check_probe_request(samples, chunk_size)
     model, cfg = from_pretrained(checkpoint)
     if not isinstance(model, ACDiT):
         raise ConfigError(f"{checkpoint}: `probe anchor` needs an AC-DiT checkpoint, got a {type(model).__name__}")
@@ -81,6 +109,10 @@ def anchor_probe(checkpoint: str | Path, data: str | Path, *, split: str = "val"
     diffusion = GaussianDiffusion(prediction=(cfg.get("diffusion") or {}).get("prediction", "eps"))
     g = torch.Generator().manual_seed(seed)
     idx = torch.randperm(len(chunks), generator=g)[:samples].tolist()
+    if len(idx) < 2:
+        raise ConfigError(f"split {split!r} of {data} has {len(idx)} chunk sample of {K} frames: the swapped anchor "
+                          "needs at least 2")
+    partner = swap_partners(len(idx), seed)  # over the whole probe set, not within a batch
     lo, hi = t_range
     enc = lambda x: tok.encode(x.flatten(0, 1)).unflatten(0, x.shape[:2])  # noqa: E731
     names = ["as trained", "swapped anchor", "no anchor"] + [f"masks {s}" for s in mask_sources]
@@ -89,6 +121,7 @@ def anchor_probe(checkpoint: str | Path, data: str | Path, *, split: str = "val"
     with torch.no_grad():
         for start in range(0, len(idx), batch):
             ids = idx[start:start + batch]
+            swap_ids = [idx[partner[j]] for j in range(start, start + len(ids))]
             b = collate_dicts([chunks[i] for i in ids])
             mb = {s: collate_dicts([m[i] for i in ids]) for s, m in masked.items()}
             B = len(ids)
@@ -105,7 +138,8 @@ def anchor_probe(checkpoint: str | Path, data: str | Path, *, split: str = "val"
 
             own = mb.get(trained_source) if trained_source else None
             err["as trained"].append(run(model, fut, own))
-            err["swapped anchor"].append(run(model, torch.roll(fut, 1, 0), own))
+            swapped = tok.encode(collate_dicts([{"future": chunks[i]["future"]} for i in swap_ids])["future"])
+            err["swapped anchor"].append(run(model, swapped, own))
             err["no anchor"].append(run(model, None))
             for s in mask_sources:
                 err[f"masks {s}"].append(run(with_masks, fut, mb[s]))

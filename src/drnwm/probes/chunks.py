@@ -31,10 +31,52 @@ from drnwm.matching import SiftMatcher
 SCORE_UPSCALE = 4  # SIFT on 64 px frames finds too few matches at 1x (docs/masks.md)
 
 
+MASK_CHOICES = ("as trained", "exact", "matcher", "off")
+METRICS = ("se", "ed", "inliers", "psnr")
+MAX_RUN_BYTES = 512 << 20  # a `probe chunks` JSON with stored frames is a few MiB; a larger file is not one
+
+
+def check_chunk_request(n, chunk_sizes) -> None:
+    """ConfigError unless n >= 1 chunks per length and the lengths are distinct integers >= 1."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ConfigError(f"chunks per length must be an integer >= 1, got {n!r}")
+    sizes = list(chunk_sizes)
+    if not sizes or any(isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1 for k in sizes):
+        raise ConfigError(f"chunk lengths must be integers >= 1, got {sizes}")
+    if len(set(sizes)) != len(sizes):
+        raise ConfigError(f"chunk lengths must be distinct, got {sizes}")
+
+
+def parse_chunk_sizes(text: str) -> tuple[int, ...]:
+    """`--chunk-sizes 3,2,1` -> (3, 2, 1); ConfigError (one line) for anything else."""
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        sizes = tuple(int(p) for p in parts if p)
+    except ValueError:
+        raise ConfigError(f"--chunk-sizes {text!r}: give comma-separated chunk lengths >= 1, e.g. 3,2,1") from None
+    if not sizes or any(k < 1 for k in sizes) or len(set(sizes)) != len(sizes):
+        raise ConfigError(f"--chunk-sizes {text!r}: give distinct comma-separated chunk lengths >= 1, e.g. 3,2,1")
+    return sizes
+
+
+def chunks_fingerprint(dataset: GNMDataset, cases, num_context: int = 1) -> str:
+    """Content fingerprint (drnwm.utils.outputs.cases_fingerprint) of every file the chunk cases
+    read: per case (traj, c, K) the context frames c - num_context + 1 .. c, the chunk frames and the
+    anchor c + K + 1, the trajectory's pose file, and the dataset's camera.json / world.json. Two
+    datasets with the same trajectory names but other contents (a regenerated world) differ."""
+    from drnwm.utils.outputs import cases_fingerprint
+
+    # (traj, c + j) with horizon 1 for j = 0 .. K: frames c + j - num_context + 1 .. c + j + 1, whose
+    # union is exactly what the case reads
+    pairs = {(str(t), int(c) + j) for t, c, K in cases for j in range(int(K) + 1)}
+    return cases_fingerprint(dataset.root, sorted(pairs), horizon=1, num_context=int(num_context))
+
+
 def chunk_cases(dataset: GNMDataset, split: str, n: int, chunk_sizes=(3, 2, 1), num_context: int = 1,
                 seed: int = 0) -> list[tuple[str, int, int]]:
     """n chunks per chunk length: (trajectory, c = index of the last past frame, K), drawn with `seed`
     from every start whose anchor c + K + 1 exists; the same list for every model."""
+    check_chunk_request(n, chunk_sizes)
     rng = np.random.default_rng(seed)
     trajs = dataset.trajectories(split)
     out = []
@@ -118,21 +160,43 @@ def paired_relative(a: list[dict], b: list[dict], key: str = "se", K: int | None
 
 def load_chunk_model(checkpoint: str | Path, dataset: GNMDataset, *, steps: int = 10, masks: str = "as trained"):
     """The AC-DiT world model of `checkpoint` for the chunk test. masks: "as trained" (its own mask
-    source: the matcher, or exact correspondences for a model trained with them), "exact", "matcher"
-    or "off"."""
+    source: the matcher, or exact correspondences for a model trained with them; none for a model
+    trained without masks), "exact", "matcher" or "off". exact / matcher for a model trained without
+    masks (or one whose world model cannot build them) is a ConfigError: nothing would be applied.
+    -> (world model, the mask source it was trained with: "none" | "exact" | "poses" | ...);
+    `applied_masks(wm)` says what the world model applies."""
     import json
 
     from drnwm.rollout.factory import load_world_model
     from drnwm.synthetic.geometry import ExactCorrespondences
 
+    if masks not in MASK_CHOICES:
+        raise ConfigError(f"--masks {masks!r}: use one of {' | '.join(MASK_CHOICES)}")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ConfigError(f"--steps must be an integer >= 1 (DDIM steps), got {steps!r}")
     cfg = json.loads((Path(checkpoint) / "config.json").read_text())
     trained = (cfg.get("masks") or {}).get("source", "none") if (cfg.get("model") or {}).get("use_mask") else "none"
-    wm = load_world_model(str(checkpoint), dataset, sampler="ddim", steps=steps,
-                          use_mask=False if masks == "off" else None)
+    if masks in ("exact", "matcher") and trained == "none":
+        raise ConfigError(f"--masks {masks}: {checkpoint} was trained without epipolar masks, so its world model "
+                          "cannot apply them; use --masks off (or as trained)")
+    off = masks == "off" or (masks == "as trained" and trained == "none")
+    wm = load_world_model(str(checkpoint), dataset, sampler="ddim", steps=steps, use_mask=False if off else None)
     want = trained if masks == "as trained" else masks
+    if masks in ("exact", "matcher") and not getattr(wm, "use_masks", False):
+        raise ConfigError(f"--masks {masks}: the world model of {checkpoint} cannot apply epipolar masks "
+                          f"({'; '.join(getattr(wm, 'notes', [])) or 'no masks'})")
     if want == "exact":
         wm.use_exact_correspondences(ExactCorrespondences(dataset.root, camera=dataset.camera))
     return wm, trained
+
+
+def applied_masks(wm) -> str:
+    """The masks `wm` applies (after a run: a world model that could not build them switched them
+    off): "exact" (the world's exact correspondences), "matcher" (matches of the past frame with the
+    anchor) or "off"."""
+    if not getattr(wm, "use_masks", False):
+        return "off"
+    return "exact" if getattr(wm, "exact_correspondences", None) is not None else "matcher"
 
 
 def summarize(res: list[dict]) -> str:
@@ -144,6 +208,70 @@ def summarize(res: list[dict]) -> str:
                      f"{sum(r['all_matched'] for r in part)} in every frame; SE {np.mean([r['se'] for r in ok]):.2f}, "
                      f"ED {np.mean([r['ed'] for r in ok]):.3f} px, PSNR {np.mean([r['psnr'] for r in part]):.2f} dB")
     return "\n".join(lines)
+
+
+def read_chunk_run(path: str | Path, metric: str = "se") -> dict:
+    """A `probe chunks` JSON file, checked: a regular file (a FIFO or device is refused without
+    blocking) of at most MAX_RUN_BYTES, valid JSON, a `chunks` list of rows with traj / c / K and
+    `metric`, its data fingerprint and case list. DataError (one line) otherwise."""
+    import json
+
+    from drnwm.data.gnm import open_regular
+    from drnwm.errors import DataError
+
+    path = Path(path)
+    try:
+        with open_regular(path) as f:
+            raw = f.read(MAX_RUN_BYTES + 1)
+    except FileNotFoundError:
+        raise DataError(f"{path}: no such file") from None
+    except DataError:
+        raise
+    except OSError as e:
+        raise DataError(f"{path}: cannot read it ({e.strerror or e})") from None
+    if len(raw) > MAX_RUN_BYTES:
+        raise DataError(f"{path}: larger than {MAX_RUN_BYTES >> 20} MiB; not a `drnwm probe chunks` output")
+    try:
+        run = json.loads(raw)
+    except (ValueError, RecursionError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise DataError(f"{path}: not valid JSON ({type(e).__name__})") from None
+    if not isinstance(run, dict) or not isinstance(run.get("chunks"), list):
+        raise DataError(f"{path}: no `chunks` list; not a `drnwm probe chunks` output")
+    is_int = lambda v: isinstance(v, int) and not isinstance(v, bool)  # noqa: E731
+    for i, r in enumerate(run["chunks"]):
+        if not (isinstance(r, dict) and isinstance(r.get("traj"), str) and is_int(r.get("c")) and is_int(r.get("K"))):
+            raise DataError(f"{path}: chunk {i} is not a row with traj, c and K; not a `drnwm probe chunks` output")
+        v = r.get(metric)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise DataError(f"{path}: chunk {i} has no number for --metric {metric}")
+    fp = run.get("data_fingerprint")
+    if not isinstance(fp, str) or not fp:
+        raise DataError(f"{path}: records no data fingerprint (written before `probe chunks` recorded one), so "
+                        "what data its chunks read is unknown; re-run `drnwm probe chunks`")
+    cases = run.get("cases")
+    if (not isinstance(cases, list) or not all(isinstance(c, list) and len(c) == 3 and isinstance(c[0], str)
+                                               and is_int(c[1]) and is_int(c[2]) for c in cases)):
+        raise DataError(f"{path}: records no case list; re-run `drnwm probe chunks`")
+    if [[r["traj"], r["c"], r["K"]] for r in run["chunks"]] != cases:
+        raise DataError(f"{path}: its chunks do not match its case list; re-run `drnwm probe chunks`")
+    return run
+
+
+def check_same_cases(loaded: list[dict], names: list[str]) -> None:
+    """DataError unless every run read the same data (fingerprint) and scored the same case list as
+    the first: only then do their chunks pair."""
+    from drnwm.errors import DataError
+
+    ref = loaded[0]
+    for name, run in zip(names[1:], loaded[1:]):
+        if run["cases"] != ref["cases"]:
+            raise DataError(f"{name} and {names[0]} scored different chunk lists ({len(run['cases'])} vs "
+                            f"{len(ref['cases'])} chunks): use the same --split, --chunks, --chunk-sizes and "
+                            "--case-seed")
+        if run["data_fingerprint"] != ref["data_fingerprint"]:
+            raise DataError(f"{name} and {names[0]} read different data: the same chunk list from files with other "
+                            f"contents (data fingerprint {run['data_fingerprint']} vs {ref['data_fingerprint']}): "
+                            "their chunks do not pair; score both on one dataset")
 
 
 def compare_runs(loaded: list[dict], names: list[str], metric: str = "se") -> str:

@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
-import json
+import os
 from pathlib import Path
 from typing import Optional
 
 import typer
 
 from drnwm.utils.io import atomic_write_json
+
+
+def _check_out_file(out: Path, error) -> None:
+    """--out must be a file to write: refused before any work when it is a folder, FIFO, device..."""
+    if os.path.lexists(out) and not out.is_file():
+        raise error(f"--out {out}: exists and is not a regular file")
 
 
 def register(app: typer.Typer) -> None:
@@ -25,8 +31,12 @@ def register(app: typer.Typer) -> None:
         out: Optional[Path] = typer.Option(None, "--out", help="also write the figures as JSON here"),
     ) -> None:
         """Anchor use and mask effect: held-out chunk x0-MSE with a swapped / no anchor and with masks."""
-        from drnwm.probes.anchor import anchor_probe, format_probe
+        from drnwm.errors import OutputError
+        from drnwm.probes.anchor import anchor_probe, check_probe_request, format_probe
 
+        check_probe_request(samples, chunk_size)  # before the model is loaded
+        if out is not None:
+            _check_out_file(out, OutputError)
         res = anchor_probe(checkpoint, data, split=split, samples=samples, chunk_size=chunk_size,
                            mask_sources=tuple(m for m in masks.split(",") if m), seed=seed)
         typer.echo(format_probe(res))
@@ -51,24 +61,38 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Teacher-forced chunks (true past frame and anchor): Sampson error, ED, PSNR per chunk."""
         from drnwm.data.gnm import GNMDataset
-        from drnwm.errors import OutputError
-        from drnwm.probes.chunks import chunk_cases, load_chunk_model, summarize, teacher_forced_chunks
+        from drnwm.errors import ConfigError, OutputError
+        from drnwm.probes.chunks import (MASK_CHOICES, applied_masks, check_chunk_request, chunk_cases,
+                                         chunks_fingerprint, load_chunk_model, parse_chunk_sizes, summarize,
+                                         teacher_forced_chunks)
 
-        if out.exists() and not out.is_file():
-            raise OutputError(f"--out {out} exists and is not a file")
+        # every argument checked before the model is loaded or anything is generated
+        sizes = parse_chunk_sizes(chunk_sizes)
+        check_chunk_request(chunks, sizes)
+        if masks not in MASK_CHOICES:
+            raise ConfigError(f"--masks {masks!r}: use one of {' | '.join(MASK_CHOICES)}")
+        if steps < 1:
+            raise ConfigError(f"--steps must be >= 1 (DDIM steps), got {steps}")
+        if keep_frames < 0:
+            raise ConfigError(f"--keep-frames must be >= 0, got {keep_frames}")
+        _check_out_file(out, OutputError)
         ds = GNMDataset(data)
-        sizes = tuple(int(k) for k in chunk_sizes.split(",") if k)
         wm, trained = load_chunk_model(checkpoint, ds, steps=steps, masks=masks)
         n_ctx = int(wm.model.cfg.context_size)
         cases = chunk_cases(ds, split, chunks, chunk_sizes=sizes, num_context=n_ctx, seed=case_seed)
+        fingerprint = chunks_fingerprint(ds, cases, n_ctx)  # the contents of what the chunks read
         res = []
         for K in sizes:  # one call per length, so each length keeps the frames of its first chunks
             res += teacher_forced_chunks(wm, ds, [c for c in cases if c[2] == K], seed=seed, keep_frames=keep_frames)
         for r in res:
             if "images" in r:
                 r["images"] = r["images"].tolist()
-        payload = {"checkpoint": str(checkpoint), "data": str(data), "split": split, "masks": masks,
-                   "trained_masks": trained, "steps": steps, "seed": seed, "case_seed": case_seed, "chunks": res}
+        payload = {"checkpoint": str(checkpoint), "data": str(data), "split": split,
+                   "masks": applied_masks(wm),  # what was applied (after the run), not what was asked
+                   "masks_requested": masks, "trained_masks": trained, "steps": steps, "seed": seed,
+                   "case_seed": case_seed, "data_fingerprint": fingerprint,
+                   "cases": [[t, int(c), int(K)] for t, c, K in cases], "notes": list(getattr(wm, "notes", [])),
+                   "chunks": res}
         atomic_write_json(out, payload)
         typer.echo(summarize(res))
         typer.echo(f"wrote {out}")
@@ -84,17 +108,29 @@ def register(app: typer.Typer) -> None:
         import numpy as np
         from PIL import Image
 
-        from drnwm.probes.chunks import compare_runs, strip_image
+        from drnwm.errors import ConfigError, DataError
+        from drnwm.probes.chunks import METRICS, check_same_cases, compare_runs, read_chunk_run, strip_image
         from drnwm.utils.io import atomic_open
 
-        loaded = [json.loads(Path(r).read_text()) for r in runs]
+        if metric not in METRICS:
+            raise ConfigError(f"--metric {metric!r}: use one of {' | '.join(METRICS)}")
+        loaded = [read_chunk_run(r, metric) for r in runs]
+        check_same_cases(loaded, [str(r) for r in runs])
         typer.echo(compare_runs(loaded, [str(r) for r in runs], metric))
         if strip is not None:
             stored = [i for i, r in enumerate(loaded[0]["chunks"]) if "images" in r]
-            rows = [[{"images": np.asarray(run["chunks"][i]["images"], np.uint8)} for run in loaded] for i in stored
-                    if all("images" in run["chunks"][i] for run in loaded)]
+            try:
+                rows = [[{"images": np.asarray(run["chunks"][i]["images"], np.uint8)} for run in loaded]
+                        for i in stored if all("images" in run["chunks"][i] for run in loaded)]
+            except (TypeError, ValueError, OverflowError) as e:
+                raise DataError(f"stored frames are not uint8 images ({type(e).__name__}); "
+                                "re-run probe chunks") from None
+            if any(im["images"].ndim != 5 or im["images"].shape[0] != 2 or im["images"].shape[-1] != 3
+                   or im["images"].shape[1:] != row[0]["images"].shape[1:] for row in rows for im in row):
+                raise DataError("stored frames of the runs are not (2, K + 2, H, W, 3) images of one size; "
+                                "re-run probe chunks")
             if not rows:
-                raise typer.BadParameter("the runs stored no frames (probe chunks --keep-frames)")
+                raise DataError("the runs stored no frames (probe chunks --keep-frames)")
             with atomic_open(strip, "wb") as f:
                 Image.fromarray(strip_image(rows, [str(r) for r in runs])).save(f, format="PNG")
             typer.echo(f"wrote {strip}: {len(rows)} chunks, rows = truth, " + ", then ".join(str(r) for r in runs))

@@ -52,23 +52,35 @@ def quiet_from_pretrained(cls, folder):
         diffusers_logging.set_verbosity(level)
 
 
-# the files of a tokenizer folder that decide its latents and decodes: configs (scaling, shift,
-# space-to-depth) and weights; READMEs and training states (train_state.pt) are left out
-FINGERPRINT_SUFFIXES = (".json", ".safetensors", ".bin")
+# The files of a tokenizer folder that decide its latents and decodes, and only those: the
+# diffusers config (architecture, scaling_factor, shift_factor), our tokenizer.json (space_to_depth;
+# `drnwm tokenizer train` writes it with the weights) and the weight files. Anything else a folder
+# may hold (README.md, training states such as train_state.pt, the user's notes.json) is left out:
+# an extra file changes no latent, and counting it refused --resume and export of every model
+# trained with the folder. For the folders drnwm writes (and Hugging Face VAE snapshots) this is
+# the same set of files as the earlier rule (every top-level *.json / *.safetensors / *.bin), so
+# the fingerprints recorded before stay valid.
+FINGERPRINT_FILES = ("config.json", "tokenizer.json")
+FINGERPRINT_WEIGHT_SUFFIXES = (".safetensors", ".bin")
+
+
+def _defines_tokenizer(f: Path) -> bool:
+    return f.name in FINGERPRINT_FILES or f.suffix in FINGERPRINT_WEIGHT_SUFFIXES
 
 
 def tokenizer_fingerprint(spec: dict) -> str | None:
-    """sha256 (hex, 32 chars) of the contents of the top-level config and weight files of the
-    folder a tokenizer spec (`Tokenizer.config()`) loads from, by name; symlinks are followed (a
-    Hugging Face snapshot links to its blobs). The same files anywhere give the same value; a
-    folder retrained in place gives another. None for a tokenizer without files (pixel) or a
-    folder that is not there."""
+    """sha256 (hex, 32 chars) of the contents of the files that define the tokenizer a spec
+    (`Tokenizer.config()`) loads from (top level of its folder: config.json, tokenizer.json and the
+    weight files *.safetensors / *.bin, by name); symlinks are followed (a Hugging Face snapshot
+    links to its blobs). The same files anywhere give the same value; a folder retrained in place
+    gives another; other files (a README, notes, training states) do not count. None for a
+    tokenizer without files (pixel) or a folder that is not there."""
     path = spec.get("path") if isinstance(spec, dict) else None
     if not path or not Path(path).is_dir():
         return None
     h = hashlib.sha256()
     for f in sorted(Path(path).iterdir()):
-        if f.suffix not in FINGERPRINT_SUFFIXES or not f.is_file():
+        if not _defines_tokenizer(f) or not f.is_file():
             continue
         h.update(f.name.encode("utf-8", "surrogateescape") + b"\0")
         with open(f, "rb") as fh:

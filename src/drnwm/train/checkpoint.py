@@ -13,10 +13,12 @@ The data position is the step itself: the batch of step s is a pure function of 
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import random
 import shutil
 import socket
+import stat
 import warnings
 from pathlib import Path
 
@@ -146,6 +148,13 @@ def numbered_name(step: int) -> str:
     return f"step_{int(step):07d}.pt"
 
 
+def _numbered_step(path: Path) -> int | None:
+    """The step of a numbered checkpoint's name (`step_NNNNNNN.pt`, 7 or more digits), else None."""
+    digits = path.name[5:-3]
+    ok = path.name.startswith("step_") and path.name.endswith(".pt") and digits.isascii() and digits.isdigit()
+    return int(digits) if ok else None
+
+
 def save_numbered(out_dir: str | Path, step: int, keep_last: int, state: dict) -> Path:
     """Write `out_dir/checkpoints/step_NNNNNNN.pt`, point `checkpoints/latest` (a text file holding
     its name) and `out_dir/checkpoint.pt` (a hard link, or a copy where links are not supported) at
@@ -170,8 +179,11 @@ def save_numbered(out_dir: str | Path, step: int, keep_last: int, state: dict) -
         # rollback (a resume from an earlier checkpoint) the higher-numbered files are those of the
         # abandoned continuation; ranking them as newer deleted the file just written and left
         # `latest` naming nothing. They stay until this run reaches (and replaces) their steps.
-        numbered = sorted(p for p in folder.glob("step_*.pt") if p.name[5:-3].isdigit() and int(p.name[5:-3]) <= step)
-        for old in numbered[:-keep_last]:
+        # Ranked by the step number the name holds, not by the name: past step 9,999,999 the
+        # names grow a digit ("step_10000000.pt" < "step_9999999.pt" as text) and a sort by name
+        # deleted the newest checkpoints.
+        numbered = sorted((n, p) for p in folder.glob("step_*.pt") if (n := _numbered_step(p)) is not None and n <= step)
+        for _, old in numbered[:-keep_last]:
             if old != path:
                 with contextlib.suppress(FileNotFoundError):
                     old.unlink()
@@ -225,7 +237,9 @@ class RunLock:
     """An exclusive lock (flock) on `run_dir/.lock`, held while a run writes the folder, so that two
     runs (two starts, or a start and a --resume) never interleave their checkpoints and logs. The
     kernel drops it when the process ends, however it ends. Where the file system cannot lock
-    (some network mounts) the run goes on with a warning."""
+    (some network mounts) the run goes on with a warning. The lock file is the run's own: a
+    `.lock` that is a symlink, a hard link of another file, a FIFO, a device or a folder is an
+    OutputError (never followed, nor written into)."""
 
     def __init__(self, run_dir: str | Path):
         self.run_dir = Path(run_dir)
@@ -239,9 +253,22 @@ class RunLock:
             return self
         try:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+            # O_NOFOLLOW: a `.lock` that is a symlink is refused (ELOOP) instead of followed, and the
+            # lock's "pid ... on host" line written over the link's target (any file of the user's);
+            # O_NONBLOCK: a FIFO there opens at once instead of waiting for a writer.
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o666)
         except OSError as e:
-            raise OutputError(f"cannot lock the run folder {self.run_dir}: {e.strerror or e}") from None
+            raise OutputError(self._not_a_lock_file(e)) from None
+        try:  # only our own plain file: a hard link to another file (st_nlink > 1), a FIFO or a
+            st = os.fstat(fd)  # device would have its contents replaced by the lock's line
+        except OSError as e:
+            os.close(fd)
+            raise OutputError(self._not_a_lock_file(e)) from None
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+            os.close(fd)
+            what = (f"a file with {st.st_nlink} hard links (another file's contents)" if stat.S_ISREG(st.st_mode)
+                    else "a FIFO" if stat.S_ISFIFO(st.st_mode) else "not a regular file")
+            raise OutputError(self._refused(what))
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -258,6 +285,16 @@ class RunLock:
         os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
         self._fd = fd
         return self
+
+    def _refused(self, what: str) -> str:
+        return (f"cannot lock the run folder {self.run_dir}: {self.path} is {what}, not a lock file, and the run "
+                "would write its lock line into it: remove it (the run creates its own), or choose another "
+                "train.out_dir")
+
+    def _not_a_lock_file(self, e: OSError) -> str:
+        """One line for an `.lock` that cannot be opened as the run's lock file."""
+        what = {errno.ELOOP: "a symbolic link", errno.EISDIR: "a folder", errno.ENXIO: "a socket or device"}.get(e.errno)
+        return self._refused(what) if what else f"cannot lock the run folder {self.run_dir}: {e.strerror or e}"
 
     def release(self) -> None:
         if self._fd is not None:

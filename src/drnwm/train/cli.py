@@ -4,6 +4,7 @@ inference (`drnwm train export`).
     drnwm train --config configs/synthetic-tiny-cdit.yaml [section.key=value ...] [--resume]
     torchrun --nproc_per_node 2 -m drnwm.cli train --config ... (DDP; gloo on CPU, nccl on GPU)
     drnwm train export RUN_DIR|RUN/checkpoint.pt OUT_DIR [--dtype fp16|bf16|fp32] [--weights ema|model]
+                       [--overwrite]  (OUT_DIR an earlier export: replace it)
 
 `train` is a group whose default command is `run`: `drnwm train --config X` is `drnwm train run
 --config X`.
@@ -92,7 +93,11 @@ def register(app: typer.Typer) -> None:
                                                  "not the run folder itself"),
         dtype: str = typer.Option("fp16", "--dtype", help="fp16 | bf16 | fp32"),
         weights: str = typer.Option("ema", "--weights", help="ema (inference) | model (the raw weights)"),
+        overwrite: bool = typer.Option(
+            False, "--overwrite",
+            help="OUT_DIR holds an earlier export: replace it as a whole, its tokenizer/ too (built beside it, "
+                 "then swapped in); without it an earlier export is an error"),
     ) -> None:
         """Export a training checkpoint's EMA (or raw) weights as an inference folder with a model card."""
-        out = export_checkpoint(checkpoint, out_dir, dtype=dtype, which=weights)
+        out = export_checkpoint(checkpoint, out_dir, dtype=dtype, which=weights, overwrite=overwrite)
         typer.echo(f"exported {checkpoint} ({weights}, {dtype}) -> {out}")

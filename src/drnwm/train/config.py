@@ -23,7 +23,7 @@ import yaml
 from drnwm.errors import ConfigError, ConfigFieldError
 from drnwm.masks.epipolar import MaskConfig
 from drnwm.models.acdit import ACDiTConfig
-from drnwm.models.cdit import CDiTConfig
+from drnwm.models.cdit import SCALE_FIELDS, CDiTConfig, scale_problem
 from drnwm.utils.config import check_fields
 
 RECIPES = ("cdit", "acdit")
@@ -395,9 +395,13 @@ def check_values(cfg: Config) -> None:
     _need(r.goals_per_sample >= 1, f"recipe.goals_per_sample must be >= 1, got {r.goals_per_sample}")
     _need(1 <= r.goal_range <= 1024, f"recipe.goal_range must be in [1, 1024], got {r.goal_range}")
     _need(r.chunk_size >= 1, f"recipe.chunk_size must be >= 1, got {r.chunk_size}")
-    if r.chunk_sizes is not None:
-        _need(all(1 <= k <= r.chunk_size for k in r.chunk_sizes) and len(set(r.chunk_sizes)) == len(r.chunk_sizes),
+    if r.chunk_sizes is not None:  # exactly the lengths trained; chunk_size (the model's K) is the longest
+        _need(len(r.chunk_sizes) >= 1 and all(1 <= k <= r.chunk_size for k in r.chunk_sizes)
+              and len(set(r.chunk_sizes)) == len(r.chunk_sizes),
               f"recipe.chunk_sizes {r.chunk_sizes} must be distinct lengths in [1, recipe.chunk_size = {r.chunk_size}]")
+        _need(max(r.chunk_sizes) == r.chunk_size,
+              f"recipe.chunk_sizes {r.chunk_sizes} are the lengths trained: recipe.chunk_size must be their maximum "
+              f"{max(r.chunk_sizes)}, got {r.chunk_size}")
     _need(0.0 <= r.chunk_fraction <= 1.0, f"recipe.chunk_fraction must be in [0, 1], got {r.chunk_fraction}")
     _need(r.max_jump >= 1, f"recipe.max_jump must be >= 1, got {r.max_jump}")
     _need(r.anchor_interval >= 2, f"recipe.anchor_interval must be >= 2, got {r.anchor_interval}")
@@ -449,7 +453,12 @@ def check_values(cfg: Config) -> None:
     _need(0 <= r.short_goal_share and 0 <= r.anchor_goal_share and r.short_goal_share + r.anchor_goal_share <= 1,
           f"recipe.short_goal_share + anchor_goal_share must be shares summing to <= 1, got "
           f"{r.short_goal_share}, {r.anchor_goal_share}")
-    _need(cfg.model.rel_t_scale > 0, f"model.rel_t_scale must be > 0, got {cfg.model.rel_t_scale}")
+    for k in SCALE_FIELDS:  # CDiTConfig's own check, named by this config's key
+        problem = scale_problem(k, getattr(cfg.model, k))
+        _need(problem is None, f"model.{problem}")
+    _need(r.init != INIT_SCRATCH or r.name == "acdit",
+          f"recipe.init={INIT_SCRATCH} is for the acdit recipe (a fresh CDiT under the AC-DiT); the cdit recipe "
+          "trains from random weights when recipe.init is null")
     _need(m.source in MASK_SOURCES, f"masks.source must be one of {', '.join(MASK_SOURCES)}, got {m.source!r}")
     try:  # the mask values are MaskConfig's fields: its own checks, named by this config's key
         MaskConfig(**{f.name: getattr(m, f.name) for f in dataclasses.fields(MaskConfig) if f.name not in MASK_RUN_FIELDS})

@@ -524,7 +524,7 @@ def build_acdit(cfg: Config, device) -> Recipe:
     common = dict(split=cfg.data.split, context_size=cfg.data.context_size, seed=cfg.train.seed, latents=latents,
                   rel_t_scale=m.rel_t_scale)
     anchors = AnchorSamples(ds, max_jump=r.max_jump, **common)
-    lengths = [r.chunk_size] + sorted({k for k in (r.chunk_sizes or []) if k != r.chunk_size}, reverse=True)
+    lengths = sorted(set(r.chunk_sizes), reverse=True) if r.chunk_sizes else [r.chunk_size]  # the longest first
     chunk_parts = [ChunkSamples(ds, chunk_size=k, **common) for k in lengths]
     chunks = chunk_parts[0]
     _need_samples(anchors, cfg)
