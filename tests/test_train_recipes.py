@@ -368,6 +368,12 @@ def test_teacher_forced_chunk_test_pairs_models_chunk_by_chunk(tmp_path):
                                            "--out", str(tmp_path / "c.json"), "--chunks", "2", "--chunk-sizes", "2",
                                            "--steps", "2"])
     assert run.exit_code == 0, run.output
+    # the reference rows: the world rendered at the true poses scores (near) the metric's floor
+    ref = CliRunner().invoke(build_app(), ["probe", "chunks", "--checkpoint", "oracle", "--data", str(root),
+                                           "--out", str(tmp_path / "oracle.json"), "--chunks", "2", "--chunk-sizes", "2"])
+    assert ref.exit_code == 0, ref.output
+    oracle = json.loads((tmp_path / "oracle.json").read_text())["chunks"]
+    assert all(c["psnr"] > 30 for c in oracle), [c["psnr"] for c in oracle]
     cmp = CliRunner().invoke(build_app(), ["probe", "chunks-compare", str(tmp_path / "c.json"), str(tmp_path / "c.json"),
                                            "--metric", "psnr", "--strip", str(tmp_path / "strip.png")])
     from PIL import Image

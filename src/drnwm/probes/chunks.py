@@ -158,6 +158,9 @@ def paired_relative(a: list[dict], b: list[dict], key: str = "se", K: int | None
             "change": -r, "ci_low": -hi, "ci_high": -lo}
 
 
+REFERENCE_MODELS = ("oracle", "copy-last")
+
+
 def load_chunk_model(checkpoint: str | Path, dataset: GNMDataset, *, steps: int = 10, masks: str = "as trained"):
     """The AC-DiT world model of `checkpoint` for the chunk test. masks: "as trained" (its own mask
     source: the matcher, or exact correspondences for a model trained with them; none for a model
@@ -174,6 +177,10 @@ def load_chunk_model(checkpoint: str | Path, dataset: GNMDataset, *, steps: int 
         raise ConfigError(f"--masks {masks!r}: use one of {' | '.join(MASK_CHOICES)}")
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ConfigError(f"--steps must be an integer >= 1 (DDIM steps), got {steps!r}")
+    if str(checkpoint) in REFERENCE_MODELS:  # reference rows: the world rendered at the true poses, or p copied
+        if masks not in ("as trained", "off"):
+            raise ConfigError(f"--masks {masks}: {checkpoint} is a reference row without masks")
+        return load_world_model(str(checkpoint), dataset), "none"
     cfg = json.loads((Path(checkpoint) / "config.json").read_text())
     trained = (cfg.get("masks") or {}).get("source", "none") if (cfg.get("model") or {}).get("use_mask") else "none"
     if masks in ("exact", "matcher") and trained == "none":

@@ -46,7 +46,8 @@ def register(app: typer.Typer) -> None:
 
     @app.command("chunks")
     def chunks_cmd(
-        checkpoint: Path = typer.Option(..., "--checkpoint", help="AC-DiT checkpoint folder (an export)"),
+        checkpoint: Path = typer.Option(..., "--checkpoint", help="AC-DiT checkpoint folder (an export), or oracle / "
+                                                                  "copy-last for the reference rows"),
         data: Path = typer.Option(..., "--data", help="dataset folder (GNM layout)"),
         out: Path = typer.Option(..., "--out", help="JSON file of the per-chunk results"),
         split: str = typer.Option("test", "--split", help="split of the chunks (the final test: test)"),
@@ -78,7 +79,7 @@ def register(app: typer.Typer) -> None:
         _check_out_file(out, OutputError)
         ds = GNMDataset(data)
         wm, trained = load_chunk_model(checkpoint, ds, steps=steps, masks=masks)
-        n_ctx = int(wm.model.cfg.context_size)
+        n_ctx = int(getattr(getattr(getattr(wm, "model", None), "cfg", None), "context_size", 1))
         cases = chunk_cases(ds, split, chunks, chunk_sizes=sizes, num_context=n_ctx, seed=case_seed)
         fingerprint = chunks_fingerprint(ds, cases, n_ctx)  # the contents of what the chunks read
         res = []
