@@ -13,6 +13,7 @@ every step, for tokenizers whose latents are bounded (the pixel tokenizer: b = 1
 
 from __future__ import annotations
 
+import numbers
 from typing import Callable
 
 import torch
@@ -36,6 +37,20 @@ def _scheduler_kwargs(num_train_timesteps: int, clip_x0: float | None = None, pr
                 beta_schedule="linear", prediction_type=_PREDICTION_TYPES[prediction], **clip)
 
 
+def check_steps(steps, num_train_timesteps: int = 1000) -> int:
+    """`steps` as an int if it is a whole number of sampler steps in 1 .. num_train_timesteps;
+    ConfigError otherwise. Zero or negative steps would leave the reverse process empty (the
+    "prediction" is the initial noise, the model never called) or divide by zero; more steps than
+    the diffusion has timesteps cannot be respaced."""
+    ok = isinstance(steps, numbers.Integral) and not isinstance(steps, bool)
+    if not ok and isinstance(steps, float) and steps.is_integer():
+        ok, steps = True, int(steps)
+    if not ok or not 1 <= int(steps) <= int(num_train_timesteps):
+        raise ConfigError(f"sampler steps (--steps, steps=) must be a whole number from 1 to "
+                          f"{int(num_train_timesteps)} (the diffusion's timesteps), got {steps!r}")
+    return int(steps)
+
+
 class Sampler:
     """Runs a diffusers scheduler's reverse process with a model callable."""
 
@@ -45,6 +60,7 @@ class Sampler:
         # imports drnwm.diffusion for GaussianDiffusion alone
         from diffusers import DDIMScheduler, DDPMScheduler
 
+        steps = check_steps(steps, num_train_timesteps)
         self.kind, self.steps, self.num_train_timesteps, self.clip_x0 = kind, steps, num_train_timesteps, clip_x0
         self.prediction = prediction
         kwargs = _scheduler_kwargs(num_train_timesteps, clip_x0, prediction)

@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
+from drnwm.diffusion.samplers import check_steps
 from drnwm.errors import ConfigError
 from drnwm.eval.report import build_report, inference_ablation_table
-from drnwm.eval.merge import check_out, copy_strips, merge_seed_runs
+from drnwm.eval.merge import check_out, clear_earlier_merge, copy_strips, merge_seed_runs
 from drnwm.eval.results import load_results, save_results
 from drnwm.eval.runner import EvalConfig, run_eval
+from drnwm.eval.stats import N_RESAMPLES
 from drnwm.rollout import factory as F
 
 
@@ -20,6 +23,45 @@ def parse_list(text: str, kind=float) -> list:
         return [kind(x) for x in str(text).replace(" ", "").split(",") if x != ""]
     except ValueError as e:
         raise ConfigError(f"cannot read the list {text!r} ({e})") from e
+
+
+def parse_seeds(text: str) -> list[int]:
+    """--seeds: distinct whole numbers (a repeated seed repeats the same samples: its "spread" over
+    seeds would be fake, and n would count one seed twice)."""
+    seeds = parse_list(text, int)
+    if not seeds:
+        raise ConfigError(f"--seeds {text!r}: give at least one sampling seed, e.g. 0,1,2")
+    dup = sorted({s for s in seeds if seeds.count(s) > 1})
+    if dup:
+        raise ConfigError(f"--seeds {text!r}: seed(s) {dup} given more than once; a repeated seed draws the same "
+                          "samples, so its spread over seeds would be fake: give distinct seeds")
+    return seeds
+
+
+def parse_horizons(text: str) -> list[float]:
+    """--horizons: distinct finite positive seconds."""
+    hs = parse_list(text, float)
+    if not hs:
+        raise ConfigError(f"--horizons {text!r}: give at least one horizon in seconds, e.g. 1,2,4")
+    bad = [h for h in hs if not math.isfinite(h) or h <= 0]
+    if bad:
+        raise ConfigError(f"--horizons {text!r}: every horizon must be a finite number of seconds > 0, got {bad[0]!r}")
+    if len(set(hs)) != len(hs):
+        raise ConfigError(f"--horizons {text!r}: a horizon is given more than once")
+    return hs
+
+
+MIN_BOOTSTRAP = 100  # paired-bootstrap resamples: below it the 95 % CI's 2.5 % tails are a couple of values
+
+
+def check_eval_numbers(cases: Optional[int], bootstrap: int, steps: int) -> None:
+    """The counts `drnwm eval` takes, before anything is loaded (one-line ConfigErrors)."""
+    if cases is not None and cases < 1:
+        raise ConfigError(f"--cases must be at least 1 (the first N cases of the index), got {cases}")
+    if bootstrap < MIN_BOOTSTRAP:
+        raise ConfigError(f"--bootstrap must be at least {MIN_BOOTSTRAP} resamples (default {N_RESAMPLES}; fewer "
+                          f"give no usable 95 % CI), got {bootstrap}")
+    check_steps(steps)
 
 
 def parse_protocols(text: str) -> list[str]:
@@ -86,9 +128,10 @@ def register(app: typer.Typer) -> None:
             return
         if not checkpoint or data is None or out is None:
             raise ConfigError("drnwm eval needs --checkpoint, --data and --out (or use `drnwm eval compare`)")
+        check_eval_numbers(cases, bootstrap, steps)
         cfg = EvalConfig(checkpoint=checkpoint, data=str(data), out=str(out), protocols=parse_protocols(protocol),
-                         mode=mode, cases=cases, seeds=parse_list(seeds, int), steps=steps, sampler=sampler,
-                         horizons=parse_list(horizons), interval=interval, step=step, chunk_context=chunk_context, name=name,
+                         mode=mode, cases=cases, seeds=parse_seeds(seeds), steps=steps, sampler=sampler,
+                         horizons=parse_horizons(horizons), interval=interval, step=step, chunk_context=chunk_context, name=name,
                          lpips_backbone=lpips_backbone, dreamsim_dir=dreamsim_dir, fid=fid, geometric=geometric,
                          baselines=baselines, flow=flow, bootstrap=bootstrap, device=device, fast=fast,
                          compile=compile, vae_path=None if vae_path is None else str(vae_path),
@@ -130,6 +173,7 @@ def register(app: typer.Typer) -> None:
         loaded = [load_results(r) for r in runs]
         check_out(loaded, out)
         merged = merge_seed_runs(loaded, accept_checkpoints=accept_checkpoint)
+        clear_earlier_merge(out)  # an earlier merge's strips / report files must not outlive it
         out.mkdir(parents=True, exist_ok=True)
         merged["config"]["out"] = str(out)
         save_results(out / "results.json", merged)

@@ -83,6 +83,9 @@ def _check_compatible(runs: list[dict], accepted: tuple[str, ...] = ()) -> None:
             raise ConfigError(f"{where}: its config differs from {first.get('_path')} in {', '.join(diff)}; "
                               "only runs that differ in their seeds can be merged")
         seeds = set(r["config"]["seeds"])
+        if len(seeds) != len(r["config"]["seeds"]):
+            raise ConfigError(f"{where}: repeats a seed ({r['config']['seeds']}): a repeated seed draws the same "
+                              "samples, so its spread over seeds is fake; re-run it with distinct seeds")
         if seeds & seen:
             raise ConfigError(f"{where}: seeds {sorted(seeds & seen)} are in two runs; merge disjoint seeds")
         seen |= seeds
@@ -241,21 +244,109 @@ def merge_seed_runs(runs: list[dict], n_resamples: int | None = None, accept_che
     return merged
 
 
-def check_out(runs: list[dict], out: Path) -> None:
-    """Refuse an --out whose files (results.json, strips.npz, report/) would replace an input run's:
-    the folder holding any input's results file (the input folder itself, or a results.json file's
-    folder)."""
-    def same(a: Path, b: Path) -> bool:
-        try:
-            return os.path.samefile(a, b)
-        except OSError:
-            return a.resolve() == b.resolve()
+MERGE_OUTPUTS = ("results.json", "strips.npz", "report")  # what `eval merge` writes into --out
 
+
+def _same(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return a.resolve() == b.resolve()
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    """Whether `path` is `folder` or lies under it (symlinks resolved)."""
+    p, f = path.resolve(), folder.resolve()
+    return p == f or f in p.parents or _same(path, folder)
+
+
+def _is_dataset(folder: Path) -> bool:
+    """A dataset folder (GNM layout): camera.json, splits/, or a trajectory sub-folder (traj_data.pkl)."""
+    from drnwm.data.layout import CAMERA_FILE, POSE_FILE, SPLITS_DIR
+
+    try:
+        if (folder / CAMERA_FILE).exists() or (folder / SPLITS_DIR).is_dir():
+            return True
+        with os.scandir(folder) as it:
+            return any(e.is_dir() and os.path.lexists(os.path.join(e.path, POSE_FILE)) for e in it)
+    except OSError:
+        return False
+
+
+def is_merge_output(folder: Path) -> bool:
+    """Whether `folder` holds an earlier `eval merge` output: a results.json recording the runs it
+    was merged from (`merged_from`), and nothing but what a merge writes."""
+    path = folder / "results.json"
+    if not path.is_file() or path.is_symlink():
+        return False
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError):
+        return False
+    cfg = data.get("config") if isinstance(data, dict) else None
+    marked = isinstance(data, dict) and (isinstance(data.get("merged_from"), list)
+                                         or (isinstance(cfg, dict) and isinstance(cfg.get("merged_from"), list)))
+    if not marked:
+        return False
+    try:
+        return all(n in MERGE_OUTPUTS or n.startswith(".") and n.endswith(".tmp") for n in os.listdir(folder))
+    except OSError:
+        return False
+
+
+def check_out(runs: list[dict], out: Path) -> None:
+    """Refuse an --out the merge must not write into (ConfigError, one line). It must be a missing
+    folder, an empty one, or an earlier `eval merge` output (its results.json records
+    `merged_from`), and neither an input run's folder, nor inside one or holding one, nor a dataset
+    or inside one: the merge writes results.json, strips.npz and report/ there, replacing what an
+    earlier merge wrote."""
+    out = Path(out)
     for r in runs:
         src = Path(r["_path"])
-        if same(out, src) or same(out, src.parent):
-            raise ConfigError(f"--out {out}: holds the input run {src}, which the merge would overwrite; "
-                              "give a new folder")
+        folder = src if src.is_dir() else src.parent
+        # a run folder (or its results.json): nothing may be written inside it (its report/, its
+        # strips); a results file kept elsewhere under another name: not its folder itself
+        run_folder = src.is_dir() or src.name == "results.json" or (folder / "results.json").is_file()
+        if _same(out, folder) if not run_folder else _inside(out, folder):
+            raise ConfigError(f"--out {out}: is the folder of the input run {src}, or inside it; the merge would "
+                              "overwrite or mix with that run's files: give a new folder")
+        if _inside(folder, out):
+            raise ConfigError(f"--out {out}: holds the input run {src}; give a new folder")
+    here = out.resolve()
+    for folder in (here, *here.parents):
+        if folder.is_dir() and _is_dataset(folder):
+            raise ConfigError(f"--out {out}: {'is' if folder == here else 'is inside'} the dataset {folder}; "
+                              "write evaluation outputs outside datasets")
+    if os.path.lexists(out) and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder")
+    if out.is_dir():
+        try:
+            names = sorted(os.listdir(out))
+        except OSError as e:
+            raise ConfigError(f"--out {out}: cannot list it ({e.strerror or e})") from None
+        if names and not is_merge_output(out):
+            what = ("holds another evaluation run's results.json" if "results.json" in names
+                    else "holds " + ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else ""))
+            raise ConfigError(f"--out {out}: {what}; the merge writes only into a new or empty folder, or an earlier "
+                              "`drnwm eval merge` output")
+
+
+def clear_earlier_merge(out: Path) -> None:
+    """Remove what an earlier merge wrote into `out` (after `check_out`), so the new merge leaves no
+    stale strips or report files of the old one."""
+    import shutil
+
+    out = Path(out)
+    if not out.is_dir() or not is_merge_output(out):
+        return
+    for name in os.listdir(out):
+        p = out / name
+        if name == "results.json":  # replaced atomically by the new one
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
 
 
 def copy_strips(runs: list[dict], out: Path) -> None:

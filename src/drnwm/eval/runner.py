@@ -51,6 +51,7 @@ from drnwm.planning.evaluate import evaluate_planning
 from drnwm.rollout.cases import load_cases
 from drnwm.rollout.composite import AnchorSplitWorldModel
 from drnwm.rollout.factory import DEFAULT_MODE, CopyLastWorldModel  # noqa: F401 - CopyLastWorldModel: old imports
+from drnwm.rollout.factory import context_frames
 from drnwm.rollout.factory import load_world_model as load_any
 from drnwm.rollout.inference_masks import mask_gating, reset_gate_stats
 from drnwm.rollout.oracle import OracleWorldModel
@@ -500,7 +501,7 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
                                                                                     skip_docs=True)
     results["code"] = code_version()  # which code measured this (docs/eval.md)
     strips = {}
-    n_ctx = dataset.config.context_size
+    n_ctx = context_frames(wm, dataset)  # the model's own context size (oracle / copy-last: the dataset's)
     for protocol in cfg.protocols:
         if protocol == "planning":
             results["protocols"]["planning"] = _run_planning(cfg, dataset, wm, metrics)
@@ -579,7 +580,7 @@ def _run_planning(cfg: EvalConfig, dataset, wm, metrics: MetricSet) -> dict:
     ensure_index(dataset.root, "planning", cfg.cases)
     base = dataclasses.replace(PRESETS["paper"], rollout=cfg.mode)
     spacing = dataset.config.metric_waypoint_spacing
-    cases = load_cases(dataset, base.horizon, num_context=dataset.config.context_size, index="navigation_eval")
+    cases = load_cases(dataset, base.horizon, num_context=context_frames(wm, dataset), index="navigation_eval")
     if cfg.cases is not None:
         cases = cases[:cfg.cases]
     lp = metrics.lpips

@@ -205,7 +205,8 @@ def register(app: typer.Typer) -> None:
         cost_fn = make_cost(cost, lpips_backbone=lpips_backbone, tokenizer=getattr(wm, "tokenizer", None), device=device)
         prior = get_prior(ds.config.name, ds)
         props = json.loads(candidates.read_text()) if candidates else {}
-        selected = load_cases(ds, cfg.horizon, chosen if isinstance(chosen, list) else None, ds.config.context_size,
+        n_ctx = F.context_frames(wm, ds)  # the model's own context size (oracle / copy-last: the dataset's)
+        selected = load_cases(ds, cfg.horizon, chosen if isinstance(chosen, list) else None, n_ctx,
                               split, index="navigation_eval",
                               limit=None if isinstance(chosen, list) else (chosen or DEFAULT_CASES))
         # what the plans depend on, for `plan-compare` and `--append`: the settings, the weights and
@@ -215,8 +216,8 @@ def register(app: typer.Typer) -> None:
                     "split": split, "planner": planner, "preset": dataclasses.asdict(cfg), "cost": cost,
                     "sampler": sampler, "steps": steps,
                     "candidates_sha256": content_fingerprint(candidates) if candidates else None}
-        planned = [_case_entry(data, c.case_id, c.traj, c.time, cfg.horizon, ds.config.context_size) for c in selected]
-        files, kept = _open_plan_folder(out, append, settings, planned, data, cfg.horizon, ds.config.context_size)
+        planned = [_case_entry(data, c.case_id, c.traj, c.time, cfg.horizon, n_ctx) for c in selected]
+        files, kept = _open_plan_folder(out, append, settings, planned, data, cfg.horizon, n_ctx)
         rows = evaluate_planning(wm, selected, cost_fn, prior, spacing, cfg, planner=planner, proposals=props,
                                  progress=True, desc=f"plan ({planner})",
                                  on_row=lambda r: files.write_json(f"case_{r['case']:04d}.json", r))

@@ -12,7 +12,7 @@ from drnwm.errors import ConfigError, DataError
 from drnwm.rollout import factory as F
 from drnwm.rollout.cases import load_cases
 from drnwm.rollout.inference_masks import mask_gating
-from drnwm.rollout.outputs import write_rollout
+from drnwm.rollout.outputs import check_rollout_folder, write_rollout
 from drnwm.rollout.rollout import build_schedule, rollout_batch
 from drnwm.rollout.schedule import parse_horizon
 
@@ -47,17 +47,19 @@ def register(app: typer.Typer) -> None:
         if mode == "anchor" and step != 1:
             raise ConfigError(f"--step {step} is the AR rollout's frames per model call; --mode anchor places its "
                               "anchors every --interval frames instead")
+        check_rollout_folder(out)  # before any work: refuse a folder holding anything but an earlier rollout
         ds = GNMDataset(data)
         n_frames = parse_horizon(horizon, ds.config.fps)
         wm = F.load_world_model(spec, ds, sampler=sampler, steps=steps, device=device, fast=fast, compile=compile,
                                 spacing_override=spacing_override, vae_path=vae_path)
-        (c,) = load_cases(ds, n_frames, [case], num_context=ds.config.context_size, split=split)
+        n_ctx = F.context_frames(wm, ds)  # the model's own context size (oracle / copy-last: the dataset's)
+        (c,) = load_cases(ds, n_frames, [case], num_context=n_ctx, split=split)
         bad = c.nonfinite_motion(getattr(wm, "spacing", None) or ds.config.metric_waypoint_spacing)
         if bad:  # finite poses so far apart that the model's float32 action is inf: black frames
             raise DataError(f"case {case} ({c.traj!r} at frame {c.time}): the commanded motion to its frame(s) "
                             f"{[c.time + i for i in bad[:8]]} overflows a model's float32 action; check the poses "
                             "(`drnwm data check`)")
-        sched = build_schedule(mode, n_frames, ds.config.context_size, step=step, interval=interval,
+        sched = build_schedule(mode, n_frames, n_ctx, step=step, interval=interval,
                                chunk_context=chunk_context)
         (res,) = rollout_batch(wm, [c], sched, seed=seed, progress=True)
         summary = write_rollout(res, out, ds.config.fps, schedule_out,

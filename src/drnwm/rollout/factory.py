@@ -19,6 +19,7 @@ from typing import Sequence
 import torch
 
 from drnwm.data.gnm import GNMDataset
+from drnwm.diffusion.samplers import check_steps
 from drnwm.errors import ConfigError
 from drnwm.rollout.api import GenerationRequest, WorldModel
 from drnwm.rollout.interactive import InteractiveMixin
@@ -119,6 +120,7 @@ def load_world_model(spec: str | os.PathLike, dataset=None, *, sampler: str = "d
     """
     spec = str(spec)
     check_spacing_override(spacing_override)  # also where no model uses it: a bad value is never ignored
+    check_steps(steps)  # likewise (the sampler checks it against the diffusion's timesteps again)
     switches = (use_future, use_mask, use_chunk_attn)
     if spec == COPY_LAST:
         wm: WorldModel = CopyLastWorldModel(
@@ -138,6 +140,14 @@ def load_world_model(spec: str | os.PathLike, dataset=None, *, sampler: str = "d
     if any(v is not None for v in switches):
         wm.notes.append(f"component switches ignored: {spec} is not an AC-DiT")
     return wm
+
+
+def context_frames(world_model, dataset) -> int:
+    """How many context frames a command feeds `world_model` on `dataset`: the world model's own
+    (`num_context`: a checkpoint's network takes exactly its trained context size), else (the
+    oracle, copy-last: any number) the dataset's context size (camera.json)."""
+    n = getattr(world_model, "num_context", None)
+    return int(dataset.config.context_size) if n is None else int(n)
 
 
 def shipped_checkpoints() -> dict[str, str]:

@@ -61,6 +61,25 @@ def _context_poses(poses, n: int) -> torch.Tensor:
     return p
 
 
+def world_model_context(world_model) -> int | None:
+    """How many context frames `world_model` takes, or None when it takes any number (the oracle,
+    copy-last). The one owner of that number: the network's own context size (its checkpoint's
+    config, `model.cfg.context_size`), which it refuses any other count than; a composite (anchors
+    from one model, chunks from another) takes what both take. Commands feed a world model without
+    one the dataset's context size (`drnwm.rollout.factory.context_frames`)."""
+    attrs = getattr(world_model, "__dict__", {})
+    parts = [attrs[k] for k in ("anchor_model", "chunk_model") if k in attrs]
+    if parts:
+        counts = {int(n) for n in (getattr(p, "num_context", None) for p in parts) if n is not None}
+        if len(counts) > 1:
+            raise ConfigError(f"the anchor model and the chunk model take different numbers of context frames "
+                              f"({sorted(counts)}): pair models trained with the same context size")
+        return counts.pop() if counts else None
+    cfg = getattr(attrs.get("model"), "cfg", None)
+    n = getattr(cfg, "context_size", None)
+    return None if n is None else int(n)
+
+
 def _api_case(world_model, context, poses, future_poses_fn) -> RolloutCase:
     ctx = as_images(context)
     if ctx.ndim == 3:
@@ -72,6 +91,11 @@ def _api_case(world_model, context, poses, future_poses_fn) -> RolloutCase:
         raise ConfigError(f"the world model takes {size[0]} x {size[1]} frames, but the context frames are "
                           f"{ctx.shape[-2]} x {ctx.shape[-1]}")
     n = ctx.shape[0]
+    want = getattr(world_model, "num_context", None)
+    if want is not None and n != want:
+        raise ConfigError(f"the world model takes {want} context frame(s) (its checkpoint's context size), "
+                          f"but {n} were given: pass the last {want} observation(s)"
+                          + (f", e.g. context[-{want}:]" if n > want else ""))
     # without poses only the last observation's pose matters to a model: put it at the origin
     ctx_poses = torch.zeros(n, 3, dtype=torch.float64) if poses is None else _context_poses(poses, n)
     case = RolloutCase(context=ctx, context_poses=ctx_poses, future_poses=future_poses_fn(ctx_poses[-1]))
@@ -158,6 +182,11 @@ def rollout_actions(world_model: WorldModel, context, actions, mode: str = "ar",
 
 class InteractiveMixin:
     """`predict` / `rollout` for a `WorldModel` (see the module docstring)."""
+
+    @property
+    def num_context(self) -> int | None:
+        """Context frames the world model takes (None: any number); `world_model_context`."""
+        return world_model_context(self)
 
     def predict(self, context, action, offset: int = 1, **kwargs):
         """The frame `offset` frames after context[-1] at relative pose `action`, one shot.
