@@ -119,7 +119,7 @@ def test_gigantic_pickles_are_refused_cheaply(ds_root, case):
     big = 10**11
     if case == "huge_bytearray":  # bytearray(10**11): 100 GB of zeros
         raw = _proto2_reduce("builtins", "bytearray", b"(\x8a\x05" + big.to_bytes(5, "little") + b"t")
-    elif case == "huge_range_set":  # set(range(10**11)) built while unpickling
+    elif case == "huge_range_set":  # set(range(10**11)) built while unpickling: range is not an allowed global
         rng = _proto2_reduce("builtins", "range", b"(\x8a\x05" + big.to_bytes(5, "little") + b"t")[2:-1]
         raw = b"\x80\x02c__builtin__\nset\n(" + rng + b"tR."
     elif case == "huge_object_array":  # numpy's _reconstruct with a claimed shape of 10**11 objects
@@ -133,7 +133,8 @@ def test_gigantic_pickles_are_refused_cheaply(ds_root, case):
     else:  # BINBYTES8 claiming 2**62 bytes
         raw = b"\x80\x04\x8e" + (2**62).to_bytes(8, "little") + b"abc."
     _write_pkl(ds_root, None, raw)
-    with pytest.raises(DataError):
+    with pytest.raises(UnsafePickleError if case == "huge_range_set" else DataError,
+                       match="'builtins.range'" if case == "huge_range_set" else None):
         GNMDataset(ds_root).poses("traj_0")
 
 
@@ -991,16 +992,25 @@ def _memo_set_bomb(k: int, n: int = 10**7) -> bytes:
             + b"]q\x02(" + b"h\x00h\x01\x85R" * k + b"e.")
 
 
+def _memo_list_set_bomb(k: int, n: int = 10**5) -> bytes:
+    """[set(L), set(L), ...] with L, a list of n ints (2 bytes each), memoised once: each repetition costs 6 bytes."""
+    return (b"\x80\x02c__builtin__\nset\nq\x00]q\x01(" + b"K\x01" * n + b"e"
+            + b"]q\x02(" + b"h\x00h\x01\x85R" * k + b"e.")
+
+
 @pytest.mark.timeout(20)
-@pytest.mark.parametrize("k", [1, 4])
-def test_memo_shared_set_bomb_is_refused_quickly(ds_root, k):
+@pytest.mark.parametrize("case", ["range_1", "range_4", "list_21", "list_400"])
+def test_memo_shared_set_bomb_is_refused_quickly(ds_root, case):
     import resource
     import time
 
-    raw = _memo_set_bomb(k)  # k = 4: 81 bytes -> 2.5 GB before the budget
+    kind, k = case.split("_")
+    # range_4: 81 bytes -> 2.5 GB before the budget; range is no longer an allowed global at all (S1), so
+    # the budget is exercised with a memoised 10**5-element list (200 kB) named k times
+    raw = _memo_set_bomb(int(k)) if kind == "range" else _memo_list_set_bomb(int(k))
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
-    with pytest.raises(UnsafePickleError, match="set/dict elements"):
+    with pytest.raises(UnsafePickleError, match="'builtins.range'" if kind == "range" else "set/dict elements"):
         safe_pickle.loads(raw)
     assert time.perf_counter() - t0 < 1.0
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0 < 100 * 1024  # kB: nothing was built

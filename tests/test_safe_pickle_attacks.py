@@ -152,8 +152,7 @@ def test_numeric_data_loads_exactly_at_every_protocol(protocol):
         "empty": np.zeros((0, 2)),
         "scalars": [np.float32(1.5), np.int64(-3), np.bool_(True), np.complex128(1 + 2j)],
         "dtype": np.dtype("f4"),
-        "plain": [None, True, 1, 2.5, 1j, "s", b"b", bytearray(b"ba"), (1, 2), {3}, frozenset({4}), range(3),
-                  slice(1, 2)],
+        "plain": [None, True, 1, 2.5, 1j, "s", b"b", bytearray(b"ba"), (1, 2), {3}, frozenset({4})],
         "ordered": collections.OrderedDict(a=1),
     }
     got = safe_pickle.loads(pickle.dumps(data, protocol=protocol))
@@ -171,3 +170,237 @@ def test_a_gnm_traj_data_pickle_loads():
     pos, yaw = np.cumsum(np.ones((6, 2)), 0), np.linspace(0, 1, 6)
     got = safe_pickle.loads(pickle.dumps({"position": pos, "yaw": yaw}, protocol=4))
     assert np.array_equal(got["position"], pos) and np.array_equal(got["yaw"], yaw)
+
+
+# ---- the hostile pass's resource attacks (S1-S4): each refused before anything large is built
+def _long1(v: int) -> bytes:
+    raw = v.to_bytes((v.bit_length() + 8) // 8, "little", signed=True)
+    return b"\x8a" + bytes([len(raw)]) + raw
+
+
+def _maxrss_kb() -> int:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
+def _doubling(reps: int) -> bytes:
+    """S1: {'position': L, 'yaw': L} where SETITEM(L, slice(0, 0), L) doubles L `reps` times (5 bytes each)."""
+    return (P + b"}(" + _s("position") + b"]q\x00K\x07a" + _g("builtins", "slice") + b"(K\x00K\x00tRq\x010"
+            + b"h\x01h\x00s" * reps + _s("yaw") + b"h\x00u.")
+
+
+S1_ATTACKS = {
+    "slice_setitem_doubles_a_list": _doubling(18),  # 2**18 elements from 145 bytes; 22 reps: 4M
+    "slice_setitem_doubles_a_bytearray": P + _g("builtins", "bytearray") + b"(" + _b(b"x") + b"tRq\x00"
+                                         + _g("builtins", "slice") + b"(K\x00K\x00tRq\x010" + b"h\x00h\x01h\x00s0" * 18
+                                         + b"h\x00.",
+    "slice_setitem_with_a_range": P + b"]q\x00" + _g("builtins", "slice") + b"(K\x00K\x00tR"
+                                  + _g("builtins", "range") + b"(" + _i(10**6) + b"tRs.",
+    "range_global": P + _g("builtins", "range") + b"(K\x03tR.",
+    "xrange_py2_name": P + _g("__builtin__", "xrange") + b"(K\x03tR.",
+    "slice_global": P + _g("builtins", "slice") + b"(K\x01K\x02tR.",
+}
+
+
+@pytest.mark.parametrize("name", sorted(S1_ATTACKS))
+def test_s1_slice_and_range_are_not_allowed_globals(name):
+    # (a slice as SETITEM's key is also refused by the pre-scan: it is not a safe dict key)
+    with pytest.raises(UnsafePickleError, match="range|slice|dict key"):
+        got = safe_pickle.loads(S1_ATTACKS[name])
+        pytest.fail(f"{name} loaded as {type(got).__name__} of {len(got)}")
+
+
+@pytest.mark.parametrize("protocol", range(0, pickle.HIGHEST_PROTOCOL + 1))
+def test_s1_range_and_slice_objects_are_refused_at_every_protocol(protocol):
+    for obj in (range(3), slice(1, 2), {"position": [range(2)] * 4, "yaw": [0.0] * 4}):
+        with pytest.raises(UnsafePickleError, match="range|slice"):
+            safe_pickle.loads(pickle.dumps(obj, protocol=protocol))
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("op", [b"r" + struct.pack("<I", 10**7), b"p10000000\n", b"r" + struct.pack("<I", 2**32 - 1)])
+def test_s2_a_huge_memo_index_is_refused_before_the_memo_is_allocated(op):
+    """S2: `N` + LONG_BINPUT 10**8 (9 bytes) made the unpickler allocate a 1.46 GB memo table."""
+    rss0 = _maxrss_kb()
+    with pytest.raises(UnsafePickleError, match="memo"):
+        safe_pickle.loads(P + b"N" + op + b".")
+    assert _maxrss_kb() - rss0 < 50 * 1024  # kB
+
+
+@pytest.mark.parametrize("payload", [P + b"\x82\x01.", P + b"\x83\x01\x00.", P + b"\x84\x01\x00\x00\x00.",
+                                     b"\x80\x05\x97.", b"\x80\x05" + _b(b"x") + b"\x98.", b"Pabc\n.", P + b"N" + b"Q."])
+def test_s2_ext_buffer_and_persistent_opcodes_are_refused_by_the_prescan(payload):
+    with pytest.raises(UnsafePickleError, match="opcode"):
+        safe_pickle.loads(payload)
+
+
+@pytest.mark.parametrize("payload", [b"", b"\x00", P + b"N", P + b"h\x05.", P + b"0.", P + b"X\xff\xff\x00\x00ab.",
+                                     P + b"\x8b\xff\xff\xff\xff.", b"p-1\nN.", b"Iabc\n."])
+def test_s2_malformed_streams_are_data_errors(payload):
+    with pytest.raises(DataError, match="cannot unpickle"):
+        safe_pickle.loads(payload)
+
+
+@pytest.mark.parametrize("protocol", range(0, pickle.HIGHEST_PROTOCOL + 1))
+def test_s2_many_memoised_objects_still_load(protocol):
+    rows = [(f"traj_{i}", i, -i, 2**40 + i, i / 7) for i in range(3000)]
+    data = {"rows": rows, "again": rows[::-1], "keys": {f"k{i}": i for i in range(500)},
+            "ints": {i: -i for i in range(500)}, "set": {1, 2.5, "a", b"b", None, True, -(2**61 - 2)}}
+    assert safe_pickle.loads(pickle.dumps(data, protocol=protocol)) == data
+
+
+_M61 = 2**61 - 1
+
+
+def _colliding_tuples(n: int) -> list[tuple[int, int]]:
+    """(a, b) pairs of ints below 2**61 that all have the same hash (CPython's xxHash-style tuple hash)."""
+    X, P1, P2, P5 = 2**64, 11400714785074694791, 14029467366897019727, 2870177450012600261
+    rotl = lambda x, r: ((x << r) | (x >> (64 - r))) % X  # noqa: E731
+    rotr = lambda x, r: ((x >> r) | (x << (64 - r))) % X  # noqa: E731
+    target = (hash((0, 0)) - (2 ^ (P5 ^ 3527539))) % X
+    acc2, inv = rotr(target * pow(P1, -1, X) % X, 31), pow(P2, -1, X)
+    out, a = [], 0
+    while len(out) < n:
+        a += 1
+        lane = (acc2 - rotl((P5 + a * P2) % X, 31) * P1) * inv % X
+        lane -= X if lane >= 2**63 else 0
+        if abs(lane) < _M61 and lane != -1:
+            out.append((a, lane))
+    return out
+
+
+def _s3_payloads(n: int) -> dict[str, bytes]:
+    big = [_long1(k * _M61) for k in range(1, n + 1)]
+    tuples = [_long1(a) + _long1(b) + b"\x86" for a, b in _colliding_tuples(n)]
+    complexes = [_g("builtins", "complex") + b"(" + _long1(1000003 * k) + _long1(-k) + b"tR" for k in range(1, n + 1)]
+    return {
+        "big_int_set_additems": b"\x80\x04\x8f(" + b"".join(big) + b"\x90.",
+        "big_int_dict_setitems": P + b"}(" + b"".join(k + b"N" for k in big) + b"u.",
+        "big_int_dict_setitem": P + b"}" + b"".join(k + b"Ns" for k in big) + b".",
+        "big_int_dict_protocol0": b"(" + b"".join(b"L%d\nN" % (k * _M61) for k in range(1, n + 1)) + b"d.",
+        "big_int_frozenset": b"\x80\x04(" + b"".join(big) + b"\x91.",
+        "big_int_set_via_reduce": P + _g("builtins", "set") + b"(](" + b"".join(big) + b"et" + b"R.",
+        "big_int_ordered_dict_via_reduce": P + _g("collections", "OrderedDict") + b"(](" + b"".join(
+            b"(" + k + b"Nt" for k in big) + b"et" + b"R.",
+        "big_float_keys": P + b"}(" + b"".join(b"G" + struct.pack(">d", float(k * 2**61)) + b"N"
+                                               for k in range(1, n + 1)) + b"u.",
+        "colliding_tuple_keys": P + b"}(" + b"".join(t + b"N" for t in tuples) + b"u.",
+        "colliding_complex_keys": P + b"}(" + b"".join(c + b"N" for c in complexes) + b"u.",
+        "colliding_complex_set_via_reduce": P + _g("builtins", "set") + b"(](" + b"".join(complexes) + b"etR.",
+        "numpy_complex_keys": P + b"}(" + b"".join(
+            _g("numpy.core.multiarray", "scalar") + b"(" + _dtype("c16", _dtype_state())
+            + _b(struct.pack("<dd", 1000003 * k, -k)) + b"tRN" for k in range(1, n + 1)) + b"u.",
+        "memoised_tuple_key": P + b"}(K\x01K\x02\x86q\x00N" + b"h\x00N" * 3 + b"u.",
+        "ordered_dict_of_complex_array_pairs": P + _g("collections", "OrderedDict") + b"(](" + b"".join(
+            _g("numpy.core.numeric", "_frombuffer") + b"(" + _b(struct.pack("<dddd", 1000003 * k, -k, 0, 0))
+            + _dtype("c16", _dtype_state()) + b"K\x02\x85" + _s("C") + b"tR" for k in range(1, n + 1)) + b"etR.",
+    }
+
+
+@pytest.mark.parametrize("name", sorted(_s3_payloads(1)))
+def test_s3_keys_with_attacker_chosen_hashes_are_refused(name):
+    """S3: dict keys / set elements whose hashes collide (k * (2**61 - 1), crafted tuples, complex
+    numbers, numpy scalars) make every insertion compare against all earlier ones: quadratic time."""
+    with pytest.raises(UnsafePickleError, match="dict key|set element|OrderedDict"):
+        got = safe_pickle.loads(_s3_payloads(2000)[name])
+        pytest.fail(f"{name} loaded as {type(got).__name__} of {len(got)}")
+
+
+@pytest.mark.timeout(60)
+def test_s3_the_hostile_16000_key_dict_is_refused_quickly():
+    import time
+
+    raw = P + b"}(" + b"".join(_long1(k * _M61) + b"N" for k in range(1, 16001)) + b"u."  # 5.6 s before
+    assert len(raw) < 250_000
+    t0 = time.perf_counter()
+    with pytest.raises(UnsafePickleError, match="dict key"):
+        safe_pickle.loads(raw)
+    assert time.perf_counter() - t0 < 1.0
+
+
+def test_s3_large_numbers_as_values_and_small_keys_still_load():
+    data = {"big": [2**64, -(2**100), 1e300, -1e300, float("inf")], "nan": float("nan"), 2**61 - 2: 1, -1: -2, 0.5: 3,
+            1e18: 4, None: 5, b"k": 6, True: 7}
+    got = safe_pickle.loads(pickle.dumps(data, protocol=4))
+    assert got["big"] == data["big"] and got[2**61 - 2] == 1 and got[0.5] == 3 and got[b"k"] == 6 and len(got) == 9
+    for big_key in (2**61 - 1, -(2**61 - 1), 2.0**61, -(2.0**62)):
+        with pytest.raises(UnsafePickleError, match="dict key"):
+            safe_pickle.loads(pickle.dumps({big_key: 1}, protocol=4))
+
+
+def test_s3_dict_and_set_insertions_count_against_the_element_budget(monkeypatch):
+    monkeypatch.setattr(safe_pickle, "MAX_BUILT_ELEMENTS", 1000)
+    assert len(safe_pickle.loads(pickle.dumps({i: i for i in range(900)}, protocol=4))) == 900
+    for obj in ({i: i for i in range(1001)}, set(range(1001)), frozenset(range(1001)),
+                [{i: i for i in range(501)}, {-i: i for i in range(1, 502)}]):
+        with pytest.raises(UnsafePickleError, match="elements"):
+            safe_pickle.loads(pickle.dumps(obj, protocol=4))
+
+
+@pytest.mark.parametrize("rows", ["range", "bytearray", "bytes", "zero_d_array", "string", "bool", "complex",
+                                  "nested_array", "set", "none"])
+def test_s4_pose_rows_must_be_sequences_of_numbers(rows):
+    """S4: `position = [range(10**7)] * 100` (457 bytes) made np.asarray ask for 8 GB: only list /
+    tuple / 1-d numeric ndarray rows of real numbers are accepted, and counted before np.asarray."""
+    from drnwm.data.layout import parse_traj_data
+
+    row = {"range": range(2), "bytearray": bytearray(b"\x01\x02"), "bytes": b"\x01\x02", "zero_d_array": np.array(1.0),
+           "string": "12", "bool": [True, False], "complex": [1j, 2.0], "nested_array": np.zeros((2, 1)),
+           "set": {1.0, 2.0}, "none": None}[rows]
+    with pytest.raises(DataError, match="src.pkl.*position"):
+        parse_traj_data({"position": [row] * 4, "yaw": [0.0] * 4}, "src.pkl")
+
+
+def test_s4_the_hostile_range_rows_are_refused_without_allocating():
+    from drnwm.data.layout import parse_traj_data
+
+    rss0 = _maxrss_kb()
+    with pytest.raises(DataError, match="position"):
+        parse_traj_data({"position": [range(10**7)] * 100, "yaw": [0] * 100}, "src.pkl")  # was: 8 GB
+    assert _maxrss_kb() - rss0 < 50 * 1024  # kB
+
+
+@pytest.mark.parametrize("form", ["lists", "tuples", "arrays", "ints", "yaw_rows"])
+def test_s4_plain_pose_lists_still_parse(form):
+    from drnwm.data.layout import parse_traj_data
+
+    pos = np.arange(12.0).reshape(6, 2)
+    position = {"lists": pos.tolist(), "tuples": [tuple(r) for r in pos.tolist()], "arrays": list(pos),
+                "ints": pos.astype(int).tolist(), "yaw_rows": pos.tolist()}[form]
+    yaw = [[0.5]] * 6 if form == "yaw_rows" else [np.float32(0.5)] * 5 + [1]
+    got = parse_traj_data({"position": position, "yaw": yaw}, "src.pkl")
+    assert got.shape == (6, 3) and np.allclose(got[:, :2], pos) and np.allclose(got[:5, 2], 0.5)
+
+
+def test_s3_memo_slots_are_tracked_as_the_unpickler_fills_them():
+    """MEMOIZE stores at the count of filled memo slots; after a PUT to slot 1 it overwrites slot 1,
+    so GET 1 then returns the tuple memoised last (a pre-scan counting MEMOIZEs would see None)."""
+    raw = b"\x80\x04K\x01q\x010N\x940K\x01K\x02\x86\x940}h\x01Ns."
+    assert pickle.loads(raw) == {(1, 2): None}
+    with pytest.raises(UnsafePickleError, match="dict key"):
+        safe_pickle.loads(raw)
+
+
+def test_s1_refused_globals_are_named_by_the_prescan():
+    with pytest.raises(UnsafePickleError, match="'builtins.slice'"):
+        safe_pickle.loads(_doubling(22))  # refused by name before its SETITEM key is looked at
+    with pytest.raises(UnsafePickleError, match="'os.system'"):
+        safe_pickle.loads(b"\x80\x04\x8c\x02os\x8c\x06system\x93.")
+
+
+@pytest.mark.parametrize("raw", [
+    b"(lp0\n(S'traj_0'\np1\nI10\nI0\nI16\ntp2\na(g1\nI11\nI-3\nL16L\ntp3\na.",  # Python 2 protocol 0, text memo
+    b"(dp0\nS'yaw'\np1\n(lp2\nF0.5\naF-1.25\nasVposition\np3\n(lp4\n(lp5\nI01\naI00\naas.",
+    b"\x80\x02]q\x00(U\x06traj_0q\x01K\nK\x00K\x10\x87q\x02h\x01K\x0bK\x00K\x10\x87q\x03e.",  # Python 2 protocol 2
+])
+def test_s2_text_and_python2_style_pickles_still_load(raw):
+    assert safe_pickle.loads(raw) == pickle.loads(raw)
+
+
+def test_s2_optimized_pickles_still_load():
+    import pickletools
+
+    data = [("traj_0", 1, 0, 16), ("traj_0", 2, 0, 16), {"a": [1.5, None]}]
+    for protocol in range(pickle.HIGHEST_PROTOCOL + 1):
+        assert safe_pickle.loads(pickletools.optimize(pickle.dumps(data, protocol=protocol))) == data

@@ -43,14 +43,19 @@ def frame_name(i: int) -> str:
 
 # ----------------------------------------------------------------------------- names
 def check_traj_name(name: str, source: str = "trajectory name") -> str:
-    """`name` if it is a relative path inside the dataset root (no '..', not absolute, no NUL or
-    backslash); DataError otherwise, so an index row or split file cannot read outside the root."""
+    """`name` if it is one plain folder name directly inside the dataset root (no '/', '..',
+    absolute path, NUL or backslash); DataError otherwise, so an index row or split file cannot
+    read outside the root, nor name one trajectory two ways ('traj/', 'traj/.', './traj' are the
+    folder 'traj': an index holding both would evaluate one case twice)."""
     if not isinstance(name, str) or not name or "\x00" in name or "\\" in name:
         raise DataError(f"{source}: invalid trajectory name {name!r}")
     parts = PurePosixPath(name).parts
     if name.startswith("/") or os.path.isabs(name) or any(p in ("..", ".") for p in parts) or not parts:
         raise DataError(f"{source}: trajectory name {name!r} points outside the dataset root "
                         "(names are folders inside it: no '..', no absolute paths)")
+    if "/" in name:
+        raise DataError(f"{source}: trajectory name {name!r} is not a plain folder name (a trajectory is one "
+                        f"folder directly inside the dataset root: no '/', e.g. {parts[0]!r})")
     return name
 
 
@@ -67,6 +72,13 @@ def check_split_name(split: str) -> str:
 MAX_POSES = 10_000_000  # far beyond any real trajectory; bounds what a hostile pickle can make us allocate
 
 
+def _is_pose_number(v: object) -> bool:
+    """A real number (int, float or a numpy one, not a bool), or a 0-d real ndarray."""
+    if type(v) is np.ndarray:
+        return v.ndim == 0 and v.dtype.kind in "iuf"
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+
+
 def _pose_array(value: object, name: str, source: str) -> np.ndarray:
     """One traj_data field -> a float64 array, refusing anything that is not plain real numbers.
 
@@ -78,12 +90,23 @@ def _pose_array(value: object, name: str, source: str) -> np.ndarray:
     elif isinstance(value, (list, tuple)):
         if len(value) > MAX_POSES:
             raise DataError(f"{source}: {name!r} has {len(value)} entries (more than {MAX_POSES})")
+        # Each entry is a number or a row of at most 3 numbers (a list / tuple, or a 1-d real ndarray):
+        # anything else (range, bytes, bytearray, 0-d or nested arrays, ...) np.asarray would expand
+        # or allocate from whatever it claims (`[range(10**7)] * 100`: 457 bytes -> 8 GB).
+        total = 0
         for item in value:
-            if isinstance(item, (list, tuple, np.ndarray)):
-                if len(item) > 3 or any(isinstance(v, (list, tuple, np.ndarray, dict)) for v in item):
-                    raise DataError(f"{source}: {name!r} is nested deeper than (T, 2) / (T,)")
-            elif isinstance(item, dict):
-                raise DataError(f"{source}: {name!r} holds dicts, not numbers")
+            if _is_pose_number(item):
+                total += 1
+            elif type(item) in (list, tuple) and len(item) <= 3 and all(_is_pose_number(v) for v in item):
+                total += len(item)
+            elif (type(item) is np.ndarray and item.ndim == 1 and len(item) <= 3
+                  and item.dtype.kind in "iuf"):
+                total += len(item)
+            else:
+                raise DataError(f"{source}: {name!r} holds a {type(item).__name__} entry; entries must be real "
+                                "numbers or rows of at most 3 of them, as in (T, 2) / (T,)")
+        if total > 3 * MAX_POSES:
+            raise DataError(f"{source}: {name!r} holds {total} numbers (more than {3 * MAX_POSES})")
         try:
             arr = np.asarray(value)
         except (TypeError, ValueError, OverflowError) as e:
@@ -278,10 +301,11 @@ def index_problems(rows: Sequence, num_frames: Callable[[str], int] | Mapping[st
     """Every problem of index rows (empty list = valid), each "entry i (row): what".
 
     Always: a (str, int, int, int) row, a known trajectory (`num_frames` raises DataError or the
-    mapping lacks it), min_offset <= max_offset, and current_time and current_time + both offsets
-    are frames of it. With a protocol (what `drnwm data make-index` writes): plain ints, room for
-    `context_size` context frames, `horizon` frames after current_time, min_offset = max_offset =
-    `fixed_offset` (navigation) or else max_offset >= horizon, and no duplicate rows.
+    mapping lacks it), min_offset <= max_offset, current_time and current_time + both offsets
+    are frames of it, and no two rows at the same (trajectory, current_time) (one case counted
+    twice; `load_index` has already read 20.0 as 20). With a protocol (what `drnwm data
+    make-index` writes): plain ints, room for `context_size` context frames, `horizon` frames after
+    current_time, and min_offset = max_offset = `fixed_offset` (navigation) or else max_offset >= horizon.
     """
     protocol = horizon is not None
     problems, seen = [], set()
@@ -306,6 +330,11 @@ def index_problems(rows: Sequence, num_frames: Callable[[str], int] | Mapping[st
         except DataError as e:
             problems.append(f"{where}: {e}")
             continue
+        key = (traj, int(t))
+        if key in seen:
+            problems.append(f"{where}: duplicate of an earlier row at trajectory {traj!r}, time {int(t)} "
+                            "(each case once)")
+        seen.add(key)
         if lo > hi:
             problems.append(f"{where}: min_offset > max_offset")
         bad = [v for v in (t, t + lo, t + hi) if not 0 <= v < n]
@@ -321,9 +350,6 @@ def index_problems(rows: Sequence, num_frames: Callable[[str], int] | Mapping[st
             problems.append(f"{where}: goals are {fixed_offset} ahead, got [{lo}, {hi}]")
         if fixed_offset is None and hi < horizon:
             problems.append(f"{where}: max_offset {hi} below the horizon {horizon}")
-        if tuple(row) in seen:
-            problems.append(f"{where}: duplicate")
-        seen.add(tuple(row))
     return problems
 
 

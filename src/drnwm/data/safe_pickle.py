@@ -2,8 +2,13 @@
 
 `pickle.load` runs arbitrary code through `__reduce__`; these files come from the internet. This
 loader can only produce plain data: None, bools, numbers, strings, bytes, lists, tuples, dicts,
-sets, `range`, `slice` and numpy arrays / scalars of a numeric dtype (bool, int, uint, float,
-complex). Nothing the file names ever reaches numpy or Python's constructors directly:
+sets and numpy arrays / scalars of a numeric dtype (bool, int, uint, float, complex). Before anything
+is built, a pre-scan (`_prescan`) walks the opcodes and refuses what the C unpickler would turn into
+a resource attack from a few bytes: memo indices beyond the file's opcode count (the memo table is
+allocated to the index), dict keys / set elements whose hash an attacker can choose (anything but
+str, bytes, None, bools and ints / floats below 2**61: colliding keys make every insertion
+quadratic), extension / buffer / persistent-id opcodes, and more dict / set insertions than
+MAX_BUILT_ELEMENTS. Nothing the file names ever reaches numpy or Python's constructors directly:
 
 - every global the file may name resolves to a stand-in of this module (`_Callable`) that checks
   its arguments and refuses a BUILD on itself;
@@ -28,9 +33,11 @@ import _compat_pickle
 import collections
 import contextvars
 import io
+import math
 import os
 import pickle
 import stat
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -40,11 +47,11 @@ from drnwm.errors import DataError, UnsafePickleError
 from drnwm.utils.text import printable
 
 MAX_PICKLE_BYTES = 512 * 2**20  # traj_data.pkl / index files are kB to MB; refuse before reading more
-MAX_RANGE = 10**7  # range() is allowed, but set(range(10**11)) must not be built while unpickling
 MAX_NDIM = 32  # numpy's own limit
 # Budgets for one load, over everything the allowed callables build: a memo reference costs 2 bytes
-# of file, so `set(<memoised range(10**7)>)` repeated k times would otherwise build k sets from a
-# few dozen bytes (67 bytes -> 2.5 GB). Elements: set / frozenset / OrderedDict entries; bytes:
+# of file, so `set(<memoised big list>)` repeated k times would otherwise build k sets from a few
+# bytes each. Elements: set / frozenset / OrderedDict entries and every dict / set insertion the
+# pre-scan counts; bytes:
 # numpy array data, bytearray and _codecs.encode results, at most BUILT_BYTES_PER_INPUT_BYTE times
 # the pickle's size plus MIN_BUILT_BYTES.
 MAX_BUILT_ELEMENTS = 2 * 10**6
@@ -100,6 +107,45 @@ def _buffer(data, what: str) -> bytes:
     if type(data) not in (bytes, bytearray):
         raise UnsafePickleError(f"{what} must be bytes, not {type(data).__name__} (object arrays are refused)")
     return bytes(data)
+
+
+# CPython hashes an int as itself modulo this prime (and a float by its exact value, the same way),
+# so `k * (2**61 - 1)` for k = 1, 2, ... all hash to 0; tuples, complex numbers and frozensets hash
+# their items with fixed, public formulas (and numpy scalars hash as the number they hold), so their
+# hashes can be chosen too. A dict or set of n keys of one hash costs n**2 / 2 comparisons to build
+# (16,000 keys in 200 kB: 5.6 s). Only keys whose hash an attacker cannot steer are accepted: str and
+# bytes (SipHash, keyed per process), None, bools, and ints / floats below 2**61 (their hash is their
+# value, or for a fraction one of at most a few dozen floats).
+_HASH_MODULUS = 2**61 - 1
+_BIG_FLOAT = 2.0**61
+_KEY_HELP = ("is not a string, bytes, None, a bool or a number below 2**61: tuples, complex numbers, numpy scalars "
+             "and big numbers can be given colliding hashes, which makes building the dict / set quadratic; not "
+             "pose or index data")
+
+
+def _check_key(v, what: str) -> None:
+    t = type(v)
+    if t is str or t is bytes or t is bool or v is None:
+        return
+    if t is int and -_HASH_MODULUS < v < _HASH_MODULUS:
+        return
+    if t is float and not (math.isfinite(v) and abs(v) >= _BIG_FLOAT):
+        return
+    raise UnsafePickleError(f"a {what} in pickle that is a {printable(t.__name__)} {_KEY_HELP}")
+
+
+_TEXT_KEY_TYPES = frozenset({str, bytes, bool, type(None)})
+
+
+def _check_keys(values, what: str) -> None:
+    """`_check_key` for every element of a container, with C-speed paths for the usual cases."""
+    types = set(map(type, values))
+    if types <= _TEXT_KEY_TYPES:
+        return
+    if types == {int} and -_HASH_MODULUS < min(values) and max(values) < _HASH_MODULUS:
+        return
+    for v in values:
+        _check_key(v, what)
 
 
 class _DtypeSpec:
@@ -244,6 +290,8 @@ def _set(*args):
     if len(args) > 1:
         raise UnsafePickleError("set(...) with several arguments in pickle")
     _charge(elements=_sized(args[0], "set") if args else 0, what="set")
+    if args:
+        _check_keys(args[0], "set element")
     return set(*args)
 
 
@@ -251,6 +299,8 @@ def _frozenset(*args):
     if len(args) > 1:
         raise UnsafePickleError("frozenset(...) with several arguments in pickle")
     _charge(elements=_sized(args[0], "frozenset") if args else 0, what="frozenset")
+    if args:
+        _check_keys(args[0], "set element")
     return frozenset(*args)
 
 
@@ -258,26 +308,19 @@ def _ordered_dict(*args):
     if len(args) > 1:
         raise UnsafePickleError("OrderedDict(...) with several arguments in pickle")
     _charge(elements=_sized(args[0], "OrderedDict") if args else 0, what="OrderedDict")
+    if args and type(args[0]) in (dict, collections.OrderedDict):
+        _check_keys(args[0], "dict key")
+    elif args:  # (key, value) pairs only: any other 2-item iterable (an array, a set) names keys unchecked
+        if type(args[0]) not in (list, tuple) or not all(type(p) in (tuple, list) and len(p) == 2 for p in args[0]):
+            raise UnsafePickleError("OrderedDict(...) of something other than a dict or (key, value) pairs in pickle")
+        _check_keys([p[0] for p in args[0]], "dict key")
     return collections.OrderedDict(*args)
-
-
-def _range(*args):
-    r = range(*(_int(a, "range argument") for a in args))
-    if len(r) > MAX_RANGE:
-        raise UnsafePickleError(f"range of {len(r)} elements in pickle (more than {MAX_RANGE})")
-    return r
 
 
 def _complex(*args):
     if not all(type(a) in (int, float) for a in args):
         raise UnsafePickleError("complex(...) of non-numbers in pickle")
     return complex(*args)
-
-
-def _slice(*args):
-    if not all(a is None or type(a) is int for a in args):
-        raise UnsafePickleError("slice(...) of non-integers in pickle")
-    return slice(*args)
 
 
 def _encode(obj, encoding="utf-8", errors="strict"):
@@ -300,22 +343,18 @@ ALLOWED_GLOBALS: dict[tuple[str, str], Any] = {
     ("builtins", "set"): _Callable("set", _set),
     ("builtins", "frozenset"): _Callable("frozenset", _frozenset),
     ("builtins", "complex"): _Callable("complex", _complex),
-    ("builtins", "slice"): _Callable("slice", _slice),
-    ("builtins", "range"): _Callable("range", _range),
     ("builtins", "bytearray"): _Callable("bytearray", _bytearray),
     ("collections", "OrderedDict"): _Callable("OrderedDict", _ordered_dict),
     ("_codecs", "encode"): _Callable("_codecs.encode", _encode),  # protocol-2 pickles store bytes through it
 }
 
-_SCALARS = (type(None), bool, int, float, complex, str, bytes, range, slice, bytearray)
+_SCALARS = (type(None), bool, int, float, complex, str, bytes, bytearray)
 
 
 def _to_plain(obj, seen: dict, depth: int = 0):
     """The loaded object with every spec swapped for what it stands for; any other type refused."""
     t = type(obj)
     if t in _SCALARS:
-        if t is slice and not all(v is None or type(v) is int for v in (obj.start, obj.stop, obj.step)):
-            raise UnsafePickleError("slice of non-integers in pickle")
         return obj
     if t is _ArraySpec:
         if obj.array is None:
@@ -376,6 +415,289 @@ def _check_plain(obj, seen: set) -> None:
             raise UnsafePickleError(f"a {printable(t.__name__)} object in pickle (only plain data and numeric arrays)")
 
 
+def _map_global(module: str, name: str) -> tuple[str, str]:
+    """Python 2 names -> Python 3 names, as pickle (and find_class below) maps them."""
+    if (module, name) in _compat_pickle.NAME_MAPPING:
+        return _compat_pickle.NAME_MAPPING[(module, name)]
+    return _compat_pickle.IMPORT_MAPPING.get(module, module), name
+
+
+# Pre-scan opcode tables (pickletools documents every opcode). Stack "kinds" in the pre-scan:
+# 0 = not a safe dict key / set element; 1 = a safe one (None, a bool, an int or float below 2**61,
+# bytes); a negative int = a string, -1 - the position of its opcode (STACK_GLOBAL reads it back);
+# a tuple = the global (module, name) a GLOBAL / STACK_GLOBAL pushed.
+# op -> (argument bytes, items it needs above the mark, items it pops, kind it pushes or None)
+_FIXED_OPS = {
+    ord("N"): (0, 0, 0, 1), 0x88: (0, 0, 0, 1), 0x89: (0, 0, 0, 1),  # None, True, False
+    ord("K"): (1, 0, 0, 1), ord("M"): (2, 0, 0, 1), ord("J"): (4, 0, 0, 1),  # BININT1/2/4: below 2**31
+    ord("]"): (0, 0, 0, 0), ord("}"): (0, 0, 0, 0), ord(")"): (0, 0, 0, 0), 0x8F: (0, 0, 0, 0),  # empty containers
+    0x85: (0, 1, 1, 0), 0x86: (0, 2, 2, 0), 0x87: (0, 3, 3, 0),  # TUPLE1/2/3
+    ord("a"): (0, 2, 1, None), ord("b"): (0, 2, 1, None),  # APPEND, BUILD
+    0x81: (0, 2, 2, 0), 0x92: (0, 3, 3, 0),  # NEWOBJ, NEWOBJ_EX
+    0x80: (1, 0, 0, None), 0x95: (8, 0, 0, None),  # PROTO, FRAME
+}
+# op -> (size of the length field, its struct format, kind pushed); the data follows the length
+_COUNTED_OPS = {
+    ord("C"): (1, "<B", 1), ord("B"): (4, "<I", 1), 0x8E: (8, "<Q", 1),  # bytes
+    ord("U"): (1, "<B", None), ord("T"): (4, "<i", None), ord("X"): (4, "<I", None),  # strings (kind: position)
+    0x8C: (1, "<B", None), 0x8D: (8, "<Q", None),
+    0x96: (8, "<Q", 0),  # BYTEARRAY8
+}
+_MEMO_OPS = {ord("q"): (1, "<B"), ord("r"): (4, "<I"), ord("h"): (1, "<B"), ord("j"): (4, "<I")}
+# POP_MARK, APPENDS, SETITEMS, DICT, LIST, TUPLE, OBJ, INST, ADDITEMS, FROZENSET: take the items since the mark
+_MARK_OPS = frozenset(b"1eudltoi\x90\x91")
+_REFUSED_OPS = {ord("P"): "PERSID", ord("Q"): "BINPERSID", 0x82: "EXT1", 0x83: "EXT2", 0x84: "EXT4",
+                0x97: "NEXT_BUFFER", 0x98: "READONLY_BUFFER"}
+_BYTES_GLOBALS = frozenset({("_codecs", "encode"), ("builtins", "bytes")})  # what protocol <= 2 writes bytes with
+
+
+def _number_kind(v) -> int:
+    if type(v) is int:
+        return 1 if -_HASH_MODULUS < v < _HASH_MODULUS else 0
+    return 0 if math.isfinite(v) and abs(v) >= _BIG_FLOAT else 1
+
+
+def _prescan_string(data: bytes, p: int) -> str | None:
+    """The str a unicode opcode at `p` pushes (for STACK_GLOBAL), None for the other string opcodes."""
+    op = data[p]
+    width = {0x8C: 1, ord("X"): 4, 0x8D: 8}.get(op)
+    if width is None:
+        return None
+    n = int.from_bytes(data[p + 1:p + 1 + width], "little")
+    try:
+        return data[p + 1 + width:p + 1 + width + n].decode("utf-8", "surrogatepass")
+    except UnicodeDecodeError:
+        return None
+
+
+def _prescan_global(module: str, name: str) -> tuple[str, str]:
+    """A global's kind; one that find_class would refuse is refused here already, by name."""
+    mapped = _map_global(module, name)
+    if mapped not in ALLOWED_GLOBALS:
+        raise UnsafePickleError(
+            f"refusing to unpickle global {printable(repr(f'{mapped[0]}.{mapped[1]}'))} "
+            "(only plain containers, numbers, strings and numeric numpy arrays are allowed)")
+    return mapped
+
+
+def _prescan(data: bytes) -> None:
+    """Walk the opcodes of `data` up to STOP without building anything, simulating the unpickler's
+    stack with kinds, and refuse (UnsafePickleError) what would turn a few bytes into a resource
+    attack: a memo index beyond the opcodes so far (the C unpickler allocates the memo table to the
+    index: 9 bytes -> 1.46 GB), a dict key / set element whose hash can be chosen (`_check_key`),
+    extension, buffer and persistent-id opcodes, and more dict / set insertions than the element
+    budget. A malformed stream raises pickle.UnpicklingError (loads: DataError "cannot unpickle")."""
+    stack: list = []
+    marks: list[int] = []
+    memo: list = []
+    memo_len = 0
+    inserts = 0
+    nops = 0
+    pos, end = 0, len(data)
+    bad = pickle.UnpicklingError
+    unpack_from = struct.unpack_from
+
+    def need(k: int) -> None:
+        if len(stack) - (marks[-1] if marks else 0) < k:
+            raise bad(f"unpickling stack underflow at byte {pos}")
+
+    def pop_mark() -> int:
+        if not marks:
+            raise bad(f"opcode at byte {pos} needs a MARK and there is none")
+        return marks.pop()
+
+    def check_keys(kinds, what: str) -> None:
+        for k in kinds:
+            if k.__class__ is not int or k == 0:
+                raise UnsafePickleError(f"a {what} in pickle (byte {pos}) {_KEY_HELP}")
+
+    def line(start: int) -> tuple[bytes, int]:
+        nl = data.find(b"\n", start)
+        if nl < 0:
+            raise bad("pickle data was truncated (a text argument without its newline)")
+        return data[start:nl], nl + 1
+
+    while pos < end:
+        op = data[pos]
+        nops += 1
+        at = pos
+        pos += 1
+        fixed = _FIXED_OPS.get(op)
+        if fixed is not None:
+            nbytes, k, npop, push = fixed
+            pos += nbytes
+            if k:
+                need(k)
+                del stack[len(stack) - npop:]
+            if push is not None:
+                stack.append(push)
+            continue
+        memo_op = _MEMO_OPS.get(op)
+        if memo_op is not None:
+            width, fmt = memo_op
+            if pos + width > end:
+                raise bad("pickle data was truncated")
+            idx = unpack_from(fmt, data, pos)[0]
+            pos += width
+            if op in (0x68, 0x6A):  # BINGET, LONG_BINGET
+                if idx >= len(memo) or memo[idx] is None:
+                    raise bad(f"memo value {idx} not found (byte {at})")
+                stack.append(memo[idx])
+                continue
+            need(1)
+            if idx > nops:
+                raise UnsafePickleError(f"memo index {idx} in pickle (byte {at}) beyond its {nops} opcodes so far "
+                                        "(the unpickler would allocate a memo table that large)")
+            if idx >= len(memo):
+                memo.extend([None] * (idx + 1 - len(memo)))
+            memo_len += memo[idx] is None
+            memo[idx] = stack[-1]
+            continue
+        counted = _COUNTED_OPS.get(op)
+        if counted is not None:
+            width, fmt, push = counted
+            if pos + width > end:
+                raise bad("pickle data was truncated")
+            n = unpack_from(fmt, data, pos)[0]
+            if n < 0:
+                raise bad(f"negative byte count at byte {at}")
+            pos += width + n
+            if pos > end:
+                raise bad("pickle data was truncated")
+            stack.append(-1 - at if push is None else push)
+            continue
+        if op == 0x94:  # MEMOIZE: at the count of filled memo slots, as the C unpickler does
+            need(1)
+            if memo_len >= len(memo):
+                memo.extend([None] * (memo_len + 1 - len(memo)))
+            idx = memo_len
+            memo_len += memo[idx] is None
+            memo[idx] = stack[-1]
+        elif op == 0x28:  # MARK
+            marks.append(len(stack))
+        elif op in _MARK_OPS:
+            if op == 0x69:  # INST: module and name lines, then the arguments since the mark
+                module, pos = line(pos)
+                name, pos = line(pos)
+                try:
+                    _prescan_global(module.decode("utf-8"), name.decode("utf-8"))
+                except UnicodeDecodeError:
+                    pass  # the unpickler refuses it
+            m = pop_mark()
+            items = stack[m:]
+            del stack[m:]
+            if op in (0x75, 0x64):  # SETITEMS, DICT
+                if len(items) % 2:
+                    raise bad(f"odd number of items for {'SETITEMS' if op == 0x75 else 'DICT'} at byte {at}")
+                check_keys(items[::2], "dict key")
+                inserts += len(items) // 2
+            elif op in (0x90, 0x91):  # ADDITEMS, FROZENSET
+                check_keys(items, "set element")
+                inserts += len(items)
+            elif op == 0x6F and not items:  # OBJ: the class comes first
+                raise bad(f"OBJ without a class at byte {at}")
+            if op in (0x65, 0x75, 0x90):  # APPENDS, SETITEMS, ADDITEMS change the object below the mark
+                need(1)
+            elif op != 0x31:  # POP_MARK pushes nothing; DICT, LIST, TUPLE, OBJ, INST, FROZENSET push a container
+                stack.append(0)
+        elif op == 0x73:  # SETITEM
+            need(3)
+            check_keys(stack[-2:-1], "dict key")
+            del stack[-2:]
+            inserts += 1
+        elif op == 0x52:  # REDUCE: bytes made by _codecs.encode / bytes() are safe keys
+            need(2)
+            fn = stack[-2]
+            del stack[-2:]
+            stack.append(1 if fn.__class__ is tuple and fn in _BYTES_GLOBALS else 0)
+        elif op == 0x8A or op == 0x8B:  # LONG1, LONG4
+            width = 1 if op == 0x8A else 4
+            if pos + width > end:
+                raise bad("pickle data was truncated")
+            n = data[pos] if width == 1 else unpack_from("<i", data, pos)[0]
+            if n < 0:
+                raise bad(f"negative byte count at byte {at}")
+            pos += width
+            if pos + n > end:
+                raise bad("pickle data was truncated")
+            stack.append(1 if n <= 7 else 0 if n > 16 else
+                         _number_kind(int.from_bytes(data[pos:pos + n], "little", signed=True)))
+            pos += n
+        elif op == 0x47:  # BINFLOAT
+            if pos + 8 > end:
+                raise bad("pickle data was truncated")
+            stack.append(_number_kind(unpack_from(">d", data, pos)[0]))
+            pos += 8
+        elif op in (0x49, 0x4C, 0x46):  # INT, LONG, FLOAT: text
+            text, pos = line(pos)
+            text = text.strip().decode("ascii")
+            if op == 0x46:
+                v = float(text)
+            elif op == 0x49 and text in ("00", "01"):
+                v = 0
+            else:
+                text = text[:-1] if op == 0x4C and text.endswith("L") else text
+                try:
+                    v = int(text, 0)
+                except ValueError:
+                    v = int(text)
+            stack.append(_number_kind(v))
+        elif op in (0x53, 0x56):  # STRING, UNICODE: text
+            pos = line(pos)[1]
+            stack.append(-1 - at)
+        elif op in (0x70, 0x67):  # PUT, GET: text
+            text, pos = line(pos)
+            idx = int(text)
+            if idx < 0:
+                raise bad(f"negative memo index at byte {at}")
+            if op == 0x67:
+                if idx >= len(memo) or memo[idx] is None:
+                    raise bad(f"memo value {idx} not found (byte {at})")
+                stack.append(memo[idx])
+                continue
+            need(1)
+            if idx > nops:
+                raise UnsafePickleError(f"memo index {idx} in pickle (byte {at}) beyond its {nops} opcodes so far "
+                                        "(the unpickler would allocate a memo table that large)")
+            if idx >= len(memo):
+                memo.extend([None] * (idx + 1 - len(memo)))
+            memo_len += memo[idx] is None
+            memo[idx] = stack[-1]
+        elif op == 0x63:  # GLOBAL: module and name lines
+            module, pos = line(pos)
+            name, pos = line(pos)
+            try:
+                stack.append(_prescan_global(module.decode("utf-8"), name.decode("utf-8")))
+            except UnicodeDecodeError:
+                stack.append(("", ""))
+        elif op == 0x93:  # STACK_GLOBAL
+            need(2)
+            mod_kind, name_kind = stack[-2:]
+            del stack[-2:]
+            names = [_prescan_string(data, -1 - k) if k.__class__ is int and k < 0 else None
+                     for k in (mod_kind, name_kind)]
+            stack.append(_prescan_global(*names) if None not in names else ("", ""))
+        elif op == 0x30:  # POP: the object on top, or the mark on top
+            if marks and marks[-1] == len(stack):
+                marks.pop()
+            else:
+                need(1)
+                stack.pop()
+        elif op == 0x32:  # DUP
+            need(1)
+            stack.append(stack[-1])
+        elif op == 0x2E:  # STOP
+            if inserts:
+                _charge(elements=inserts, what=f"{inserts} dict / set insertions")
+            return
+        elif op in _REFUSED_OPS:
+            raise UnsafePickleError(f"refusing the {_REFUSED_OPS[op]} opcode in pickle (byte {at}; "
+                                    "extension registry, out-of-band buffers and persistent ids are not data)")
+        else:
+            raise bad(f"invalid load key {bytes([op])!r} at byte {at}")
+    raise bad("pickle data was truncated (no STOP opcode)")
+
+
 class _RestrictedUnpickler(pickle.Unpickler):
     def __init__(self, file, source: str):
         super().__init__(file)
@@ -384,10 +706,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str) -> Any:
         # Protocol <= 2 pickles use Python 2 names (__builtin__.set); map them as pickle does
         # (Python 2 names cannot occur otherwise, so mapping unconditionally is safe).
-        if (module, name) in _compat_pickle.NAME_MAPPING:
-            module, name = _compat_pickle.NAME_MAPPING[(module, name)]
-        else:
-            module = _compat_pickle.IMPORT_MAPPING.get(module, module)
+        module, name = _map_global(module, name)
         if (module, name) in ALLOWED_GLOBALS:
             return ALLOWED_GLOBALS[(module, name)]
         raise UnsafePickleError(
@@ -405,6 +724,7 @@ def loads(data: bytes, source: str = "<bytes>") -> Any:
         raise DataError(f"{source}: {len(data)} bytes is larger than any pickle drnwm reads ({MAX_PICKLE_BYTES})")
     token = _BUDGET.set(_Budget(len(data)))
     try:
+        _prescan(data)  # before the C unpickler allocates or builds anything
         out = _to_plain(_RestrictedUnpickler(io.BytesIO(data), source).load(), {})
         _check_plain(out, set())
         return out
