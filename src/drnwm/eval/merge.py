@@ -260,13 +260,16 @@ def _inside(path: Path, folder: Path) -> bool:
     return p == f or f in p.parents or _same(path, folder)
 
 
-def _is_dataset(folder: Path) -> bool:
-    """A dataset folder (GNM layout): camera.json, splits/, or a trajectory sub-folder (traj_data.pkl)."""
+def _is_dataset(folder: Path, by_trajectories: bool = True) -> bool:
+    """A dataset folder (GNM layout): camera.json, splits/, or (by_trajectories) a trajectory
+    sub-folder (traj_data.pkl)."""
     from drnwm.data.layout import CAMERA_FILE, POSE_FILE, SPLITS_DIR
 
     try:
         if (folder / CAMERA_FILE).exists() or (folder / SPLITS_DIR).is_dir():
             return True
+        if not by_trajectories:
+            return False
         with os.scandir(folder) as it:
             return any(e.is_dir() and os.path.lexists(os.path.join(e.path, POSE_FILE)) for e in it)
     except OSError:
@@ -313,8 +316,10 @@ def check_out(runs: list[dict], out: Path) -> None:
         if _inside(folder, out):
             raise ConfigError(f"--out {out}: holds the input run {src}; give a new folder")
     here = out.resolve()
+    # the folder and its parent are datasets if they hold a trajectory; a farther ancestor only by its
+    # camera.json or splits/ (a scratch folder holding datasets beside other work is not one)
     for folder in (here, *here.parents):
-        if folder.is_dir() and _is_dataset(folder):
+        if folder.is_dir() and _is_dataset(folder, by_trajectories=folder in (here, here.parent)):
             raise ConfigError(f"--out {out}: {'is' if folder == here else 'is inside'} the dataset {folder}; "
                               "write evaluation outputs outside datasets")
     if os.path.lexists(out) and not out.is_dir():
