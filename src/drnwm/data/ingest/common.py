@@ -36,7 +36,6 @@ import multiprocessing
 import os
 import re
 import shutil
-import stat
 import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -49,6 +48,7 @@ from tqdm import tqdm
 from drnwm.data import layout
 from drnwm.data.ingest.split import split_line_problem
 from drnwm.data.layout import traj_data_bytes  # noqa: F401  (importers' name for it)
+from drnwm.data.gnm import NotRegularFileError, open_regular  # noqa: F401  (one owner: a FIFO never blocks)
 from drnwm.errors import ConfigError, DataError, OutputError
 from drnwm.utils.io import atomic_write_json
 from drnwm.utils.text import printable
@@ -177,31 +177,6 @@ def write_trajectory(out_dir: Path, traj: Trajectory) -> None:
 
 # ----------------------------------------------------------------------------- reading the output folder
 
-def _kind(mode: int) -> str:
-    return ("a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else
-            "a socket" if stat.S_ISSOCK(mode) else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
-            else "not a regular file")
-
-
-class NotRegularFileError(DataError):
-    """A file the import reads is a FIFO, device, socket or folder: never read (a FIFO would block)."""
-
-
-def open_regular(path: Path):
-    """`path` opened for binary reading if it is a regular file; NotRegularFileError (one line, naming it)
-    when it is a FIFO, device, socket or folder: opened with O_NONBLOCK, so a FIFO never blocks,
-    and checked with fstat on the opened descriptor (no race with a swap after a stat). OSError
-    (missing file, permissions) as open() raises it."""
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
-    try:
-        mode = os.fstat(fd).st_mode
-        if not stat.S_ISREG(mode):
-            raise NotRegularFileError(f"{path}: is {_kind(mode)}, not a regular file; it was not read (move it away)")
-        os.set_blocking(fd, True)
-        return os.fdopen(fd, "rb")
-    except BaseException:
-        os.close(fd)
-        raise
 
 
 def read_regular_text(path: Path, max_bytes: int = MAX_METADATA_BYTES) -> str | None:
