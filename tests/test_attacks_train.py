@@ -518,3 +518,24 @@ def test_init_scratch_with_the_cdit_recipe_is_refused_at_check_time(data, tmp_pa
                       *tiny_overrides(data, tmp_path / "run", **{"recipe.init": "scratch"}))
     assert code == 2 and "scratch is for the acdit recipe" in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "run").exists()
+
+
+def test_config_yaml_alias_bombs_duplicate_keys_and_deep_bases_are_one_line_errors(tmp_path):
+    """A 300-byte config of nested aliases expanded into a 52 MB value; a repeated key silently won;
+    a chain of 1,100 bases ended in a RecursionError."""
+    from drnwm.errors import ConfigError
+    from drnwm.train import load_config
+
+    bomb = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
+        f"{c}: &{c} [*{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}]\n" for p, c in zip("abcdef", "bcdefg"))
+    (tmp_path / "bomb.yaml").write_text(bomb + "train:\n  steps: *g\n")
+    with pytest.raises(ConfigError, match="alias"):
+        load_config(tmp_path / "bomb.yaml")
+    (tmp_path / "dup.yaml").write_text("train:\n  steps: 5\n  steps: 7\n")
+    with pytest.raises(ConfigError, match="twice"):
+        load_config(tmp_path / "dup.yaml")
+    (tmp_path / "c0.yaml").write_text("train:\n  steps: 3\n")
+    for i in range(1, 40):
+        (tmp_path / f"c{i}.yaml").write_text(f"base: c{i - 1}.yaml\n")
+    with pytest.raises(ConfigError, match="levels of base"):
+        load_config(tmp_path / "c39.yaml")

@@ -324,11 +324,39 @@ def apply_overrides(d: dict, overrides: list[str]) -> dict:
         if not key or len(key.split(".")) != 2:
             raise ConfigError(f"override {item!r}: the key must be section.key, e.g. train.steps=100")
         try:
-            value = yaml.safe_load(raw) if raw.strip() else None
+            value = load_yaml_text(raw) if raw.strip() else None
         except yaml.YAMLError as e:
             raise ConfigError(f"override {item!r}: cannot parse the value ({e})") from None
         _set_dotted(d, _renamed(key), value)
     return d
+
+
+MAX_CONFIG_BASES = 16  # a chain of `base:` files deeper than this is a mistake, not a recipe
+
+
+class _PlainYamlLoader(yaml.SafeLoader):
+    """safe_load without aliases or duplicate keys: a config names each value once. A few bytes of
+    nested aliases would otherwise expand into gigabytes, and a repeated key silently wins."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise ConfigError(f"YAML alias *{event.anchor} at line {event.start_mark.line + 1}: configs do not use "
+                              "anchors and aliases; write the value out")
+        return super().compose_node(parent, index)
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if isinstance(key, str) and key in seen:
+                raise ConfigError(f"key {key!r} appears twice in one mapping (line {key_node.start_mark.line + 1})")
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+def load_yaml_text(text: str):
+    return yaml.load(text, Loader=_PlainYamlLoader)
 
 
 def _read_config_file(path: Path, chain: tuple[Path, ...] = ()) -> dict:
@@ -339,8 +367,10 @@ def _read_config_file(path: Path, chain: tuple[Path, ...] = ()) -> dict:
         raise ConfigError(f"config file {path} does not exist" + (f" (the base of {chain[-1]})" if chain else ""))
     if path.resolve() in chain:
         raise ConfigError(f"config file {path}: its bases form a cycle: {' -> '.join(map(str, chain + (path,)))}")
+    if len(chain) >= MAX_CONFIG_BASES:
+        raise ConfigError(f"config file {path}: more than {MAX_CONFIG_BASES} levels of base: files")
     try:
-        d = yaml.safe_load(path.read_text()) or {}
+        d = load_yaml_text(path.read_text()) or {}
     except yaml.YAMLError as e:
         raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
     if not isinstance(d, dict):
