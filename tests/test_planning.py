@@ -108,3 +108,14 @@ def test_ar_candidates_at_nwms_1fps_step():
     for bad in (("ar", 16, 4, 3), ("anchor", 16, 4, 4)):
         with pytest.raises(ConfigError, match="--step"):
             candidate_schedule(*bad)
+
+
+@pytest.mark.parametrize("bad", ["0", "-1"])
+def test_plan_refuses_nonpositive_iterations_in_one_line(bad, tmp_path):
+    from typer.testing import CliRunner
+
+    from drnwm.cli import build_app
+
+    res = CliRunner().invoke(build_app(), ["plan", "--checkpoint", "oracle", "--data", str(tmp_path), "--cases", "1",
+                                           "--iterations", bad, "--out", str(tmp_path / "o")])
+    assert res.exit_code != 0 and "--iterations must be >= 1" in str(res.exception), res.output

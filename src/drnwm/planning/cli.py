@@ -190,7 +190,9 @@ def register(app: typer.Typer) -> None:
         if step < 1:
             raise ConfigError(f"--step must be >= 1 frame, got {step}")
         cfg = dataclasses.replace(PRESETS[preset], seed=seed, rollout=mode, ar_step=step)
-        if iterations:
+        if iterations is not None:
+            if iterations < 1:
+                raise ConfigError(f"--iterations must be >= 1 CEM iteration, got {iterations}")
             cfg = dataclasses.replace(cfg, iterations=iterations)
         ds = GNMDataset(data)
         if horizon is not None:
