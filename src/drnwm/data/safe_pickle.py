@@ -517,6 +517,24 @@ def _prescan(data: bytes) -> None:
             raise bad("pickle data was truncated (a text argument without its newline)")
         return data[start:nl], nl + 1
 
+    def memo_access(get: bool, idx: int, at: int) -> None:
+        """GET pushes memo[idx]; PUT / BINPUT / LONG_BINPUT store the top of the stack there (an index
+        beyond the opcodes seen so far would make the unpickler allocate a memo table that large)."""
+        nonlocal memo_len
+        if get:
+            if idx >= len(memo) or memo[idx] is None:
+                raise bad(f"memo value {idx} not found (byte {at})")
+            stack.append(memo[idx])
+            return
+        need(1)
+        if idx > nops:
+            raise UnsafePickleError(f"memo index {idx} in pickle (byte {at}) beyond its {nops} opcodes so far "
+                                    "(the unpickler would allocate a memo table that large)")
+        if idx >= len(memo):
+            memo.extend([None] * (idx + 1 - len(memo)))
+        memo_len += memo[idx] is None
+        memo[idx] = stack[-1]
+
     while pos < end:
         op = data[pos]
         nops += 1
@@ -539,19 +557,7 @@ def _prescan(data: bytes) -> None:
                 raise bad("pickle data was truncated")
             idx = unpack_from(fmt, data, pos)[0]
             pos += width
-            if op in (0x68, 0x6A):  # BINGET, LONG_BINGET
-                if idx >= len(memo) or memo[idx] is None:
-                    raise bad(f"memo value {idx} not found (byte {at})")
-                stack.append(memo[idx])
-                continue
-            need(1)
-            if idx > nops:
-                raise UnsafePickleError(f"memo index {idx} in pickle (byte {at}) beyond its {nops} opcodes so far "
-                                        "(the unpickler would allocate a memo table that large)")
-            if idx >= len(memo):
-                memo.extend([None] * (idx + 1 - len(memo)))
-            memo_len += memo[idx] is None
-            memo[idx] = stack[-1]
+            memo_access(op in (0x68, 0x6A), idx, at)  # BINGET, LONG_BINGET read; the rest write
             continue
         counted = _COUNTED_OPS.get(op)
         if counted is not None:
@@ -650,19 +656,7 @@ def _prescan(data: bytes) -> None:
             idx = int(text)
             if idx < 0:
                 raise bad(f"negative memo index at byte {at}")
-            if op == 0x67:
-                if idx >= len(memo) or memo[idx] is None:
-                    raise bad(f"memo value {idx} not found (byte {at})")
-                stack.append(memo[idx])
-                continue
-            need(1)
-            if idx > nops:
-                raise UnsafePickleError(f"memo index {idx} in pickle (byte {at}) beyond its {nops} opcodes so far "
-                                        "(the unpickler would allocate a memo table that large)")
-            if idx >= len(memo):
-                memo.extend([None] * (idx + 1 - len(memo)))
-            memo_len += memo[idx] is None
-            memo[idx] = stack[-1]
+            memo_access(op == 0x67, idx, at)
         elif op == 0x63:  # GLOBAL: module and name lines
             module, pos = line(pos)
             name, pos = line(pos)
