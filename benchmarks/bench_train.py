@@ -1,5 +1,5 @@
 """Training throughput: samples/s of the two tiny recipes (the shipped configs, on a 64 px tiny
-dataset), and the wall time of one step of the paper recipe (configs/recon.yaml) with a tiny
+dataset), and the wall time of one step of the paper recipe (configs/paper/recon.yaml) with a tiny
 stand-in model / tokenizer / dataset / NWM checkpoint.
 
     python benchmarks/run.py train [--quick]
@@ -72,7 +72,7 @@ def run(quick: bool) -> list[dict]:
                     "tokenizer.path": "null", "data.name": "null", "data.splits_dir": "null", "data.image_size": 16,
                     "data.num_workers": 0, "recipe.init": nwm, "masks.source": "poses", "recipe.max_jump": 8,
                     "train.bf16": "false", "train.device": "cpu"}
-        cfg = load_config(REPO / "configs" / "recon.yaml", _overrides(tmp / "ds16", tmp / "recon", 1, 1, **stand_in))
+        cfg = load_config(REPO / "configs" / "paper" / "recon.yaml", _overrides(tmp / "ds16", tmp / "recon", 1, 1, **stand_in))
         t0 = time.perf_counter()
         train(cfg)
         rows.append({"metric": "paper_recipe_one_step_wall", "value": time.perf_counter() - t0, "unit": "s",

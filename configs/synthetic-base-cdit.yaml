@@ -1,14 +1,17 @@
-# The base world model of the synthetic world (issue 13): a CDiT that predicts the scene from its
-# context and actions, at CPU scale. Choices and the measured comparisons behind them: docs/training.md
-# ("Base world model").
+# The base world model shipped as synthetic-base-cdit (src/drnwm/assets/checkpoints/): a CDiT that
+# predicts the synthetic world's next frames from its context and actions at CPU scale, on pixels
+# (the pixel tokenizer with 4 x 4 space-to-depth), x0 prediction, mixed goal offsets. The choices
+# and the comparisons behind them: docs/training.md ("Base world model"). The shipped weights are
+# the EMA at step 5,500 (train.steps only bounds the loop: the lr is constant after the warm-up).
 #
 #   drnwm world generate --out data/arcs-64 --trajectories 240 --frames 100 --size 64 --seed 0 --profile arcs
 #   drnwm train --config configs/synthetic-base-cdit.yaml
-#   drnwm train export runs/synthetic-base-cdit/checkpoint.pt OUT_DIR --dtype fp16
+#   drnwm train export runs/synthetic-base-cdit/checkpoints/step_0005500.pt OUT_DIR --dtype fp16
 data:
   root: data/arcs-64
   split: train
   context_size: 4
+  num_workers: 1
 model:
   arch: CDiT-tiny
   # 64 px -> 16 x 16 x 48 pixel latents (space-to-depth 4), patch 2 -> 8 x 8 = 64 tokens of 192 values

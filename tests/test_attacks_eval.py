@@ -29,7 +29,9 @@ from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError, DataError, DrnwmError, OutputError
 from drnwm.eval.merge import merge_seed_runs
 from drnwm.eval.results import load_results
-from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
+from drnwm.eval.config import EvalConfig
+from drnwm.eval.metric_set import MetricSet
+from drnwm.eval.runner import run_eval
 from drnwm.rollout.oracle import OracleWorldModel
 from drnwm.synthetic import generate_dataset
 

@@ -96,7 +96,7 @@ def test_small_presets_survive_the_nwm_round_trip(name, tmp_path, monkeypatch, c
 def test_every_preset_s_nwm_file_describes_it(name, tmp_path, monkeypatch):
     """The file --to-nwm writes for each preset at its full size (weights on the meta device: no
     memory) is read back as the same config."""
-    import drnwm.models.cli as mcli
+    import drnwm.models.nwm_convert as mcli
 
     cfg = cdit_config(name, in_channels=4)
     with torch.device("meta"):

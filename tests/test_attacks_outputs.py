@@ -16,7 +16,9 @@ from typer.testing import CliRunner
 from drnwm.cli import build_app
 from drnwm.errors import ConfigError, DataError, OutputError
 from drnwm.eval.results import load_results
-from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
+from drnwm.eval.config import EvalConfig
+from drnwm.eval.metric_set import MetricSet
+from drnwm.eval.runner import run_eval
 from drnwm.rollout.oracle import OracleWorldModel
 from drnwm.synthetic import generate_dataset
 

@@ -6,7 +6,6 @@ of the same folder) can do, and checks that nothing is overwritten, mixed or sil
 - a model knows its tokenizer by content: a tokenizer folder retrained in place is refused by
   `--resume` and by `train export`;
 - `--keep-last` after a rollback keeps the checkpoint it just wrote;
-- a checkpoint's old key name (`masks.threshold`) is compared under its new one (`masks.tau_temp`);
 - nonsense numbers in a train config, and in `tokenizer finetune-decoder`, are one-line errors;
   a NaN there stops with a TrainingError and no NaN state on disk;
 - `train export` never writes into a run's or a tokenizer's folder, and never deletes or replaces
@@ -187,24 +186,6 @@ def test_keep_last_after_a_rollback_keeps_the_checkpoint_it_wrote(data, tmp_path
     assert not (run / "checkpoints" / "step_0000003.pt").exists()
     (run / "checkpoint.pt").unlink()
     assert load_checkpoint(latest_checkpoint(run))["step"] == 5
-
-
-# ---------------------------------------------------------------------------------------------
-# old key names in a checkpoint's config
-
-def test_resume_detects_a_changed_tau_temp_under_its_old_key_name(data, tmp_path):
-    run = tmp_path / "run"
-    train(_cfg(data, run, **{"train.steps": 1, "train.ckpt_every": 1}))
-    # a checkpoint written before masks.threshold was renamed masks.tau_temp
-    ck = torch.load(run / "checkpoint.pt", weights_only=True)
-    masks = ck["config"]["masks"]
-    masks["threshold"] = masks.pop("tau_temp")
-    torch.save(ck, run / "checkpoint.pt")
-    with pytest.raises(ConfigError, match=r"masks\.tau_temp: 0\.5 in the run, 0\.7 now"):
-        train(_cfg(data, run, **{"train.steps": 2, "masks.tau_temp": 0.7}), resume=True)
-    assert load_checkpoint(run / "checkpoint.pt")["step"] == 1
-    # the same value under the new name is no change
-    assert train(_cfg(data, run, **{"train.steps": 2, "train.ckpt_every": 1}), resume=True)["step"] == 2
 
 
 # ---------------------------------------------------------------------------------------------

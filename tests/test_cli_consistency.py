@@ -93,7 +93,7 @@ def test_world_model_commands_share_one_convention():
 
 def test_plan_case_selection():
     from drnwm.errors import ConfigError
-    from drnwm.planning.cli import select_cases
+    from drnwm.cli.plan import select_cases
 
     assert select_cases([3, 1], None) == [3, 1]
     assert select_cases(None, "2") == 2 and select_cases(None, None) is None
@@ -148,8 +148,75 @@ def test_oracle_and_copy_last_through_rollout(tmp_path):
                                           "--out", str(tmp_path / spec)])
         assert res.exit_code == 0, res.output
         assert len(list((tmp_path / spec / "frames").glob("*.png"))) == 8
-    res = runner.invoke(build_app(), ["rollout", "--oracle", "--data", str(root), "--horizon", "4",
-                                      "--out", str(tmp_path / "old")])
-    assert res.exit_code == 0 and "deprecated" in res.output  # the old spelling still works, with a note
     res = runner.invoke(build_app(), ["rollout", "--data", str(root), "--out", str(tmp_path / "none")])
     assert res.exit_code != 0 and "--checkpoint" in str(res.exception)
+
+
+@pytest.mark.parametrize("args, old, new", [(["rollout", "--oracle"], "--oracle", "--checkpoint oracle"),
+                                            (["plan", "--oracle"], "--oracle", "--checkpoint oracle"),
+                                            (["plan", "--rollout", "ar"], "--rollout", "--mode")],
+                         ids=["rollout --oracle", "plan --oracle", "plan --rollout"])
+def test_removed_flags_are_one_line_errors_naming_the_new_spelling(args, old, new):
+    from drnwm.errors import ConfigError
+
+    res = CliRunner().invoke(build_app(), args)
+    assert isinstance(res.exception, ConfigError), res.output
+    assert str(res.exception) == f"{old} was removed: use {new}"
+
+
+WORLD_MODEL_COMMANDS = ("rollout", "plan", "eval", "ablate")
+
+
+def test_world_model_options_are_declared_once_with_the_library_defaults():
+    """rollout, plan, eval and ablate take the same WorldModelOptions flags (same defaults, same
+    help); the defaults are the library's loading defaults; the flags are written once in src/."""
+    import dataclasses
+    import inspect
+
+    from drnwm.cli.options import WorldModelOptions
+    from drnwm.rollout import factory
+    from drnwm.rollout.model import DEFAULT_DEVICE, DEFAULT_SAMPLER, DEFAULT_STEPS, ModelWorldModel
+
+    declared = {f.metadata["flag"]: f.default for f in dataclasses.fields(WorldModelOptions)}
+    cmds = dict(COMMANDS)
+    seen = {}
+    for name in WORLD_MODEL_COMMANDS:
+        params = {p.opts[0]: p for p in cmds[(name,)].params if p.opts and p.opts[0] in declared}
+        assert set(params) == set(declared), name
+        seen[name] = {flag: (p.default, p.help) for flag, p in params.items()}
+    assert all(s == seen["rollout"] for s in seen.values()), seen
+    assert {flag: d for flag, (d, _) in seen["rollout"].items()} == declared
+    library = (DEFAULT_SAMPLER, DEFAULT_STEPS, DEFAULT_DEVICE)
+    assert (declared["--sampler"], declared["--steps"], declared["--device"]) == library
+    for loader in (factory.load_world_model, factory.load, ModelWorldModel.from_pretrained):
+        sig = inspect.signature(loader).parameters
+        assert (sig["sampler"].default, sig["steps"].default, sig["device"].default) == library, loader
+    for name in WORLD_MODEL_COMMANDS:
+        out = CliRunner().invoke(build_app(), [name, "--help"], terminal_width=240).output
+        assert f"[default: {DEFAULT_SAMPLER}]" in out and f"[default: {DEFAULT_STEPS}]" in out, name
+    src = Path(__file__).resolve().parents[1] / "src" / "drnwm"
+    text = "".join(p.read_text() for p in src.rglob("*.py"))
+    for flag in ("--sampler", "--compile"):  # the others also name other commands' options (convert-nwm's --vae-path)
+        assert text.count(f'"{flag}"') == 1, flag
+
+
+def test_eval_options_are_evalconfig_s():
+    """`drnwm eval` (and `ablate`, for the options it shares) shows EvalConfig's defaults; the
+    bootstrap default is the statistics' own."""
+    import dataclasses
+
+    from drnwm.eval.config import EvalConfig
+    from drnwm.metrics.stats import N_RESAMPLES
+
+    cmds = dict(COMMANDS)
+    by_flag = {p.opts[0]: p for p in cmds[("eval",)].params if p.opts}
+    fields = {f.name: f for f in dataclasses.fields(EvalConfig)}
+    assert by_flag["--bootstrap"].default == fields["bootstrap"].default == N_RESAMPLES
+    assert by_flag["--seeds"].default == ",".join(map(str, fields["seeds"].default_factory()))
+    assert by_flag["--horizons"].default == ",".join(map(str, fields["horizons"].default_factory()))
+    for f in fields.values():
+        if "flag" in f.metadata:
+            assert f.metadata["flag"].split("/")[0] in by_flag, f.name
+    ablate = {p.opts[0]: p for p in cmds[("ablate",)].params if p.opts}
+    for flag in ("--cases", "--seeds", "--horizons", "--lpips-backbone"):
+        assert (ablate[flag].default, ablate[flag].help) == (by_flag[flag].default, by_flag[flag].help), flag

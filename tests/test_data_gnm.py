@@ -263,3 +263,24 @@ def test_encode_cli_with_stub_tokenizer(tiny, monkeypatch, tmp_path):
     assert LatentCache(out).frames("traj_2", [8]).shape == (1, 3, 8, 8)
     r = CliRunner().invoke(build_app(), ["data", "encode", str(tiny), "--tokenizer", "sd-vae"])
     assert r.exit_code != 0 and "--vae-path" in str(r.exception or r.output)
+
+
+def test_trajectory_folders_get_the_umask_modes_and_their_extra_files(tmp_path):
+    import os
+    import stat
+
+    from drnwm.data import layout
+
+    old = os.umask(0o027)
+    try:
+        folder = layout.write_trajectory(tmp_path, "t", [b"jpeg0", b"jpeg1"], np.zeros((2, 2)), np.zeros(2),
+                                         extra_files={"source.json": b"{}\n"})
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(folder.stat().st_mode) == 0o750  # a plain mkdir's mode, not mkdtemp's 0700
+    assert stat.S_IMODE((folder / layout.POSE_FILE).stat().st_mode) == 0o640
+    assert (folder / "source.json").read_bytes() == b"{}\n" and len(layout.read_poses(folder / layout.POSE_FILE)) == 2
+    assert [p.name for p in tmp_path.iterdir()] == ["t"]  # no temp folder left
+    for bad in ("0.jpg", layout.POSE_FILE, "../x", ""):
+        with pytest.raises(ValueError, match="extra file"):
+            layout.write_trajectory(tmp_path, "u", [b"j"], np.zeros((1, 2)), np.zeros(1), extra_files={bad: b""})

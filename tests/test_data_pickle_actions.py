@@ -12,7 +12,7 @@ import torch
 
 from drnwm.data import safe_pickle
 from drnwm.data.actions import REL_T_SCALE, from_nwm_action, nwm_action
-from drnwm.data.splits import load_index
+from drnwm.data.layout import load_index
 from drnwm.errors import DataError, UnsafePickleError
 
 

@@ -138,3 +138,24 @@ def test_samplers_use_the_training_beta_schedule(num_timesteps):
         torch.testing.assert_close(sched.betas.double(), betas, atol=1e-9, rtol=1e-6)
         torch.testing.assert_close(sched.alphas_cumprod.double(), GaussianDiffusion(num_timesteps).alphas_cumprod,
                                    atol=1e-6, rtol=1e-4)
+
+
+def test_ddpm_per_sample_generators_make_each_sample_independent_of_its_batch():
+    """With one generator per sample, DDPM's step noise of a sample is its own: the same sample
+    drawn alone or beside others gives the same x0; with one shared generator it would not."""
+    from drnwm.diffusion.samplers import Sampler
+
+    s = Sampler("ddpm", steps=4)
+
+    def model_fn(x, t):  # an eps model with a learned-range variance channel block
+        return torch.cat([0.1 * x, torch.zeros_like(x)], dim=-3)
+
+    noise = torch.randn(3, 2, 4, 4, 4, generator=torch.Generator().manual_seed(0))
+    gens = lambda: [torch.Generator().manual_seed(10 + i) for i in range(3)]  # noqa: E731
+    together = s.sample(model_fn, noise, generator=gens())
+    alone = torch.cat([s.sample(model_fn, noise[i:i + 1], generator=[gens()[i]]) for i in range(3)])
+    assert torch.equal(together, alone)
+    shared = s.sample(model_fn, noise, generator=torch.Generator().manual_seed(10))
+    assert not torch.allclose(shared, together)
+    with pytest.raises(ValueError, match="one per sample"):
+        s.sample(model_fn, noise, generator=gens()[:2])

@@ -1,9 +1,9 @@
 """Every table of measured figures in docs/*.md (and the README) names the command that produces it.
 
 A table counts as figures when its body holds a decimal number or a number with a unit (ms, s, px,
-dB, %, x). The command (a benchmark, a script under scripts/, a test, or a `drnwm` command) must be
-named within the 15 lines above the table or the 4 lines below it. A table of definitions that
-merely mentions numbers is marked with `<!-- not measurements -->` on the line before it.
+dB, %, x). The command (a benchmark, a script under scripts/ or lab/, a test, or a `drnwm` command)
+must be named within the 15 lines above the table or the 4 lines below it. A table of definitions
+that merely mentions numbers is marked with `<!-- not measurements -->` on the line before it.
 
 Every docs page is checked (results.md and training.md were rewritten for the base world model).
 """
@@ -17,7 +17,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SKIP: set[str] = set()
-COMMAND = re.compile(r"benchmarks/(run|bench_\w+)\.py|scripts/\w+|pytest|tests/test_\w+\.py|`drnwm |\bdrnwm \w+")
+COMMAND = re.compile(r"benchmarks/(run|bench_\w+)\.py|\b(scripts|lab)/\w+|pytest|tests/test_\w+\.py|`drnwm |\bdrnwm \w+")
 FIGURE = re.compile(r"\d\.\d|\d\s*(ms|s|px|dB|%|x)\b")
 OPT_OUT = "<!-- not measurements -->"
 SEPARATOR = re.compile(r"^\|[\s:|-]+\|$")

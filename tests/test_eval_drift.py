@@ -12,14 +12,14 @@ from drnwm.eval import drift
 
 @pytest.fixture(scope="module")
 def views():
-    from drnwm.rollout.oracle import uint8_to_image
+    from drnwm.utils.images import from_uint8
     from drnwm.synthetic import World, default_camera
 
     world = World.from_seed(0)
     cam = default_camera(64)
     poses = torch.from_numpy(world.sample_trajectory(12, np.random.default_rng(0)))
     rgb, depth = world.render_many(poses, cam)
-    return uint8_to_image(rgb), torch.from_numpy(depth), poses, cam
+    return from_uint8(rgb), torch.from_numpy(depth), poses, cam
 
 
 def test_ed_se_match_kornia_on_the_same_matches(views):

@@ -14,7 +14,9 @@ from drnwm.cli import build_app
 from drnwm.errors import ConfigError
 from drnwm.eval.merge import merge_seed_runs
 from drnwm.eval.results import load_results, save_results
-from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
+from drnwm.eval.config import EvalConfig
+from drnwm.eval.metric_set import MetricSet
+from drnwm.eval.runner import run_eval
 from drnwm.rollout.oracle import OracleWorldModel
 
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from drnwm.errors import MissingWeightsError
-from drnwm.eval import perceptual as P
+from drnwm.metrics import perceptual as P
 
 
 def _images(n=4, size=32, seed=0):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from drnwm.eval.stats import case_means, ci_excludes_zero, paired_difference, relative_reduction_ci, win_rate
+from drnwm.metrics.stats import case_means, ci_excludes_zero, paired_difference, relative_reduction_ci, win_rate
 
 
 # --------------------------------------------------------------------------- statistics
@@ -66,8 +66,7 @@ def test_win_rate_and_seed_averaging_on_hand_made_numbers():
 def test_no_ci_over_too_few_cases():
     """Under MIN_CI_CASES usable cases (e.g. GT-RE defined on 2 of 50) the difference and the win rate
     are given but no CI, and the table says why instead of starring an interval over 2 cases."""
-    from drnwm.eval.report import fmt_paired
-    from drnwm.eval.stats import MIN_CI_CASES
+    from drnwm.metrics.stats import MIN_CI_CASES, fmt_paired
 
     few = paired_difference([5.0, 6.0] + [np.nan] * 48, [1.0, 1.5] + [2.0] * 48, lower_is_better=True)
     assert few["n_cases"] == 2 and few["diff"] == pytest.approx(4.25)
@@ -82,7 +81,7 @@ def test_no_ci_over_too_few_cases():
 
 
 def test_kid_is_zero_for_a_set_with_itself_and_rises_with_noise():
-    from drnwm.eval.perceptual import kernel_inception_distance as kid
+    from drnwm.metrics.perceptual import kernel_inception_distance as kid
 
     rng = np.random.default_rng(0)
     x, y = rng.normal(size=(200, 64)), rng.normal(size=(200, 64))
@@ -98,7 +97,7 @@ def test_kid_is_zero_for_a_set_with_itself_and_rises_with_noise():
 
 @pytest.fixture(scope="module")
 def inception():
-    from drnwm.eval.perceptual import InceptionFeatures
+    from drnwm.metrics.perceptual import InceptionFeatures
 
     return InceptionFeatures()
 
@@ -106,7 +105,7 @@ def inception():
 def test_inception_feature_distance_zero_for_identical_frames_grows_with_noise_and_blur(inception):
     import torchvision.transforms.functional as TF
 
-    from drnwm.eval.perceptual import feature_distance, map_distance
+    from drnwm.metrics.perceptual import feature_distance, map_distance
 
     g = torch.Generator().manual_seed(0)
     # blocky random textures (sharp edges, like the synthetic world's tiles)
@@ -172,11 +171,11 @@ def test_exact_flow_warps_the_true_target_onto_the_reference(flow_pairs):
 
 def test_flow_error_of_the_true_frame_is_clearly_below_copy_last(flow_pairs):
     from drnwm.eval.flow import flow_error
-    from drnwm.rollout.oracle import uint8_to_image
+    from drnwm.utils.images import from_uint8
 
     oracle, copy = [], []
     for rgb0, d0, p0, rgb1, d1, p1, camera in flow_pairs:
-        ref, tgt = uint8_to_image(rgb0), uint8_to_image(rgb1)
+        ref, tgt = from_uint8(rgb0), from_uint8(rgb1)
         o = flow_error(ref, tgt, d0, p0, p1, camera, d1)
         c = flow_error(ref, ref.clone(), d0, p0, p1, camera, d1)
         assert c["flow_epe"] == pytest.approx(c["exact_mag"], abs=0.05)  # copy: flow ~0
@@ -215,9 +214,11 @@ class _DarkeningTokenizer:
 
 
 def test_eval_time_protocol_scores_copy_last_and_oracle_with_paired_cis(world_dir, tmp_path):
-    from drnwm.eval.perceptual import psnr
+    from drnwm.metrics.perceptual import psnr
     from drnwm.eval.report import build_report
-    from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
+    from drnwm.eval.config import EvalConfig
+    from drnwm.eval.metric_set import MetricSet
+    from drnwm.eval.runner import run_eval
     from drnwm.rollout.oracle import OracleWorldModel
 
     metrics = MetricSet()

@@ -7,7 +7,8 @@ import json
 import pytest
 
 from drnwm.errors import DataError
-from drnwm.eval.report import build_report, component_ablation_table, gain, horizon_table
+from drnwm.eval.report import build_report
+from drnwm.eval.tables import component_ablation_table, gain, horizon_table
 from drnwm.eval.results import SCHEMA, aggregate, load_results, save_results, unavailable
 
 
@@ -31,7 +32,7 @@ def test_gain_sign_convention():
 
 def test_seed_spread_is_the_sample_std():
     """± over seeds is the sample std (ddof 1): 1.0 for seeds 1, 2, 3 (population std: 0.816)."""
-    from drnwm.eval.report import fmt
+    from drnwm.eval.tables import fmt
 
     m = aggregate([1.0, 2.0, 3.0], 4)
     assert m["mean"] == pytest.approx(2.0) and m["std"] == pytest.approx(1.0)
@@ -90,7 +91,7 @@ def test_component_ablation_table():
 def test_strip_labels_wrap_long_run_names():
     """A long run name is wrapped into short lines (it made tight_layout shrink every frame of the
     strip); the words survive, a short name is left alone."""
-    from drnwm.eval.report import strip_label
+    from drnwm.eval.figures import strip_label
 
     name = "AC-DiT-long+masks I3, EXACT masks (privileged)"
     label = strip_label(name)

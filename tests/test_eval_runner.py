@@ -8,7 +8,9 @@ import math
 import pytest
 import torch
 
-from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
+from drnwm.eval.config import EvalConfig
+from drnwm.eval.metric_set import MetricSet
+from drnwm.eval.runner import run_eval
 
 
 @pytest.fixture(scope="module")
@@ -136,8 +138,8 @@ def test_generated_index_has_the_standard_size_not_the_first_runs(tmp_path):
     """The synthetic world's index is generated at the protocol's standard size; a run asking for
     fewer cases takes a prefix instead of shrinking the index that later runs will read."""
     from drnwm.data.index import candidate_cases, get_protocol, trajectory_lengths
-    from drnwm.data.splits import load_index
-    from drnwm.eval.runner import ensure_index
+    from drnwm.data.layout import load_index
+    from drnwm.eval.protocols import ensure_index
     from drnwm.synthetic import generate_dataset
 
     root = tmp_path / "data"
@@ -149,21 +151,19 @@ def test_generated_index_has_the_standard_size_not_the_first_runs(tmp_path):
 
 
 def test_fast_path_and_component_switches_reach_the_model(world_dir, tmp_path):
-    """EvalConfig(fast=True): the world model samples through FastModel, and the Table 6 switches
-    still reach it (FastModel keeps its own ac_cfg)."""
-    from drnwm.eval.runner import load_world_model
+    """fast=True: the world model samples through FastModel, and the Table 6 switches still reach
+    it (FastModel keeps its own ac_cfg)."""
+    from drnwm.rollout.factory import load_world_model
     from drnwm.fastpath import FastModel
     from drnwm.models import ACDiT, ACDiTConfig, cdit_config, save_pretrained
 
     cfg = cdit_config("CDiT-micro", input_size=48, in_channels=3, patch_size=4)
     save_pretrained(ACDiT(ACDiTConfig(cdit=cfg)), tmp_path / "ckpt",
                     extra_config={"tokenizer": {"name": "pixel"}, "image_size": 48})
-    ecfg = EvalConfig(checkpoint=str(tmp_path / "ckpt"), data=str(world_dir), out=str(tmp_path / "o"),
-                      fast=True, use_chunk_attn=False)
     from drnwm.data.gnm import GNMDataset
 
     ds = GNMDataset(world_dir)
-    wm = load_world_model(ecfg, ds, ds.camera)
+    wm = load_world_model(tmp_path / "ckpt", ds, fast=True, use_chunk_attn=False)
     assert isinstance(wm.model, FastModel) and wm.model.ac_cfg.use_chunk_attn is False
     assert any("fast inference path" in n for n in wm.notes)
     # the notes tell a component switched off at inference from one the model was trained without
@@ -171,8 +171,7 @@ def test_fast_path_and_component_switches_reach_the_model(world_dir, tmp_path):
     assert not any("not in this model" in n for n in wm.notes)  # trained with all three
     save_pretrained(ACDiT(ACDiTConfig(cdit=cfg, use_mask=False)), tmp_path / "nomask",
                     extra_config={"tokenizer": {"name": "pixel"}, "image_size": 48})
-    wm = load_world_model(EvalConfig(checkpoint=str(tmp_path / "nomask"), data=str(world_dir), out=str(tmp_path / "o")),
-                          ds, ds.camera)
+    wm = load_world_model(tmp_path / "nomask", ds)
     assert "epipolar masks: not in this model (trained without)" in wm.notes
     assert not any("switched off" in n for n in wm.notes)
 

@@ -87,9 +87,9 @@ def test_cli_help_lists_commands():
 
     result = CliRunner().invoke(build_app(), ["--help"])
     assert result.exit_code == 0, result.output
-    # Every command of the package is listed (a module in cli._REGISTRY that fails to import by its
-    # own name is skipped silently, so a renamed module would otherwise just vanish from --help).
+    # Every command of the package is listed (a command module left out of cli.COMMAND_MODULES
+    # would just vanish from --help).
     panel = result.output[result.output.index("Commands"):]
     listed = set(re.findall(r"^\W (\w[\w-]*)\s", panel, flags=re.M))
     assert listed == {"version", "convert-nwm", "train", "rollout", "plan", "plan-compare", "ablate", "demo", "world", "data",
-                      "masks", "eval", "tokenizer", "probe"}, result.output
+                      "masks", "eval", "tokenizer", "probe", "serve"}, result.output

@@ -275,14 +275,3 @@ def test_fast_path_warns_on_a_cpu_without_bf16_instructions(cdit, monkeypatch, n
         FastModel(cdit, dtype=torch.float32)
     slow = [w for w in caught if "no bf16 matrix instructions" in str(w.message)]
     assert fm.slow_bf16 is (not native) and len(slow) == (0 if native else 1)
-
-
-def test_old_inference_name_is_the_same_package():
-    """`drnwm.inference` (kept for old imports) and its submodules name drnwm.fastpath's objects."""
-    import drnwm.fastpath.kernels
-    import drnwm.inference.kernels
-    from drnwm.inference import FastModel as OldFastModel
-    from drnwm.inference.fast import FastModel as OldFastModel2
-
-    assert drnwm.inference.kernels is drnwm.fastpath.kernels
-    assert OldFastModel is FastModel and OldFastModel2 is FastModel

@@ -11,8 +11,9 @@ import torch.nn.functional as F
 from drnwm.fastpath import FastModel, additive_mask
 from drnwm.fastpath.kernels import (FastChunkAttention, FastCrossAttention, attention_with_bias_key,
                                    chunk_attention, gelu_tanh_exp, split_bias_mask)
-from drnwm.masks.attention import cross_attention_mask
+from drnwm.models.attention_masks import cross_attention_mask
 from drnwm.models import ACDiT, CDiT
+from drnwm.models.cdit import CrossAttention, Mlp
 
 from test_inference import MICRO, _call_acdit, _call_cdit, acdit_inputs, cdit_inputs, randomize, rel_err
 
@@ -90,7 +91,7 @@ def test_fast_attention_installed_and_model_agrees_in_fp32():
     fa = FastModel(ac, dtype=torch.float32, compiled_kernels=True)
     assert isinstance(fa.model.blocks[0].fttn, FastCrossAttention)
     assert isinstance(fa.model.blocks[0].chunk_attn, FastChunkAttention)
-    assert type(ac.blocks[0].cttn).__name__ == "CrossAttention"  # the original model is untouched
+    assert type(ac.blocks[0].cttn) is CrossAttention  # the original model is untouched
     da = acdit_inputs()  # masks on past and future, every gate open
     with torch.no_grad():
         torch.testing.assert_close(_call_acdit(fa, da), _call_acdit(ac, da), atol=1e-5, rtol=1e-4)
@@ -111,7 +112,7 @@ def test_compiled_kernels_only_when_asked():
     forced = FastModel(cdit, compiled_kernels=True)
     assert forced.model.blocks[0].cttn.fold_bias_key and forced.model.blocks[0].mlp.exp_gelu
     plain = FastModel(cdit, fast_kernels=False)
-    assert type(plain.model.blocks[0].mlp).__name__ == "Mlp"
+    assert type(plain.model.blocks[0].mlp) is Mlp
 
 
 def test_compiled_fast_path_agrees_with_fp32():

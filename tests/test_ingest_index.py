@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from drnwm.data import safe_pickle
 from drnwm.data.index import make_index, protocol_problems, write_index
 from drnwm.data.ingest.split import make_split
-from drnwm.data.splits import load_index, read_traj_names
+from drnwm.data.layout import load_index, read_traj_names
 
 LENGTHS = {"a": 70, "b": 140, "c": 20, "d": 300, "e": 68, "f": 90}
 

@@ -36,7 +36,7 @@ def test_training_and_inference_build_identical_masks(arcs):
     from drnwm.data.samples import ChunkSamples
     from drnwm.rollout.api import GenerationRequest
     from drnwm.rollout.inference_masks import chunk_masks_from_poses
-    from drnwm.train.recipes import MaskedChunks
+    from drnwm.masks.samples import MaskedChunks
 
     root, ds = arcs
     cfg = _cfg(matcher="klt", match_upscale=4.0)

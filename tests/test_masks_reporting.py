@@ -88,7 +88,9 @@ class _MaskedOracle:
 
 def test_eval_records_the_gated_share(world64, tmp_path):
     from drnwm.eval.report import build_report
-    from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
+    from drnwm.eval.config import EvalConfig
+    from drnwm.eval.metric_set import MetricSet
+    from drnwm.eval.runner import run_eval
 
     metrics = MetricSet(lpips_random=True, fid=False)
     common = dict(data=str(world64), seeds=[0], horizons=[2], protocols=["rollout"], progress=False, mode="anchor",
@@ -133,7 +135,8 @@ def test_exact_correspondences_follow_the_commanded_geometry(world64):
     """ExactCorrespondences: every pair lies on its epipolar line (F from the two poses), a pose paired
     with itself maps every pixel onto itself, and eval refuses the option for a model without masks."""
     from drnwm.errors import ConfigError
-    from drnwm.eval.runner import EvalConfig, run_eval
+    from drnwm.eval.config import EvalConfig
+    from drnwm.eval.runner import run_eval
     from drnwm.geometry.epipolar import epipolar_distance, fundamental_from_se2
     from drnwm.synthetic.geometry import ExactCorrespondences
 

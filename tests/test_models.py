@@ -9,7 +9,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from drnwm.masks.attention import cross_attention_mask
+from drnwm.models.attention_masks import cross_attention_mask
 from drnwm.models import ACDiT, ACDiTConfig, CDIT_CONFIGS, CDiT, cdit_config, cdit_param_count, count_parameters
 from drnwm.models.cdit import CrossAttention
 
@@ -290,7 +290,7 @@ def test_acdit_chunk_attn_switch_and_config_roundtrip(cdit_and_acdit):
 
 
 def test_fa_without_bias_key_and_with_an_open_gate(cdit_and_acdit):
-    """The FA-only deviation (configs/synthetic-ae-acdit-fa.yaml): no bias key in FA, its gate
+    """The FA-only deviation (docs/experiments/recipes.md, synthetic-ae-acdit-fa): no bias key in FA, its gate
     opened at init, PA's projections copied into FA. The anchor then changes the output from the
     first step (the paper's zero gate hides it), an all-False M_fut leaves no query without keys,
     and the config round-trips."""

@@ -13,7 +13,7 @@ from drnwm.errors import CheckpointError, ConfigError
 from drnwm.geometry.camera import Camera, relative_camera_transform
 from drnwm.models import CDiT, cdit_config
 from drnwm.models.acdit import ACDiT
-from drnwm.train.recipes import with_rays
+from drnwm.train.build import with_rays
 
 CAMERA = Camera.from_fov(16, 16, 90.0, mount_height=0.5, mount_forward=0.1, pitch=0.1)
 SPACING = 0.2

@@ -139,7 +139,7 @@ def test_gigantic_pickles_are_refused_cheaply(ds_root, case):
 
 
 def test_nwm_index_pickles_still_load(shared_dir):
-    from drnwm.data.splits import load_index
+    from drnwm.data.layout import load_index
 
     files = sorted((shared_dir / "nwm_data_splits").rglob("*.pkl"))
     if not files:
@@ -219,7 +219,7 @@ def test_trajectory_shorter_than_context_gives_no_samples(tmp_path):
 
 # ---- index files
 def test_index_case_outside_trajectory_is_refused(ds_root, tmp_path):
-    from drnwm.data.splits import load_index, validate_index
+    from drnwm.data.layout import load_index, validate_index
 
     good, bad_time, bad_offset, bad_traj = ("traj_0", 4, -2, 2), ("traj_0", T + 5, 0, 1), ("traj_0", 4, 0, T), ("nope", 1, 0, 1)
     ds = GNMDataset(ds_root)
@@ -647,8 +647,8 @@ def test_rollout_cli_with_a_missing_split_exits_2(tmp_path, monkeypatch, capsys)
     world = pytest.importorskip("drnwm.synthetic")
     root = tmp_path / "synth"
     world.generate_dataset(root, trajectories=2, frames=24, size=8, seed=0, test_fraction=0.5, progress=False)
-    code, err = _main(monkeypatch, capsys, "rollout", "--oracle", "--data", str(root), "--split", "nosuch",
-                      "--horizon", "4", "--out", str(tmp_path / "out"))
+    code, err = _main(monkeypatch, capsys, "rollout", "--checkpoint", "oracle", "--data", str(root),
+                      "--split", "nosuch", "--horizon", "4", "--out", str(tmp_path / "out"))
     assert code == 2 and "nosuch" in err and "'test', 'train'" in err and "Traceback" not in err
     assert not (tmp_path / "out").exists()
 
@@ -1113,7 +1113,7 @@ def test_check_and_loader_agree_on_zero_padded_frame_names(ds_root):
 
 
 def test_non_integral_index_times_are_refused_not_truncated(tmp_path):
-    from drnwm.data.splits import load_index
+    from drnwm.data.layout import load_index
 
     path = tmp_path / "rollout.pkl"
     path.write_bytes(pickle.dumps([("traj_0", np.float32(10.9), -3, 8)], protocol=4))
@@ -1126,7 +1126,7 @@ def test_non_integral_index_times_are_refused_not_truncated(tmp_path):
 
 @pytest.mark.parametrize("name", ["../other/traj_0", "../../other/traj", "/etc", "a/../../x", "traj_0/../../other"])
 def test_trajectory_names_cannot_leave_the_dataset_root(tmp_path, name):
-    from drnwm.data.splits import load_index
+    from drnwm.data.layout import load_index
 
     root = tmp_path / "ds"
     make_tiny_dataset(root, n_traj=1, length=T, size=(16, 16))
@@ -1211,7 +1211,7 @@ def test_regenerating_a_synthetic_dataset_with_fewer_trajectories(tmp_path):
 
 def test_fid_inception_loads_only_the_shipped_file_unless_trusted(tmp_path, monkeypatch):
     from drnwm.errors import ConfigError
-    from drnwm.eval import perceptual as P
+    from drnwm.metrics import perceptual as P
 
     other = tmp_path / "other.pt"
     torch.jit.save(torch.jit.script(torch.nn.Identity()), str(other))
@@ -1308,7 +1308,7 @@ def test_rollout_options_that_generate_nothing_exit_2(tmp_path, monkeypatch, cap
     world = pytest.importorskip("drnwm.synthetic")
     root = tmp_path / "synth"
     world.generate_dataset(root, trajectories=2, frames=24, size=8, seed=0, test_fraction=0.5, progress=False)
-    code, _, err = _main_out(monkeypatch, capsys, "rollout", "--oracle", "--data", str(root),
+    code, _, err = _main_out(monkeypatch, capsys, "rollout", "--checkpoint", "oracle", "--data", str(root),
                              "--out", str(tmp_path / "out"), *args)
     assert code == 2 and match in err and "Traceback" not in err  # was: IndexError / RuntimeError tracebacks
     assert not (tmp_path / "out").exists()

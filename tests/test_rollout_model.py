@@ -55,10 +55,12 @@ def test_model_rollouts_run_to_16s(tmp_path, arch, mode, chunk):
     assert torch.isfinite(res.frames).all() and res.frames.abs().max() <= 1
 
 
-def test_batching_does_not_change_results(tmp_path):
-    wm = ModelWorldModel.from_pretrained(_save(tmp_path, "acdit"), sampler="ddim", steps=2)
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])  # DDPM draws noise at every step: per sample too
+@pytest.mark.parametrize("mode", ["anchor", "ar"])
+def test_batching_does_not_change_results(tmp_path, sampler, mode):
+    wm = ModelWorldModel.from_pretrained(_save(tmp_path, "acdit"), sampler=sampler, steps=2)
     cases = [_case(16, i) for i in range(2)]
-    sched = build_schedule("anchor", 16, chunk_context="anchors")
+    sched = build_schedule(mode, 16, chunk_context="anchors")
     together = rollout_batch(wm, cases, sched, seed=1)
     alone = [rollout_batch(wm, [c], sched, seed=1)[0] for c in cases]
     for a, b in zip(together, alone):

@@ -38,19 +38,20 @@ def test_trained_autoencoder_reconstructs_and_loads(tiny_data, tmp_path):
     z = tok.encode(x)
     assert z.shape == (2, 4, 4, 4)
     from drnwm.data.gnm import GNMDataset
-    from drnwm.tokenizers.train import _load_split, _to_float, reconstruction_psnr
+    from drnwm.tokenizers.train import load_split_frames, reconstruction_psnr
+    from drnwm.utils.images import from_uint8_tensor
 
     ds = GNMDataset(tiny_data)
     # the latents of the training frames have about zero mean and unit variance after scaling
-    z = tok.encode(_to_float(_load_split(ds, "train", progress=False)))
+    z = tok.encode(from_uint8_tensor(load_split_frames(ds, "train", progress=False)))
     assert abs(z.mean().item()) < 0.1 and z.std().item() == pytest.approx(1.0, abs=0.1)
     # the recorded held-out PSNR is what the folder gives on the test split
-    test = _load_split(ds, "test", progress=False)
+    test = load_split_frames(ds, "test", progress=False)
     assert reconstruction_psnr(tok, test) == pytest.approx(meta["heldout_psnr_db"], abs=1e-2)
     # it learned: on its training frames it beats the best constant (the mean frame) by far
-    train = _to_float(_load_split(ds, "train", progress=False))
+    train = from_uint8_tensor(load_split_frames(ds, "train", progress=False))
     mse_const = ((train - train.mean(0)) ** 2).mean()
-    assert reconstruction_psnr(tok, _load_split(ds, "train", progress=False)) > 10 * torch.log10(4 / mse_const).item() + 6
+    assert reconstruction_psnr(tok, load_split_frames(ds, "train", progress=False)) > 10 * torch.log10(4 / mse_const).item() + 6
     assert json.loads((out / "tokenizer.json").read_text())["space_to_depth"] == 2
     assert (out / "README.md").is_file()
 

@@ -13,7 +13,7 @@ from drnwm.data.testing import make_tiny_dataset
 from drnwm.errors import ConfigError, MissingWeightsError
 from drnwm.tokenizers import AutoencoderTokenizer
 from drnwm.tokenizers.decoder_finetune import PatchDiscriminator, encoder_sha256, finetune_decoder
-from drnwm.tokenizers.train import _load_split, _to_float, reconstruction_psnr, train_autoencoder
+from drnwm.tokenizers.train import load_split_frames, reconstruction_psnr, train_autoencoder
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +46,7 @@ def test_latents_unchanged_decoder_changed(source, tmp_path):
     z = a.encode(x)
     assert not torch.allclose(a.decode(z), b.decode(z))
     # the recorded PSNR is what the folder gives, and the record names its source and loss
-    test = _load_split(GNMDataset(data), "test", progress=False)
+    test = load_split_frames(GNMDataset(data), "test", progress=False)
     assert reconstruction_psnr(b, test) == pytest.approx(meta["heldout_psnr_db"], abs=1e-2)
     written = json.loads((out / "tokenizer.json").read_text())
     assert written["decoder_finetune"]["adv_weight"] == 0.5
@@ -59,7 +59,7 @@ def test_reconstruction_only_control_fits_the_training_frames(source, tmp_path):
     data, src = source
     out = tmp_path / "ctrl"
     _finetune(data, src, out, steps=40, adv_weight=0.0)
-    train = _load_split(GNMDataset(data), "train", progress=False)
+    train = load_split_frames(GNMDataset(data), "train", progress=False)
     # the source was trained 40 steps; 40 more decoder steps on the same loss fit its frames better
     assert reconstruction_psnr(AutoencoderTokenizer(out), train) > reconstruction_psnr(AutoencoderTokenizer(src), train)
 

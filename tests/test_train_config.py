@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import re
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -12,7 +14,7 @@ from test_train_common import REPO, cli, tiny_dataset, tiny_overrides
 from drnwm.errors import ConfigError
 from drnwm.train.config import Config, apply_overrides, config_from_dict, load_config, validate_paths
 
-CONFIGS = sorted((REPO / "configs").glob("*.yaml"))
+CONFIGS = sorted((REPO / "configs").rglob("*.yaml"))
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
@@ -21,9 +23,62 @@ def test_shipped_configs_parse(path):
     assert isinstance(cfg, Config) and cfg.recipe.name in ("cdit", "acdit")
 
 
+CHECKPOINTS = REPO / "src" / "drnwm" / "assets" / "checkpoints"
+# Keys a run's recorded config may differ in without another model: where it wrote, and the split
+# its held-out probe read (the shipped runs probed the test split; runs now probe val).
+NOT_TRAINING_SETTINGS = {("train", "out_dir"), ("data", "diag_split")}
+OLD_KEY_NAMES = {("masks", "threshold"): "tau_temp"}  # older checkpoints record the old name
+
+
+def recorded_training_config(model: str) -> dict:
+    """The resolved training config a shipped checkpoint records, under today's key names."""
+    recorded = json.loads((CHECKPOINTS / model / "config.json").read_text())["training"]["config"]
+    return {section: {OLD_KEY_NAMES.get((section, k), k): v for k, v in keys.items()}
+            for section, keys in recorded.items()}
+
+
+def differences_from_record(cfg: Config, model: str) -> dict:
+    """{key: (config, recorded)} for every training setting the checkpoint records that `cfg` does not
+    reproduce (a recorded key the config no longer has counts as different)."""
+    resolved = cfg.to_dict()
+    return {f"{s}.{k}": (resolved.get(s, {}).get(k, "<no such key>"), v)
+            for s, keys in recorded_training_config(model).items() for k, v in keys.items()
+            if (s, k) not in NOT_TRAINING_SETTINGS and resolved.get(s, {}).get(k, "<no such key>") != v}
+
+
+@pytest.mark.parametrize("model", ["synthetic-base-cdit", "synthetic-ae-cdit-uniform-cont2",
+                                   "synthetic-ae-acdit-uniform-long"])
+def test_recommended_model_configs_are_what_their_checkpoints_were_trained_with(model):
+    """configs/<model>.yaml, resolved, is the training config the shipped checkpoint of that name records."""
+    cfg = load_config(REPO / "configs" / f"{model}.yaml")
+    assert differences_from_record(cfg, model) == {}
+    assert cfg.train.out_dir == recorded_training_config(model)["train"]["out_dir"]
+
+
+RECIPES_DOC = REPO / "docs" / "experiments" / "recipes.md"
+RECIPE = re.compile(r"^### `([^`]+)`\n.*?^```\n(drnwm train --config \S+[^\n]*)\n```", re.M | re.S)
+
+
+def test_recipes_page_commands_load_and_reproduce_the_shipped_checkpoints():
+    """Every recipe of docs/experiments/recipes.md is a kept config plus overrides that load (known
+    keys, valid values); a recipe named after a shipped checkpoint reproduces its recorded config."""
+    recipes = RECIPE.findall(RECIPES_DOC.read_text())
+    assert len(recipes) >= 10, "the recipe headings or commands changed shape: update RECIPE"
+    shipped = 0
+    for name, command in recipes:
+        _, _, _, path, *overrides = command.split()
+        assert (REPO / path).is_file(), f"{name}: {path} does not exist"
+        assert not (REPO / "configs" / f"{name}.yaml").exists(), f"{name} is a config file and a recipe"
+        cfg = load_config(REPO / path, overrides)
+        if (CHECKPOINTS / name / "config.json").is_file():
+            shipped += 1
+            assert differences_from_record(cfg, name) == {}, name
+    assert shipped >= 8
+
+
 def test_paper_configs_carry_the_paper_settings():
     for name in ("recon", "scand", "huron", "tartan_drive"):
-        cfg = load_config(REPO / "configs" / f"{name}.yaml")
+        cfg = load_config(REPO / "configs" / "paper" / f"{name}.yaml")
         assert cfg.model.arch == "CDiT-XL/2" and cfg.tokenizer.name == "sd-vae"
         assert cfg.optim.lr == pytest.approx(8e-6) and cfg.train.batch_size == 4 and cfg.recipe.chunk_size == 3
         assert (cfg.masks.n_min, cfg.masks.n_sat, cfg.masks.tau_rel, cfg.masks.alpha, cfg.masks.tau_temp) == \
@@ -103,25 +158,19 @@ def test_cli_reports_errors_before_work(tmp_path):
     assert r.returncode == 2 and "no checkpoint" in r.stderr
 
 
-def test_old_key_masks_threshold_loads_as_tau_temp(tmp_path):
-    """One name per paper symbol: masks.tau_temp; the old masks.threshold (older configs/*.yaml, configs
-    stored in checkpoints) still loads under it, in the file and in overrides; both with different
-    values is an error, not a silent pick."""
-    from drnwm.train.config import config_from_dict
-
-    shipped = (REPO / "configs" / "synthetic-tiny-acdit.yaml").read_text()
-    assert "  tau_temp:" in shipped and "  threshold:" not in shipped  # the configs use the paper's name
-    path = tmp_path / "old.yaml"  # a config written before the rename
-    path.write_text(shipped.replace("  tau_temp:", "  threshold:"))
-    assert "  threshold:" in path.read_text()
-    assert load_config(path, ["masks.threshold=0.3"]).masks.tau_temp == pytest.approx(0.3)
-    assert load_config(path, ["masks.tau_temp=0.4"]).masks.tau_temp == pytest.approx(0.4)
-    assert not hasattr(load_config(path).masks, "threshold")
-    assert config_from_dict({"masks": {"threshold": 0.7}}).masks.tau_temp == pytest.approx(0.7)
-    with pytest.raises(ConfigError, match="old name of masks.tau_temp"):
-        config_from_dict({"masks": {"threshold": 0.7, "tau_temp": 0.5}})
-    with pytest.raises(ConfigError, match="masks.tau_temp must be in"):
-        load_config(None, ["masks.threshold=1.5"])
+def test_unknown_key_error_names_the_closest_valid_key(tmp_path):
+    """A key that is no field, in the file or in an override, is a ConfigError naming the closest
+    field by spelling (an older config's masks.threshold: masks.tau_temp, its new name) and listing every
+    valid one."""
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['stepz'\] \(closest valid key: 'stepz' -> 'steps'\)"):
+        load_config(None, ["train.stepz=3"])
+    path = tmp_path / "typo.yaml"
+    path.write_text((REPO / "configs" / "synthetic-tiny-acdit.yaml").read_text().replace("  tau_temp:", "  threshold:"))
+    with pytest.raises(ConfigError, match=r"masks: unknown key\(s\) \['threshold'\] \(closest valid key: "
+                                          r"'threshold' -> 'tau_temp'\).*valid keys: .*'tau_temp'"):
+        load_config(path)
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['bogus'\]; valid keys"):  # nothing close: no hint
+        config_from_dict({"bogus": {}})
 
 
 def test_model_and_mask_sections_are_the_models_and_masks_own_fields():
@@ -136,7 +185,7 @@ def test_model_and_mask_sections_are_the_models_and_masks_own_fields():
     from drnwm.models.cdit import CDiTConfig
     from drnwm.tokenizers.pixel import PixelTokenizer
     from drnwm.train.config import CDIT_RUN_FIELDS, MASK_RUN_FIELDS
-    from drnwm.train.recipes import cdit_config_for, mask_config_for
+    from drnwm.train.build import cdit_config_for, mask_config_for
 
     cdit_keys = {f.name for f in dataclasses.fields(CDiTConfig)} - set(CDIT_RUN_FIELDS)
     acdit_keys = {f.name for f in dataclasses.fields(ACDiTConfig)} - {"cdit", "chunk_size"}
@@ -179,13 +228,15 @@ def test_a_config_inherits_its_base_section_by_section(tmp_path):
 
 
 def test_the_configs_that_inherit_resolve_to_complete_runs():
-    """Every shipped config with a `base:` loads, and differs from its base only where it says."""
+    """Every shipped config with a `base:` loads, differs from its base only where it says, and its
+    base is a complete config itself (one level of base at most)."""
     import yaml
     root = Path(__file__).resolve().parents[1] / "configs"
-    children = [p for p in sorted(root.glob("*.yaml")) if "base" in (yaml.safe_load(p.read_text()) or {})]
-    assert children, "no config uses base: (the session-21 branches do)"
+    children = [p for p in sorted(root.rglob("*.yaml")) if "base" in (yaml.safe_load(p.read_text()) or {})]
+    assert children, "no config uses base: (configs/paper/scand.yaml and the others on recon.yaml do)"
     for p in children:
         own = yaml.safe_load(p.read_text())
+        assert "base" not in (yaml.safe_load((p.parent / own["base"]).read_text()) or {}), p.name
         child, parent = load_config(p), load_config(p.parent / own["base"])
         for section in (f.name for f in dataclasses.fields(Config)):
             a, b = dataclasses.asdict(getattr(child, section)), dataclasses.asdict(getattr(parent, section))

@@ -61,7 +61,7 @@ def test_paper_config_runs_one_step_with_a_tiny_stand_in(name, data, tmp_path):
     nwm = tmp_path / "cdit_micro.pth.tar"  # NWM's checkpoint layout
     torch.save({"model": cdit.state_dict(), "ema": cdit.state_dict(), "opt": {}, "epoch": 0, "train_steps": 0,
                 "args": argparse.Namespace(model="CDiT-micro")}, nwm)
-    cfg = load_config(REPO / "configs" / f"{name}.yaml", tiny_overrides(data, tmp_path / "run", **{
+    cfg = load_config(REPO / "configs" / "paper" / f"{name}.yaml", tiny_overrides(data, tmp_path / "run", **{
         "recipe.init": nwm, "masks.source": "poses", "train.steps": 1, "train.batch_size": 4}))
     assert cfg.recipe.name == "acdit" and cfg.model.use_mask and cfg.recipe.chunk_size == 3
     out = train(cfg)

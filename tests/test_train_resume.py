@@ -104,13 +104,25 @@ def test_sigterm_stops_after_the_step_with_a_checkpoint_and_resume_is_bit_exact(
     _assert_same_state(a, b)
 
 
-def test_lr_factor_warms_up_holds_then_decays_to_the_floor():
-    from drnwm.train.trainer import lr_factor
-    f = [lr_factor(s, 2, 10, 4, 0.1) for s in range(10)]
+def test_lr_schedule_warms_up_holds_then_decays_to_the_floor():
+    from drnwm.utils.lr_schedule import LRSchedule
+    f = [LRSchedule(10, warmup_steps=2, decay_steps=4, min_ratio=0.1).factor(s) for s in range(10)]
     assert f[:2] == [0.5, 1.0] and f[2:6] == [1.0] * 4           # warm-up, then stable
     assert all(a > b for a, b in zip(f[5:], f[6:]))              # strictly decreasing in the decay
     assert abs(f[-1] - 0.1) < 1e-12                              # the last step is at the floor
-    assert [lr_factor(s, 2, 10) for s in range(10)] == [0.5] + [1.0] * 9   # no decay: constant
+    assert [LRSchedule(10, warmup_steps=2).factor(s) for s in range(10)] == [0.5] + [1.0] * 9   # no decay: constant
+
+
+def test_the_tokenizer_loops_cosine_starts_at_the_lr_and_ends_near_a_tenth():
+    import math
+
+    from drnwm.utils.lr_schedule import LRSchedule, cosine_to_tenth
+    f = [cosine_to_tenth(8).factor(s) for s in range(8)]
+    assert f[0] == 1.0 and all(a > b for a, b in zip(f, f[1:])) and 0.1 < f[-1] < 0.15
+    # the formula the autoencoder and decoder runs were trained with, float for float
+    assert [3e-3 * x for x in f] == [3e-3 * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * s / 8))) for s in range(8)]
+    with pytest.raises(ValueError, match="decay"):
+        LRSchedule(8, decay="step")
 
 
 def test_a_constant_run_resumed_into_a_decay_phase_keeps_its_past_and_decays(tmp_path):
@@ -148,3 +160,29 @@ def test_a_changed_lr_on_resume_takes_effect(tmp_path):
           resume=True, allow_changes=True)
     lrs = [json.loads(line)["lr"] for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert lrs == pytest.approx([5e-4, 1e-3, 1e-4, 1e-4], rel=1e-12)   # warm-up, then the new lr
+
+
+def test_a_resume_state_names_the_part_that_is_missing_or_does_not_fit(tmp_path):
+    from drnwm.errors import CheckpointError, TrainingError
+    from drnwm.utils.resume import ResumeState, read_state
+
+    def parts(width):
+        net = torch.nn.Linear(2, width)
+        return net, torch.optim.AdamW(net.parameters()), torch.Generator().manual_seed(0)
+
+    net, opt, gen = parts(3)
+    state = ResumeState(modules={"model": net}, optimizers={"opt": opt}, generators={"gen": gen})
+    state.save(tmp_path / "s.pt", 5, note="kept")
+    saved = read_state(tmp_path / "s.pt")
+    assert saved["step"] == 5 and saved["note"] == "kept" and set(saved) == {"model", "opt", "gen", "step", "note"}
+    assert read_state(tmp_path / "none.pt") is None
+    other, opt2, gen2 = parts(4)
+    with pytest.raises(CheckpointError, match="'model' does not match"):
+        ResumeState(modules={"model": other}, optimizers={"opt": opt2}).load_state_dict(saved, "s.pt")
+    with pytest.raises(CheckpointError, match="'gen' missing"):
+        ResumeState(modules={"model": net}, generators={"gen": gen2}).load_state_dict({"model": {}, "step": 1}, "s.pt")
+    with torch.no_grad():
+        net.weight[0, 0] = float("nan")
+    with pytest.raises(TrainingError, match=r"step 6: non-finite weights \(weight\)"):
+        state.save(tmp_path / "s.pt", 6)
+    assert read_state(tmp_path / "s.pt")["step"] == 5  # the last finite state is kept

@@ -158,14 +158,3 @@ def test_generate_dataset_layout_and_determinism(tmp_path):
     rgb, _ = w.render(pose, w.camera)
     jpg = np.asarray(Image.open(root / "traj_0000" / "2.jpg").convert("RGB")).astype(int)
     assert np.abs(jpg - rgb.astype(int)).mean() < 12
-
-
-def test_old_world_name_is_the_same_package():
-    """`drnwm.world` (kept for old imports) and its submodules name drnwm.synthetic's objects."""
-    import drnwm.synthetic.scene
-    import drnwm.world.scene
-    from drnwm.world import World as OldWorld
-    from drnwm.world.dataset import generate_dataset as old_generate
-
-    assert drnwm.world.scene is drnwm.synthetic.scene
-    assert OldWorld is World and old_generate is generate_dataset

@@ -22,12 +22,12 @@ from pathlib import Path
 from typing import Optional
 
 import torch
-import typer
 
-from drnwm.errors import ConfigError
-from drnwm.eval.cli import parse_list
-from drnwm.eval.report import build_report, inference_ablation_table
-from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
+from drnwm.eval.report import build_report
+from drnwm.eval.tables import inference_ablation_table
+from drnwm.eval.config import EvalConfig
+from drnwm.eval.metric_set import MetricSet
+from drnwm.eval.runner import run_eval
 from drnwm.models import ACDiT, ACDiTConfig, CDiT, cdit_config, save_pretrained
 from drnwm.synthetic import generate_dataset
 
@@ -144,30 +144,6 @@ def run_demo(out: str | Path, *, cases: int = 4, seeds=(0, 1), steps: int = 8, h
     return {"report": rep["html"], "markdown": rep["markdown"], "runs": runs, "trained": trained,
             "plots": rep["plots"], "strips": rep["strips"], "tables": rep["tables"],
             "wall_s": time.perf_counter() - t0, "stages_s": stages}
-
-
-def register(app: typer.Typer) -> None:
-    @app.command("demo")
-    def demo_cmd(
-        out: Path = typer.Option(Path("outputs/demo"), "--out", help="output folder"),
-        cases: int = typer.Option(4, "--cases", help="test cases"),
-        seeds: str = typer.Option("0,1", "--seeds", help="sampling seeds"),
-        steps: int = typer.Option(8, "--steps", help="DDIM steps"),
-        horizons: str = typer.Option("1,2,4,8,16", "--horizons", help="seconds"),
-        random_weights: bool = typer.Option(False, "--random-weights", help="use random-weight models"),
-        ablation: bool = typer.Option(False, "--ablation/--no-ablation",
-                                      help="also Table 5 (AC-DiT with AR rollout; adds a third run)"),
-    ) -> None:
-        """Generate a held-out synthetic split, run NWM vs DR-NWM, write an HTML + Markdown report."""
-        s = parse_list(seeds, int)
-        if not s:
-            raise ConfigError("--seeds needs at least one seed")
-        res = run_demo(out, cases=cases, seeds=s, steps=steps, horizons=parse_list(horizons),
-                       random_weights=random_weights, ablation=ablation)
-        parts = ", ".join(f"{k} {v:.0f} s" for k, v in res["stages_s"].items())
-        typer.echo(f"demo finished in {res['wall_s']:.0f} s ({'trained' if res['trained'] else 'random-weight'} "
-                   f"models; {parts})")
-        typer.echo(f"report: {res['report']}\n        {res['markdown']}")
 
 
 def main(out: Optional[str] = None) -> None:  # pragma: no cover - convenience

@@ -15,10 +15,9 @@ from tqdm import tqdm
 from drnwm.data.actions import action_between
 from drnwm.data.config import DatasetConfig
 from drnwm.data.gnm import NotRegularFileError, frame_mode_problem, noncanonical_frame_names, open_regular, to_rgb
-from drnwm.data.layout import CAMERA_FILE, POSE_FILE, SPLITS_DIR, TRAJ_NAMES_FILE, read_poses, read_traj_names
+from drnwm.data.layout import (CAMERA_FILE, FRAME_FILE_RE, POSE_FILE, SPLITS_DIR, TRAJ_NAMES_FILE, read_poses,
+                               read_traj_names)
 from drnwm.errors import ConfigError, DataError, UnsafePickleError
-
-_FRAME_RE = re.compile(r"^(\d+)\.jpg$")
 
 # Problem kinds (stable names; tests and scripts match on them)
 KINDS = (
@@ -47,7 +46,7 @@ class Problem:
 def _check_frames(tdir: Path, traj: str, n_poses: int | None, decode: bool) -> list[Problem]:
     out: list[Problem] = []
     try:
-        names = [name for name in os.listdir(tdir) if _FRAME_RE.match(name)]
+        names = [name for name in os.listdir(tdir) if FRAME_FILE_RE.match(name)]
     except OSError as e:
         return [Problem("unreadable_frame", traj, None, f"cannot list folder: {e}")]
     odd = noncanonical_frame_names(names)
@@ -197,7 +196,7 @@ def check_dataset(
     trajs = sorted(
         p.name for p in root.iterdir()
         if p.is_dir() and not p.name.startswith(".") and p.name != SPLITS_DIR
-        and ((p / POSE_FILE).exists() or any(_FRAME_RE.match(n) for n in os.listdir(p)))
+        and ((p / POSE_FILE).exists() or any(FRAME_FILE_RE.match(n) for n in os.listdir(p)))
     )
     if not trajs:
         problems.append(Problem("empty_dataset", None, None, f"{root}: no trajectory folders found"))

@@ -13,7 +13,7 @@ import os
 import stat
 from pathlib import Path
 
-from drnwm.data.gnm import _FRAME_RE, POSE_FILE
+from drnwm.data.layout import FRAME_FILE_RE, POSE_FILE
 from drnwm.errors import DataError
 
 
@@ -28,7 +28,7 @@ def trajectory_fingerprint(root: str | os.PathLike, traj: str) -> str:
     try:
         with os.scandir(tdir) as it:
             for entry in it:
-                if entry.name == POSE_FILE or _FRAME_RE.match(entry.name):
+                if entry.name == POSE_FILE or FRAME_FILE_RE.match(entry.name):
                     lines.append(_stat_line(entry.name, entry.stat()))
     except OSError as e:
         raise DataError(f"trajectory {traj!r}: cannot list {tdir} to fingerprint it ({e.strerror or e})") from e

@@ -8,7 +8,6 @@ Every problem raises `DataError` naming the trajectory (and frame). Poses are ca
 from __future__ import annotations
 
 import os
-import re
 import stat
 from dataclasses import replace
 from pathlib import Path
@@ -19,12 +18,11 @@ import torch
 from PIL import Image
 
 from drnwm.data.config import DatasetConfig
-from drnwm.data.layout import (MAX_POSES, POSE_FILE, check_split_name, check_traj_name, parse_traj_data,  # noqa: F401
-                               frame_name, read_poses, read_traj_names)
+from drnwm.data.layout import (FRAME_FILE_RE, MAX_POSES, POSE_FILE, check_split_name, check_traj_name,  # noqa: F401
+                               frame_name, parse_traj_data, read_poses, read_traj_names)
 from drnwm.errors import DataError
 from drnwm.geometry.camera import Camera
-
-_FRAME_RE = re.compile(r"^(\d+)\.jpg$")  # any digit name (fingerprints, check); frames are read as f"{i}.jpg"
+from drnwm.utils.images import from_uint8
 
 
 class NotRegularFileError(DataError):
@@ -52,7 +50,7 @@ def open_regular(path: str | os.PathLike):
 def noncanonical_frame_names(names) -> list[str]:
     """Digit-named .jpg files that are not how frame i is named (f"{i}.jpg"): `05.jpg`. The reader
     opens `5.jpg` for frame 5, so such a file is either ignored or shadows / duplicates a frame."""
-    return sorted(n for n in names if (m := _FRAME_RE.match(n)) and n != f"{int(m.group(1))}.jpg")
+    return sorted(n for n in names if (m := FRAME_FILE_RE.match(n)) and n != f"{int(m.group(1))}.jpg")
 
 
 def crop_box(width: int, height: int, aspect: float | None) -> tuple[int, int, int, int]:
@@ -74,8 +72,7 @@ def transform_image(img: Image.Image, crop_aspect: float | None, size: int) -> t
         img = img.crop((left, top, left + cw, top + ch))
     if img.size != (size, size):
         img = img.resize((size, size), Image.BILINEAR)
-    arr = np.asarray(img, dtype=np.float32)
-    return torch.from_numpy(arr).permute(2, 0, 1).div(127.5).sub(1.0).contiguous()
+    return from_uint8(np.asarray(img))
 
 
 _SIXTEEN_BIT = ("I;16", "I;16L", "I;16B", "I;16N")
@@ -128,7 +125,7 @@ def count_frames(traj_dir: Path) -> int:
     """Number of `<i>.jpg` files in a trajectory folder. A digit-named file that is not `<i>.jpg`
     (`05.jpg`, beside or instead of `5.jpg`) is a DataError: which frame it is would be ambiguous."""
     try:
-        names = [name for name in os.listdir(traj_dir) if _FRAME_RE.match(name)]
+        names = [name for name in os.listdir(traj_dir) if FRAME_FILE_RE.match(name)]
     except OSError as e:
         raise DataError(f"{traj_dir}: cannot list trajectory folder ({e.strerror or e})") from e
     odd = noncanonical_frame_names(names)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import numbers
 import os
 import pickle
+import re
 import shutil
 import tempfile
 from pathlib import Path, PurePosixPath
@@ -28,13 +29,16 @@ import numpy as np
 
 from drnwm.data import safe_pickle
 from drnwm.errors import DataError
-from drnwm.utils.io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from drnwm.utils.io import atomic_write_bytes, atomic_write_json, atomic_write_text, current_umask
 
 POSE_FILE = "traj_data.pkl"
 CAMERA_FILE = "camera.json"
 SPLITS_DIR = "splits"
 TRAJ_NAMES_FILE = "traj_names.txt"
 PICKLE_PROTOCOL = 4  # NWM's / GNM's files
+
+
+FRAME_FILE_RE = re.compile(r"^(\d+)\.jpg$")  # any digit-named .jpg (check, fingerprints); frame i is frame_name(i)
 
 
 def frame_name(i: int) -> str:
@@ -185,13 +189,21 @@ def list_trajectories(root: str | os.PathLike) -> list[str]:
 
 
 def write_trajectory(out_dir: str | os.PathLike, name: str, frames: Iterable[bytes], position: np.ndarray,
-                     yaw: np.ndarray, tmp_prefix: str | None = None, tmp_suffix: str = "") -> Path:
-    """Write one trajectory folder atomically: the JPEG bytes of `frames` (an iterable, consumed
-    as it goes) as 0.jpg, 1.jpg, ... and traj_data.pkl into a temp folder `<tmp_prefix>...<suffix>`
-    in `out_dir`, then rename it to `out_dir/<name>` (replacing an existing one). A folder named like
-    a trajectory is therefore always complete. Returns its path."""
+                     yaw: np.ndarray, extra_files: Mapping[str, bytes] | None = None, tmp_prefix: str | None = None,
+                     tmp_suffix: str = "") -> Path:
+    """Write one trajectory folder atomically, the one writer of traj_data.pkl: the JPEG bytes of
+    `frames` (an iterable, consumed as it goes) as 0.jpg, 1.jpg, ..., traj_data.pkl and
+    `extra_files` (file name -> bytes, e.g. an importer's provenance file) into a temp folder
+    `<tmp_prefix>...<suffix>` in `out_dir`, then rename it to `out_dir/<name>`, replacing an existing
+    folder (a symlink or file of that name is never followed nor removed: the rename fails). A folder
+    named like a trajectory is therefore always complete; it gets a plain mkdir's mode
+    (0777 & ~umask), its files a plain open()'s. Returns its path."""
     out_dir = Path(out_dir)
     check_traj_name(name)
+    extra_files = dict(extra_files or {})
+    for fname in extra_files:
+        if fname in ("", ".", "..", POSE_FILE) or "/" in fname or "\\" in fname or FRAME_FILE_RE.match(fname):
+            raise ValueError(f"{name}: extra file {fname!r} must be a plain file name other than a frame's or {POSE_FILE}")
     tmp = Path(tempfile.mkdtemp(prefix=tmp_prefix if tmp_prefix is not None else f".{name}.", suffix=tmp_suffix,
                                 dir=out_dir))
     try:
@@ -205,9 +217,11 @@ def write_trajectory(out_dir: str | os.PathLike, name: str, frames: Iterable[byt
             f.write(traj_data_bytes(position, yaw))
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o755)  # mkdtemp makes 0700 folders
+        for fname, data in extra_files.items():
+            (tmp / fname).write_bytes(data)
+        os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp makes 0700 folders
         final = out_dir / name
-        if final.exists():
+        if final.is_dir() and not final.is_symlink():
             shutil.rmtree(final)
         os.replace(tmp, final)
         return final

@@ -14,7 +14,7 @@ every step, for tokenizers whose latents are bounded (the pixel tokenizer: b = 1
 from __future__ import annotations
 
 import numbers
-from typing import Callable
+from typing import Callable, Sequence
 
 import torch
 from tqdm.auto import tqdm
@@ -80,11 +80,21 @@ class Sampler:
         return [int(t) for t in self.scheduler.timesteps]
 
     @torch.no_grad()
-    def sample(self, model_fn: ModelFn, noise: torch.Tensor, generator: torch.Generator | None = None,
+    def sample(self, model_fn: ModelFn, noise: torch.Tensor,
+               generator: torch.Generator | Sequence[torch.Generator] | None = None,
                progress: bool = False) -> torch.Tensor:
-        """noise (B, ..., C, H, W) -> x0 of the same shape."""
+        """noise (B, ..., C, H, W) -> x0 of the same shape.
+
+        generator: DDPM's step noise (DDIM draws none). One generator is shared by the batch, so a
+        sample's noise depends on the batch it is drawn in; a sequence of B generators gives each
+        sample its own, so a result depends only on its own generator, whatever the batch size, the
+        batch's other samples or the number of processes sharing the work.
+        """
         x = noise
         B, C, H, W = x.shape[0], *x.shape[-3:]
+        per_sample = isinstance(generator, (list, tuple))
+        if per_sample and len(generator) != B:
+            raise ValueError(f"{len(generator)} generators for a batch of {B} samples: give one per sample")
         for t in tqdm(self.timesteps, disable=not progress, desc=f"{self.kind} {self.steps}", leave=False):
             t_batch = torch.full((B,), t, dtype=torch.long, device=x.device)
             out = model_fn(x, t_batch)
@@ -92,7 +102,12 @@ class Sampler:
             flat_out = out.reshape(-1, out.shape[-3], H, W)
             if self.kind == "ddpm":
                 step_out = flat_out if self.prediction == "eps" else flat_out[:, :C]
-                x = self.scheduler.step(step_out, t, flat_x, generator=generator).prev_sample
+                if per_sample:  # DDPM's step is stateless: one call per sample, on its own rows
+                    r = flat_x.shape[0] // B
+                    x = torch.cat([self.scheduler.step(step_out[i * r:(i + 1) * r], t, flat_x[i * r:(i + 1) * r],
+                                                       generator=g).prev_sample for i, g in enumerate(generator)])
+                else:
+                    x = self.scheduler.step(step_out, t, flat_x, generator=generator).prev_sample
             else:
                 x = self.scheduler.step(flat_out[:, :C], t, flat_x, eta=0.0).prev_sample
             x = x.reshape(noise.shape)

@@ -14,25 +14,30 @@ from __future__ import annotations
 from pathlib import Path
 
 from drnwm.data.gnm import GNMDataset
-from drnwm.eval.report import Table, build_report, component_ablation_table, inference_ablation_table
-from drnwm.eval.runner import EvalConfig, MetricSet, run_eval
+from drnwm.eval.report import build_report
+from drnwm.eval.tables import Table, component_ablation_table, inference_ablation_table
+from drnwm.eval.config import EvalConfig
+from drnwm.eval.metric_set import MetricSet
+from drnwm.eval.runner import run_eval
+from drnwm.rollout.model import DEFAULT_DEVICE, DEFAULT_SAMPLER, DEFAULT_STEPS
 
 # (future anchor, epipolar mask, chunk attention): the paper's five rows.
 VARIANTS = [(False, False, False), (True, True, False), (False, True, True), (True, False, True), (True, True, True)]
 
 
 def run_ablation(checkpoint: str, data: str, out: str | Path, *, tables=("5", "6"), cases: int | None = None,
-                 seeds=(0, 1, 2), steps: int = 50, sampler: str = "ddim", horizons=(1, 2, 4, 8, 16),
-                 intervals=(4, 3, 2), default_interval: int = 4, lpips_backbone: str | None = None,
-                 metrics: MetricSet | None = None, device: str = "cpu", progress: bool = True,
-                 vae_path: str | None = None, ar_steps=(1, 4)) -> dict:
+                 seeds=(0, 1, 2), steps: int = DEFAULT_STEPS, sampler: str = DEFAULT_SAMPLER,
+                 horizons=(1, 2, 4, 8, 16), intervals=(4, 3, 2), default_interval: int = 4,
+                 lpips_backbone: str | None = None, metrics: MetricSet | None = None, device: str = DEFAULT_DEVICE,
+                 progress: bool = True, vae_path: str | None = None, fast: bool = False, compile: bool = False,
+                 ar_steps=(1, 4)) -> dict:
     """Tables 5 and 6 of `checkpoint`. Table 5 has one AR row per step in `ar_steps` (NWM's two
     protocols: step 1 = 4 fps, step 4 = 1 fps at 4 Hz data) beside the anchor-guided row."""
     out = Path(out)
     metrics = metrics or MetricSet(lpips_backbone, device=device)
     common = dict(checkpoint=str(checkpoint), data=str(data), cases=cases, seeds=list(seeds), steps=steps,
                   sampler=sampler, protocols=["rollout"], device=device, progress=progress, n_strips=2,
-                  vae_path=vae_path)
+                  vae_path=vae_path, fast=fast, compile=compile)
     extra: list[Table] = []
     runs5 = []
     if "5" in tables:

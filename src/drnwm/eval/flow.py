@@ -34,6 +34,7 @@ import torch
 
 from drnwm.geometry.camera import Camera
 from drnwm.geometry.reprojection import exact_flow  # noqa: F401 - re-exported: the metric's step 1
+from drnwm.utils.images import to_uint8
 
 # Farneback settings (OpenCV's argument order): pyramid scale, levels, window, iterations, poly_n,
 # poly_sigma. Chosen on the synthetic world with the true future frame (docs/eval.md).
@@ -44,7 +45,7 @@ MIN_SIDE = 128
 def _grey_u8(img: torch.Tensor | np.ndarray) -> np.ndarray:
     """(3, H, W) float in [-1, 1] (or (H, W, 3) uint8) -> (H, W) uint8 grey."""
     if isinstance(img, torch.Tensor):
-        img = ((img.detach().float().clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).movedim(0, -1).cpu().numpy()
+        img = to_uint8(img)
     return cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
 
 

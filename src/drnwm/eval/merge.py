@@ -24,8 +24,8 @@ from pathlib import Path
 
 from drnwm.errors import ConfigError, DataError
 from drnwm.eval.results import SCHEMA, aggregate, check_structure
-from drnwm.eval.runner import paired_vs
-from drnwm.eval.stats import N_RESAMPLES
+from drnwm.eval.scoring import paired_vs
+from drnwm.metrics.stats import N_RESAMPLES
 from drnwm.masks.chunk import GateStats
 from drnwm.utils.io import atomic_write_bytes
 

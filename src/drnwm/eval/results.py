@@ -21,7 +21,7 @@ Schema `drnwm-eval/1` (plain JSON):
 
 M is {"mean", "std", "per_seed": [...], "n"} (std: the sample standard deviation over sampling
 seeds, ddof 1, NaN with fewer than two finite seeds; n = frames or cases per seed) or {"unavailable": reason}; FID's M carries a "warning" when N < 2048, KID's its
-"subset_std" / "subset_size". P is `drnwm.eval.stats.paired_difference(model, reference)`: {"diff"
+"subset_std" / "subset_size". P is `drnwm.metrics.stats.paired_difference(model, reference)`: {"diff"
 (model - reference, the metric's own sign), "ci_low", "ci_high" (paired bootstrap 95 % CI over
 cases), "win_rate" (share of cases where the model is better, ties 1/2), "wins", "ties", "losses",
 "n_cases", "a_mean", "b_mean", "ratio", ...}. Set metrics (FID, KID) have no per-case values and

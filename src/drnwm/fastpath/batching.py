@@ -129,6 +129,7 @@ class FastSampler:
                 def model_fn(x, t, cb=cb):
                     return m(x, t, cb.get("y"), cb.get("x_cond"), cb["rel_t"],
                              **{k: v for k, v in cb.items() if k not in ("y", "x_cond", "rel_t")})
-            out[s] = self.sampler.sample(model_fn, nz.float(), generator=generator, progress=progress)
+            g = generator[s] if isinstance(generator, (list, tuple)) else generator  # one per sample: sliced
+            out[s] = self.sampler.sample(model_fn, nz.float(), generator=g, progress=progress)
             m.clear_cache()
         return out

@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 
 from drnwm.models.acdit import ChunkAttention
-from drnwm.models.cdit import CrossAttention, Mlp, _heads, _layer_norm, _merge
+from drnwm.models.cdit import CrossAttention, Mlp, merge_heads, plain_layer_norm, split_heads
 
 _cpu_flash = getattr(torch.ops.aten, "_scaled_dot_product_flash_attention_for_cpu", None)
 
@@ -89,16 +89,16 @@ class FastCrossAttention(CrossAttention):
             return super().forward(query, kv, attn_mask)
         D, H = query.shape[-1], self.num_heads
         w_q, b_q = self.in_proj_weight[:D], self.in_proj_bias[:D]
-        q = _heads(F.linear(query, w_q, b_q), H)
+        q = split_heads(F.linear(query, w_q, b_q), H)
         k, v = F.linear(kv, self.in_proj_weight[D:], self.in_proj_bias[D:]).chunk(2, dim=-1)  # one matmul
-        k, v = _heads(k, H), _heads(v, H)
+        k, v = split_heads(k, H), split_heads(v, H)
         k_bias = self.bias_k.view(H, D // H)
         v_bias = self.bias_v.view(H, D // H)
         mask = None if attn_mask is None else attn_mask["keys"]
         if mask is not None and mask.shape[-1] != k.shape[2]:
             raise ValueError(f"cross-attention mask has {mask.shape[-1]} context keys (+ the bias key), "
                              f"expected {k.shape[2]}")
-        return self.out_proj(_merge(attention_with_bias_key(q, k, v, k_bias, v_bias, mask)))
+        return self.out_proj(merge_heads(attention_with_bias_key(q, k, v, k_bias, v_bias, mask)))
 
 
 class FastChunkAttention(ChunkAttention):
@@ -108,7 +108,7 @@ class FastChunkAttention(ChunkAttention):
         """x (B*K, L, D) -> (B*K, L, D)."""
         BK, L, D = x.shape
         H = self.attn.num_heads
-        seq = _layer_norm(x.view(BK // K, K, L, D)) + self.frame_embed[:K, None]
+        seq = plain_layer_norm(x.view(BK // K, K, L, D)) + self.frame_embed[:K, None]
         q, k, v = self.attn.qkv(seq).view(BK // K, K, L, 3, H, D // H).unbind(3)
         return self.attn.proj(chunk_attention(q, k, v).reshape(BK, L, D))
 

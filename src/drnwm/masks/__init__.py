@@ -1,6 +1,6 @@
 """Bidirectional epipolar masks: construction, reliability gating, temporal smoothing, cache.
 
-`drnwm.models.attention_masks` turns the L x L masks into SDPA masks (re-exported as `drnwm.masks.attention`).
+`drnwm.models.attention_masks` turns the L x L masks into SDPA masks.
 """
 
 from drnwm.masks.cache import MaskCache, build_cache

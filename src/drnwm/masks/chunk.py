@@ -1,6 +1,6 @@
 """The masks of one chunk: match -> per-goal triplet masks -> temporal smoothing, in one place.
 
-Training (`train.recipes.MaskedChunks`, masks.source "poses" and "cache") and inference
+Training (`masks.samples.MaskedChunks`, masks.source "poses" and "cache") and inference
 (`rollout.inference_masks.chunk_masks_from_poses`) both call `chunk_masks` / `smooth_chunk`, so
 the masks a model is trained with and the masks it is run with are built by the same code.
 

@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from drnwm.errors import ConfigError, ConfigFieldError
+from drnwm.errors import ConfigFieldError
 from drnwm.geometry.epipolar import (
     epipolar_distance,
     epipolar_lines,
@@ -28,6 +28,7 @@ from drnwm.geometry.epipolar import (
     pixel_to_token,
 )
 from drnwm.matching import SiftMatcher
+from drnwm.utils.config import strict_from_dict
 
 
 MASK_MATCHERS = ("sift", "klt", "dense")
@@ -100,10 +101,7 @@ class MaskConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "MaskConfig":
         d = {k: v for k, v in d.items() if k not in _REMOVED_FIELDS}
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ConfigError(f"unknown MaskConfig fields: {sorted(unknown)}")
-        return cls(**d)
+        return strict_from_dict(cls, d, "MaskConfig")
 
     def key(self, **extra) -> str:
         """Short hash of these settings plus anything else that produced a mask (source, matcher)."""

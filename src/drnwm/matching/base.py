@@ -8,6 +8,8 @@ import cv2
 import numpy as np
 import torch
 
+from drnwm.utils.images import to_uint8_tensor
+
 # A filter sees both images (uint8 H x W x 3) and the matches and returns a keep-mask (M,) bool.
 MatchFilter = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
@@ -16,15 +18,12 @@ def to_uint8_image(img) -> np.ndarray:
     """uint8 (H, W, 3) numpy, or a float tensor/array (3, H, W) in [-1, 1] -> uint8 (H, W, 3)."""
     if isinstance(img, torch.Tensor):
         img = img.detach().cpu()
-        if img.dtype == torch.uint8:
-            img = img.numpy()
-        else:
-            img = ((img.float().clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).numpy()
+        img = (img if img.dtype == torch.uint8 else to_uint8_tensor(img)).numpy()
     img = np.asarray(img)
     if img.ndim == 3 and img.shape[0] == 3 and img.shape[-1] != 3:
         img = np.transpose(img, (1, 2, 0))
     if img.dtype != np.uint8:
-        img = (np.clip(img, -1, 1) * 127.5 + 127.5).round().astype(np.uint8)
+        img = to_uint8_tensor(torch.from_numpy(np.ascontiguousarray(img, dtype=np.float32))).numpy()
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, -1)
     if img.ndim != 3 or img.shape[-1] != 3:

@@ -22,7 +22,7 @@ pixel-aligned path from the anchor that FA's zero gate otherwise has to open fir
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 import torch.nn as nn
@@ -30,8 +30,8 @@ from torch.utils.checkpoint import checkpoint
 
 from drnwm.models.attention_masks import cross_attention_mask
 from drnwm.models.cdit import (ActionEmbedder, CDiT, CDiTBlock, CDiTConfig, CrossAttention, PatchEmbed,
-                               SelfAttention, TimestepEmbedder, _layer_norm, cdit_config, modulate)
-from drnwm.utils.config import check_fields
+                               SelfAttention, TimestepEmbedder, cdit_config, modulate, plain_layer_norm)
+from drnwm.utils.config import strict_from_dict
 
 
 @dataclass(frozen=True)
@@ -53,11 +53,10 @@ class ACDiTConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ACDiTConfig":
-        check_fields(cls, d)
-        d = dict(d)
-        cdit = d.pop("cdit", {})
-        cdit = cdit if isinstance(cdit, CDiTConfig) else CDiTConfig.from_dict(cdit)
-        return cls(cdit=cdit, **d)
+        """The fields of `to_dict`; "cdit" (a mapping, read by CDiTConfig.from_dict, or a CDiTConfig)
+        defaults to CDiTConfig()."""
+        cfg = strict_from_dict(cls, d)
+        return cfg if isinstance(cfg.cdit, CDiTConfig) else replace(cfg, cdit=CDiTConfig.from_dict(cfg.cdit))
 
 
 _NEW_PREFIXES = ("inv_y_embedder.", "future_time_embedder.", "gamma_cond", "future_pos_embed",
@@ -83,7 +82,7 @@ class ChunkAttention(nn.Module):
         BK, L, D = x.shape
         B = BK // K
         seq = x.view(B, K, L, D).transpose(1, 2).reshape(B * L, K, D)
-        out = self.attn(_layer_norm(seq) + self.frame_embed[:K])
+        out = self.attn(plain_layer_norm(seq) + self.frame_embed[:K])
         return out.view(B, L, K, D).transpose(1, 2).reshape(BK, L, D)
 
 
@@ -106,7 +105,7 @@ class ACDiTBlock(CDiTBlock):
         (B*K, L, L) without the bias key),
         query and anchor modulated by `fut_adaLN_modulation(c)`, gated by gate_fut."""
         shift_fa_x, scale_fa_x, shift_fa_future, scale_fa_future = self.fut_adaLN_modulation(c).chunk(4, dim=-1)
-        q = modulate(_layer_norm(x), shift_fa_x, scale_fa_x)
+        q = modulate(plain_layer_norm(x), shift_fa_x, scale_fa_x)
         kv = modulate(fut_normed, shift_fa_future, scale_fa_future)
         return x + self.gate_fut * self.fttn(q, kv, mask)
 
@@ -196,7 +195,7 @@ class ACDiT(CDiT):
 
     def embed_future(self, future: torch.Tensor) -> torch.Tensor:
         """future (B, C, H, W) -> (B, L, D) LayerNorm'd anchor tokens (step-independent)."""
-        return _layer_norm(self.x_embedder(future) + self.future_pos_embed)
+        return plain_layer_norm(self.x_embedder(future) + self.future_pos_embed)
 
     def active_branches(self) -> dict:
         """Which zero-initialised branches contribute: {"fa": [per block: gate_fut != 0], "ta": [per

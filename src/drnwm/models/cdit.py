@@ -253,14 +253,14 @@ def sdpa_mask(mask: torch.Tensor) -> torch.Tensor:
     return mask.unsqueeze(1) if mask.dim() == 3 else mask
 
 
-def _heads(x: torch.Tensor, num_heads: int) -> torch.Tensor:
-    """(B, L, D) -> (B, heads, L, D/heads)."""
+def split_heads(x: torch.Tensor, num_heads: int) -> torch.Tensor:
+    """(B, L, D) -> (B, num_heads, L, D / num_heads): the layout SDPA takes (a view, no copy)."""
     B, L, D = x.shape
     return x.view(B, L, num_heads, D // num_heads).transpose(1, 2)
 
 
-def _merge(x: torch.Tensor) -> torch.Tensor:
-    """(B, heads, L, d) -> (B, L, heads*d)."""
+def merge_heads(x: torch.Tensor) -> torch.Tensor:
+    """(B, heads, L, d) -> (B, L, heads * d), the inverse of `split_heads`."""
     B, H, L, d = x.shape
     return x.transpose(1, 2).reshape(B, L, H * d)
 
@@ -280,7 +280,7 @@ class SelfAttention(nn.Module):
         q, k, v = self.qkv(x).view(B, L, 3, self.num_heads, D // self.num_heads).permute(2, 0, 3, 1, 4)
         if attn_mask is not None:
             attn_mask = sdpa_mask(attn_mask)
-        return self.proj(_merge(F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)))
+        return self.proj(merge_heads(F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)))
 
 
 class CrossAttention(nn.Module):
@@ -322,9 +322,9 @@ class CrossAttention(nn.Module):
             if attn_mask.shape[-1] != k.shape[1]:
                 raise ValueError(f"cross-attention mask has {attn_mask.shape[-1]} keys, expected {k.shape[1]}")
             attn_mask = sdpa_mask(attn_mask)
-        out = F.scaled_dot_product_attention(_heads(q, self.num_heads), _heads(k, self.num_heads),
-                                             _heads(v, self.num_heads), attn_mask=attn_mask)
-        return self.out_proj(_merge(out))
+        out = F.scaled_dot_product_attention(split_heads(q, self.num_heads), split_heads(k, self.num_heads),
+                                             split_heads(v, self.num_heads), attn_mask=attn_mask)
+        return self.out_proj(merge_heads(out))
 
     def _project(self, query: torch.Tensor, kv: torch.Tensor):
         """q (B, Lq, D), k and v (B, Lk + n_extra_keys, D): the in-projections, bias_k / bias_v appended."""
@@ -343,7 +343,7 @@ class CrossAttention(nn.Module):
     def attention_probs(self, query: torch.Tensor, kv: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
         """The attention weights forward() applies, explicitly (diagnostics): (B, heads, Lq, Lk + n_extra_keys)."""
         q, k, _ = self._project(query, kv)
-        qh, kh = _heads(q, self.num_heads), _heads(k, self.num_heads)
+        qh, kh = split_heads(q, self.num_heads), split_heads(k, self.num_heads)
         logits = qh @ kh.transpose(-1, -2) / qh.shape[-1] ** 0.5
         if attn_mask is not None:
             logits = logits.masked_fill(~attn_mask[:, None], float("-inf"))
@@ -363,8 +363,9 @@ class Mlp(nn.Module):
         return self.fc2(self.act(self.fc1(x)))
 
 
-def _layer_norm(x: torch.Tensor) -> torch.Tensor:
-    """LayerNorm without affine parameters, eps 1e-6 (NWM's norm1/2/3, norm_cond, norm_final)."""
+def plain_layer_norm(x: torch.Tensor) -> torch.Tensor:
+    """LayerNorm over the last dim without affine parameters, eps 1e-6 (NWM's norm1/2/3, norm_cond,
+    norm_final: the adaLN modulation does the scaling). x (..., D) -> (..., D)."""
     return F.layer_norm(x, x.shape[-1:], eps=1e-6)
 
 
@@ -400,17 +401,17 @@ class CDiTBlock(nn.Module):
         return BlockModulation(*self.adaLN_modulation(c).chunk(11, dim=-1))
 
     def self_attention(self, x: torch.Tensor, m: BlockModulation) -> torch.Tensor:
-        return x + m.gate_msa.unsqueeze(1) * self.attn(modulate(_layer_norm(x), m.shift_msa, m.scale_msa))
+        return x + m.gate_msa.unsqueeze(1) * self.attn(modulate(plain_layer_norm(x), m.shift_msa, m.scale_msa))
 
     def past_cross_attention(self, x: torch.Tensor, m: BlockModulation, ctx_normed: torch.Tensor,
                              mask: torch.Tensor | None = None) -> torch.Tensor:
         """PA: x (B, L, D) attends to the context tokens ctx_normed (B, N*L, D) (mask (B, L, N*L + 1))."""
         kv = modulate(ctx_normed, m.shift_ca_xcond, m.scale_ca_xcond)
-        q = modulate(_layer_norm(x), m.shift_ca_x, m.scale_ca_x)
+        q = modulate(plain_layer_norm(x), m.shift_ca_x, m.scale_ca_x)
         return x + m.gate_ca_x.unsqueeze(1) * self.cttn(q, kv, mask)
 
     def mlp_branch(self, x: torch.Tensor, m: BlockModulation) -> torch.Tensor:
-        return x + m.gate_mlp.unsqueeze(1) * self.mlp(modulate(_layer_norm(x), m.shift_mlp, m.scale_mlp))
+        return x + m.gate_mlp.unsqueeze(1) * self.mlp(modulate(plain_layer_norm(x), m.shift_mlp, m.scale_mlp))
 
     def forward(self, x: torch.Tensor, c: torch.Tensor, ctx_normed: torch.Tensor,
                 cross_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -432,7 +433,7 @@ class FinalLayer(nn.Module):
 
     def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         shift, scale = self.adaLN_modulation(c).chunk(2, dim=-1)
-        return self.linear(modulate(_layer_norm(x), shift, scale))
+        return self.linear(modulate(plain_layer_norm(x), shift, scale))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -539,7 +540,7 @@ class CDiT(nn.Module):
         if N != self.cfg.context_size:
             raise ValueError(f"expected {self.cfg.context_size} context frames, got {N}")
         tokens = self.x_embedder(x_cond.flatten(0, 1)).unflatten(0, (B, N)) + self.pos_embed[:N]
-        return _layer_norm(tokens.flatten(1, 2))
+        return plain_layer_norm(tokens.flatten(1, 2))
 
     def unpatchify(self, x: torch.Tensor) -> torch.Tensor:
         """(B, L, p*p*C) -> (B, C, H, W) ("nhwpqc -> nchpwq")."""

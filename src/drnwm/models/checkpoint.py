@@ -339,7 +339,7 @@ def save_pretrained(model: CDiT, directory: str | Path, extra_config: dict | Non
 
 
 # Where a setting sits in a checkpoint folder's config.json, first path first: training exports
-# write the "tokenizer" and "dataset" sections (`drnwm.train.recipes.dataset_meta`); folders written
+# write the "tokenizer" and "dataset" sections (`drnwm.train.build.dataset_meta`); folders written
 # by hand or by tests may hold the value at the top level.
 CONFIG_PATHS: dict[str, tuple[str, ...]] = {
     "tokenizer": ("tokenizer",),

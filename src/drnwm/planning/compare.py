@@ -9,7 +9,7 @@ over a dataset regenerated in between, is not a paired difference). A case file 
 or with a non-finite one, is refused too: dropping it would flatter the run that failed there.
 For ATE / FDE / RPE (metres, lower is better) each run gets its mean, and every run after the
 first its paired difference to the first with the bootstrap 95 % CI over cases and the win rate
-(`drnwm.eval.stats.paired_difference`). The random-action baseline of the first run is a
+(`drnwm.metrics.stats.paired_difference`). The random-action baseline of the first run is a
 reference row.
 """
 
@@ -20,8 +20,7 @@ import re
 from pathlib import Path
 
 from drnwm.errors import DataError
-from drnwm.eval.report import fmt_paired
-from drnwm.eval.stats import paired_difference
+from drnwm.metrics.stats import fmt_paired, paired_difference
 from drnwm.utils.outputs import read_listed_json, read_manifest
 
 METRICS = (("ate_m", "ATE (m)"), ("fde_m", "FDE (m)"), ("rpe_m", "RPE (m)"))

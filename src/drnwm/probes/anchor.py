@@ -28,7 +28,7 @@ from drnwm.data.gnm import GNMDataset
 from drnwm.data.samples import ChunkSamples, collate_dicts
 from drnwm.diffusion import GaussianDiffusion
 from drnwm.errors import ConfigError
-from drnwm.eval.stats import relative_reduction_ci
+from drnwm.metrics.stats import relative_reduction_ci
 from drnwm.masks.epipolar import MaskConfig
 from drnwm.models import from_pretrained
 from drnwm.models.acdit import ACDiT
@@ -76,7 +76,7 @@ def anchor_probe(checkpoint: str | Path, data: str | Path, *, split: str = "val"
     """-> {"n": chunks, "rows": {variant: {"mse", "change", "ci_low", "ci_high"}}, "per_chunk": {...}}.
     change = mean(variant) / mean(as trained) - 1 (positive: the variant's error is higher)."""
     from drnwm.rollout.model import checkpoint_mask_config, checkpoint_tokenizer
-    from drnwm.train.recipes import MaskedChunks
+    from drnwm.masks.samples import MaskedChunks
 
     check_probe_request(samples, chunk_size)
     model, cfg = from_pretrained(checkpoint)

@@ -144,7 +144,7 @@ def teacher_forced_chunks(world_model, dataset: GNMDataset, cases, *, seed: int 
 def paired_relative(a: list[dict], b: list[dict], key: str = "se", K: int | None = None) -> dict:
     """mean(b) / mean(a) - 1 over the chunks both scored (finite in both), with a paired 95% bootstrap CI
     (chunks resampled jointly): negative = b lower. a, b: `teacher_forced_chunks` outputs of one case list."""
-    from drnwm.eval.stats import relative_reduction_ci
+    from drnwm.metrics.stats import relative_reduction_ci
 
     pairs = [(x[key], y[key]) for x, y in zip(a, b) if (K is None or x["K"] == K)
              and (x["traj"], x["c"], x["K"]) == (y["traj"], y["c"], y["K"])

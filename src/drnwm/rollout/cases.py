@@ -6,7 +6,7 @@ ground-truth frames t+1..t+horizon (the recorded trajectory). Index rows whose t
 short for the horizon are skipped (NWM's index was built for its own horizons); rows naming a
 trajectory the dataset lacks are skipped with a warning (a partial copy of a benchmark), or are an
 error when none is left; a row that is malformed for its own trajectory (time or offsets outside
-its frames) is an error (`drnwm.data.splits.validate_index`): a wrong index must not evaluate
+its frames) is an error (`drnwm.data.layout.validate_index`): a wrong index must not evaluate
 other frames silently.
 """
 
@@ -15,7 +15,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
-from drnwm.data.splits import check_split_name, load_index, validate_index
+from drnwm.data.layout import check_split_name, load_index, validate_index
 from drnwm.errors import DataError
 from drnwm.rollout.api import RolloutCase
 

@@ -13,7 +13,7 @@ texts live here too, so that every command explains the same option with the sam
 from __future__ import annotations
 
 import os
-import sys
+from pathlib import Path
 from typing import Sequence
 
 import torch
@@ -22,8 +22,10 @@ from drnwm.data.gnm import GNMDataset
 from drnwm.diffusion.samplers import check_steps
 from drnwm.errors import ConfigError
 from drnwm.rollout.api import GenerationRequest, WorldModel
+from drnwm.rollout.composite import AnchorSplitWorldModel
 from drnwm.rollout.interactive import InteractiveMixin
-from drnwm.rollout.model import ModelWorldModel, check_spacing_override
+from drnwm.rollout.model import (DEFAULT_DEVICE, DEFAULT_SAMPLER, DEFAULT_STEPS, ModelWorldModel,
+                                 check_spacing_override)
 from drnwm.rollout.oracle import OracleWorldModel
 from drnwm.utils.images import to_uint8
 
@@ -36,11 +38,11 @@ SPECIAL = (ORACLE, COPY_LAST)
 # rollout) is opt-in: it needs an AC-DiT to use its future anchors.
 DEFAULT_MODE = "ar"
 MODES = ("ar", "anchor")
+MASK_CORRESPONDENCES = ("matcher", "exact")
 
 CHECKPOINT_HELP = ("world model: a checkpoint folder (model.safetensors + config.json), 'oracle' (renders the "
                    "true frame at the commanded pose; synthetic-world datasets) or 'copy-last' (repeats the last "
                    "observed frame: the no-motion baseline)")
-ORACLE_HELP = "deprecated spelling of --checkpoint oracle"
 MODE_HELP = ("ar (NWM's autoregressive rollout; the default everywhere because every checkpoint supports it and "
              "its numbers compare with NWM's) | anchor (DR-NWM's anchor-guided rollout; needs an AC-DiT to use "
              "the anchors)")
@@ -72,14 +74,8 @@ def parse_names(text: str | None, n: int) -> list[str] | None:
     return names
 
 
-def world_model_spec(checkpoint: str | os.PathLike | None, oracle: bool = False) -> str:
-    """The world model a command names, from `--checkpoint` (and the deprecated `--oracle` flag)."""
-    if oracle:
-        if checkpoint and str(checkpoint) != ORACLE:
-            raise ConfigError(f"give either --checkpoint {checkpoint} or --oracle, not both "
-                              "(--oracle is the deprecated spelling of --checkpoint oracle)")
-        print("note: --oracle is deprecated; use --checkpoint oracle", file=sys.stderr)
-        return ORACLE
+def world_model_spec(checkpoint: str | os.PathLike | None) -> str:
+    """The world model a command names with `--checkpoint`."""
     if not checkpoint:
         raise ConfigError("give the world model: --checkpoint CKPT_DIR, --checkpoint oracle or --checkpoint copy-last")
     return str(checkpoint)
@@ -106,21 +102,30 @@ class CopyLastWorldModel(InteractiveMixin, WorldModel):
         return [r.context[-1:].expand(r.num_targets, *r.context.shape[1:]).clone() for r in requests]
 
 
-def load_world_model(spec: str | os.PathLike, dataset=None, *, sampler: str = "ddim", steps: int = 50,
-                     device: str | torch.device = "cpu", fast: bool = False, compile: bool = False,
+def load_world_model(spec: str | os.PathLike, dataset=None, *, sampler: str = DEFAULT_SAMPLER,
+                     steps: int = DEFAULT_STEPS, device: str | torch.device = DEFAULT_DEVICE, fast: bool = False, compile: bool = False,
                      spacing_override: float | None = None, vae_path: str | os.PathLike | None = None,
                      max_batch: int | None = None, use_future: bool | None = None, use_mask: bool | None = None,
-                     use_chunk_attn: bool | None = None) -> WorldModel:
+                     use_chunk_attn: bool | None = None, mask_correspondences: str = "matcher",
+                     anchor_spec: str | os.PathLike | None = None) -> WorldModel:
     """The world model named by `spec` (module docstring), checked against `dataset` (a
     `drnwm.data.gnm.GNMDataset`, or None): its image size, camera and waypoint spacing.
 
     use_future / use_mask / use_chunk_attn: AC-DiT switches at inference (None = as trained; a
     switch can only turn a trained component off). A world model without them notes that they
     were ignored.
+    mask_correspondences: where the epipolar masks' p-f correspondences come from: "matcher" (the
+    checkpoint's matcher on the frames, paper-like) or "exact" (the synthetic world's depth,
+    `drnwm.synthetic.geometry.ExactCorrespondences`: privileged, an upper bound).
+    anchor_spec: another world model that makes the anchors (the requests without a future anchor)
+    while `spec` fills the chunks (`drnwm.rollout.composite.AnchorSplitWorldModel`; the switches
+    apply to `spec` only); None = `spec` does both.
     """
     spec = str(spec)
     check_spacing_override(spacing_override)  # also where no model uses it: a bad value is never ignored
     check_steps(steps)  # likewise (the sampler checks it against the diffusion's timesteps again)
+    if mask_correspondences not in MASK_CORRESPONDENCES:
+        raise ConfigError(f"--mask-correspondences must be matcher or exact, got {mask_correspondences!r}")
     switches = (use_future, use_mask, use_chunk_attn)
     if spec == COPY_LAST:
         wm: WorldModel = CopyLastWorldModel(
@@ -130,16 +135,35 @@ def load_world_model(spec: str | os.PathLike, dataset=None, *, sampler: str = "d
             raise ConfigError("the oracle renders a synthetic-world dataset: give its folder (data=)")
         wm = OracleWorldModel.from_dir(dataset.root, dataset.image_size)
     else:
-        return ModelWorldModel.from_pretrained(
+        wm = ModelWorldModel.from_pretrained(
             spec, sampler=sampler, steps=steps, device=device,
             spacing=dataset.config.metric_waypoint_spacing if dataset is not None else None,
             camera=dataset.camera if dataset is not None else None,
             image_size=dataset.image_size if dataset is not None else None,
             max_batch=max_batch, fast=fast, compile=compile, spacing_override=spacing_override,
             vae_path=vae_path, use_future=use_future, use_mask=use_mask, use_chunk_attn=use_chunk_attn)
-    if any(v is not None for v in switches):
+    if spec in SPECIAL and any(v is not None for v in switches):
         wm.notes.append(f"component switches ignored: {spec} is not an AC-DiT")
-    return wm
+    if mask_correspondences == "exact":
+        _use_exact_correspondences(wm, spec, dataset)
+    if not anchor_spec:
+        return wm
+    anchors = load_world_model(anchor_spec, dataset, sampler=sampler, steps=steps, device=device, fast=fast,
+                               compile=compile, spacing_override=spacing_override, vae_path=vae_path,
+                               max_batch=max_batch)
+    return AnchorSplitWorldModel(anchors, wm, anchor_name=Path(anchor_spec).name, chunk_name=Path(spec).name)
+
+
+def _use_exact_correspondences(wm: WorldModel, spec: str, dataset) -> None:
+    """Switch a masked AC-DiT's epipolar masks to the synthetic world's exact correspondences."""
+    if not hasattr(wm, "use_exact_correspondences"):
+        raise ConfigError(f"--mask-correspondences exact needs a trained AC-DiT with masks, not {spec}")
+    if dataset is None or not (Path(dataset.root) / "world.json").is_file():
+        raise ConfigError("--mask-correspondences exact needs a synthetic-world dataset (world.json): it reads "
+                          "the world's depth")
+    from drnwm.synthetic.geometry import ExactCorrespondences  # the synthetic world only
+
+    wm.use_exact_correspondences(ExactCorrespondences(dataset.root, camera=dataset.camera))
 
 
 def context_frames(world_model, dataset) -> int:
@@ -159,8 +183,8 @@ def shipped_checkpoints() -> dict[str, str]:
             if os.path.isfile(os.path.join(root, n, "config.json"))}
 
 
-def load(spec: str | os.PathLike, data: str | os.PathLike | None = None, *, sampler: str = "ddim", steps: int = 50,
-         device: str = "cpu", **kwargs) -> WorldModel:
+def load(spec: str | os.PathLike, data: str | os.PathLike | None = None, *, sampler: str = DEFAULT_SAMPLER,
+         steps: int = DEFAULT_STEPS, device: str = DEFAULT_DEVICE, **kwargs) -> WorldModel:
     """`drnwm.load`: a world model for notebooks. `spec` = a checkpoint folder, the name of a shipped
     checkpoint (e.g. "synthetic-base-cdit"), "oracle" or "copy-last"; `data` = a dataset folder
     (GNM layout) to check the model against (image size, camera, spacing) and, for the oracle, the

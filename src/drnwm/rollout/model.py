@@ -23,6 +23,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
 import torch
 
 from drnwm.data.actions import REL_T_SCALE, model_inputs
@@ -39,6 +40,12 @@ from drnwm.rollout.api import GenerationRequest, WorldModel
 from drnwm.rollout.interactive import InteractiveMixin
 from drnwm.tokenizers import build_tokenizer
 from drnwm.utils.hardware import slow_bf16_warning
+
+# How a world model samples unless told otherwise: DDIM at 50 steps for speed (NWM evaluates with
+# 250 DDPM steps); every loader and every command takes its defaults from here.
+DEFAULT_SAMPLER = "ddim"
+DEFAULT_STEPS = 50
+DEFAULT_DEVICE = "cpu"
 
 
 class ModelWorldModel(InteractiveMixin, WorldModel):
@@ -118,8 +125,8 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
 
     # ------------------------------------------------------------------------------------------
     @classmethod
-    def from_pretrained(cls, path: str | os.PathLike, sampler: str = "ddim", steps: int = 50,
-                        device: str | torch.device = "cpu", *, spacing: float | None = None, camera=None,
+    def from_pretrained(cls, path: str | os.PathLike, sampler: str = DEFAULT_SAMPLER, steps: int = DEFAULT_STEPS,
+                        device: str | torch.device = DEFAULT_DEVICE, *, spacing: float | None = None, camera=None,
                         tokenizer=None, image_size: int | None = None, max_batch: int | None = None,
                         use_masks: bool | None = None, fast: bool = False, compile: bool = False,
                         spacing_override: float | None = None, vae_path: str | os.PathLike | None = None,
@@ -209,6 +216,18 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
         if req.seed is not None:
             g = torch.Generator().manual_seed(int(req.seed) * 1000003 + part)
         return torch.randn(shape, generator=g).to(self.device, self.dtype)
+
+    @staticmethod
+    def _step_generators(items, generator):
+        """DDPM's step noise per sample: one generator per (request, part), seeded from the request's
+        seed (apart from its initial noise's), so a frame depends on its own seed only, not on the
+        batch it is drawn in nor on how many processes share the cases; the call's shared generator
+        when a request has no seed."""
+        if any(r.seed is None for r, _ in items):
+            return generator
+        seeds = [np.random.SeedSequence([int(r.seed) & (2 ** 64 - 1), int(part), 1]).generate_state(1, np.uint64)[0]
+                 for r, part in items]
+        return [torch.Generator().manual_seed(int(s)) for s in seeds]
 
     def _sample(self, model_fn, noise: torch.Tensor, generator, what: str):
         """x0 from `noise`; CheckpointError when the network's output is non-finite at any step (a
@@ -313,7 +332,8 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
             else:
                 def model_fn(x, t):
                     return self.model(x, t, y, lat_ctx, rel_t)
-            imgs = self._decode(self._sample(model_fn, noise, generator, what), what)
+            gens = self._step_generators([(requests[i], j) for i, j in items], generator)
+            imgs = self._decode(self._sample(model_fn, noise, gens, what), what)
             for (i, j), img in zip(items, imgs):
                 parts[i].append((j, img))
         for i, lst in parts.items():
@@ -343,7 +363,7 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
             return self.model(x, t, acts, rel_t, lat_ctx, future=lat_fut, actions_inv=acts_inv,
                               rel_t_future=rel_t_f, mask_past=mask_past, mask_future=mask_fut)
 
-        x0 = self._sample(model_fn, noise, generator, what)
+        x0 = self._sample(model_fn, noise, self._step_generators([(r, 0) for r in reqs], generator), what)
         imgs = self._decode(x0.flatten(0, 1), what)
         return list(imgs.view(B, K, *imgs.shape[1:]))
 

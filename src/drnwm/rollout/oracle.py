@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 from typing import Callable, Sequence
 
-import numpy as np
 import torch
 
 from drnwm.data.config import DatasetConfig
@@ -19,14 +18,9 @@ from drnwm.errors import ConfigError, DataError
 from drnwm.rollout.api import GenerationRequest, WorldModel
 from drnwm.rollout.interactive import InteractiveMixin
 from drnwm.synthetic import World
+from drnwm.utils.images import from_uint8
 
 RenderFn = Callable[[torch.Tensor], torch.Tensor]  # poses (K, 3) -> images (K, 3, H, W) in [-1, 1]
-
-
-def uint8_to_image(rgb: np.ndarray | torch.Tensor) -> torch.Tensor:
-    """(..., H, W, 3) uint8 -> (..., 3, H, W) float32 in [-1, 1] (the dataset's scaling)."""
-    t = torch.as_tensor(np.asarray(rgb))
-    return (t.float() / 127.5 - 1.0).movedim(-1, -3).contiguous()
 
 
 class OracleWorldModel(InteractiveMixin, WorldModel):
@@ -47,7 +41,7 @@ class OracleWorldModel(InteractiveMixin, WorldModel):
         def render(poses: torch.Tensor) -> torch.Tensor:
             out = world.render_many(poses.detach().cpu().double(), camera)
             rgb = out[0] if isinstance(out, tuple) else out
-            return uint8_to_image(rgb)
+            return from_uint8(rgb)
 
         return cls(render, (camera.height, camera.width), camera)
 

@@ -19,19 +19,14 @@ from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
-import torch
 from PIL import Image, ImageDraw
 
 from drnwm.errors import OutputError
 from drnwm.rollout.api import RolloutResult
+from drnwm.utils.images import to_uint8
 from drnwm.utils.io import atomic_write_bytes, atomic_write_json
 
 STRIP_SECONDS = (1, 2, 4, 8, 16)
-
-
-def to_uint8(img: torch.Tensor) -> np.ndarray:
-    """(3, H, W) in [-1, 1] -> (H, W, 3) uint8."""
-    return ((img.detach().float().cpu().clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(1, 2, 0).numpy()
 
 
 def _png_bytes(arr: np.ndarray) -> bytes:

@@ -32,7 +32,7 @@ JPEG_QUALITY = 95
 # i.e. ~0.48 m/s; RECON uses 0.25 m): see docs/world.md for the command.
 METRIC_WAYPOINT_SPACING = 0.12
 # Per motion profile: mean distance per frame while moving (> 1 cm), measured over 64 trajectories of
-# 100 frames by `python scripts/measure_spacing.py --profile P` (docs/world.md).
+# 100 frames by `python lab/measure_spacing.py --profile P` (docs/world.md).
 PROFILE_SPACING = {"classic": METRIC_WAYPOINT_SPACING, "arcs": 0.137}
 
 

@@ -18,7 +18,7 @@ import colorsys
 import json
 import math
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import NamedTuple
 
@@ -29,7 +29,7 @@ from drnwm.errors import DataError
 from drnwm.geometry.camera import Camera, camera_to_world
 from drnwm.synthetic import textures as tx
 from drnwm.synthetic.trajectory import sample_trajectory
-from drnwm.utils.config import check_fields
+from drnwm.utils.config import strict_from_dict
 
 # Surface kinds stored in Hits.kind.
 SKY, GROUND, WALL, BOX, CYLINDER = 0, 1, 2, 3, 4
@@ -56,10 +56,14 @@ class WorldParams:
     cylinder_height: tuple[float, float] = (0.5, 2.5)
     obstacle_gap: float = 1.4  # minimum free gap between obstacles (and obstacle to wall), metres
 
+    def __post_init__(self):
+        for f in fields(self):  # world.json holds the (low, high) ranges as JSON lists
+            if isinstance(getattr(self, f.name), list):
+                setattr(self, f.name, tuple(getattr(self, f.name)))
+
     @classmethod
     def from_dict(cls, d: dict) -> "WorldParams":
-        check_fields(cls, d, "world params", error=DataError)  # world.json: a dataset file
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        return strict_from_dict(cls, d, "world params", error=DataError)  # world.json: a dataset file
 
 
 class Hits(NamedTuple):

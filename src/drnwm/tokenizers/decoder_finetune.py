@@ -19,8 +19,10 @@ Loss: the same L1 + MSE reconstruction, plus optionally
 No perceptual term: the only pretrained network here is the FID Inception, and training against
 it would make KID, which the evaluation reports on the same features, a score of the loss.
 
-Resumable: `OUT/finetune_state.pt` (decoder, discriminator, both optimisers, step, RNG) is written
-atomically every `ckpt_every` steps; a new call with the same OUT continues from it.
+lr: the autoencoder's schedule, a cosine decay to 10 % over the run, for both optimisers.
+Resumable: `OUT/finetune_state.pt` (decoder, discriminator, both optimisers, step, RNG: a
+`utils.resume.ResumeState`) is written atomically every `ckpt_every` steps; a new call with the
+same OUT continues from it.
 """
 
 from __future__ import annotations
@@ -37,12 +39,13 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from drnwm.data.gnm import GNMDataset
-from drnwm.errors import CheckpointError, ConfigError, MissingWeightsError
+from drnwm.errors import ConfigError, MissingWeightsError
 from drnwm.tokenizers.autoencoder import AutoencoderTokenizer
-from drnwm.tokenizers.train import (_load_split, _save_folder, check_finite, check_lr, cosine_lr, random_batch,
-                                    reconstruction_psnr, refuse_nonfinite_weights)
-from drnwm.utils.io import atomic_torch_save, atomic_write_text
-from drnwm.utils.torch_load import load_weights_only
+from drnwm.tokenizers.train import (check_finite, check_lr, load_split_frames, random_batch, reconstruction_psnr,
+                                    save_autoencoder_folder)
+from drnwm.utils.io import atomic_write_text
+from drnwm.utils.lr_schedule import cosine_to_tenth
+from drnwm.utils.resume import ResumeState, read_state
 
 # parameters of the AutoencoderKL that produce the latents: frozen and checked unchanged
 _ENCODER_PREFIXES = ("encoder.", "quant_conv.")
@@ -133,8 +136,8 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
     scale, shift = float(vae.config.scaling_factor), float(vae.config.shift_factor or 0.0)
     source_encoder = encoder_sha256(vae)
     ds = GNMDataset(data)
-    train = _load_split(ds, "train", max_trajectories, progress)
-    test = _load_split(ds, "val", max_trajectories, progress)  # held-out frames for choices: validation
+    train = load_split_frames(ds, "train", max_trajectories, progress)
+    test = load_split_frames(ds, "val", max_trajectories, progress)  # held-out frames for choices: validation
     if train.shape[-1] != int(src_meta.get("image_size", train.shape[-1])):
         raise ConfigError(f"{data} has {train.shape[-1]} px frames, the tokenizer {src} was trained at "
                           f"{src_meta.get('image_size')} px")
@@ -149,27 +152,22 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
     gen = torch.Generator().manual_seed(seed)
     settings = {"source": str(src), "steps": steps, "batch_size": batch_size, "lr": lr, "adv_weight": adv_weight,
                 "disc_start": disc_start, "disc_width": disc_width, "latent_noise": latent_noise, "seed": seed}
+    schedule = cosine_to_tenth(steps)
+    resumable = ResumeState(modules={"vae": vae, "disc": disc}, optimizers={"opt_g": opt_g, "opt_d": opt_d},
+                            generators={"gen": gen})
     step, state_path = 0, out / "finetune_state.pt"
     hinge_avg, hinge_steps, warned = 0.0, 0, False  # the discriminator's hinge loss, moving average
-    if state_path.is_file():
-        state = load_weights_only(state_path, CheckpointError, "fine-tuning state")
-        if state["settings"] != settings:
-            raise ConfigError(f"{state_path} was written with other settings ({state['settings']}); use a new --out")
-        vae.load_state_dict(state["vae"])
-        disc.load_state_dict(state["disc"])
-        opt_g.load_state_dict(state["opt_g"])
-        opt_d.load_state_dict(state["opt_d"])
-        gen.set_state(state["gen"])
-        step = int(state["step"])
+    state = read_state(state_path, "fine-tuning state")
+    if state is not None:
+        if state.get("settings") != settings:
+            raise ConfigError(f"{state_path} was written with other settings ({state.get('settings')}); use a new --out")
+        step = resumable.load_state_dict(state, state_path)
         hinge_avg, hinge_steps, warned = state["hinge"]
         log(f"resuming {out} at step {step}")
 
     def save_state():
-        refuse_nonfinite_weights(step, {**vae.state_dict(), **{f"disc.{k}": v for k, v in disc.state_dict().items()}},
-                                 state_path)
-        atomic_torch_save(state_path, {"vae": vae.state_dict(), "disc": disc.state_dict(), "opt_g": opt_g.state_dict(),
-                                       "opt_d": opt_d.state_dict(), "gen": gen.get_state(), "step": step,
-                                       "settings": settings, "hinge": [hinge_avg, hinge_steps, warned]})
+        resumable.save(state_path, step, hint="; lower --lr", settings=settings,
+                       hinge=[hinge_avg, hinge_steps, warned])
 
     # the frozen encoder stays in eval mode (its group norms have no running stats, but be explicit)
     vae.encoder.eval()
@@ -187,9 +185,8 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
             z = vae.encode(F.pixel_unshuffle(x, s2d) if s2d > 1 else x).latent_dist.mean
             if latent_noise > 0:
                 z = z + latent_noise / scale * torch.randn(z.shape, generator=gen)
-        for g in (opt_g, opt_d):
-            for group in g.param_groups:
-                group["lr"] = cosine_lr(lr, step, steps)
+        for opt in (opt_g, opt_d):
+            schedule.set_lr(opt, lr, step)
         y = vae.decode(z).sample
         y = F.pixel_shuffle(y, s2d) if s2d > 1 else y
         rec = F.l1_loss(y, x) + F.mse_loss(y, x)
@@ -241,7 +238,7 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
                                  "discriminator_collapsed": warned,
                                  "train_seconds_this_call": round(time.time() - t0, 1)}}
     assert (scale, shift) == (float(vae.config.scaling_factor), float(vae.config.shift_factor or 0.0))
-    _save_folder(vae, out, meta)
+    save_autoencoder_folder(vae, out, meta)
     atomic_write_text(out / "README.md", _card(meta))
     log(f"decoder fine-tune: held-out reconstruction PSNR {psnr:.2f} dB (source {src_meta.get('heldout_psnr_db')}) "
         f"on {len(test)} test frames -> {out}")

@@ -6,8 +6,9 @@ latent mean / std over the training frames become the folder's `shift_factor` / 
 so the diffusion model sees latents of about unit variance. The held-out reconstruction PSNR
 (test split) bounds every model that uses the tokenizer; it is written to `tokenizer.json`.
 
-Resumable: `OUT/train_state.pt` (weights, optimiser, step, RNG) is written atomically every
-`ckpt_every` steps; a new call with the same OUT continues from it.
+lr: a cosine decay from --lr to 10 % of it over the run (`utils.lr_schedule.cosine_to_tenth`).
+Resumable: `OUT/train_state.pt` (weights, optimiser, step, RNG: a `utils.resume.ResumeState`) is
+written atomically every `ckpt_every` steps; a new call with the same OUT continues from it.
 """
 
 from __future__ import annotations
@@ -25,13 +26,15 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from drnwm.data.gnm import GNMDataset
-from drnwm.errors import CheckpointError, ConfigError, TrainingError
+from drnwm.errors import ConfigError, TrainingError
 from drnwm.tokenizers.autoencoder import AutoencoderTokenizer, small_autoencoder_config
-from drnwm.utils.io import _umask, atomic_torch_save, atomic_write_json, atomic_write_text
-from drnwm.utils.torch_load import load_weights_only
+from drnwm.utils.images import from_uint8_tensor, to_uint8_tensor
+from drnwm.utils.io import atomic_write_json, atomic_write_text, current_umask
+from drnwm.utils.lr_schedule import cosine_to_tenth
+from drnwm.utils.resume import ResumeState, read_state
 
 
-def _load_split(ds, split: str, max_trajectories: int | None = None, progress: bool = True) -> torch.Tensor:
+def load_split_frames(ds, split: str, max_trajectories: int | None = None, progress: bool = True) -> torch.Tensor:
     """Every frame of a split as uint8 (N, 3, H, W) (19,200 frames at 64 px: 236 MB)."""
     trajs = ds.trajectories(split)[: max_trajectories or None]
     if not trajs:
@@ -39,7 +42,7 @@ def _load_split(ds, split: str, max_trajectories: int | None = None, progress: b
     out = []
     for t in tqdm(trajs, desc=f"reading {split}", unit="traj", disable=not progress, leave=False):
         f = ds.frames(t, range(ds.num_frames(t)))
-        out.append(((f + 1) * 127.5).round().clamp(0, 255).to(torch.uint8))
+        out.append(to_uint8_tensor(f))
     return torch.cat(out)
 
 
@@ -59,30 +62,12 @@ def check_finite(step: int, what: str, value: torch.Tensor, state_path: Path) ->
                             "lower --lr or check the data")
 
 
-def refuse_nonfinite_weights(step: int, state_dict: dict, state_path: Path) -> None:
-    """Never write a resume state whose weights hold NaN or infinity (a resume would go on from them)."""
-    bad = [k for k, v in state_dict.items()
-           if isinstance(v, torch.Tensor) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
-    if bad:
-        raise TrainingError(f"step {step}: non-finite weights ({', '.join(bad[:5])}); {state_path} was not "
-                            "written (the last one, if any, is kept); lower --lr")
-
-
-def _to_float(x: torch.Tensor) -> torch.Tensor:
-    return x.float() / 127.5 - 1
-
-
 def random_batch(frames: torch.Tensor, batch_size: int, gen: torch.Generator) -> torch.Tensor:
     """`batch_size` frames drawn with replacement from uint8 (N, 3, H, W), each flipped left-right
     with probability 1/2, as float in [-1, 1] (the autoencoder runs' one augmentation)."""
-    x = _to_float(frames[torch.randint(len(frames), (batch_size,), generator=gen)])
+    x = from_uint8_tensor(frames[torch.randint(len(frames), (batch_size,), generator=gen)])
     flip = torch.rand(batch_size, generator=gen) < 0.5
     return torch.where(flip[:, None, None, None], x.flip(-1), x)
-
-
-def cosine_lr(lr: float, step: int, steps: int) -> float:
-    """Cosine decay from lr to 10% of it: the last steps refine instead of undoing the reconstruction."""
-    return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / steps)))
 
 
 @torch.no_grad()
@@ -90,7 +75,7 @@ def _latent_stats(tok, frames: torch.Tensor, batch: int = 256) -> tuple[float, f
     """Mean and std of the posterior means over `frames` (all channels pooled); `tok` unscaled."""
     s = s2 = n = 0.0
     for i in range(0, len(frames), batch):
-        z = tok.encode(_to_float(frames[i:i + batch])).double()
+        z = tok.encode(from_uint8_tensor(frames[i:i + batch])).double()
         s, s2, n = s + z.sum().item(), s2 + (z * z).sum().item(), n + z.numel()
     mean = s / n
     return mean, math.sqrt(max(s2 / n - mean * mean, 1e-12))
@@ -101,21 +86,21 @@ def reconstruction_psnr(tokenizer, frames: torch.Tensor, batch: int = 256) -> fl
     """Mean per-frame PSNR (dB, [-1, 1] images, peak-to-peak 2) of decode(encode(x)), capped at 50."""
     vals = []
     for i in range(0, len(frames), batch):
-        x = _to_float(frames[i:i + batch])
+        x = from_uint8_tensor(frames[i:i + batch])
         y = tokenizer.decode(tokenizer.encode(x))
         mse = ((y - x) ** 2).flatten(1).mean(1).clamp_min(1e-12)
         vals.append((10 * torch.log10(4.0 / mse)).clamp(max=50.0))
     return torch.cat(vals).mean().item()
 
 
-def _save_folder(vae, out: Path, meta: dict) -> None:
+def save_autoencoder_folder(vae, out: Path, meta: dict) -> None:
     """save_pretrained into a temp folder next to OUT, then move each file in atomically."""
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".ae-", dir=out))
     try:
         vae.save_pretrained(str(tmp), safe_serialization=True)
         for f in tmp.iterdir():
-            os.chmod(f, 0o666 & ~_umask())
+            os.chmod(f, 0o666 & ~current_umask())
             os.replace(f, out / f.name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -143,8 +128,8 @@ def train_autoencoder(data: str | Path, out: str | Path, steps: int = 3000, batc
         torch.set_num_threads(int(threads))
     out = Path(out)
     ds = GNMDataset(data)
-    train = _load_split(ds, "train", max_trajectories, progress)
-    test = _load_split(ds, "val", max_trajectories, progress)  # held-out frames for choices: validation
+    train = load_split_frames(ds, "train", max_trajectories, progress)
+    test = load_split_frames(ds, "val", max_trajectories, progress)  # held-out frames for choices: validation
     H = train.shape[-1]
     s2d = int(space_to_depth)
     if H % (s2d * 2 ** (len(widths) - 1)):
@@ -154,21 +139,18 @@ def train_autoencoder(data: str | Path, out: str | Path, steps: int = 3000, batc
     vae = AutoencoderKL(**cfg)
     opt = torch.optim.AdamW(vae.parameters(), lr=lr, weight_decay=0.0)
     gen = torch.Generator().manual_seed(seed)
+    schedule = cosine_to_tenth(steps)
+    resumable = ResumeState(modules={"model": vae}, optimizers={"opt": opt}, generators={"gen": gen})
     step, state_path = 0, out / "train_state.pt"
-    if state_path.is_file():
-        state = load_weights_only(state_path, CheckpointError, "training state")
-        if state["config"] != json.loads(json.dumps(cfg)):
+    state = read_state(state_path, "training state")
+    if state is not None:
+        if state.get("config") != json.loads(json.dumps(cfg)):
             raise ConfigError(f"{state_path} was trained with another autoencoder config; use a new --out")
-        vae.load_state_dict(state["model"])
-        opt.load_state_dict(state["opt"])
-        gen.set_state(state["gen"])
-        step = int(state["step"])
+        step = resumable.load_state_dict(state, state_path)
         log(f"resuming {out} at step {step}")
 
     def save_state():
-        refuse_nonfinite_weights(step, vae.state_dict(), state_path)
-        atomic_torch_save(state_path, {"model": vae.state_dict(), "opt": opt.state_dict(), "gen": gen.get_state(),
-                                       "step": step, "config": json.loads(json.dumps(cfg))})
+        resumable.save(state_path, step, hint="; lower --lr", config=json.loads(json.dumps(cfg)))
 
     vae.train()
     t0 = time.time()
@@ -180,8 +162,7 @@ def train_autoencoder(data: str | Path, out: str | Path, steps: int = 3000, batc
             bar.close()
             return None
         x = random_batch(train, batch_size, gen)
-        for g in opt.param_groups:
-            g["lr"] = cosine_lr(lr, step, steps)
+        schedule.set_lr(opt, lr, step)
         post = vae.encode(F.pixel_unshuffle(x, s2d) if s2d > 1 else x).latent_dist
         # decode the posterior mean: sampling with the initial unit variance drowned the
         # reconstruction signal (10 dB after 300 steps on the test world vs 26 dB with the mean)
@@ -213,7 +194,7 @@ def train_autoencoder(data: str | Path, out: str | Path, steps: int = 3000, batc
             "latent_shape": list(tok.latent_shape(H)), "shift_factor": mean, "scaling_factor": 1.0 / std,
             "heldout_psnr_db": round(psnr, 3), "heldout_frames": len(test),
             "train_seconds_this_call": round(time.time() - t0, 1)}
-    _save_folder(vae, out, meta)
+    save_autoencoder_folder(vae, out, meta)
     atomic_write_text(out / "README.md", _card(meta))
     log(f"autoencoder: held-out reconstruction PSNR {psnr:.2f} dB on {len(test)} test frames -> {out}")
     return meta

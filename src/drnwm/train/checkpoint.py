@@ -6,6 +6,10 @@ Layout of `<out_dir>/checkpoint.pt` (a plain dict of tensors and plain Python ty
     rng: list over ranks of {torch, cuda, numpy, python} states, history (per-step mean loss),
     dataset_meta (what export needs: image size, spacing, camera, context size).
 
+The trainer's parts (model, ema, optim, sched) are saved and restored by a
+`drnwm.utils.resume.ResumeState`, the mechanism the tokenizer loops resume with too; `rng` holds
+each rank's `capture_rng()`.
+
 The data position is the step itself: the batch of step s is a pure function of (seed, s)
 (see `sampler.ResumableBatchSampler`), so nothing else about the data order has to be stored.
 """
@@ -15,14 +19,12 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
-import random
 import shutil
 import socket
 import stat
 import warnings
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from drnwm.errors import CheckpointError, ConfigError, OutputError
@@ -31,37 +33,6 @@ from drnwm.utils.torch_load import load_weights_only
 
 CHECKPOINT_NAME = "checkpoint.pt"
 FORMAT_VERSION = 1
-
-
-def capture_rng() -> dict:
-    """This process's RNG states as tensors / plain types (weights_only-loadable)."""
-    kind, keys, pos, has_gauss, cached = np.random.get_state()
-    version, internal, gauss = random.getstate()
-    state = {
-        "torch": torch.get_rng_state(),
-        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
-                  "has_gauss": int(has_gauss), "cached": float(cached)},
-        "python": {"version": int(version), "internal": torch.tensor(internal, dtype=torch.int64),
-                   "gauss": gauss},
-    }
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state()
-    return state
-
-
-def restore_rng(state: dict) -> None:
-    """Restore capture_rng's states; a malformed state is a CheckpointError (nothing half-restored
-    matters: training stops)."""
-    try:
-        torch.set_rng_state(state["torch"])
-        n = state["numpy"]
-        np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
-        p = state["python"]
-        random.setstate((p["version"], tuple(int(v) for v in p["internal"].tolist()), p["gauss"]))
-        if "cuda" in state and torch.cuda.is_available():
-            torch.cuda.set_rng_state(state["cuda"])
-    except (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError) as e:
-        raise CheckpointError(f"the checkpoint's random-number states are malformed ({type(e).__name__}: {e})") from None
 
 
 def _check_layout(path: Path, ck: dict) -> None:
@@ -103,12 +74,6 @@ def _check_layout(path: Path, ck: dict) -> None:
             or not all(isinstance(r.get("torch"), torch.Tensor) and r["torch"].dtype == torch.uint8
                        and isinstance(r.get("numpy"), dict) and isinstance(r.get("python"), dict) for r in rng)):
         raise bad("'rng'", "is not a list of per-rank random-number states")
-
-
-def nonfinite_tensors(state_dict: dict) -> list[str]:
-    """Names of the floating-point tensors of `state_dict` holding a NaN or an infinity."""
-    return [k for k, v in state_dict.items()
-            if isinstance(v, torch.Tensor) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
 
 
 def save_checkpoint(path: str | Path, state: dict) -> None:

@@ -148,6 +148,7 @@ MASK_RUN_FIELDS = ("image_size", "grid", "seed")
 MaskSection = _section(
     "MaskSection", (MaskConfig,), own=[("source", str, "poses"), ("cache", str | None, None)], skip=MASK_RUN_FIELDS,
     doc="The `masks` section: source and cache, then drnwm.masks.epipolar.MaskConfig's fields.")
+MaskSection.renamed_fields = {"threshold": "tau_temp"}  # older configs' spelling: the error names the new one
 
 
 @dataclass
@@ -266,34 +267,8 @@ def _from_dict(cls, d: dict, where: str):
     return cls(**kwargs)
 
 
-# Old keys that still load, with their current name (one name per paper symbol). configs/*.yaml
-# and the configs stored in checkpoints written before the rename use the old ones.
-RENAMED_KEYS: dict[str, str] = {"masks.threshold": "masks.tau_temp"}
-
-
-def _renamed(key: str) -> str:
-    return RENAMED_KEYS.get(key, key)
-
-
-def rename_old_keys(d: dict) -> dict:
-    """A copy of the config dict `d` with every old key (RENAMED_KEYS) under its new name; both
-    names in one section with different values is a ConfigError."""
-    d = dict(d or {})
-    for old, new in RENAMED_KEYS.items():
-        (section, old_key), new_key = old.split("."), new.split(".")[1]
-        sec = d.get(section)
-        if isinstance(sec, dict) and old_key in sec:
-            sec = dict(sec)
-            value = sec.pop(old_key)
-            if new_key in sec and sec[new_key] != value:
-                raise ConfigError(f"{old} is the old name of {new}: give one of them (got {value!r} and {sec[new_key]!r})")
-            sec[new_key] = value
-            d[section] = sec
-    return d
-
-
 def config_from_dict(d: dict) -> Config:
-    cfg = _from_dict(Config, rename_old_keys(d), "")
+    cfg = _from_dict(Config, d or {}, "")
     check_values(cfg)
     return cfg
 
@@ -327,7 +302,7 @@ def apply_overrides(d: dict, overrides: list[str]) -> dict:
             value = load_yaml_text(raw) if raw.strip() else None
         except yaml.YAMLError as e:
             raise ConfigError(f"override {item!r}: cannot parse the value ({e})") from None
-        _set_dotted(d, _renamed(key), value)
+        _set_dotted(d, key, value)
     return d
 
 
@@ -387,7 +362,6 @@ def _read_config_file(path: Path, chain: tuple[Path, ...] = ()) -> dict:
         elif not isinstance(value, dict):
             raise ConfigError(f"config file {path}: section {section!r} must be a mapping of keys, "
                               f"got {type(value).__name__} {str(value)[:60]!r}")
-    d = rename_old_keys(d)  # per file, so a child's old key name replaces its base's new one
     if base is None:
         return d
     if not isinstance(base, str):
@@ -404,7 +378,7 @@ def _read_config_file(path: Path, chain: tuple[Path, ...] = ()) -> dict:
 def load_config(path: str | Path | None, overrides: list[str] = ()) -> Config:
     """The run's Config: the YAML file (with its `base:` chain, `_read_config_file`), then the
     command-line overrides, then the checks. What a run saves is this resolved config."""
-    d = {} if path is None else _read_config_file(Path(path))  # old key names already renamed
+    d = {} if path is None else _read_config_file(Path(path))
     apply_overrides(d, list(overrides))
     return config_from_dict(d)
 

@@ -1,5 +1,5 @@
 """Held-out probes of whether a CDiT uses its conditioning (logged during training, printed in the
-run summary, and used by `scripts/conditioning_probe.py`).
+run summary, and run on a checkpoint by `drnwm probe conditioning`, drnwm.probes.conditioning).
 
 On a fixed set of held-out one-shot samples (first goal of each), at diffusion steps t drawn in
 [500, 1000) (the high-noise steps that decide the layout), the x0 estimate's MSE against the true
@@ -22,6 +22,7 @@ from drnwm.train.sampler import per_sample_randint, per_sample_randn
 
 _SALT_PROBE = 777
 LOW_T_RANGE = (0, 250)  # the low-noise timesteps the training runs' conditioning probe also scores
+HELD_OUT_SEED = 12345  # the draw of the held-out probe samples (training's and `drnwm probe conditioning`'s)
 
 
 class _HeldOutProbe:

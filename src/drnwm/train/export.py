@@ -31,9 +31,10 @@ from drnwm.errors import CheckpointError, ConfigError, OutputError
 from drnwm.models import ACDiT, ACDiTConfig, CDiT, CDiTConfig, count_parameters, save_pretrained
 from drnwm.tokenizers import tokenizer_fingerprint
 from drnwm.train import checkpoint as ckpt_io
-from drnwm.train.recipes import TOKENIZER_FINGERPRINT
-from drnwm.utils.io import _umask, atomic_write_bytes
+from drnwm.train.build import TOKENIZER_FINGERPRINT
+from drnwm.utils.io import atomic_write_bytes, current_umask
 from drnwm.utils.model_card import write_model_card
+from drnwm.utils.resume import nonfinite_tensors
 
 DTYPES = {"fp16": torch.float16, "bf16": torch.bfloat16, "fp32": torch.float32}
 TOKENIZER_DIR = "tokenizer"
@@ -62,7 +63,7 @@ def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path, dtype: str = "
     ck = ckpt_io.load_checkpoint(ckpt_path)
     if not isinstance(ck.get(which), dict):
         raise CheckpointError(f"{ckpt_path} has no {which} weights")
-    bad = ckpt_io.nonfinite_tensors(ck[which])
+    bad = nonfinite_tensors(ck[which])
     if bad:
         raise CheckpointError(f"{ckpt_path}: the {which} weights hold NaN or infinite values "
                               f"({', '.join(bad[:5])}{' ...' if len(bad) > 5 else ''}); refusing to export them")
@@ -84,7 +85,7 @@ def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path, dtype: str = "
     except RuntimeError as e:
         raise CheckpointError(f"{ckpt_path}: {which} weights do not fit {cls_name}: {e}") from None
     model = model.to(DTYPES[dtype]).eval()
-    bad = ckpt_io.nonfinite_tensors(model.state_dict())
+    bad = nonfinite_tensors(model.state_dict())
     if bad:
         raise CheckpointError(f"{ckpt_path}: the {which} weights overflow {dtype} ({', '.join(bad[:5])}); "
                               "export with --dtype fp32 or bf16")
@@ -168,7 +169,7 @@ def _staging_folder(out_dir: Path) -> Path:
     a plain mkdir would give."""
     try:
         tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".export.tmp", dir=out_dir.parent))
-        os.chmod(tmp, 0o777 & ~_umask())
+        os.chmod(tmp, 0o777 & ~current_umask())
     except OSError as e:
         raise OutputError(f"cannot write beside {out_dir} (the new export is built there, then swapped in): "
                           f"{e.strerror or e}") from None

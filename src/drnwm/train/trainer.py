@@ -35,12 +35,16 @@ from tqdm import tqdm
 
 from drnwm.errors import CheckpointError, ConfigError, TrainingError
 from drnwm.train import checkpoint as ckpt_io
-from drnwm.train.config import Config, rename_old_keys, validate_paths
+from drnwm.train.config import Config, validate_paths
 from drnwm.train.diagnostics import describe
-from drnwm.train.recipes import TOKENIZER_FINGERPRINT, build_recipe
+from drnwm.train.build import TOKENIZER_FINGERPRINT
+from drnwm.train.recipes import build_recipe
 from drnwm.train.sampler import KeyedSamples, ResumableBatchSampler
 from drnwm.utils.hardware import cpu_has_native_bf16, slow_bf16_warning
+from drnwm.utils.images import to_uint8
 from drnwm.utils.io import atomic_open, atomic_write_text
+from drnwm.utils.lr_schedule import LRSchedule
+from drnwm.utils.resume import ResumeState, capture_rng, restore_rng
 from drnwm.utils.provenance import code_version
 
 
@@ -201,13 +205,8 @@ def _same(a, b) -> bool:
 
 def config_changes(old: dict, new: dict) -> dict[str, tuple]:
     """{key: (checkpoint's value, new value)} for the hyperparameters that differ (keys only one
-    side has are ignored: a field added to the code after the run started). A checkpoint written
-    before a key was renamed (RENAMED_KEYS) has its value compared under the new name."""
-    try:
-        old = rename_old_keys(old or {})
-    except ConfigError as e:
-        raise CheckpointError(f"the checkpoint's config is inconsistent: {e}") from None
-    fo, fn = _flat(old), _flat(new)
+    side has are ignored: a field added to the code after the run started)."""
+    fo, fn = _flat(old or {}), _flat(new)
     # train.steps only bounds the loop, except that a decay phase ends at it
     decays = bool(fo.get("optim.decay_steps") or fn.get("optim.decay_steps"))
     return {k: (fo[k], fn[k]) for k in sorted(set(fo) & set(fn))
@@ -276,23 +275,6 @@ def train(cfg: Config, resume: bool = False, *, allow_changes: bool = False, kee
             lock.release()
 
 
-def lr_factor(step: int, warmup_steps: int, total_steps: int, decay_steps: int = 0,
-              min_ratio: float = 0.0) -> float:
-    """The lr multiplier of optimiser step ``step`` (0-based): warm-up, stable, decay (WSD).
-
-    Linear warm-up over ``warmup_steps``, then constant; with ``decay_steps > 0`` the last
-    ``decay_steps`` of ``total_steps`` decay linearly to ``min_ratio``. A constant-lr run can be
-    continued into its decay phase by resuming with a decay set: the steps before the decay are
-    unchanged, so the resume stays exact up to it.
-    """
-    f = min(1.0, (step + 1) / warmup_steps) if warmup_steps else 1.0
-    start = total_steps - decay_steps
-    if decay_steps and step >= start:
-        frac = min(1.0, (step - start + 1) / decay_steps)
-        f *= 1.0 - (1.0 - min_ratio) * frac
-    return f
-
-
 def _train(cfg: Config, env: Dist, out_dir: Path, ckpt_path: Path | None, allow_changes: bool = False,
            keep_last: int = KEEP_LAST, stop: StopRequest | None = None) -> dict:
     """`ckpt_path`: the checkpoint to resume from (None: a new run)."""
@@ -304,7 +286,10 @@ def _train(cfg: Config, env: Dist, out_dir: Path, ckpt_path: Path | None, allow_
     ema = copy.deepcopy(model).eval().requires_grad_(False)
     params = [p for p in model.parameters() if p.requires_grad]
     groups = [{"params": params}]
-    schedules = [lambda s: lr_factor(s, oc.warmup_steps, tc.steps, oc.decay_steps, oc.min_lr_ratio)]
+    # warm-up, constant, then optim.decay_steps of linear decay (WSD). LambdaLR gets functions, not
+    # the schedule objects: it would save a callable object's fields in every checkpoint's "sched"
+    wsd = LRSchedule(tc.steps, oc.warmup_steps, oc.decay_steps, oc.min_lr_ratio)
+    schedules = [lambda s: wsd.factor(s)]
     if (oc.new_params_lr_mult != 1.0 or not oc.new_params_decay) and hasattr(model, "new_parameters"):
         # AC-DiT's zero-gated new modules may get a larger lr than the pretrained backbone, and may
         # keep it while the backbone decays (a decayed lr grows the zero-initialised paths slowly)
@@ -312,11 +297,12 @@ def _train(cfg: Config, env: Dist, out_dir: Path, ckpt_path: Path | None, allow_
         named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
         groups = [{"params": [p for n, p in named if n not in new]},
                   {"params": [p for n, p in named if n in new], "lr": oc.lr * oc.new_params_lr_mult}]
-        schedules.append(schedules[0] if oc.new_params_decay else
-                         (lambda s: lr_factor(s, oc.warmup_steps, tc.steps)))
+        warmup_only = LRSchedule(tc.steps, oc.warmup_steps)
+        schedules.append(schedules[0] if oc.new_params_decay else (lambda s: warmup_only.factor(s)))
     opt = torch.optim.AdamW(groups, lr=oc.lr, betas=(oc.beta1, oc.beta2), eps=oc.eps,
                             weight_decay=oc.weight_decay, fused=env.device.type == "cuda")
     sched = torch.optim.lr_scheduler.LambdaLR(opt, schedules)
+    state = ResumeState(modules={"model": model, "ema": ema}, optimizers={"optim": opt}, schedulers={"sched": sched})
 
     config_lrs = list(sched.base_lrs)  # each group's configured lr (the groups' "lr" already holds step 0's)
     step, history = 0, []
@@ -330,25 +316,14 @@ def _train(cfg: Config, env: Dist, out_dir: Path, ckpt_path: Path | None, allow_
             raise ConfigError(f"--resume of {out_dir} with changed hyperparameters ({listed}); resume with "
                               "the run's own settings, or pass --allow-changes to continue with the new ones "
                               "(recorded in runs.jsonl)")
-        try:
-            model.load_state_dict(ck["model"])
-            ema.load_state_dict(ck["ema"])
-        except RuntimeError as e:
-            raise CheckpointError(f"{ckpt_path} does not match the configured model: {e}") from None
-        try:
-            opt.load_state_dict(ck["optim"])
-            sched.load_state_dict(ck["sched"])
-        except (ValueError, KeyError, TypeError, IndexError) as e:
-            raise CheckpointError(f"{ckpt_path}: its optimiser / scheduler state does not fit the configured "
-                                  f"model's parameter groups ({type(e).__name__}: {e})") from None
-        step, history = int(ck["step"]), list(ck["history"])
+        step, history = state.load_state_dict(ck, ckpt_path), list(ck["history"])
         # the lr follows the config being run, not the one saved: with --allow-changes a new optim.lr
         # or a decay phase takes effect from the next step (unchanged settings give the same floats)
         sched.base_lrs = list(config_lrs)
         for g, base, schedule in zip(opt.param_groups, config_lrs, sched.lr_lambdas):
             g["lr"] = base * schedule(sched.last_epoch)
         if ck["world_size"] == env.world_size:
-            ckpt_io.restore_rng(ck["rng"][env.rank])
+            restore_rng(ck["rng"][env.rank])
         else:  # the data order and per-sample noise do not depend on the world size; only these do
             seed_all(tc.seed + 1000 * env.rank + step)
         del ck
@@ -397,18 +372,12 @@ def _train(cfg: Config, env: Dist, out_dir: Path, ckpt_path: Path | None, allow_
         _rewrite_metrics(out_dir, history)
 
     def save() -> None:
-        bad = ckpt_io.nonfinite_tensors(model.state_dict()) + ckpt_io.nonfinite_tensors(ema.state_dict())
-        if bad:  # the replicas are identical, so every rank raises here
-            raise TrainingError(f"step {step}: non-finite weights ({', '.join(bad[:5])}); "
-                                f"no checkpoint written (the last one in {out_dir} is kept)")
-        rng = env.gather(ckpt_io.capture_rng())
+        state.refuse_nonfinite(step, out_dir)  # the replicas are identical, so every rank raises here
+        rng = env.gather(capture_rng())
         if env.main:
-            ckpt_io.save_numbered(out_dir, step, keep_last, {
-                "step": step, "world_size": env.world_size, "config": cfg.to_dict(),
-                "model": model.state_dict(), "ema": ema.state_dict(), "optim": opt.state_dict(),
-                "sched": sched.state_dict(), "rng": rng, "history": history,
-                "dataset_meta": recipe.export_meta,
-            })
+            ckpt_io.save_numbered(out_dir, step, keep_last, state.state_dict(
+                step, world_size=env.world_size, config=cfg.to_dict(), rng=rng, history=history,
+                dataset_meta=recipe.export_meta))
         env.barrier()
 
     bar = tqdm(total=tc.steps, initial=step, disable=not env.main, dynamic_ncols=True, desc=cfg.recipe.name)
@@ -571,8 +540,8 @@ def _write_preview(path: Path, recipe, ema, batch: dict, autocast) -> None:
     with autocast():
         pred, true = recipe.preview(ema, batch)
     n = min(8, len(true))
-    grid = make_grid(torch.cat([true[:n], pred[:n]]).float().cpu().clamp(-1, 1) * 0.5 + 0.5, nrow=n, padding=1)
-    img = (grid.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    grid = make_grid(torch.cat([true[:n], pred[:n]]).float().cpu(), nrow=n, padding=1, pad_value=-1)  # -1: black
+    img = to_uint8(grid)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_open(path, "wb") as f:
         Image.fromarray(img).save(f, format="PNG")

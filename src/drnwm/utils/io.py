@@ -16,7 +16,7 @@ from typing import IO, Any, Iterator
 from drnwm.errors import OutputError
 
 
-def _umask() -> int:
+def current_umask() -> int:
     """The process umask (read by setting and restoring it: os has no getter)."""
     mask = os.umask(0o022)
     os.umask(mask)
@@ -39,7 +39,7 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
         raise OutputError(f"cannot write {path}: {e.strerror or e}") from None
     try:
         # mkstemp creates the file 0600: give it the mode a plain open() would (0666 & ~umask)
-        os.fchmod(fd, 0o666 & ~_umask())
+        os.fchmod(fd, 0o666 & ~current_umask())
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()

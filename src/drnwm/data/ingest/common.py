@@ -36,7 +36,6 @@ import multiprocessing
 import os
 import re
 import shutil
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -157,22 +156,12 @@ class Trajectory:
 def write_trajectory(out_dir: Path, traj: Trajectory) -> None:
     """Write `traj` (frames, poses and its provenance) into a temp folder `.tmp-<name>-*`, then
     rename it to OUT/<name>, replacing a folder the caller has checked is this input's own
-    (`claim_name`); `drnwm.data.layout`."""
-    if traj.num_frames != len(traj.position) or traj.num_frames != len(traj.yaw):
-        raise ValueError(f"{traj.name}: {traj.num_frames} frames but {len(traj.position)} poses")
-    out_dir = Path(out_dir)
-    # built inside a private temp folder, so the provenance is in place before the folder is visible
-    stage = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{traj.name}-", dir=out_dir))
-    try:
-        folder = layout.write_trajectory(stage, traj.name, traj.jpegs, traj.position, traj.yaw, tmp_prefix=TMP_PREFIX)
-        if traj.source is not None:
-            (folder / SOURCE_FILE).write_text(json.dumps(traj.source, indent=2, sort_keys=True) + "\n")
-        final = out_dir / traj.name
-        if final.is_dir() and not final.is_symlink():
-            shutil.rmtree(final)
-        os.replace(folder, final)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
+    (`claim_name`): `drnwm.data.layout.write_trajectory`, with the provenance file among the
+    folder's files, so it is in place before the folder is visible."""
+    source = {} if traj.source is None else {
+        SOURCE_FILE: (json.dumps(traj.source, indent=2, sort_keys=True) + "\n").encode()}
+    layout.write_trajectory(out_dir, traj.name, traj.jpegs, traj.position, traj.yaw, extra_files=source,
+                            tmp_prefix=f"{TMP_PREFIX}{traj.name}-")
 
 
 # ----------------------------------------------------------------------------- reading the output folder
