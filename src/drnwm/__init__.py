@@ -13,7 +13,7 @@ For notebooks (README, "Python API"):
     drnwm.metrics.psnr(frames, true_frames)
 """
 
-__version__ = "0.1.0"
+from drnwm.version import __version__  # noqa: F401  (the package version, owned by drnwm.version)
 
 
 def load(spec, data=None, **kwargs):

@@ -12,7 +12,7 @@ from typing import List, Optional
 import typer
 
 from drnwm.cli.options import WorldModelOptions, removed_option, world_model_options
-from drnwm.data.fingerprint import content_fingerprint
+from drnwm.utils.fingerprint import content_fingerprint
 from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError
 from drnwm.planning.cem import PRESETS, get_prior

@@ -14,7 +14,8 @@ from tqdm import tqdm
 
 from drnwm.data.actions import action_between
 from drnwm.data.config import DatasetConfig
-from drnwm.data.gnm import NotRegularFileError, frame_mode_problem, noncanonical_frame_names, open_regular, to_rgb
+from drnwm.data.gnm import frame_mode_problem, noncanonical_frame_names, to_rgb
+from drnwm.utils.io import NotRegularFileError, open_regular
 from drnwm.data.layout import (CAMERA_FILE, FRAME_FILE_RE, POSE_FILE, SPLITS_DIR, TRAJ_NAMES_FILE, read_poses,
                                read_traj_names)
 from drnwm.errors import ConfigError, DataError, UnsafePickleError

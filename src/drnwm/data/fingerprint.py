@@ -10,15 +10,12 @@ from __future__ import annotations
 
 import hashlib
 import os
-import stat
 from pathlib import Path
+from typing import Iterable
 
-from drnwm.data.layout import FRAME_FILE_RE, POSE_FILE
+from drnwm.data.layout import FRAME_FILE_RE, POSE_FILE, frame_name
 from drnwm.errors import DataError
-
-
-def _stat_line(name: str, st: os.stat_result) -> str:
-    return f"{name}\0{st.st_size}\0{st.st_mtime_ns}\n"
+from drnwm.utils.fingerprint import content_fingerprint, stat_line
 
 
 def trajectory_fingerprint(root: str | os.PathLike, traj: str) -> str:
@@ -29,7 +26,7 @@ def trajectory_fingerprint(root: str | os.PathLike, traj: str) -> str:
         with os.scandir(tdir) as it:
             for entry in it:
                 if entry.name == POSE_FILE or FRAME_FILE_RE.match(entry.name):
-                    lines.append(_stat_line(entry.name, entry.stat()))
+                    lines.append(stat_line(entry.name, entry.stat()))
     except OSError as e:
         raise DataError(f"trajectory {traj!r}: cannot list {tdir} to fingerprint it ({e.strerror or e})") from e
     h = hashlib.sha256()
@@ -38,60 +35,25 @@ def trajectory_fingerprint(root: str | os.PathLike, traj: str) -> str:
     return h.hexdigest()[:32]
 
 
-def files_fingerprint(path: str | os.PathLike | None) -> str | None:
-    """Fingerprint of a file or of every file under a folder (e.g. tokenizer / matcher weights);
-    None when `path` is None or does not exist."""
-    if path is None:
-        return None
-    path = Path(path)
-    if not path.exists():
-        return None
+DATASET_FILES = ("camera.json", "world.json")  # dataset-level files that change what a case reads
+
+
+def cases_fingerprint(root: str | os.PathLike, cases: Iterable, horizon: int, num_context: int) -> str:
+    """sha256 (hex, 32 chars) of the contents of every file the cases read: each case's frames
+    t-N+1 .. t+horizon and its trajectory's pose file, plus the dataset's camera.json / world.json.
+    `cases`: objects with .traj / .time (RolloutCase) or (traj, time) pairs. A set of files: the
+    order of the cases does not change it. A missing file counts as such (it is not an error here)."""
+    root = Path(root)
+    files = set()
+    for c in cases:
+        traj, t = (c.traj, c.time) if hasattr(c, "traj") else c
+        traj, t = str(traj), int(t)
+        files.add((traj, POSE_FILE))
+        files.update((traj, frame_name(i)) for i in range(t - num_context + 1, t + horizon + 1))
+    entries = [(name, root / name) for name in DATASET_FILES] + [(f"{t}/{n}", root / t / n) for t, n in sorted(files)]
     h = hashlib.sha256()
-    if path.is_file():
-        h.update(_stat_line(path.name, path.stat()).encode("utf-8", "surrogateescape"))
-        return h.hexdigest()[:32]
-    lines = []
-    for dirpath, _dirs, files in os.walk(path):
-        for name in files:
-            p = Path(dirpath) / name
-            try:
-                st = p.stat()
-            except OSError:
-                continue
-            if stat.S_ISREG(st.st_mode):
-                lines.append(_stat_line(str(p.relative_to(path)), st))
-    for line in sorted(lines):
-        h.update(line.encode("utf-8", "surrogateescape"))
-    return h.hexdigest()[:32]
-
-
-# files of a checkpoint folder that document it and cannot change what it computes
-DOC_SUFFIXES = (".md",)
-
-
-def content_fingerprint(path: str | os.PathLike | None, skip_docs: bool = False,
-                        only_suffixes: tuple[str, ...] | None = None) -> str | None:
-    """sha256 (hex, 32 chars) of the CONTENTS of a file, or of every regular file under a folder with
-    its relative path (e.g. a checkpoint folder: config, weights, tokenizer), so the same weights
-    give the same value wherever they are copied; None when `path` is None or is not on disk (the
-    `oracle` / `copy-last` pseudo-checkpoints). ``skip_docs`` leaves out a folder's documentation
-    (`*.md`: README, notes), so editing a checkpoint's README keeps its value; ``only_suffixes``
-    keeps a folder's files with those suffixes only (e.g. ``(".py",)``: a package's source)."""
-    if path is None:
-        return None
-    path = Path(path)
-    if not path.exists():
-        return None
-    files = [path] if path.is_file() else sorted(
-        p for p in path.rglob("*")
-        if p.is_file() and not p.is_symlink() and not (skip_docs and p.suffix.lower() in DOC_SUFFIXES)
-        and (only_suffixes is None or p.suffix in only_suffixes))
-    h = hashlib.sha256()
-    for p in files:
-        rel = p.name if p == path else p.relative_to(path).as_posix()
-        h.update(rel.encode("utf-8", "surrogateescape") + b"\0")
-        with open(p, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-        h.update(b"\0")
+    for rel, path in entries:
+        # is_file: a FIFO or folder in the dataset is never opened (it would block or fail)
+        fp = content_fingerprint(path) if path.is_file() else None
+        h.update(f"{rel}\0{fp}\n".encode("utf-8", "surrogateescape"))
     return h.hexdigest()[:32]

@@ -23,28 +23,7 @@ from drnwm.data.layout import (FRAME_FILE_RE, MAX_POSES, POSE_FILE, check_split_
 from drnwm.errors import DataError
 from drnwm.geometry.camera import Camera
 from drnwm.utils.images import from_uint8
-
-
-class NotRegularFileError(DataError):
-    """A frame / pose path that is a FIFO, device, socket or folder: never opened for reading
-    (a FIFO would block forever)."""
-
-
-def open_regular(path: str | os.PathLike):
-    """Open `path` for binary reading only if it is a regular file (FIFOs are opened non-blocking
-    and refused, so nothing hangs); NotRegularFileError otherwise. OSError as open() raises it."""
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
-    try:
-        mode = os.fstat(fd).st_mode
-        if not stat.S_ISREG(mode):
-            what = ("a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else
-                    "a socket" if stat.S_ISSOCK(mode) else "a device")
-            raise NotRegularFileError(f"{path}: is {what}, not a regular file; it was not read")
-        os.set_blocking(fd, True)
-        return os.fdopen(fd, "rb")
-    except BaseException:
-        os.close(fd)
-        raise
+from drnwm.utils.io import NotRegularFileError, open_regular
 
 
 def noncanonical_frame_names(names) -> list[str]:

@@ -30,7 +30,8 @@ import torch
 from safetensors import SafetensorError, safe_open
 from tqdm import tqdm
 
-from drnwm.data.fingerprint import files_fingerprint, trajectory_fingerprint
+from drnwm.data.fingerprint import trajectory_fingerprint
+from drnwm.utils.fingerprint import files_fingerprint
 from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError, DataError, OutputError
 from drnwm.utils.io import atomic_save_safetensors, atomic_write_json

@@ -43,7 +43,7 @@ from drnwm.rollout.schedule import ModelCall, RequestSpec, Schedule
 from drnwm.synthetic.ground_truth import GroundTruthGeometry
 from drnwm.utils.images import to_uint8
 from drnwm.utils.io import atomic_write_bytes
-from drnwm.utils.outputs import cases_fingerprint
+from drnwm.data.fingerprint import cases_fingerprint
 
 
 @dataclass

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from drnwm.data.fingerprint import content_fingerprint
+from drnwm.utils.fingerprint import content_fingerprint
 from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError
 from drnwm.eval.config import EvalConfig

@@ -30,7 +30,8 @@ from safetensors import SafetensorError, safe_open
 from safetensors.numpy import load_file
 from tqdm import tqdm
 
-from drnwm.data.fingerprint import files_fingerprint, trajectory_fingerprint
+from drnwm.data.fingerprint import trajectory_fingerprint
+from drnwm.utils.fingerprint import files_fingerprint
 from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError, DataError
 from drnwm.masks.epipolar import MaskConfig, build_triplet_masks

@@ -8,7 +8,8 @@ from pathlib import Path
 
 from drnwm.errors import ConfigError
 from drnwm.planning.compare import load_plan_run, manifest_cases
-from drnwm.utils.outputs import OutputFolder, cases_fingerprint
+from drnwm.data.fingerprint import cases_fingerprint
+from drnwm.utils.outputs import OutputFolder
 from drnwm.utils.provenance import code_version
 
 # the files each command writes into its --out (the folder holds nothing else: utils/outputs.py)

@@ -64,7 +64,7 @@ def chunks_fingerprint(dataset: GNMDataset, cases, num_context: int = 1) -> str:
     read: per case (traj, c, K) the context frames c - num_context + 1 .. c, the chunk frames and the
     anchor c + K + 1, the trajectory's pose file, and the dataset's camera.json / world.json. Two
     datasets with the same trajectory names but other contents (a regenerated world) differ."""
-    from drnwm.utils.outputs import cases_fingerprint
+    from drnwm.data.fingerprint import cases_fingerprint
 
     # (traj, c + j) with horizon 1 for j = 0 .. K: frames c + j - num_context + 1 .. c + j + 1, whose
     # union is exactly what the case reads
@@ -223,7 +223,7 @@ def read_chunk_run(path: str | Path, metric: str = "se") -> dict:
     `metric`, its data fingerprint and case list. DataError (one line) otherwise."""
     import json
 
-    from drnwm.data.gnm import open_regular
+    from drnwm.utils.io import open_regular
     from drnwm.errors import DataError
 
     path = Path(path)

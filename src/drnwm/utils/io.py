@@ -9,11 +9,12 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import stat
 import tempfile
 from pathlib import Path
 from typing import IO, Any, Iterator
 
-from drnwm.errors import OutputError
+from drnwm.errors import DataError, OutputError
 
 
 def current_umask() -> int:
@@ -78,3 +79,25 @@ def atomic_save_safetensors(path: str | os.PathLike, tensors: dict, metadata: di
 
     tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
     atomic_write_bytes(path, save(tensors, metadata=metadata))
+
+
+class NotRegularFileError(DataError):
+    """A frame / pose path that is a FIFO, device, socket or folder: never opened for reading
+    (a FIFO would block forever)."""
+
+
+def open_regular(path: str | os.PathLike):
+    """Open `path` for binary reading only if it is a regular file (FIFOs are opened non-blocking
+    and refused, so nothing hangs); NotRegularFileError otherwise. OSError as open() raises it."""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            what = ("a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else
+                    "a socket" if stat.S_ISSOCK(mode) else "a device")
+            raise NotRegularFileError(f"{path}: is {what}, not a regular file; it was not read")
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise

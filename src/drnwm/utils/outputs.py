@@ -20,18 +20,15 @@ import os
 import re
 import stat
 import sys
-from hashlib import sha256
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Sequence
 
-from drnwm.data.fingerprint import content_fingerprint
 from drnwm.errors import DataError, OutputError
-from drnwm.utils.io import atomic_write_bytes, atomic_write_json
+from drnwm.utils.io import NotRegularFileError, atomic_write_bytes, atomic_write_json, open_regular
 
 MANIFEST = "manifest.json"
 SCHEMA = "drnwm-output/1"
 MAX_FILE_BYTES = 64 << 20  # no manifest or case file is anywhere near this; a larger one is not ours
-DATASET_FILES = ("camera.json", "world.json")  # dataset-level files that change what a case reads
 
 
 def _temp_of(name: str, patterns: Sequence[re.Pattern]) -> bool:
@@ -141,7 +138,6 @@ class OutputFolder:
 
 def _read_regular(path: Path) -> bytes:
     """A regular file's bytes (a FIFO, device or folder is refused without blocking)."""
-    from drnwm.data.gnm import NotRegularFileError, open_regular  # lazy: pulls in torch / PIL
 
     try:
         with open_regular(path) as f:
@@ -199,26 +195,3 @@ def read_listed_json(folder: str | os.PathLike, name: str):
     if not os.path.lexists(path):
         raise DataError(f"{path}: listed in {MANIFEST} but missing; re-run the command")
     return _load_json(path)
-
-
-def cases_fingerprint(root: str | os.PathLike, cases: Iterable, horizon: int, num_context: int) -> str:
-    """sha256 (hex, 32 chars) of the contents of every file the cases read: each case's frames
-    t-N+1 .. t+horizon and its trajectory's pose file, plus the dataset's camera.json / world.json.
-    `cases`: objects with .traj / .time (RolloutCase) or (traj, time) pairs. A set of files: the
-    order of the cases does not change it. A missing file counts as such (it is not an error here)."""
-    from drnwm.data.layout import POSE_FILE, frame_name  # lazy: numpy
-
-    root = Path(root)
-    files = set()
-    for c in cases:
-        traj, t = (c.traj, c.time) if hasattr(c, "traj") else c
-        traj, t = str(traj), int(t)
-        files.add((traj, POSE_FILE))
-        files.update((traj, frame_name(i)) for i in range(t - num_context + 1, t + horizon + 1))
-    entries = [(name, root / name) for name in DATASET_FILES] + [(f"{t}/{n}", root / t / n) for t, n in sorted(files)]
-    h = sha256()
-    for rel, path in entries:
-        # is_file: a FIFO or folder in the dataset is never opened (it would block or fail)
-        fp = content_fingerprint(path) if path.is_file() else None
-        h.update(f"{rel}\0{fp}\n".encode("utf-8", "surrogateescape"))
-    return h.hexdigest()[:32]

@@ -10,7 +10,7 @@ import functools
 import subprocess
 from pathlib import Path
 
-from drnwm.data.fingerprint import content_fingerprint
+from drnwm.utils.fingerprint import content_fingerprint
 
 PACKAGE_DIR = Path(__file__).resolve().parents[1]  # src/drnwm (or site-packages/drnwm)
 
@@ -42,6 +42,6 @@ def git_state(package_dir: Path = PACKAGE_DIR) -> dict | None:
 
 def code_version() -> dict:
     """{"drnwm": version, "source_sha256": ..., "git": {"commit", "dirty"} or None}."""
-    from drnwm import __version__
+    from drnwm.version import __version__
 
     return {"drnwm": __version__, "source_sha256": source_sha256(), "git": git_state()}

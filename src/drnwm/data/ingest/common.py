@@ -47,7 +47,7 @@ from tqdm import tqdm
 from drnwm.data import layout
 from drnwm.data.ingest.split import split_line_problem
 from drnwm.data.layout import traj_data_bytes  # noqa: F401  (importers' name for it)
-from drnwm.data.gnm import NotRegularFileError, open_regular  # noqa: F401  (one owner: a FIFO never blocks)
+from drnwm.utils.io import NotRegularFileError, open_regular  # noqa: F401  (one owner: a FIFO never blocks)
 from drnwm.errors import ConfigError, DataError, OutputError
 from drnwm.utils.io import atomic_write_json
 from drnwm.utils.text import printable
