@@ -51,3 +51,21 @@ def test_gt_reprojection_error_small_for_truth_large_for_wrong_pose(views):
     ed_true = drift.epipolar_errors(imgs[0], imgs[1], poses[0], poses[1], cam)["ed"]
     ed_wrong = drift.epipolar_errors(imgs[0], imgs[1], poses[0], wrong_pose, cam)["ed"]
     assert ed_wrong > ed_true
+
+
+def test_robust_figures_see_a_wrong_motion_and_report_their_coverage(views):
+    """The robust protocol's per-case figures (medians, share of matches within 8 px of the
+    commanded line, coverage) grade the true frame as following the commanded motion and a frame
+    that shows another motion as not; a pair without enough matches has coverage 0 and no figure."""
+    imgs, _, poses, cam = views
+    true = drift.epipolar_errors(imgs[0], imgs[2], poses[0], poses[2], cam)
+    # the frame at pose 2 scored against the motion to pose 8 (same scene, another motion)
+    wrong = drift.epipolar_errors(imgs[0], imgs[2], poses[0], poses[8], cam)
+    assert true["matched"] == wrong["matched"] == 1.0
+    # the median ignores the few mismatches that dominate the mean (true: median 0.02, mean 4.3 px^2)
+    assert true["se_median"] < 0.5 < 4.0 < true["se"] and true["epi_inliers"] > 0.9
+    assert wrong["se_median"] > 50 and wrong["epi_inliers"] < 0.5
+    blank = torch.zeros_like(imgs[2])  # nothing to match
+    none = drift.epipolar_errors(imgs[0], blank, poses[0], poses[2], cam)
+    assert none["matched"] == 0.0 and none["n_matches"] < 8
+    assert all(np.isnan(none[k]) for k in ("se_median", "ed_median", "epi_inliers", "se", "ed"))

@@ -5,7 +5,7 @@
   and hands the command one `WorldModelOptions`.
 - `@config_options(cls, ...)`: the options a config dataclass declares in its fields' metadata
   (`{"flag", "help"}`, e.g. `drnwm.eval.config.EvalConfig`), handed to the command as a dict of
-  the parsed values, ready for `cls(**values)`.
+  the parsed values, ready for `cls(**values)`; a field without a default is a required option.
 - `removed_option(old, new)`: a hidden option whose use is a one-line error naming `new`.
 
 Both decorators rebuild the command's signature, which typer reads to build its options; a field's
@@ -75,10 +75,16 @@ class WorldModelOptions:
 
 
 def _typer_param(f: dataclasses.Field, annotation, panel: str | None) -> inspect.Parameter:
-    """A dataclass field -> the command's keyword parameter. A list field is a comma-separated
-    option (its default shown comma-joined; `config_options` parses it)."""
-    default = f.default_factory() if f.default is dataclasses.MISSING else f.default
-    if typing.get_origin(annotation) is list:
+    """A dataclass field -> the command's keyword parameter; a field without a default is a
+    required option. A list field is a comma-separated option (its default shown comma-joined;
+    `config_options` parses it)."""
+    if f.default is not dataclasses.MISSING:
+        default = f.default
+    elif f.default_factory is not dataclasses.MISSING:
+        default = f.default_factory()
+    else:
+        default = ...
+    if typing.get_origin(annotation) is list and default is not ...:
         default = ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in default)
         annotation = str
     option = typer.Option(default, f.metadata["flag"], help=f.metadata["help"], rich_help_panel=panel)

@@ -1,13 +1,68 @@
 """`drnwm tokenizer train`: the small autoencoder tokenizer of a dataset; `drnwm tokenizer
-finetune-decoder`: a sharper decoder for the same latents."""
+finetune-decoder`: a sharper decoder for the same latents.
+
+Each command's options are the parameters of its library function (`train_autoencoder`,
+`finetune_decoder`) that `_SHARED_HELP` or the command give a help text, in the function's order
+and with its defaults."""
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 from pathlib import Path
 
 import typer
 
+from drnwm.cli.options import config_options
+from drnwm.tokenizers.decoder_finetune import finetune_decoder
 from drnwm.tokenizers.train import train_autoencoder
+
+# help of the options both commands take
+_SHARED_HELP = {
+    "data": "GNM dataset folder with train and test splits",
+    "steps": "optimiser steps",
+    "batch_size": "frames per step",
+    "threads": "torch threads (0: torch's default)",
+    "progress": "show a progress bar",
+}
+
+
+def _options(func, **helps: str) -> type:
+    """A dataclass for `config_options`: one field per parameter of `func` that `_SHARED_HELP` or
+    `helps` (name -> help) name, with func's default and its type (a parameter without a default:
+    a required path). The flag is the name with dashes (`--batch-size`), `--x/--no-x` for a bool."""
+    declared = {**_SHARED_HELP, **helps}
+    fields = []
+    for p in inspect.signature(func).parameters.values():
+        if p.name not in declared:
+            continue
+        flag = "--" + p.name.replace("_", "-")
+        if isinstance(p.default, bool):
+            flag = f"{flag}/--no-{flag[2:]}"
+        metadata = {"flag": flag, "help": declared.pop(p.name)}
+        if p.default is inspect.Parameter.empty:
+            fields.append((p.name, Path, dataclasses.field(metadata=metadata)))
+        else:
+            fields.append((p.name, type(p.default), dataclasses.field(default=p.default, metadata=metadata)))
+    if declared:
+        raise TypeError(f"{func.__name__} has no parameters {sorted(declared)}")
+    return dataclasses.make_dataclass(f"{func.__name__}_options", fields, frozen=True)
+
+
+TrainOptions = _options(train_autoencoder,
+                        out="tokenizer folder to write (resumes when it holds train_state.pt)",
+                        lr="peak learning rate (cosine decay to 10%)",
+                        latent_channels="channels of the latent",
+                        seed="seed of the initialisation and the batches")
+FinetuneOptions = _options(finetune_decoder,
+                           tokenizer="autoencoder tokenizer folder whose decoder to fine-tune",
+                           out="new tokenizer folder (resumes when it holds finetune_state.pt)",
+                           lr="peak learning rate of decoder and discriminator (cosine to 10%)",
+                           adv_weight="weight of the adaptive PatchGAN term (0: L1 + MSE only)",
+                           disc_start="step from which the adversarial term is on",
+                           disc_width="channels of the discriminator's first layer",
+                           latent_noise="std of Gaussian noise on the scaled latents",
+                           seed="seed of the discriminator and the batches")
 
 
 def register(app: typer.Typer) -> None:
@@ -15,41 +70,14 @@ def register(app: typer.Typer) -> None:
     app.add_typer(tokenizer, name="tokenizer")
 
     @tokenizer.command("train")
-    def train(
-        data: Path = typer.Option(..., "--data", help="GNM dataset folder with train and test splits"),
-        out: Path = typer.Option(..., "--out", help="tokenizer folder to write (resumes when it holds train_state.pt)"),
-        steps: int = typer.Option(3000, "--steps", help="optimiser steps"),
-        batch_size: int = typer.Option(32, "--batch-size", help="frames per step"),
-        lr: float = typer.Option(1e-3, "--lr", help="peak learning rate (cosine decay to 10%)"),
-        latent_channels: int = typer.Option(8, "--latent-channels", help="channels of the latent"),
-        seed: int = typer.Option(0, "--seed", help="seed of the initialisation and the batches"),
-        threads: int = typer.Option(0, "--threads", help="torch threads (0: torch's default)"),
-        progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
-    ) -> None:
+    @config_options(TrainOptions, "options")
+    def train(options: dict) -> None:
         """Train the autoencoder tokenizer on DATA's train split; prints its held-out PSNR."""
-        train_autoencoder(data, out, steps=steps, batch_size=batch_size, lr=lr, latent_channels=latent_channels,
-                          seed=seed, threads=threads, progress=progress, log=typer.echo)
+        train_autoencoder(**options, log=typer.echo)
 
     @tokenizer.command("finetune-decoder")
-    def finetune_decoder_cmd(
-        tokenizer: Path = typer.Option(..., "--tokenizer", help="autoencoder tokenizer folder whose decoder to fine-tune"),
-        data: Path = typer.Option(..., "--data", help="GNM dataset folder with train and test splits"),
-        out: Path = typer.Option(..., "--out", help="new tokenizer folder (resumes when it holds finetune_state.pt)"),
-        steps: int = typer.Option(1500, "--steps", help="optimiser steps"),
-        batch_size: int = typer.Option(32, "--batch-size", help="frames per step"),
-        lr: float = typer.Option(2e-4, "--lr", help="peak learning rate of decoder and discriminator (cosine to 10%)"),
-        adv_weight: float = typer.Option(0.5, "--adv-weight", help="weight of the adaptive PatchGAN term (0: L1 + MSE only)"),
-        disc_start: int = typer.Option(200, "--disc-start", help="step from which the adversarial term is on"),
-        disc_width: int = typer.Option(32, "--disc-width", help="channels of the discriminator's first layer"),
-        latent_noise: float = typer.Option(0.0, "--latent-noise", help="std of Gaussian noise on the scaled latents"),
-        seed: int = typer.Option(0, "--seed", help="seed of the discriminator and the batches"),
-        threads: int = typer.Option(0, "--threads", help="torch threads (0: torch's default)"),
-        progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
-    ) -> None:
+    @config_options(FinetuneOptions, "options")
+    def finetune_decoder_cmd(options: dict) -> None:
         """Fine-tune only the decoder (encoder and latents unchanged, so every model trained on the
         source's latents still applies); prints its held-out PSNR."""
-        from drnwm.tokenizers.decoder_finetune import finetune_decoder
-
-        finetune_decoder(tokenizer, data, out, steps=steps, batch_size=batch_size, lr=lr, adv_weight=adv_weight,
-                         disc_start=disc_start, disc_width=disc_width, latent_noise=latent_noise, seed=seed, threads=threads,
-                         progress=progress, log=typer.echo)
+        finetune_decoder(**options, log=typer.echo)

@@ -286,35 +286,39 @@ def _bytes(*args):
     return b""
 
 
-def _set(*args):
-    if len(args) > 1:
-        raise UnsafePickleError("set(...) with several arguments in pickle")
-    _charge(elements=_sized(args[0], "set") if args else 0, what="set")
-    if args:
-        _check_keys(args[0], "set element")
-    return set(*args)
+def _sized_constructor(name: str, build, check_items):
+    """`build(*args)` as pickle calls it: at most one argument, a sized container whose length is
+    charged to the budget and whose items `check_items` accepts (or raises on) before `build` runs."""
+
+    def construct(*args):
+        if len(args) > 1:
+            raise UnsafePickleError(f"{name}(...) with several arguments in pickle")
+        _charge(elements=_sized(args[0], name) if args else 0, what=name)
+        if args:
+            check_items(args[0])
+        return build(*args)
+
+    return construct
 
 
-def _frozenset(*args):
-    if len(args) > 1:
-        raise UnsafePickleError("frozenset(...) with several arguments in pickle")
-    _charge(elements=_sized(args[0], "frozenset") if args else 0, what="frozenset")
-    if args:
-        _check_keys(args[0], "set element")
-    return frozenset(*args)
+def _check_set_elements(items) -> None:
+    _check_keys(items, "set element")
 
 
-def _ordered_dict(*args):
-    if len(args) > 1:
-        raise UnsafePickleError("OrderedDict(...) with several arguments in pickle")
-    _charge(elements=_sized(args[0], "OrderedDict") if args else 0, what="OrderedDict")
-    if args and type(args[0]) in (dict, collections.OrderedDict):
-        _check_keys(args[0], "dict key")
-    elif args:  # (key, value) pairs only: any other 2-item iterable (an array, a set) names keys unchecked
-        if type(args[0]) not in (list, tuple) or not all(type(p) in (tuple, list) and len(p) == 2 for p in args[0]):
-            raise UnsafePickleError("OrderedDict(...) of something other than a dict or (key, value) pairs in pickle")
-        _check_keys([p[0] for p in args[0]], "dict key")
-    return collections.OrderedDict(*args)
+def _check_dict_items(items) -> None:
+    """A dict's keys, or (key, value) pairs only: any other 2-item iterable (an array, a set)
+    names keys unchecked."""
+    if type(items) in (dict, collections.OrderedDict):
+        _check_keys(items, "dict key")
+        return
+    if type(items) not in (list, tuple) or not all(type(p) in (tuple, list) and len(p) == 2 for p in items):
+        raise UnsafePickleError("OrderedDict(...) of something other than a dict or (key, value) pairs in pickle")
+    _check_keys([p[0] for p in items], "dict key")
+
+
+_set = _sized_constructor("set", set, _check_set_elements)
+_frozenset = _sized_constructor("frozenset", frozenset, _check_set_elements)
+_ordered_dict = _sized_constructor("OrderedDict", collections.OrderedDict, _check_dict_items)
 
 
 def _complex(*args):

@@ -65,12 +65,17 @@ def epipolar_errors(ref_image: torch.Tensor, gen_image: torch.Tensor, ref_pose: 
 
     ref_image, gen_image (3, H, W) in [-1, 1]; ref_pose, gen_pose (3,) world SE(2) poses; camera
     for (H, W); matches: precomputed `match_upscaled(ref_image, gen_image)` to reuse.
-    Returns {"ed": px, "se": px^2, "n_matches": M}; ed/se are NaN when M < min_matches.
+    Returns {"ed", "se": means over the matches (px, px^2), "ed_median", "se_median": their medians,
+    "epi_inliers": the share of matches within 8 px of their commanded epipolar line, "n_matches": M,
+    "matched": 1.0 when M >= min_matches else 0.0}; every figure but n_matches / matched is NaN when
+    M < min_matches. The matches are the matcher's own (ratio test, mutual check), never filtered
+    by the F that scores them, so a frame that follows a wrong motion cannot score well.
     """
     ka, kb = matches if matches is not None else match_upscaled(matcher or _default_matcher(), ref_image, gen_image)
     Fm = fundamental_from_se2(ref_pose.double(), gen_pose.double(), camera)
     g = pair_geometry(Fm, ka, kb, min_matches)
-    return {"ed": g.ed, "se": g.se, "n_matches": g.n_matches}
+    return {"ed": g.ed, "se": g.se, "ed_median": g.ed_median, "se_median": g.se_median,
+            "epi_inliers": g.inlier_fraction, "n_matches": g.n_matches, "matched": float(g.n_matches >= min_matches)}
 
 
 def _lookup(depth: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:

@@ -26,7 +26,11 @@ from drnwm.metrics.stats import N_RESAMPLES, paired_difference
 from drnwm.rollout.oracle import OracleWorldModel
 from drnwm.synthetic.ground_truth import GroundTruthGeometry
 
-GEOMETRIC_KEYS = ("ed", "se", "gt_reproj", "flow_epe")
+# robust protocol first: per-case medians, the share of matches within 8 px of the commanded line,
+# and the share of cases with >= 8 matches (read beside every geometric figure: the others are over
+# the matched cases only); then the per-case means of the matches (the paper's ED / SE)
+GEOMETRIC_KEYS = ("se_median", "ed_median", "epi_inliers", "matched", "ed", "se", "gt_reproj", "flow_epe")
+EPIPOLAR_KEYS = ("se_median", "ed_median", "epi_inliers", "matched", "ed", "se")
 FID_FEW = (f"too few samples for FID (N={{n}} < {FID_MIN_SAMPLES} per set: the 2048-d covariances are rank-deficient "
            "and FID is biased upwards); compare FIDs only at equal N and read KID")
 
@@ -71,19 +75,19 @@ def score_predictions(preds_per_seed: list[dict], cases, h_frames, h_secs, metri
             if cfg.geometric and camera is not None:
                 if matcher is None:
                     matcher = SiftMatcher()
-                eds, ses, res = [], [], []
+                epi, res = {k: [] for k in EPIPOLAR_KEYS}, []
                 for c, p in tqdm(list(zip(cases, pred)), desc=f"{tag} {hs:g} s: geometric metrics", unit="case",
                                  disable=not cfg.progress, leave=False):
                     mt = drift.match_upscaled(matcher, c.context[-1], p)
                     e = drift.epipolar_errors(c.context[-1], p, c.pose_at(0), c.pose_at(hf), camera, matches=mt)
-                    eds.append(e["ed"])
-                    ses.append(e["se"])
+                    for k in EPIPOLAR_KEYS:
+                        epi[k].append(e[k])
                     if truth.available:
                         g = drift.gt_reprojection_error(c.context[-1], truth.depth(c.pose_at(0)), p, c.pose_at(0),
                                                         c.pose_at(hf), camera, truth.depth(c.pose_at(hf)), matches=mt)
                         res.append(g["gt_reproj"])
-                put("ed", seed_i, eds)
-                put("se", seed_i, ses)
+                for k, v in epi.items():
+                    put(k, seed_i, v)
                 if truth.available:
                     put("gt_reproj", seed_i, res)
             if cfg.flow and camera is not None and truth.available:
@@ -106,7 +110,7 @@ def score_predictions(preds_per_seed: list[dict], cases, h_frames, h_secs, metri
                 perceptual[key][name] = unavailable(metrics.unavailable().get(name, "not computed"))
         geo = {k: aggregate(v, n_frames) for k, v in per_seed.items() if k in GEOMETRIC_KEYS}
         if cfg.geometric and camera is None:
-            geo.update({"ed": unavailable("no camera for this dataset"), "se": unavailable("no camera for this dataset")})
+            geo.update({k: unavailable("no camera for this dataset") for k in EPIPOLAR_KEYS})
         if cfg.geometric and camera is not None and not truth.available:
             geo["gt_reproj"] = unavailable(truth.reason)
         if cfg.flow and (camera is None or not truth.available):

@@ -35,7 +35,7 @@ from drnwm.eval.results import METRICS, is_number
 from drnwm.metrics.stats import MIN_CI_CASES, fmt_paired, paired_difference
 
 PERCEPTUAL = ["lpips", "dreamsim", "incep_pool", "incep_mixed", "fid", "kid", "psnr", "ssim"]
-GEOMETRIC = ["ed", "se", "gt_reproj", "flow_epe"]
+GEOMETRIC = ["se_median", "ed_median", "epi_inliers", "matched", "ed", "se", "gt_reproj", "flow_epe"]
 SET_METRICS = ("fid", "kid")
 PLANNING = ["ate", "fde", "rpe", "lpips"]
 
@@ -91,7 +91,7 @@ STD_NOTE = "Cells are mean ± the sample standard deviation (ddof = 1) over samp
 
 
 def _digits(metric: str) -> int:
-    return {"fid": 2, "psnr": 2, "se": 2, "ed": 2, "gt_reproj": 2, "flow_epe": 2, "ate": 2, "fde": 2, "rpe": 3,
+    return {"fid": 2, "psnr": 2, "se": 2, "ed": 2, "se_median": 2, "ed_median": 2, "gt_reproj": 2, "flow_epe": 2, "ate": 2, "fde": 2, "rpe": 3,
             "kid": 4, "incep_pool": 4, "incep_mixed": 4}.get(metric, 3)
 
 

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from drnwm.errors import MissingWeightsError
-from drnwm.tokenizers.base import Tokenizer, quiet_from_pretrained
+from drnwm.tokenizers.base import Tokenizer, load_autoencoder_kl
 
 _HOW_TO = "train one with `drnwm tokenizer train --data DATASET --out FOLDER`"
 
@@ -42,21 +42,12 @@ class AutoencoderTokenizer(Tokenizer):
     name = "autoencoder"
 
     def __init__(self, path: str | Path | None = None, vae=None, space_to_depth: int | None = None, device=None):
-        # lazy: importing diffusers takes seconds; the pixel tokenizer never needs it
-        from diffusers import AutoencoderKL
-
         self.path = None if path is None else str(path)
         if space_to_depth is None and path is not None and (Path(path) / "tokenizer.json").is_file():
             space_to_depth = json.loads((Path(path) / "tokenizer.json").read_text()).get("space_to_depth", 1)
         self.space_to_depth = int(space_to_depth or 1)
         if vae is None:
-            folder = Path(path) if path is not None else None
-            if folder is None or not (folder / "config.json").is_file():
-                raise MissingWeightsError(f"autoencoder tokenizer not found in {folder} (no config.json): {_HOW_TO}")
-            try:
-                vae = quiet_from_pretrained(AutoencoderKL, folder)
-            except (OSError, EnvironmentError, ValueError) as e:
-                raise MissingWeightsError(f"autoencoder in {folder} could not be loaded ({e}): {_HOW_TO}") from None
+            vae = load_autoencoder_kl(path, "autoencoder tokenizer", _HOW_TO, errors=(OSError, ValueError))
         self.vae = vae.eval().requires_grad_(False)
         if device is not None:
             self.vae.to(device)

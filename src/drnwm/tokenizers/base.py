@@ -7,6 +7,8 @@ from pathlib import Path
 
 import torch
 
+from drnwm.errors import MissingWeightsError
+
 
 class Tokenizer:
     """encode: images (B, 3, H, W) in [-1, 1] -> latents (B, C, h, w); decode: the inverse,
@@ -51,6 +53,21 @@ def quiet_from_pretrained(cls, folder):
     finally:
         diffusers_logging.set_verbosity(level)
 
+
+
+def load_autoencoder_kl(path, what: str, how_to: str, errors: tuple[type[BaseException], ...] = (OSError,)):
+    """The diffusers AutoencoderKL saved in the folder `path`; a MissingWeightsError naming `what`
+    and `how_to` (how to get one) when the folder has no config.json or loading it raises `errors`."""
+    # lazy: importing diffusers takes seconds; only the VAE tokenizers load with it
+    from diffusers import AutoencoderKL
+
+    folder = Path(path) if path is not None else None
+    if folder is None or not (folder / "config.json").is_file():
+        raise MissingWeightsError(f"{what} not found in {folder} (no config.json): {how_to}")
+    try:
+        return quiet_from_pretrained(AutoencoderKL, folder)
+    except errors as e:
+        raise MissingWeightsError(f"{what} in {folder} could not be loaded ({e}): {how_to}") from None
 
 # The files of a tokenizer folder that decide its latents and decodes, and only those: the
 # diffusers config (architecture, scaling_factor, shift_factor), our tokenizer.json (space_to_depth;

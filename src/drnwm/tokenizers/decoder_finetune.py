@@ -42,7 +42,7 @@ from drnwm.data.gnm import GNMDataset
 from drnwm.errors import ConfigError, MissingWeightsError
 from drnwm.tokenizers.autoencoder import AutoencoderTokenizer
 from drnwm.tokenizers.train import (check_finite, check_lr, load_split_frames, random_batch, reconstruction_psnr,
-                                    save_autoencoder_folder)
+                                    save_autoencoder_folder, stopped_early)
 from drnwm.utils.io import atomic_write_text
 from drnwm.utils.lr_schedule import cosine_to_tenth
 from drnwm.utils.resume import ResumeState, read_state
@@ -176,9 +176,7 @@ def finetune_decoder(tokenizer: str | Path, data: str | Path, out: str | Path, s
     t0, first = time.time(), step
     bar = tqdm(total=steps, initial=step, desc="decoder", unit="step", disable=not progress)
     while step < steps:
-        if stop_after is not None and step - first >= stop_after:
-            save_state()
-            bar.close()
+        if stopped_early(step, first, stop_after, save_state, bar):
             return None
         x = random_batch(train, batch_size, gen)
         with torch.no_grad():

@@ -10,8 +10,7 @@ from pathlib import Path
 
 import torch
 
-from drnwm.errors import MissingWeightsError
-from drnwm.tokenizers.base import Tokenizer, quiet_from_pretrained
+from drnwm.tokenizers.base import Tokenizer, load_autoencoder_kl
 
 SD_VAE_SCALE = 0.18215
 _HOW_TO = ("download the diffusers folder of 'stabilityai/sd-vae-ft-ema' (config.json + "
@@ -25,18 +24,9 @@ class SDVAETokenizer(Tokenizer):
 
     def __init__(self, path: str | Path | None = None, device: str | torch.device | None = None,
                  dtype: torch.dtype | None = None, vae=None):
-        # lazy: importing diffusers takes seconds; the pixel tokenizer never needs it
-        from diffusers import AutoencoderKL
-
         self.path = None if path is None else str(path)
         if vae is None:
-            folder = Path(path) if path is not None else None
-            if folder is None or not (folder / "config.json").is_file():
-                raise MissingWeightsError(f"SD-VAE weights not found in {folder} (no config.json): {_HOW_TO}")
-            try:
-                vae = quiet_from_pretrained(AutoencoderKL, folder)
-            except (OSError, EnvironmentError) as e:
-                raise MissingWeightsError(f"SD-VAE weights in {folder} could not be loaded ({e}): {_HOW_TO}") from None
+            vae = load_autoencoder_kl(path, "SD-VAE weights", _HOW_TO)
         self.vae = vae.eval().requires_grad_(False)
         if device is not None or dtype is not None:
             self.vae.to(device=device, dtype=dtype)

@@ -70,6 +70,17 @@ def random_batch(frames: torch.Tensor, batch_size: int, gen: torch.Generator) ->
     return torch.where(flip[:, None, None, None], x.flip(-1), x)
 
 
+
+def stopped_early(step: int, first: int, stop_after: int | None, save_state, bar) -> bool:
+    """Whether a call that started at step `first` has run its `stop_after` steps by `step`; if
+    so the resume state is saved (`save_state()`) and the progress bar closed, and the run stays
+    resumable."""
+    if stop_after is None or step - first < stop_after:
+        return False
+    save_state()
+    bar.close()
+    return True
+
 @torch.no_grad()
 def _latent_stats(tok, frames: torch.Tensor, batch: int = 256) -> tuple[float, float]:
     """Mean and std of the posterior means over `frames` (all channels pooled); `tok` unscaled."""
@@ -157,9 +168,7 @@ def train_autoencoder(data: str | Path, out: str | Path, steps: int = 3000, batc
     bar = tqdm(total=steps, initial=step, desc="autoencoder", unit="step", disable=not progress)
     first = step
     while step < steps:
-        if stop_after is not None and step - first >= stop_after:
-            save_state()
-            bar.close()
+        if stopped_early(step, first, stop_after, save_state, bar):
             return None
         x = random_batch(train, batch_size, gen)
         schedule.set_lr(opt, lr, step)
