@@ -381,6 +381,15 @@ def test_teacher_forced_chunk_test_pairs_models_chunk_by_chunk(tmp_path):
     # 2 stored chunks of 2 frames: per chunk a truth row and one row per run, 4 frames (p, 2, anchor) wide
     assert Image.open(tmp_path / "strip.png").size == (4 * 32, 2 * 3 * 32)
     assert cmp.exit_code == 0 and "0.0% [" in cmp.output and "(n=2/2)" in cmp.output, cmp.output
+    # pooled arms (an arm's training seeds): the metric averaged per chunk, here oracle+model vs model
+    c, o = str(tmp_path / "c.json"), str(tmp_path / "oracle.json")
+    pooled = CliRunner().invoke(build_app(), ["probe", "chunks-compare", c, f"{c}+{o}", "--metric", "psnr"])
+    mine = [x["psnr"] for x in json.loads((tmp_path / "c.json").read_text())["chunks"]]
+    want = (np.mean([(m + w["psnr"]) / 2 for m, w in zip(mine, oracle)]) / np.mean(mine) - 1) * 100
+    assert pooled.exit_code == 0 and f"{want:+.1f}% [" in pooled.output, pooled.output
+    refused = CliRunner().invoke(build_app(), ["probe", "chunks-compare", c, f"{c}+{o}", "--strip",
+                                               str(tmp_path / "s2.png")])
+    assert refused.exit_code != 0 and "pooled" in str(refused.exception) and refused.output == ""
 
 
 # ----------------------------------------------------------------------------- probes: hostile pass

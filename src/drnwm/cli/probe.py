@@ -110,7 +110,9 @@ def register(app: typer.Typer) -> None:
 
     @probe.command("chunks-compare")
     def chunks_compare_cmd(
-        runs: list[Path] = typer.Argument(..., help="`probe chunks` JSON files; the first is the reference"),
+        runs: list[str] = typer.Argument(..., help="`probe chunks` JSON files; the first is the reference; "
+                                                   "A.json+B.json pools runs (e.g. an arm's training seeds): "
+                                                   "the metric averaged per chunk"),
         metric: str = typer.Option("se", "--metric", help="se | ed | inliers | psnr"),
         strip: Optional[Path] = typer.Option(None, "--strip", help="also write a PNG: per stored chunk, the truth "
                                                                      "and each run's generated frames"),
@@ -120,14 +122,19 @@ def register(app: typer.Typer) -> None:
         from PIL import Image
 
         from drnwm.errors import ConfigError, DataError
-        from drnwm.probes.chunks import METRICS, check_same_cases, compare_runs, read_chunk_run, strip_image
+        from drnwm.probes.chunks import (METRICS, check_same_cases, compare_runs, pool_runs, read_chunk_run,
+                                          strip_image)
         from drnwm.utils.io import atomic_open
 
         if metric not in METRICS:
             raise ConfigError(f"--metric {metric!r}: use one of {' | '.join(METRICS)}")
-        loaded = [read_chunk_run(r, metric) for r in runs]
-        check_same_cases(loaded, [str(r) for r in runs])
-        typer.echo(compare_runs(loaded, [str(r) for r in runs], metric))
+        groups = [[Path(p) for p in r.split("+")] for r in runs]
+        if strip is not None and any(len(g) > 1 for g in groups):
+            raise ConfigError("--strip draws one run's frames per row: give single runs, not pooled ones (A+B)")
+        loaded = [pool_runs([read_chunk_run(p, metric) for p in g], [str(p) for p in g], metric) if len(g) > 1
+                  else read_chunk_run(g[0], metric) for g in groups]
+        check_same_cases(loaded, runs)
+        typer.echo(compare_runs(loaded, runs, metric))
         if strip is not None:
             stored = [i for i, r in enumerate(loaded[0]["chunks"]) if "images" in r]
             try:

@@ -281,6 +281,19 @@ def check_same_cases(loaded: list[dict], names: list[str]) -> None:
                             "their chunks do not pair; score both on one dataset")
 
 
+def pool_runs(runs: list[dict], names: list[str], metric: str = "se") -> dict:
+    """One run whose `metric` per chunk is the mean over `runs` (e.g. the training seeds of one arm),
+    NaN where any of them did not score the chunk, so that a pooled arm pairs chunk by chunk with
+    another; the runs must have scored the same chunks on the same data (`check_same_cases`)."""
+    check_same_cases(runs, names)
+    chunks = []
+    for rows in zip(*(r["chunks"] for r in runs)):
+        vals = [float(r[metric]) for r in rows]
+        mean = float(np.mean(vals)) if all(math.isfinite(v) for v in vals) else math.nan
+        chunks.append({"traj": rows[0]["traj"], "c": rows[0]["c"], "K": rows[0]["K"], metric: mean})
+    return {**{k: v for k, v in runs[0].items() if k != "chunks"}, "chunks": chunks, "pooled": names}
+
+
 def compare_runs(loaded: list[dict], names: list[str], metric: str = "se") -> str:
     """A table: each run against the first, per chunk length and over all (paired_relative)."""
     ref = loaded[0]["chunks"]
