@@ -71,3 +71,20 @@ def test_metrics_on_arrays():
     p = drnwm.metrics.psnr(b, a)
     assert p.shape == (2,) and p[0] == pytest.approx(0.0, abs=1e-4) and p[1] == 50.0  # capped at 50 dB
     assert isinstance(drnwm.metrics.ssim(a[0], a[0]), float) and drnwm.metrics.mse(a[0], b[0]) == pytest.approx(4.0)
+
+
+def test_checkpoint_names_resolve_the_same_for_the_api_and_every_command():
+    """A shipped checkpoint's name is accepted wherever a checkpoint is (one resolver, used by
+    `drnwm.load` and by `load_world_model` behind every --checkpoint); a misspelt one is a one-line
+    error that names the closest shipped name and lists them."""
+    from drnwm.errors import ConfigError
+    from drnwm.rollout.factory import resolve_checkpoint, shipped_checkpoints
+
+    shipped = shipped_checkpoints()
+    if not shipped:
+        pytest.skip("no shipped checkpoints in this build")
+    name = sorted(shipped)[0]
+    assert resolve_checkpoint(name) == shipped[name]
+    assert resolve_checkpoint("oracle") == "oracle"
+    with pytest.raises(ConfigError, match=rf"did you mean '{name}'\?.*shipped: .*{name}"):
+        resolve_checkpoint(name[:-1] + "x")

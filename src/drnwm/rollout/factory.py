@@ -12,6 +12,7 @@ texts live here too, so that every command explains the same option with the sam
 
 from __future__ import annotations
 
+import difflib
 import os
 from pathlib import Path
 from typing import Sequence
@@ -48,8 +49,8 @@ MODE_HELP = ("ar (NWM's autoregressive rollout; the default everywhere because e
              "the anchors)")
 CHUNK_CONTEXT_HELP = ("anchor mode: rolling (the paper: a chunk's past context is the frames ending at the previous "
                       "anchor; one call per chunk) | anchors (observations + earlier anchors; all chunks in one call)")
-FAST_HELP = ("bf16 fast inference path (drnwm.fastpath; 2-3x faster CDiT-S/2 steps on CPUs with bf16 units, "
-             "several times SLOWER on CPUs without them: a warning says so)")
+FAST_HELP = ("fast inference path (drnwm.fastpath) in the fastest dtype the hardware has: bf16 on CUDA and on "
+             "CPUs with bf16 units (2-3x faster CDiT-S/2 steps), fp32 elsewhere; the run's notes say which")
 COMPILE_HELP = "fast path + torch.compile (first call compiles for ~20-60 s; pays off on long runs)"
 VAE_HELP = ("local SD-VAE folder (diffusers AutoencoderKL: config.json + weights) for a checkpoint whose "
             "tokenizer is sd-vae; overrides the path recorded in its config.json")
@@ -121,7 +122,7 @@ def load_world_model(spec: str | os.PathLike, dataset=None, *, sampler: str = DE
     while `spec` fills the chunks (`drnwm.rollout.composite.AnchorSplitWorldModel`; the switches
     apply to `spec` only); None = `spec` does both.
     """
-    spec = str(spec)
+    spec = resolve_checkpoint(spec)
     check_spacing_override(spacing_override)  # also where no model uses it: a bad value is never ignored
     check_steps(steps)  # likewise (the sampler checks it against the diffusion's timesteps again)
     if mask_correspondences not in MASK_CORRESPONDENCES:
@@ -183,6 +184,22 @@ def shipped_checkpoints() -> dict[str, str]:
             if os.path.isfile(os.path.join(root, n, "config.json"))}
 
 
+def resolve_checkpoint(spec: str | os.PathLike) -> str:
+    """What `--checkpoint` / `drnwm.load` name: "oracle", "copy-last", a folder on disk, or the name
+    of a shipped checkpoint (its folder inside the package); ConfigError naming the shipped names
+    (and the closest one) for anything else."""
+    spec = str(spec)
+    if spec in SPECIAL or os.path.exists(spec):
+        return spec
+    shipped = shipped_checkpoints()
+    if spec in shipped:
+        return shipped[spec]
+    close = difflib.get_close_matches(spec, [*shipped, *SPECIAL], n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    raise ConfigError(f"--checkpoint {spec!r}: no such folder, and no shipped checkpoint of that name{hint}; shipped: "
+                      f"{', '.join(shipped) or 'none'}; or {' / '.join(SPECIAL)}")
+
+
 def load(spec: str | os.PathLike, data: str | os.PathLike | None = None, *, sampler: str = DEFAULT_SAMPLER,
          steps: int = DEFAULT_STEPS, device: str = DEFAULT_DEVICE, **kwargs) -> WorldModel:
     """`drnwm.load`: a world model for notebooks. `spec` = a checkpoint folder, the name of a shipped
@@ -194,9 +211,7 @@ def load(spec: str | os.PathLike, data: str | os.PathLike | None = None, *, samp
     The result has `predict(context, action, offset)` and `rollout(context, actions, mode)`
     (`drnwm.rollout.interactive.InteractiveMixin`), taking frames as uint8 arrays / PIL images / [-1, 1] tensors
     and returning uint8 frames; `spacing` is the waypoint spacing its NWM actions use."""
-    spec = str(spec)
-    if spec not in SPECIAL and not os.path.exists(spec) and spec in shipped_checkpoints():
-        spec = shipped_checkpoints()[spec]
+    spec = resolve_checkpoint(spec)
     dataset = None
     if data is not None:
         dataset = GNMDataset(data)
