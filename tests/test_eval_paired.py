@@ -264,3 +264,22 @@ def test_eval_time_protocol_scores_copy_last_and_oracle_with_paired_cis(world_di
     row = next(r for r in t1.splitlines() if "PSNR" in r)
     assert "*" in row.split("|")[-3] and "100% (10/10)" in row
     assert "capped at 50 dB" in md and "not LPIPS" in md
+
+
+def test_the_seeds_and_cases_interval_holds_the_spread_of_training():
+    """Two arms of two training seeds each: when the seeds of an arm disagree, the interval that
+    resamples seeds as well as cases is wider than the cases-only one and still covers the truth."""
+    import numpy as np
+
+    from drnwm.metrics.stats import relative_reduction_ci, seeds_and_cases_relative_ci
+
+    rng = np.random.default_rng(0)
+    base = rng.uniform(40, 60, 400)
+    a = np.stack([base * 1.00, base * 1.10], 1) + rng.normal(0, 1, (400, 2))   # seeds 10% apart
+    b = np.stack([base * 0.95, base * 1.05], 1) + rng.normal(0, 1, (400, 2))   # 5% lower on average
+    lo, hi = seeds_and_cases_relative_ci(a, b, n_resamples=2000)
+    _, clo, chi = relative_reduction_ci(a.mean(1), b.mean(1), n_resamples=2000)
+    assert lo < -0.0476 < hi  # the true change, 1.00 / 1.05 - 1
+    assert hi - lo > 3 * (chi - clo)
+    with pytest.raises(ValueError, match="same cases"):
+        seeds_and_cases_relative_ci(a, b[:10])

@@ -94,6 +94,27 @@ def relative_reduction_ci(a, b, n_resamples: int = N_RESAMPLES, confidence: floa
     return value, float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
+def seeds_and_cases_relative_ci(a, b, n_resamples: int = N_RESAMPLES, confidence: float = CONFIDENCE,
+                                seed: int = 0) -> tuple[float, float]:
+    """CI of mean(b) / mean(a) - 1 when each arm is several trained models: a (cases, Sa), b (cases,
+    Sb) per-case values of each arm's training seeds. Each resample draws each arm's seeds with
+    replacement (Sa and Sb of them), then the cases jointly, so the interval holds the spread of
+    training as well as that of the cases (a two-level percentile bootstrap; with two seeds an arm
+    it is a coarse estimate of the training spread). -> (low, high)."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.ndim != 2 or b.ndim != 2 or len(a) != len(b) or len(a) < 2:
+        raise ValueError(f"a (cases, Sa) and b (cases, Sb) of the same cases, got {a.shape} and {b.shape}")
+    rng = np.random.default_rng(seed)
+    n = len(a)
+    out = np.empty(n_resamples)
+    for r in range(n_resamples):
+        ia, ib = rng.integers(0, a.shape[1], a.shape[1]), rng.integers(0, b.shape[1], b.shape[1])
+        i = rng.integers(0, n, n)
+        out[r] = b[i][:, ib].mean() / a[i][:, ia].mean() - 1.0
+    lo, hi = np.percentile(out, [50 * (1 - confidence), 50 * (1 + confidence)])
+    return float(lo), float(hi)
+
+
 def win_rate(a, b, lower_is_better: bool) -> dict:
     """Share of cases where `a` beats `b` (ties = 1/2). a, b: (cases,) or (cases, seeds).
 

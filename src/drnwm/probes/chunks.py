@@ -154,8 +154,17 @@ def paired_relative(a: list[dict], b: list[dict], key: str = "se", K: int | None
         return {"n": 0, "n_all": n_all, "change": math.nan, "ci_low": math.nan, "ci_high": math.nan}
     va, vb = np.array(pairs).T
     r, lo, hi = relative_reduction_ci(va, vb)  # 1 - mean(b)/mean(a)
-    return {"n": len(pairs), "n_all": n_all, "a_mean": float(va.mean()), "b_mean": float(vb.mean()),
-            "change": -r, "ci_low": -hi, "ci_high": -lo}
+    out = {"n": len(pairs), "n_all": n_all, "a_mean": float(va.mean()), "b_mean": float(vb.mean()),
+           "change": -r, "ci_low": -hi, "ci_high": -lo}
+    members = [(x["members"], y["members"]) for x, y in zip(a, b) if (K is None or x["K"] == K)
+               and (x["traj"], x["c"], x["K"]) == (y["traj"], y["c"], y["K"])
+               and math.isfinite(x[key]) and math.isfinite(y[key])] if "members" in a[0] and "members" in b[0] else []
+    if len(members) >= 2:  # both arms pooled over training seeds: a CI that resamples the seeds too
+        from drnwm.metrics.stats import seeds_and_cases_relative_ci
+
+        out["seeds_ci_low"], out["seeds_ci_high"] = seeds_and_cases_relative_ci(
+            [m for m, _ in members], [m for _, m in members])
+    return out
 
 
 REFERENCE_MODELS = ("oracle", "copy-last")
@@ -290,7 +299,8 @@ def pool_runs(runs: list[dict], names: list[str], metric: str = "se") -> dict:
     for rows in zip(*(r["chunks"] for r in runs)):
         vals = [float(r[metric]) for r in rows]
         mean = float(np.mean(vals)) if all(math.isfinite(v) for v in vals) else math.nan
-        chunks.append({"traj": rows[0]["traj"], "c": rows[0]["c"], "K": rows[0]["K"], metric: mean})
+        chunks.append({"traj": rows[0]["traj"], "c": rows[0]["c"], "K": rows[0]["K"], metric: mean,
+                       "members": vals})
     return {**{k: v for k, v in runs[0].items() if k != "chunks"}, "chunks": chunks, "pooled": names}
 
 
@@ -304,8 +314,10 @@ def compare_runs(loaded: list[dict], names: list[str], metric: str = "se") -> st
         for K in [*sizes, None]:
             p = paired_relative(ref, run["chunks"], metric, K)
             label = f"K={K}" if K is not None else "all"
+            seeds = (f"; seeds and chunks resampled [{p['seeds_ci_low']:+.1%}, {p['seeds_ci_high']:+.1%}]"
+                     if "seeds_ci_low" in p else "")
             cells.append(f"{label}: {p.get('a_mean', math.nan):.3f} -> {p.get('b_mean', math.nan):.3f} "
-                         f"{p['change']:+.1%} [{p['ci_low']:+.1%}, {p['ci_high']:+.1%}] (n={p['n']}/{p['n_all']})")
+                         f"{p['change']:+.1%} [{p['ci_low']:+.1%}, {p['ci_high']:+.1%}]{seeds} (n={p['n']}/{p['n_all']})")
         lines.append(f"{name}:\n  " + "\n  ".join(cells))
     return "\n".join(lines)
 
