@@ -21,6 +21,7 @@ from drnwm.eval.results import load_results, save_results
 from drnwm.eval.runner import run_eval
 from drnwm.metrics.stats import N_RESAMPLES
 from drnwm.rollout import factory as F
+from drnwm.utils.distributed import ranks
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -97,6 +98,8 @@ def register(app: typer.Typer) -> None:
         check_eval_numbers(settings["cases"], settings["bootstrap"], world_model.steps)
         cfg = EvalConfig(data=str(data), out=str(out), **world_model.settings(), **settings)
         res = run_eval(cfg)
+        if not ranks().main:  # under torchrun: rank 0 writes the report
+            return
         rep = build_report([res], out / "report", title=f"drnwm eval: {res['name']}")
         typer.echo(f"results: {out / 'results.json'}\nreport:  {rep['html']}")
 
@@ -162,6 +165,8 @@ def register(app: typer.Typer) -> None:
         res = run_ablation(data=str(data), out=out, tables=tuple(parse_list(tables, str)),
                            intervals=tuple(anchor_intervals), default_interval=anchor_intervals[0],
                            ar_steps=tuple(parse_list(ar_steps, int)), **model, **settings)
+        if not ranks().main:
+            return
         for t in res["tables"]:
             typer.echo(t.markdown())
         typer.echo(f"report: {res['report']}")

@@ -23,6 +23,7 @@ from drnwm.planning.runs import COMPARE_FILES, case_entry, open_plan_folder, plo
 from drnwm.rollout import factory as F
 from drnwm.rollout.cases import load_cases
 from drnwm.rollout.schedule import parse_horizon
+from drnwm.utils.distributed import concat_blocks, ranks
 from drnwm.utils.outputs import OutputFolder
 from drnwm.utils.provenance import code_version
 
@@ -97,6 +98,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Plan towards each case's goal image (the true frame at the horizon) and score the plans."""
         spec = world_model.spec()
+        procs = ranks(world_model.device)  # under torchrun each rank plans a block of the cases
         F.check_mode(mode, extra=("final",))
         if planner not in PLANNERS:
             raise ConfigError("--planner must be cem or rank")
@@ -135,19 +137,32 @@ def register(app: typer.Typer) -> None:
                     "sampler": world_model.sampler, "steps": world_model.steps,
                     "candidates_sha256": content_fingerprint(candidates) if candidates else None}
         planned = [case_entry(data, c.case_id, c.traj, c.time, cfg.horizon, n_ctx) for c in selected]
-        files, kept = open_plan_folder(out, append, settings, planned, data, cfg.horizon, n_ctx)
-        rows = evaluate_planning(wm, selected, cost_fn, prior, spacing, cfg, planner=planner, proposals=props,
-                                 progress=True, desc=f"plan ({planner})",
-                                 on_row=lambda r: files.write_json(f"case_{r['case']:04d}.json", r))
-        rows = sorted(kept + rows, key=lambda r: r["case"])
+        claimed = procs.on_main(lambda: open_plan_folder(out, append, settings, planned, data, cfg.horizon, n_ctx))
+        write_row = (lambda r: claimed[0].write_json(f"case_{r['case']:04d}.json", r)) if procs.main else None
+        rows = evaluate_planning(wm, selected[procs.shard(len(selected))], cost_fn, prior, spacing, cfg,
+                                 planner=planner, proposals=props, progress=procs.main, desc=f"plan ({planner})",
+                                 on_row=write_row)
+        received = procs.gather(rows)
+        if not procs.main:  # rank 0 writes every rank's cases and the summary
+            return
+        files, kept = claimed
+        for block in received[1:]:
+            for r in block:
+                write_row(r)
+        rows = sorted(kept + concat_blocks(received), key=lambda r: r["case"])
         means = summarize(rows)
         summary = {"planner": planner, "preset": dataclasses.asdict(cfg), "cost": cost, "prior": dataclasses.asdict(prior),
                    "cases": len(rows), "notes": list(wm.notes), **means}
         files.write_json("summary.json", summary)
         files.write_bytes("trajectories.png", plot_plans(rows[:8]))
         files.finish()
+        spent = summary["planning_cost"]
         typer.echo(f"planned: ATE {summary['planned']['ate_m']:.3f} m, FDE {summary['planned']['fde_m']:.3f} m | "
-                   f"random: ATE {summary['random']['ate_m']:.3f} m, FDE {summary['random']['fde_m']:.3f} m -> {out}")
+                   f"random: ATE {summary['random']['ate_m']:.3f} m, FDE {summary['random']['fde_m']:.3f} m | "
+                   "per case: "
+                   + (f"{spent['wm_calls']['mean']:.1f} world-model calls, {spent['plan_wall_s']['mean']:.2f} s"
+                      if spent["wm_calls"] and spent["plan_wall_s"] else "cost not recorded (earlier cases)")
+                   + f" -> {out}")
 
     @app.command("plan-compare")
     def plan_compare_cmd(

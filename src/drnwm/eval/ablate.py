@@ -20,6 +20,7 @@ from drnwm.eval.config import EvalConfig
 from drnwm.eval.metric_set import MetricSet
 from drnwm.eval.runner import run_eval
 from drnwm.rollout.model import DEFAULT_DEVICE, DEFAULT_SAMPLER, DEFAULT_STEPS
+from drnwm.utils.distributed import ranks
 
 # (future anchor, epipolar mask, chunk attention): the paper's five rows.
 VARIANTS = [(False, False, False), (True, True, False), (False, True, True), (True, False, True), (True, True, True)]
@@ -32,8 +33,11 @@ def run_ablation(checkpoint: str, data: str, out: str | Path, *, tables=("5", "6
                  progress: bool = True, vae_path: str | None = None, fast: bool = False, compile: bool = False,
                  ar_steps=(1, 4)) -> dict:
     """Tables 5 and 6 of `checkpoint`. Table 5 has one AR row per step in `ar_steps` (NWM's two
-    protocols: step 1 = 4 fps, step 4 = 1 fps at 4 Hz data) beside the anchor-guided row."""
+    protocols: step 1 = 4 fps, step 4 = 1 fps at 4 Hz data) beside the anchor-guided row. Under
+    torchrun each run splits its cases over the ranks (`run_eval`); only rank 0 writes the report
+    ("report" and "markdown" are None on the other ranks)."""
     out = Path(out)
+    main = ranks(device).main  # first: the process group and the threads per rank, before any model
     metrics = metrics or MetricSet(lpips_backbone, device=device)
     common = dict(checkpoint=str(checkpoint), data=str(data), cases=cases, seeds=list(seeds), steps=steps,
                   sampler=sampler, protocols=["rollout"], device=device, progress=progress, n_strips=2,
@@ -72,6 +76,8 @@ def run_ablation(checkpoint: str, data: str, out: str | Path, *, tables=("5", "6
                         "the chunk frames are generated one-shot from the past context, so the mask-without-future "
                         "row uses no mask in this build (line-variant masks are not wired into inference).")
         extra.append(t6)
+    if not main:
+        return {"report": None, "markdown": None, "table5": runs5, "table6": variants, "tables": extra}
     rep = build_report(runs5, out / "report", title="drnwm ablations (Tables 5 and 6)", extra_tables=extra)
     return {"report": rep["html"], "markdown": rep["markdown"], "table5": runs5, "table6": variants,
             "tables": extra}

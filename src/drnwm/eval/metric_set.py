@@ -58,24 +58,29 @@ class MetricSet:
             self._gt_feats[key] = f
         return f
 
-    def inception_metrics(self, pred: torch.Tensor, gt: torch.Tensor, gt_key=None) -> tuple[dict, dict]:
-        """-> (paired per frame {"incep_pool": (B,), "incep_mixed": (B,)}, set {"fid", "kid", ...});
-        ({}, {}) when the Inception is unavailable."""
+    def inception_paired(self, pred: torch.Tensor, gt: torch.Tensor, gt_key=None) -> tuple[dict, dict | None]:
+        """-> (paired per frame {"incep_pool": (B,), "incep_mixed": (B,)}, the pool3 features
+        {"pred": (B, 2048), "gt": (B, 2048)} the set metrics take); ({}, None) when the Inception is
+        unavailable. Per frame: a frame's values do not depend on the others in the batch."""
         fg = self.features(gt, gt_key)
         if fg is None:
-            return {}, {}
+            return {}, None
         fp = self.inception.extract(pred)
         paired = {"incep_pool": feature_distance(fp["pool"], fg["pool"])}
         if "mixed_7" in fp and "mixed_7" in fg:
             paired["incep_mixed"] = map_distance(fp["mixed_7"], fg["mixed_7"])
-        sets = {}
-        if pred.shape[0] >= 2:
-            sets["fid"] = frechet_distance(fp["pool"], fg["pool"])
-            k = kernel_inception_distance(fp["pool"], fg["pool"])
-            sets["kid"] = k["kid"]
-            sets["kid_subset_std"] = k["kid_subset_std"]
-            sets["kid_subset_size"] = k["subset_size"]
-        return paired, sets
+        return paired, {"pred": fp["pool"], "gt": fg["pool"]}
+
+    @staticmethod
+    def set_metrics(pred_pool: np.ndarray, gt_pool: np.ndarray) -> dict:
+        """FID and KID of two sets of pool3 features (N, 2048), N >= 2: {"fid", "kid",
+        "kid_subset_std", "kid_subset_size"}; {} for fewer than 2 samples. Over the WHOLE set: under
+        torchrun rank 0 computes them on every rank's gathered features."""
+        if pred_pool.shape[0] < 2:
+            return {}
+        k = kernel_inception_distance(pred_pool, gt_pool)
+        return {"fid": frechet_distance(pred_pool, gt_pool), "kid": k["kid"], "kid_subset_std": k["kid_subset_std"],
+                "kid_subset_size": k["subset_size"]}
 
 
 def _met3r_reason() -> str:

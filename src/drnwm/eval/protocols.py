@@ -31,17 +31,19 @@ from drnwm.errors import ConfigError, DataError
 from drnwm.eval.config import EvalConfig
 from drnwm.eval.metric_set import MetricSet
 from drnwm.eval.results import aggregate, unavailable
-from drnwm.eval.scoring import paired_vs, predictions_by_horizon, reference_predictions, score_predictions
+from drnwm.eval.scoring import (merge_scores, paired_vs, predictions_by_horizon, reference_predictions, score_cases,
+                                summarize_scores)
 from drnwm.metrics.perceptual import Unavailable
 from drnwm.planning.cem import PRESETS, get_prior
 from drnwm.planning.costs import pixel_mse
-from drnwm.planning.evaluate import evaluate_planning
+from drnwm.planning.evaluate import cost_section, evaluate_planning
 from drnwm.rollout.api import WorldModel
 from drnwm.rollout.cases import load_cases
 from drnwm.rollout.rollout import build_schedule, rollout_batch
 from drnwm.rollout.schedule import ModelCall, RequestSpec, Schedule
 from drnwm.synthetic.ground_truth import GroundTruthGeometry
 from drnwm.utils.images import to_uint8
+from drnwm.utils.distributed import Ranks, concat_blocks
 from drnwm.utils.io import atomic_write_bytes
 from drnwm.data.fingerprint import cases_fingerprint
 
@@ -50,7 +52,8 @@ from drnwm.data.fingerprint import cases_fingerprint
 class EvalRun:
     """What the protocols of one `run_eval` call share. `notes` is the results' list of notes (the
     protocols add to it); `strips` the qualitative strips written to strips.npz (a rollout's, else
-    the first time protocol's)."""
+    the first time protocol's); `ranks` the torchrun processes the cases are split over (each
+    protocol returns its section on rank 0 and None on the others)."""
 
     cfg: EvalConfig
     dataset: GNMDataset
@@ -65,6 +68,7 @@ class EvalRun:
     notes: list[str]
     say: Callable[[str], None]
     strips: dict = field(default_factory=dict)
+    ranks: Ranks = field(default_factory=Ranks)  # the processes sharing the cases (one without torchrun)
 
 
 class Protocol:
@@ -75,8 +79,9 @@ class Protocol:
     def check(self, cfg: EvalConfig, h_frames: list[int], fps: float) -> None:
         """Refuse (ConfigError) settings this protocol cannot run."""
 
-    def run(self, run: EvalRun) -> dict:
-        """-> this protocol's section of results.json (results["protocols"][name])."""
+    def run(self, run: EvalRun) -> dict | None:
+        """-> this protocol's section of results.json (results["protocols"][name]) on rank 0, None
+        on the other ranks."""
         raise NotImplementedError
 
 
@@ -113,49 +118,82 @@ class HorizonProtocol(Protocol):
     def schedule(self, cfg: EvalConfig, h_frames: list[int], num_context: int) -> Schedule:
         raise NotImplementedError
 
-    def run(self, run: EvalRun) -> dict:
+    def run(self, run: EvalRun) -> dict | None:
+        """-> the section on rank 0, None on the other ranks. Each rank rolls out and scores its
+        block of the cases (`Ranks.shard`); rank 0 merges the per-case values and Inception
+        features and computes everything over the set (means, FID / KID, paired CIs)."""
         cfg, dataset, wm, h_frames, h_secs = run.cfg, run.dataset, run.world_model, run.h_frames, run.h_secs
+        ranks = run.ranks
         root = Path(cfg.data)
-        ensure_index(root, self.name, cfg.cases)
+        ranks.on_main(lambda: ensure_index(root, self.name, cfg.cases))  # one writer; the others read it after
         horizon = max(h_frames)
         cases = load_cases(dataset, horizon, num_context=run.num_context, index=self.name)
         if cfg.cases is not None:
             if len(cases) < cfg.cases:
                 run.notes.append(f"{self.name}: {cfg.cases} cases asked, the index has {len(cases)} usable")
             cases = cases[:cfg.cases]
-        # the contents of the frames and poses just read: `eval merge` refuses seed runs on a dataset
-        # that changed in between (one regenerated in place keeps its path)
-        data_sha256 = cases_fingerprint(root, cases, horizon, run.num_context)
+        if not cases:
+            raise DataError(f"{self.name}: the index {default_index_path(root, self.name)} has no usable case")
+        block = ranks.shard(len(cases))
+        mine = cases[block]
         sched = self.schedule(cfg, h_frames, run.num_context)
         per_seed = []
         for seed in tqdm(cfg.seeds, desc=f"{run.name}: {self.name}", disable=not cfg.progress, unit="seed"):
             torch.manual_seed(seed)
-            per_seed.append(rollout_batch(wm, cases, sched, seed=seed, generator=torch.Generator().manual_seed(seed)))
+            per_seed.append(rollout_batch(wm, mine, sched, seed=seed, generator=torch.Generator().manual_seed(seed))
+                            if mine else [])
         run.say(f"{self.name}: scoring {len(cases)} cases x {len(cfg.seeds)} seeds at {len(h_frames)} horizons ...")
-        preds = predictions_by_horizon(per_seed, h_frames)
-        if cfg.save_frames:
-            _save_frames(run.out / f"frames_{self.name}.npz", preds, cases, h_frames, h_secs, cfg.seeds)
         camera = dataset.camera
-        scored = score_predictions(preds, cases, h_frames, h_secs, run.metrics, run.truth, camera, cfg, self.name)
+        sent = {"wall_s": float(sum(r[0].wall_s for r in per_seed if r)), "model": None, "refs": {},
+                "strips": None, "frames": None}
+        refs = {}
+
+        def score(preds):  # this rank's block
+            return score_cases(preds, mine, h_frames, h_secs, run.metrics, run.truth, camera, cfg, self.name,
+                               first_case=block.start)
+
+        def summarize(blocks):  # every rank's blocks, on rank 0
+            return summarize_scores(merge_scores(blocks), len(cases), h_frames, h_secs, run.metrics, run.truth, camera,
+                                    cfg)
+
+        if mine:
+            preds = predictions_by_horizon(per_seed, h_frames)
+            sent["model"] = score(preds)
+            if cfg.save_frames:
+                sent["frames"] = np.stack([np.stack([to_uint8(p[hf]) for hf in h_frames], axis=1) for p in preds])
+            in_strips = per_seed[0][:max(0, min(cfg.n_strips, len(cases)) - block.start)]
+            sent["strips"] = _predicted_u8(in_strips, h_frames) if in_strips else None
+            if cfg.baselines:
+                refs = reference_predictions(wm, mine, h_frames, root, dataset.image_size)
+                sent["refs"] = {name: score(ref["preds"]) for name, ref in refs.items()
+                                if not name.endswith("_unavailable")}
+        received = ranks.gather(sent)
+        if not ranks.main:
+            return None
+        scored = summarize([r["model"] for r in received])
+        if cfg.save_frames:
+            pred_u8 = np.concatenate([r["frames"] for r in received if r["frames"] is not None], axis=1)
+            _save_frames(run.out / f"frames_{self.name}.npz", pred_u8, cases, h_frames, h_secs, cfg.seeds)
         section = {"perceptual": scored["perceptual"], "geometric": scored["geometric"], "n_cases": len(cases),
-                   "model_wall_s": float(sum(r[0].wall_s for r in per_seed if r)),
+                   "model_wall_s": float(sum(r["wall_s"] for r in received)),
                    "cases": [[str(c.traj), int(c.time)] for c in cases], "per_case": scored["per_case"],
-                   "data_sha256": data_sha256}
+                   # the contents of the frames and poses just read: `eval merge` refuses seed runs on
+                   # a dataset that changed in between (one regenerated in place keeps its path)
+                   "data_sha256": cases_fingerprint(root, cases, horizon, run.num_context)}
         if cfg.baselines and cases:
-            refs = reference_predictions(wm, cases, h_frames, root, dataset.image_size)
             section["references"], section["paired"] = {}, {}
             for ref_name, ref in refs.items():
                 if ref_name.endswith("_unavailable"):
                     run.notes.append(f"{self.name}: no {ref_name[:-12]} row: {ref}")
                     continue
-                rs = score_predictions(ref["preds"], cases, h_frames, h_secs, run.metrics, run.truth, camera, cfg,
-                                       self.name)
+                rs = summarize([r["refs"].get(ref_name) for r in received])
                 rs["note"] = ref["note"]
                 section["references"][ref_name] = rs
             if "copy_last" in section["references"]:
                 section["paired"]["copy_last"] = paired_vs(scored, section["references"]["copy_last"], cfg.bootstrap)
         if self.preferred_strips or not run.strips:
-            run.strips = _strips(per_seed[0], cases, h_frames, h_secs, cfg.n_strips)
+            run.strips = _strips([r["strips"] for r in received if r["strips"] is not None], cases, h_frames, h_secs,
+                                 cfg.n_strips)
         return section
 
 
@@ -181,8 +219,10 @@ class RolloutProtocol(HorizonProtocol):
         return build_schedule(cfg.mode, max(h_frames), num_context, step=cfg.step, interval=cfg.interval,
                               chunk_context=cfg.chunk_context)
 
-    def run(self, run: EvalRun) -> dict:
+    def run(self, run: EvalRun) -> dict | None:
         section = super().run(run)
+        if section is None:  # not rank 0
+            return None
         section["met3r"] = {f"{h:g}": unavailable(run.metrics.met3r.reason) for h in run.h_secs if h in (1.0, 2.0, 4.0)}
         return section
 
@@ -190,28 +230,35 @@ class RolloutProtocol(HorizonProtocol):
 class PlanningProtocol(Protocol):
     name = "planning"
 
-    def run(self, run: EvalRun) -> dict:
+    def run(self, run: EvalRun) -> dict | None:
         """CEM planning (drnwm.planning, the paper's preset: 32 samples, 4 s) towards each
         navigation_eval case's goal image, through `drnwm.planning.evaluate` (the loop `drnwm plan`
         runs); ATE / FDE / RPE in metres against the recorded path, and LPIPS between the plan's
         predicted final frame and the goal. Cost: LPIPS when its backbone is available, else pixel
-        MSE (noted)."""
-        cfg, dataset, wm, metrics = run.cfg, run.dataset, run.world_model, run.metrics
-        ensure_index(dataset.root, "planning", cfg.cases)
+        MSE (noted). Each rank plans its block of the cases; rank 0 gathers the rows and returns the
+        section (None on the other ranks)."""
+        cfg, dataset, wm, metrics, ranks = run.cfg, run.dataset, run.world_model, run.metrics, run.ranks
+        ranks.on_main(lambda: ensure_index(dataset.root, "planning", cfg.cases))
         base = dataclasses.replace(PRESETS["paper"], rollout=cfg.mode)
         spacing = dataset.config.metric_waypoint_spacing
         cases = load_cases(dataset, base.horizon, num_context=run.num_context, index="navigation_eval")
         if cfg.cases is not None:
             cases = cases[:cfg.cases]
+        mine = cases[ranks.shard(len(cases))]
         lp = metrics.lpips
         has_lpips = not isinstance(lp, Unavailable)
         cost = (lambda p, g: lp(p, g.expand_as(p))) if has_lpips else pixel_mse
         prior = get_prior(dataset.config.name, dataset)
+        rows_per_seed = [evaluate_planning(wm, mine, cost, prior, spacing, dataclasses.replace(base, seed=seed),
+                                           final_cost=lp if has_lpips else None, progress=cfg.progress,
+                                           desc=f"planning (seed {seed})")
+                         for seed in cfg.seeds]
+        received = ranks.gather(rows_per_seed)
+        if not ranks.main:
+            return None
         per_seed = {"ate": [], "fde": [], "rpe": [], "lpips": []}
-        for seed in cfg.seeds:
-            rows = evaluate_planning(wm, cases, cost, prior, spacing, dataclasses.replace(base, seed=seed),
-                                     final_cost=lp if has_lpips else None, progress=cfg.progress,
-                                     desc=f"planning (seed {seed})")
+        for seed_i in range(len(cfg.seeds)):
+            rows = concat_blocks([r[seed_i] for r in received])
             values = {"ate": [r["planned"]["ate_m"] for r in rows], "fde": [r["planned"]["fde_m"] for r in rows],
                       "rpe": [r["planned"].get("rpe_m", math.nan) for r in rows],
                       "lpips": [r["final_cost"] for r in rows if "final_cost" in r]}
@@ -226,12 +273,18 @@ class PlanningProtocol(Protocol):
         return out
 
 
-def _strips(results, cases, h_frames, h_secs, n) -> dict:
+def _predicted_u8(results, h_frames) -> np.ndarray:
+    """Rollout results -> their frames at the horizons, uint8 (N, horizons, H, W, 3)."""
+    return np.stack([to_uint8(torch.stack([r.frame(h) for h in h_frames])) for r in results])
+
+
+def _strips(pred_blocks: list[np.ndarray], cases, h_frames, h_secs, n) -> dict:
+    """The first n cases' strips; pred_blocks: their predicted frames (`_predicted_u8`, first seed),
+    block after block."""
     n = min(n, len(cases))
     if n == 0:
         return {}
-    return {**_observed_u8(cases[:n], h_frames),
-            "pred": np.stack([to_uint8(torch.stack([r.frame(h) for h in h_frames])) for r in results[:n]]),
+    return {**_observed_u8(cases[:n], h_frames), "pred": np.concatenate(pred_blocks)[:n],
             "horizons": np.asarray(h_secs, dtype=np.float64)}
 
 
@@ -241,12 +294,12 @@ def _observed_u8(cases, h_frames) -> dict:
             "gt": np.stack([to_uint8(torch.stack([c.gt_frames[h - 1] for h in h_frames])) for c in cases])}
 
 
-def _save_frames(path: Path, preds: list[dict], cases, h_frames, h_secs, seeds) -> None:
+def _save_frames(path: Path, pred_u8: np.ndarray, cases, h_frames, h_secs, seeds) -> None:
     """Every predicted frame of a protocol as uint8, for looking at them or scoring them offline:
     pred (seeds, cases, horizons, H, W, 3), gt (cases, horizons, H, W, 3), obs (cases, H, W, 3) (the
     last observation), horizons (s), seeds, traj + time (the cases). Loads with np.load (no pickle)."""
     arrays = {
-        "pred": np.stack([np.stack([to_uint8(p[hf]) for hf in h_frames], axis=1) for p in preds]),
+        "pred": pred_u8,
         **_observed_u8(cases, h_frames),
         "horizons": np.asarray(h_secs, dtype=np.float64), "seeds": np.asarray(seeds, dtype=np.int64),
         "traj": np.asarray([str(c.traj) for c in cases]), "time": np.asarray([int(c.time) for c in cases]),

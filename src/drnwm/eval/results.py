@@ -15,7 +15,10 @@ Schema `drnwm-eval/1` (plain JSON):
                                    "oracle": {...same...}},             # synthetic world only
                     "paired": {"copy_last": {"1": {"psnr": P, ...}, ...}}},
         "time":    {...same layout...},
-        "planning": {"ate": M, "fde": M, "rpe": M, "lpips": M}},
+        "planning": {"ate": M, "fde": M, "rpe": M, "lpips": M,
+                     "planning_cost": {"wm_calls": {"mean", "median"}, "wm_frames": ..., "plan_wall_s": ...,
+                                       "per_case": {"wm_calls": [[seed values] per case], ...}}}},
+                     # what planning a case cost: drnwm.planning.evaluate
      "unavailable": {"lpips": "reason", ...},
      "notes": [...], "wall_s": seconds}
 

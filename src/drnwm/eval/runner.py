@@ -13,13 +13,18 @@ difference to copy-last gets a bootstrap 95 % CI over cases and a win rate
 (`drnwm.metrics.stats`). On the synthetic world (its true geometry: `drnwm.synthetic.ground_truth`)
 a dense geometric metric is added: Farneback flow from the last real frame to the prediction vs
 the exact flow from true depth and the commanded pose (`drnwm.eval.flow`).
+
+Under torchrun (`drnwm.utils.distributed`) every rank loads the data, the metrics and the world
+model, rolls out and scores its block of each protocol's cases; rank 0 merges them, computes what
+is over the set (means, FID / KID, bootstrap CIs) and alone writes the output folder, so
+results.json is the one a single process writes with the same seeds (timing fields aside).
 """
 
 from __future__ import annotations
 
 import io
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,10 +37,12 @@ from drnwm.eval.config import EvalConfig
 from drnwm.eval.metric_set import MetricSet
 from drnwm.eval.protocols import PROTOCOLS, EvalRun
 from drnwm.eval.results import SCHEMA, save_results
+from drnwm.masks.chunk import GateStats
 from drnwm.metrics.perceptual import PSNR_CAP_DB
 from drnwm.rollout.factory import context_frames, load_world_model
 from drnwm.rollout.inference_masks import mask_gating, reset_gate_stats
 from drnwm.synthetic.ground_truth import ground_truth_geometry
+from drnwm.utils.distributed import ranks as process_ranks
 from drnwm.utils.io import atomic_write_bytes
 from drnwm.utils.provenance import code_version
 
@@ -46,8 +53,12 @@ def ar_label(step: int, fps: float) -> str:
 
 
 def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None) -> dict:
-    """Run cfg.protocols and write `cfg.out/results.json` (+ strips.npz). Returns the results dict."""
+    """Run cfg.protocols and write `cfg.out/results.json` (+ strips.npz). Returns the results dict
+    (under torchrun: rank 0's, on every rank; only rank 0 writes)."""
     t_start = time.perf_counter()
+    ranks = process_ranks(cfg.device)
+    if not ranks.main:
+        cfg = replace(cfg, progress=False)  # one set of progress bars: rank 0's
     if cfg.mode not in ("ar", "anchor"):
         raise ConfigError(f"--mode must be ar or anchor, got {cfg.mode!r}")
     for p in cfg.protocols:
@@ -65,7 +76,8 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
     fps = dataset.config.fps
     camera = dataset.camera
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if ranks.main:
+        out.mkdir(parents=True, exist_ok=True)
     say = tqdm.write if cfg.progress else (lambda _msg: None)
     if metrics is None:
         say("loading the metrics (LPIPS, DreamSim, FID Inception where available) ...")
@@ -103,9 +115,13 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
     results["code"] = code_version()  # which code measured this (docs/eval.md)
     run = EvalRun(cfg, dataset, wm, metrics, truth, h_secs, h_frames,
                   num_context=context_frames(wm, dataset),  # the model's own (oracle / copy-last: the dataset's)
-                  name=name, out=out, notes=results["notes"], say=say)
+                  name=name, out=out, notes=results["notes"], say=say, ranks=ranks)
     for protocol in protocols:
         results["protocols"][protocol.name] = protocol.run(run)
+    if ranks.distributed:
+        _merge_gate_stats(wm, ranks)
+        if not ranks.main:
+            return ranks.broadcast(None)
     gating = mask_gating(wm)  # None when the world model uses no masks
     if gating is not None:
         results["mask_gating"] = gating
@@ -121,4 +137,20 @@ def run_eval(cfg: EvalConfig, metrics: MetricSet | None = None, world_model=None
         atomic_write_bytes(out / "strips.npz", buf.getvalue())
     save_results(out / "results.json", results)
     results["_path"] = str(out / "results.json")
-    return results
+    return ranks.broadcast(results)
+
+
+def _merge_gate_stats(wm, ranks) -> None:
+    """Every rank's count of gated mask triplets, summed into rank 0's world model."""
+    blocks = ranks.gather(getattr(wm, "mask_stats", None))
+    if not ranks.main or all(b is None for b in blocks):
+        return
+    total = GateStats()
+    for b in blocks:
+        if b is not None:
+            total.triplets += b.triplets
+            total.gated += b.gated
+            total.restricting += b.restricting
+            for frame, (triplets, gated) in b.by_anchor.items():
+                total.count_anchor(frame, triplets, gated)
+    wm.mask_stats = total

@@ -1,7 +1,10 @@
 """Scoring predicted frames against the cases' ground truth, for the time and rollout protocols.
 
 `score_predictions` computes every metric per horizon (mean and std over sampling seeds, and the
-per-case values the paired statistics need); `reference_predictions` makes the reference rows
+per-case values the paired statistics need) in two stages: `score_cases` (every per-case value and
+the Inception features of a block of cases; under torchrun each rank scores its block) and
+`summarize_scores` (the means over the cases and FID / KID over the whole set, on the merged blocks:
+`merge_scores`); `reference_predictions` makes the reference rows
 scored beside the model through the SAME tokenizer and metrics (copy-last, and the oracle on the
 synthetic world); `paired_vs` gives the model's paired difference to a reference row with its
 bootstrap CI over cases (`drnwm.metrics.stats`).
@@ -37,41 +40,50 @@ FID_FEW = (f"too few samples for FID (N={{n}} < {FID_MIN_SAMPLES} per set: the 2
 
 def score_predictions(preds_per_seed: list[dict], cases, h_frames, h_secs, metrics: MetricSet,
                       truth: GroundTruthGeometry, camera, cfg, tag) -> dict:
-    """Score predictions against the cases' ground truth.
+    """Score predictions against the cases' ground truth, in one process: `summarize_scores` of
+    `score_cases` (under torchrun each rank runs `score_cases` on its cases and rank 0 summarizes
+    the merged scores).
 
     preds_per_seed: one {frame offset: (N, 3, H, W)} per sampling seed (one entry for a
     deterministic reference row). -> {"perceptual": {h: {metric: M}}, "geometric": {h: {metric: M}},
     "per_case": {h: {metric: [[value per seed] per case]}}}. Set metrics (FID, KID) are per seed
     only; every other metric is also kept per case for the paired statistics.
     """
-    perceptual, geometric, per_case = {}, {}, {}
+    scores = score_cases(preds_per_seed, cases, h_frames, h_secs, metrics, truth, camera, cfg, tag)
+    return summarize_scores(scores, len(cases), h_frames, h_secs, metrics, truth, camera, cfg)
+
+
+def score_cases(preds_per_seed: list[dict], cases, h_frames, h_secs, metrics: MetricSet, truth: GroundTruthGeometry,
+                camera, cfg, tag, first_case: int = 0) -> dict:
+    """Every per-case value of the predictions of `cases` (N of them), nothing over the set.
+
+    -> {frame offset: {"cells": {metric: (N, seeds) array}, "pools": [{"pred", "gt": (N, 2048)} per
+    seed] or None}}: "pools" are the Inception features the set metrics (FID, KID) take.
+    `first_case`: the index of cases[0] among all the run's cases (the ground-truth feature cache's
+    key, when each rank scores a block of them).
+    """
     matcher = None
     n_frames = len(cases)
     n_seeds = len(preds_per_seed)
+    out = {}
     for hf, hs in zip(h_frames, h_secs):
-        per_seed: dict[str, list[float]] = {}
         cells: dict[str, np.ndarray] = {}
-        extra: dict[str, list] = {}
+        pools: list[dict] = []
 
         def put(name, seed_i, values):
             v = np.asarray(values, dtype=np.float64).reshape(-1)
             cells.setdefault(name, np.full((n_frames, n_seeds), np.nan))[:, seed_i] = v
-            per_seed.setdefault(name, []).append(float(np.nanmean(v)) if np.isfinite(v).any() else math.nan)
 
         gt = torch.stack([c.gt_frames[hf - 1] for c in cases])
         for seed_i, preds in enumerate(preds_per_seed):
             pred = preds[hf]
             for k, v in metrics.per_frame(pred, gt).items():
                 put(k, seed_i, v)
-            paired, sets = metrics.inception_metrics(pred, gt, gt_key=(tag, hf, n_frames))
+            paired, pool = metrics.inception_paired(pred, gt, gt_key=(tag, hf, first_case, n_frames))
             for k, v in paired.items():
                 put(k, seed_i, v)
-            for k in ("fid", "kid"):
-                if k in sets:
-                    per_seed.setdefault(k, []).append(sets[k])
-            if "kid" in sets:
-                extra.setdefault("kid_subset_std", []).append(sets["kid_subset_std"])
-                extra.setdefault("kid_subset_size", []).append(sets["kid_subset_size"])
+            if pool is not None:
+                pools.append(pool)
             if cfg.geometric and camera is not None:
                 if matcher is None:
                     matcher = SiftMatcher()
@@ -94,21 +106,61 @@ def score_predictions(preds_per_seed: list[dict], cases, h_frames, h_secs, metri
                 put("flow_epe", seed_i, [flow_error(c.context[-1], p, truth.depth(c.pose_at(0)), c.pose_at(0),
                                                     c.pose_at(hf), camera, truth.depth(c.pose_at(hf)))["flow_epe"]
                                          for c, p in zip(cases, pred)])
+        out[hf] = {"cells": cells, "pools": pools or None}
+    return out
+
+
+def merge_scores(blocks: list[dict | None]) -> dict:
+    """`score_cases` of consecutive blocks of cases (None: a block without cases) -> the scores of
+    all of them, in block order."""
+    blocks = [b for b in blocks if b is not None]
+    out = {}
+    for hf, first in blocks[0].items():
+        parts = [b[hf] for b in blocks]
+        cells = {k: np.concatenate([p["cells"][k] for p in parts]) for k in first["cells"]}
+        pools = None
+        if first["pools"] is not None:
+            pools = [{side: np.concatenate([p["pools"][i][side] for p in parts]) for side in ("pred", "gt")}
+                     for i in range(len(first["pools"]))]
+        out[hf] = {"cells": cells, "pools": pools}
+    return out
+
+
+def summarize_scores(scores: dict, n_cases: int, h_frames, h_secs, metrics: MetricSet, truth: GroundTruthGeometry,
+                     camera, cfg) -> dict:
+    """`score_cases` of all the cases -> {"perceptual", "geometric", "per_case"} (`score_predictions`):
+    per seed the mean over the cases of every per-case metric, and FID / KID over the whole set."""
+    perceptual, geometric, per_case = {}, {}, {}
+    for hf, hs in zip(h_frames, h_secs):
+        cells, pools = scores[hf]["cells"], scores[hf]["pools"]
+        per_seed: dict[str, list[float]] = {}
+        extra: dict[str, list] = {}
+        for name, cell in cells.items():
+            columns = (np.ascontiguousarray(cell[:, i]) for i in range(cell.shape[1]))  # one seed's values
+            per_seed[name] = [float(np.nanmean(v)) if np.isfinite(v).any() else math.nan for v in columns]
+        for pool in pools or []:
+            sets = metrics.set_metrics(pool["pred"], pool["gt"])
+            for k in ("fid", "kid"):
+                if k in sets:
+                    per_seed.setdefault(k, []).append(sets[k])
+            if "kid" in sets:
+                extra.setdefault("kid_subset_std", []).append(sets["kid_subset_std"])
+                extra.setdefault("kid_subset_size", []).append(sets["kid_subset_size"])
         key = f"{hs:g}"
-        perceptual[key] = {k: aggregate(v, n_frames) for k, v in per_seed.items() if k not in GEOMETRIC_KEYS}
+        perceptual[key] = {k: aggregate(v, n_cases) for k, v in per_seed.items() if k not in GEOMETRIC_KEYS}
         if "fid" in perceptual[key]:
-            if n_frames < 2:
-                perceptual[key]["fid"] = unavailable(f"FID needs at least 2 cases per horizon, got {n_frames}")
+            if n_cases < 2:
+                perceptual[key]["fid"] = unavailable(f"FID needs at least 2 cases per horizon, got {n_cases}")
                 perceptual[key].pop("kid", None)
-            elif n_frames < FID_MIN_SAMPLES:
-                perceptual[key]["fid"]["warning"] = FID_FEW.format(n=n_frames)
+            elif n_cases < FID_MIN_SAMPLES:
+                perceptual[key]["fid"]["warning"] = FID_FEW.format(n=n_cases)
         if "kid" in perceptual[key]:
             perceptual[key]["kid"].update({"subset_std": extra.get("kid_subset_std", []),
                                            "subset_size": (extra.get("kid_subset_size") or [None])[0]})
         for name in ("lpips", "dreamsim", "fid", "kid", "incep_pool", "incep_mixed"):
             if name not in perceptual[key]:
                 perceptual[key][name] = unavailable(metrics.unavailable().get(name, "not computed"))
-        geo = {k: aggregate(v, n_frames) for k, v in per_seed.items() if k in GEOMETRIC_KEYS}
+        geo = {k: aggregate(v, n_cases) for k, v in per_seed.items() if k in GEOMETRIC_KEYS}
         if cfg.geometric and camera is None:
             geo.update({k: unavailable("no camera for this dataset") for k in EPIPOLAR_KEYS})
         if cfg.geometric and camera is not None and not truth.available:

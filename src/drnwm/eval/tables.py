@@ -5,7 +5,9 @@ Tables follow the paper's layouts:
   column per method, and a Gain (%) column (last method vs the first) when two or more are compared.
 - Table 2 (geometric drift): rows horizon x (ED, SE, GT-RE), same columns.
 - Table 3 (MEt3R): rows = methods, columns = skips 1 s / 2 s / 4 s.
-- Table 4 (planning): rows = methods, columns = ATE, FDE, RPE, LPIPS.
+- Table 4 (planning): rows = methods, columns = ATE, FDE, RPE, LPIPS, and what planning a case cost:
+  world-model calls, frames predicted and wall time per case (mean / median;
+  `drnwm.planning.evaluate` defines them).
 - Table 5 (inference ablation): rows = AR / anchor, columns = horizon x (LPIPS, FID, SE).
 - Table 6 (component ablation): rows = (future, mask, chunk) switches, columns = SE per anchor
   interval + average, average LPIPS and FID over horizons.
@@ -33,6 +35,7 @@ import numpy as np
 
 from drnwm.eval.results import METRICS, is_number
 from drnwm.metrics.stats import MIN_CI_CASES, fmt_paired, paired_difference
+from drnwm.planning.evaluate import PLANNING_COST, PLANNING_COST_NOTE
 
 PERCEPTUAL = ["lpips", "dreamsim", "incep_pool", "incep_mixed", "fid", "kid", "psnr", "ssim"]
 GEOMETRIC = ["se_median", "ed_median", "epi_inliers", "matched", "ed", "se", "gt_reproj", "flow_epe"]
@@ -274,19 +277,35 @@ def met3r_table(runs: list[dict], protocol: str = "rollout") -> Table:
     return Table("Table 3: MEt3R (lower is better)", header, rows, numeric, notes)
 
 
+def fmt_mean_median(cell, digits: int) -> str:
+    """{"mean", "median"} -> "mean / median"; "-" when missing."""
+    if not isinstance(cell, dict) or not all(isinstance(cell.get(k), (int, float)) for k in ("mean", "median")):
+        return "-"
+    return f"{cell['mean']:.{digits}f} / {cell['median']:.{digits}f}"
+
+
 def planning_table(runs: list[dict]) -> Table:
-    header = ["Method"] + [f"{METRICS[m][0]} ↓" for m in PLANNING]
+    header = ["Method"] + [f"{METRICS[m][0]} ↓" for m in PLANNING] + \
+        [f"{label} (mean / median)" for label, _ in PLANNING_COST.values()]
+    csv_header = ["Method"] + [METRICS[m][0] for m in PLANNING] + \
+        [f"{name}_{stat}" for name in PLANNING_COST for stat in ("mean", "median")]
     rows, numeric = [], []
     for r in runs:
         p = (r.get("protocols") or {}).get("planning") or {}
-        rows.append([r.get("name", "")] + [fmt(p.get(m), _digits(m)) for m in PLANNING])
-        numeric.append([r.get("name", "")] + [_mean(p.get(m)) for m in PLANNING])
+        spent = p.get("planning_cost") or {}
+        rows.append([r.get("name", "")] + [fmt(p.get(m), _digits(m)) for m in PLANNING] +
+                    [fmt_mean_median(spent.get(name), d) for name, (_, d) in PLANNING_COST.items()])
+        numeric.append([r.get("name", "")] + [_mean(p.get(m)) for m in PLANNING] +
+                       [(spent.get(name) or {}).get(stat) for name in PLANNING_COST for stat in ("mean", "median")])
     notes = _collect_unavailable(runs, PLANNING)
     for r in runs:
         p = (r.get("protocols") or {}).get("planning") or {}
         if "unavailable" in p:
             notes.append(f"{r.get('name')}: planning unavailable: {p['unavailable']}")
-    return Table("Table 4: Planning", header, rows, numeric, notes)
+    notes.append(PLANNING_COST_NOTE)
+    t = Table("Table 4: Planning", header, rows, numeric, notes)
+    t.csv_header = csv_header
+    return t
 
 
 def inference_ablation_table(runs: list[dict], protocol: str = "rollout") -> Table:

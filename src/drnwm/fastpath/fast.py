@@ -1,5 +1,6 @@
-"""The fast inference path for CDiT / AC-DiT: bf16 weights and activations, step-invariant work
-done once per sample, prepared attention masks, optional torch.compile.
+"""The fast inference path for CDiT / AC-DiT: step-invariant work done once per sample, prepared
+attention masks, the kernels of `drnwm.fastpath.kernels`, optional torch.compile, and bf16 weights
+and activations where the hardware computes bf16 natively (`fastest_dtype`; fp32 elsewhere).
 
 The models own the math: `model.prepare(*cond)` computes everything invariant across denoising
 steps and `model.step(x, t, prepared)` one step (`forward` is the two in a row). `FastModel` only
@@ -50,6 +51,26 @@ FP32_MODULES = ("t_embedder", "time_embedder", "y_embedder", "inv_y_embedder", "
 FP32_PARAMS = ("gamma_cond",)
 
 
+def fastest_dtype(device: torch.device | str) -> tuple[torch.dtype, str]:
+    """(compute dtype, why) of the fast path on `device`: bf16 where the hardware has bf16 matrix
+    units (a CUDA GPU of compute capability 8.0 or later; a CPU with AVX512-BF16 / AMX), fp32
+    elsewhere, where bf16 matmuls are emulated and several times slower than fp32
+    (docs/inference.md). The reason is what `ModelWorldModel.notes` reports."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        major, minor = torch.cuda.get_device_capability(device)
+        if major >= 8:
+            return torch.bfloat16, f"bf16 (CUDA, compute capability {major}.{minor}: native bf16)"
+        return torch.float32, (f"fp32 (CUDA compute capability {major}.{minor} has no native bf16 matrix units: "
+                               "bf16 would be emulated)")
+    if device.type == "cpu":
+        if cpu_has_native_bf16():
+            return torch.bfloat16, "bf16 (this CPU has bf16 matrix instructions: AVX512-BF16 / AMX)"
+        return torch.float32, ("fp32 (this CPU has no bf16 matrix instructions, no AVX512-BF16 / AMX: bf16 would "
+                               "be emulated and several times slower)")
+    return torch.float32, f"fp32 (no native bf16 known for {device.type} devices)"
+
+
 def cast_for_inference(model: nn.Module, dtype: torch.dtype = torch.bfloat16) -> nn.Module:
     """A frozen eval copy of `model` with every weight in `dtype` except the conditioning embedders
     (FP32_MODULES) and gamma_cond, which stay fp32. The original model is not touched."""
@@ -91,7 +112,9 @@ class FastModel:
 
     Args:
         model: a CDiT or ACDiT (fp32). It is copied; the copy is cast and frozen.
-        dtype: compute dtype (torch.bfloat16 for the fast path, torch.float32 for exact reuse).
+        dtype: compute dtype: torch.bfloat16, torch.float32 (the caching and kernels without the
+            cast), or "auto": the fastest the model's device has (`fastest_dtype`; what `--fast`
+            uses; in eager fp32 without `fast_kernels`). `dtype_choice` says which, and why.
         compile: run the blocks through torch.compile (inductor, with weight freezing: constant
             weights let inductor pre-pack them for oneDNN matmuls with the bias fused in);
             falls back to eager with a warning when compilation fails or is unavailable.
@@ -102,9 +125,18 @@ class FastModel:
             where their elementwise work fuses; in eager the separate passes cost more than they save).
     """
 
-    def __init__(self, model: nn.Module, dtype: torch.dtype = torch.bfloat16, compile: bool = False,
+    def __init__(self, model: nn.Module, dtype: torch.dtype | str = torch.bfloat16, compile: bool = False,
                  skip_zero_gates: bool = True, fast_kernels: bool = True, compiled_kernels: bool | None = None):
         self.is_acdit = hasattr(model, "ac_cfg")
+        if dtype == "auto":
+            dtype, self.dtype_choice = fastest_dtype(next(model.parameters()).device)
+            # in eager fp32 the frame-major chunk attention is slower than the model's own SDPA one
+            # (benchmarks/bench_fast.py); its other eager kernels are the model's math as it is
+            fast_kernels = fast_kernels and (dtype != torch.float32 or compile)
+        elif isinstance(dtype, torch.dtype):
+            self.dtype_choice = f"{str(dtype).removeprefix('torch.')} (as asked)"
+        else:
+            raise ValueError(f"FastModel dtype must be a torch.dtype or 'auto', got {dtype!r}")
         self.model = cast_for_inference(model, dtype)
         self.compiled_kernels = fast_kernels and (compile if compiled_kernels is None else compiled_kernels)
         if fast_kernels:
@@ -113,7 +145,8 @@ class FastModel:
         self.device = next(self.model.parameters()).device
         self.slow_bf16 = dtype == torch.bfloat16 and self.device.type == "cpu" and not cpu_has_native_bf16()
         if self.slow_bf16:
-            warnings.warn(slow_bf16_warning("the fast path", "--fast"))
+            warnings.warn(slow_bf16_warning("a bf16 FastModel", "dtype=torch.bfloat16", advice=(
+                'use dtype="auto" (what --fast runs: fp32 on this CPU) or torch.float32')))
         self._forward_signature = inspect.signature(self.model.forward)
         self._prepare_signature = inspect.signature(self.model.prepare)
         self._cache_key: tuple | None = None

@@ -10,7 +10,9 @@ or with a non-finite one, is refused too: dropping it would flatter the run that
 For ATE / FDE / RPE (metres, lower is better) each run gets its mean, and every run after the
 first its paired difference to the first with the bootstrap 95 % CI over cases and the win rate
 (`drnwm.metrics.stats.paired_difference`). The random-action baseline of the first run is a
-reference row.
+reference row. Each run also shows what planning cost per case (world-model calls, frames predicted,
+wall time: mean / median, `drnwm.planning.evaluate.PLANNING_COST`); "-" for runs planned before
+these were recorded.
 """
 
 from __future__ import annotations
@@ -20,7 +22,9 @@ import re
 from pathlib import Path
 
 from drnwm.errors import DataError
+from drnwm.eval.tables import fmt_mean_median
 from drnwm.metrics.stats import fmt_paired, paired_difference
+from drnwm.planning.evaluate import PLANNING_COST, PLANNING_COST_NOTE, cost_summary
 from drnwm.utils.outputs import read_listed_json, read_manifest
 
 METRICS = (("ate_m", "ATE (m)"), ("fde_m", "FDE (m)"), ("rpe_m", "RPE (m)"))
@@ -83,8 +87,8 @@ def load_plan_rows(folder: str | Path) -> dict[tuple[str, int], dict]:
 
 
 def compare_plans(folders: list[str | Path], names: list[str] | None = None, n_resamples: int = 2000) -> dict:
-    """-> {"names", "n_cases", "rows": [{"name", metric: mean, "paired": {metric: P}}], "random": {...},
-    "markdown"}; the first folder is the baseline."""
+    """-> {"names", "n_cases", "rows": [{"name", metric: mean, "paired": {metric: P}, "planning_cost":
+    `cost_summary`}], "random": {...}, "markdown"}; the first folder is the baseline."""
     loaded = [load_plan_run(f) for f in folders]
     runs = [rows for rows, _ in loaded]
     cfgs = [m["config"] for _, m in loaded]
@@ -118,7 +122,7 @@ def compare_plans(folders: list[str | Path], names: list[str] | None = None, n_r
 
     out_rows = []
     for i, (name, rows) in enumerate(zip(names, rows_of)):
-        row = {"name": name, "paired": {}}
+        row = {"name": name, "paired": {}, "planning_cost": cost_summary(rows)}
         for m, _ in METRICS:
             row[m] = means[i]["planned"][m]
             if i:
@@ -130,13 +134,17 @@ def compare_plans(folders: list[str | Path], names: list[str] | None = None, n_r
                                        n_resamples=n_resamples) for m, _ in METRICS}
     lines = [f"Table 4 (planning), {len(keys)} cases; Δ = row − {names[0]}, paired bootstrap 95% CI over cases, "
              "win = share of cases where the row is better (lower).", "",
-             "| method | " + " | ".join(label for _, label in METRICS) + " |",
-             "|---|" + "---|" * len(METRICS)]
+             "| method | " + " | ".join(label for _, label in METRICS) + " | "
+             + " | ".join(f"{label} (mean / median)" for label, _ in PLANNING_COST.values()) + " |",
+             "|---|" + "---|" * (len(METRICS) + len(PLANNING_COST))]
     for row in out_rows:
         cells = [f"{row[m]:.3f}" + (f" ({delta(p)}, win {100 * p['win_rate']:.0f}%)" if (p := row["paired"].get(m)) else "")
                  for m, _ in METRICS]
+        cells += [fmt_mean_median(row["planning_cost"][name], d) for name, (_, d) in PLANNING_COST.items()]
         lines.append(f"| {row['name']} | " + " | ".join(cells) + " |")
     lines.append(f"| random actions (prior; Δ vs {names[0]}) | "
-                 + " | ".join(f"{random[m]:.3f} ({delta(rnd_paired[m])})" for m, _ in METRICS) + " |")
+                 + " | ".join(f"{random[m]:.3f} ({delta(rnd_paired[m])})" for m, _ in METRICS)
+                 + " | -" * len(PLANNING_COST) + " |")
+    lines += ["", PLANNING_COST_NOTE]
     return {"names": names, "n_cases": len(keys), "cases": [list(k) for k in keys], "rows": out_rows,
             "random": random, "random_paired": rnd_paired, "markdown": "\n".join(lines) + "\n"}

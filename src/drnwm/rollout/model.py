@@ -39,7 +39,6 @@ from drnwm.rollout import inference_masks
 from drnwm.rollout.api import GenerationRequest, WorldModel
 from drnwm.rollout.interactive import InteractiveMixin
 from drnwm.tokenizers import build_tokenizer
-from drnwm.utils.hardware import slow_bf16_warning
 
 # How a world model samples unless told otherwise: DDIM at 50 steps for speed (NWM evaluates with
 # 250 DDPM steps); every loader and every command takes its defaults from here.
@@ -75,11 +74,10 @@ class ModelWorldModel(InteractiveMixin, WorldModel):
             trained_chunk = (int(model.ac_cfg.chunk_size), "its config's model.chunk_size")
         self.trained_chunk = trained_chunk
         self.rel_t_scale = float(getattr(getattr(model, "cfg", None), "rel_t_scale", REL_T_SCALE))
-        if fast or compile:  # opt-in fast path (drnwm.fastpath): bf16, step-invariant work cached
-            self.model = FastModel(self.model, compile=compile)
-            self.notes.append("fast inference path: bf16" + (" + torch.compile" if compile else ""))
-            if self.model.slow_bf16:
-                self.notes.append(slow_bf16_warning("the fast path", "--fast"))
+        if fast or compile:  # opt-in fast path (drnwm.fastpath) in the fastest dtype this device has
+            self.model = FastModel(self.model, dtype="auto", compile=compile)
+            self.notes.append(f"fast inference path: {self.model.dtype_choice}, step-invariant work cached"
+                              + (", torch.compile" if compile else ""))
         switched = any(v is not None for v in (use_future, use_masks, use_chunk_attn))
         trained = None
         if self.is_acdit:

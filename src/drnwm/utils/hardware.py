@@ -15,8 +15,8 @@ def cpu_has_native_bf16() -> bool:
         return False
 
 
-def slow_bf16_warning(what: str, switch: str) -> str:
-    """The warning for `what` (e.g. "the fast path") run in bf16 on a CPU without bf16 instructions;
-    `switch` names the option to leave off."""
+def slow_bf16_warning(what: str, switch: str, advice: str | None = None) -> str:
+    """The warning for `what` (e.g. "a bf16 FastModel") run in bf16 on a CPU without bf16
+    instructions; `switch` names the option to leave off, or `advice` says what to do instead."""
     return (f"this CPU has no bf16 matrix instructions (no AVX512-BF16 / AMX): bf16 is emulated and {what} is "
-            f"several times SLOWER than fp32 here; leave {switch} off on this machine")
+            f"several times SLOWER than fp32 here; " + (advice or f"leave {switch} off on this machine"))
