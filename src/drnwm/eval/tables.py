@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drnwm.eval.results import METRICS, is_number
-from drnwm.metrics.stats import MIN_CI_CASES, fmt_paired, paired_difference
+from drnwm.metrics.stats import MIN_CI_CASES, fmt_mean_median, fmt_paired, paired_difference
 from drnwm.planning.evaluate import PLANNING_COST, PLANNING_COST_NOTE
 
 PERCEPTUAL = ["lpips", "dreamsim", "incep_pool", "incep_mixed", "fid", "kid", "psnr", "ssim"]
@@ -275,13 +275,6 @@ def met3r_table(runs: list[dict], protocol: str = "rollout") -> Table:
         numeric.append([r.get("name", "")] + [_mean(c) for c in cells])
     notes = _collect_unavailable(runs, ["met3r"])
     return Table("Table 3: MEt3R (lower is better)", header, rows, numeric, notes)
-
-
-def fmt_mean_median(cell, digits: int) -> str:
-    """{"mean", "median"} -> "mean / median"; "-" when missing."""
-    if not isinstance(cell, dict) or not all(isinstance(cell.get(k), (int, float)) for k in ("mean", "median")):
-        return "-"
-    return f"{cell['mean']:.{digits}f} / {cell['median']:.{digits}f}"
 
 
 def planning_table(runs: list[dict]) -> Table:

@@ -178,3 +178,10 @@ def fmt_paired(pd: dict | None, digits: int = 3) -> tuple[str, str]:
         f"{100 * wr:.0f}% ({pd.get('wins', 0)}+{pd.get('ties', 0)}/2 of {pd.get('n_cases', 0)})" if pd.get("ties") \
         else f"{100 * wr:.0f}% ({pd.get('wins', 0)}/{pd.get('n_cases', 0)})"
     return f"{pd['diff']:+.{digits}f}{ci}{star}", win
+
+
+def fmt_mean_median(cell, digits: int) -> str:
+    """{"mean", "median"} -> "mean / median"; "-" when missing."""
+    if not isinstance(cell, dict) or not all(isinstance(cell.get(k), (int, float)) for k in ("mean", "median")):
+        return "-"
+    return f"{cell['mean']:.{digits}f} / {cell['median']:.{digits}f}"

@@ -22,8 +22,7 @@ import re
 from pathlib import Path
 
 from drnwm.errors import DataError
-from drnwm.eval.tables import fmt_mean_median
-from drnwm.metrics.stats import fmt_paired, paired_difference
+from drnwm.metrics.stats import fmt_mean_median, fmt_paired, paired_difference
 from drnwm.planning.evaluate import PLANNING_COST, PLANNING_COST_NOTE, cost_summary
 from drnwm.utils.outputs import read_listed_json, read_manifest
 
